@@ -1,0 +1,1 @@
+"""What more than one service needs: config, frame stacks (later: wire, model, codecs)."""

@@ -1,0 +1,405 @@
+"""Run configuration: typed, frozen dataclasses, one per TOML section.
+
+Precedence, lowest first: the defaults below < a TOML file (``--config FILE`` or ``--preset NAME``)
+< ``--set section.key=value`` flags. An unknown section or key, a value of the wrong type or one
+out of range is a :class:`ConfigError` that names the key and where it came from. Every field
+carries its documentation (``help``) so that ``tfd config show`` prints a commented file.
+
+Units live in field names (``_m`` metres, ``_deg`` degrees, ``_steps``, ``_transitions``).
+Defaults are the paper's numbers, or our choice where SPEC marks the point as open.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal, TypeVar, cast, get_args, get_origin, get_type_hints
+
+T = TypeVar("T")
+
+PRESETS_PACKAGE = "common"
+PRESETS_DIR = "presets"
+MAX_ROBOTS = 8
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot be used; the message names the key and its source."""
+
+    def __init__(self, message: str, key: str | None = None) -> None:
+        super().__init__(message)
+        self.key = key
+
+
+def knob(default: T, help: str) -> T:
+    """A dataclass field with a default and the documentation shown by ``tfd config show``."""
+    return field(default=default, metadata={"help": help})
+
+
+def _check_value(value: Any, kind: Any, key: str) -> Any:
+    """Return ``value`` as type ``kind`` (int widens to float) or raise naming ``key``."""
+    origin = get_origin(kind)
+    if origin is Literal:
+        allowed = get_args(kind)
+        if value not in allowed:
+            choices = ", ".join(repr(a) for a in allowed)
+            raise ConfigError(f"{key}: {value!r} is not one of {choices}", key)
+        return value
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}", key)
+        return value
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}", key)
+        return value
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key}: expected a number, got {value!r}", key)
+        return float(value)
+    if kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}", key)
+        return value
+    raise TypeError(f"{key}: unsupported config field type {kind!r}")  # a bug in this module
+
+
+class Section:
+    """Base of every section: checks field types on construction (also for keyword use)."""
+
+    section_name = ""
+
+    def __post_init__(self) -> None:
+        hints = get_type_hints(type(self))
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            key = f"{self.section_name}.{f.name}"
+            checked = _check_value(getattr(self, f.name), hints[f.name], key)
+            object.__setattr__(self, f.name, checked)
+        self.validate()
+
+    def validate(self) -> None:
+        """Range checks of a section; raise :class:`ConfigError` naming the key."""
+
+    def _require(self, ok: bool, name: str, rule: str) -> None:
+        if not ok:
+            key = f"{self.section_name}.{name}"
+            raise ConfigError(f"{key} must be {rule}, got {getattr(self, name)!r}", key)
+
+
+@dataclass(frozen=True)
+class RunConfig(Section):
+    """Where a run keeps its record (``runs/<name>/``)."""
+
+    section_name = "run"
+    name: str = knob("default", "Run name: the folder under root_dir and the Zenoh namespace.")
+    root_dir: str = knob("runs", "Folder holding one sub-folder per run.")
+
+    def validate(self) -> None:
+        ok = bool(self.name) and all(c.isalnum() or c in "-_" for c in self.name)
+        self._require(ok, "name", "letters, digits, '-' or '_'")
+
+
+@dataclass(frozen=True)
+class WorldConfig(Section):
+    """The simulated arena of SPEC §1 and the observation of SPEC §3."""
+
+    section_name = "world"
+    num_robots: int = knob(2, "Robots in the arena, and as many targets (1-8).")
+    seed: int = knob(0, "Seed of the episode stream: start poses and moving obstacles.")
+    scene_seed: int = knob(0, "Seed that places rock heaps, plants, stains and targets.")
+    arena_side_m: float = knob(10.0, "Side of the square floor inside the walls (SPEC open).")
+    wall_height_m: float = knob(0.5, "Height of the rock walls around the floor.")
+    wall_thickness_m: float = knob(0.25, "Thickness of the rock walls.")
+    num_rock_heaps: int = knob(6, "Static rock heaps of assorted shapes.")
+    num_plants: int = knob(4, "Static plants (trunk and crown).")
+    num_moving_obstacles: int = knob(2, "Obstacles moving in straight lines, bouncing off.")
+    moving_obstacle_step_m: float = knob(0.05, "Distance a moving obstacle travels per step.")
+    num_stains: int = knob(8, "Dark ground stains: visual distractors without collision.")
+    obstacle_clearance_m: float = knob(
+        0.8, "Least free gap between static obstacles, targets and walls, so robots can pass."
+    )
+    target_side_m: float = knob(0.6, "Side of a target's square footprint (r_p is half of it).")
+    target_height_m: float = knob(
+        0.2, "Height of a target block; lower than a robot so a robot on a target stays visible."
+    )
+    redraw_targets_each_episode: bool = knob(
+        False, "Draw new target positions at every reset instead of keeping the scene's."
+    )
+    robot_length_m: float = knob(0.5, "Robot footprint length (r_v is half of it).")
+    robot_width_m: float = knob(0.35, "Robot footprint width.")
+    forward_step_m: float = knob(0.15, "Distance of the 'forward' action.")
+    turn_step_deg: float = knob(15.0, "Rotation of the 'left' and 'right' actions.")
+    max_steps: int = knob(1000, "Step limit of an episode (a truncation: it still bootstraps).")
+    max_collisions: int = knob(5, "Collisions of all robots together that end an episode.")
+    image_px: int = knob(64, "Side of the grayscale frames the network sees.")
+    top_render_px: int = knob(128, "Side of the rendered top view T, before cropping.")
+    top_crop_scale: float = knob(1.1, "Side w of the robot-centred crop, as a multiple of T's.")
+    fpv_fov_deg: float = knob(60.0, "Vertical field of view of the first-person camera.")
+    fpv_height_m: float = knob(0.3, "Height of the first-person camera above the floor.")
+    fpv_far_m: float = knob(16.0, "Far clipping distance of the first-person camera.")
+    frame_stack: int = knob(4, "Frames per stacked state (the env itself returns single frames).")
+
+    def validate(self) -> None:
+        self._require(
+            1 <= self.num_robots <= MAX_ROBOTS, "num_robots", f"between 1 and {MAX_ROBOTS}"
+        )
+        for name in ("num_rock_heaps", "num_plants", "num_moving_obstacles", "num_stains"):
+            self._require(getattr(self, name) >= 0, name, ">= 0")
+        positive = (
+            "arena_side_m wall_height_m wall_thickness_m target_side_m target_height_m "
+            "robot_length_m robot_width_m forward_step_m turn_step_deg max_steps max_collisions "
+            "image_px top_render_px fpv_fov_deg fpv_height_m fpv_far_m frame_stack"
+        )
+        for name in positive.split():
+            self._require(getattr(self, name) > 0, name, "> 0")
+        self._require(self.moving_obstacle_step_m >= 0, "moving_obstacle_step_m", ">= 0")
+        self._require(self.obstacle_clearance_m >= 0, "obstacle_clearance_m", ">= 0")
+        self._require(self.top_crop_scale >= 1.0, "top_crop_scale", ">= 1.0")
+        self._require(self.fpv_fov_deg < 180, "fpv_fov_deg", "< 180")
+        self._require(
+            self.robot_width_m <= self.robot_length_m, "robot_width_m", "<= robot_length_m"
+        )
+
+    @property
+    def target_radius_m(self) -> float:
+        """``r_p``: half the target side."""
+        return self.target_side_m / 2
+
+    @property
+    def robot_radius_m(self) -> float:
+        """``r_v``: half the robot length."""
+        return self.robot_length_m / 2
+
+
+@dataclass(frozen=True)
+class RewardConfig(Section):
+    """Reward rules of SPEC §2 (paper §3 and §4.2)."""
+
+    section_name = "reward"
+    free_step: float = knob(0.03, "r_h of a step without collision, not at a target.")
+    obstacle_collision: float = knob(-3.0, "r_h of a collision with a wall or an obstacle.")
+    robot_collision: float = knob(-5.0, "r_h of a collision with another robot (wins over -3).")
+    success_threshold: float = knob(0.7, "Every robot's r_h above this ends the episode: success.")
+    success_bonus: float = knob(120.0, "Added to every robot's r_h on success.")
+    mix_p: float = knob(0.7, "p in r = p * r_h + (1 - p) * r_t.")
+    t_max_steps: int = knob(200, "t_max in r_t = 1 - t / t_max.")
+
+    def validate(self) -> None:
+        self._require(0.0 <= self.mix_p <= 1.0, "mix_p", "between 0 and 1")
+        self._require(self.t_max_steps > 0, "t_max_steps", "> 0")
+
+
+@dataclass(frozen=True)
+class ReplayConfig(Section):
+    """Experience replay D (SPEC §5)."""
+
+    section_name = "replay"
+    capacity_transitions: int = knob(400_000, "Transitions kept; the oldest are evicted first.")
+    min_size_transitions: int = knob(50_000, "Transitions stored before learning starts.")
+
+    def validate(self) -> None:
+        self._require(self.capacity_transitions > 0, "capacity_transitions", "> 0")
+        self._require(
+            0 < self.min_size_transitions <= self.capacity_transitions,
+            "min_size_transitions",
+            "between 1 and capacity_transitions",
+        )
+
+
+@dataclass(frozen=True)
+class LearnerConfig(Section):
+    """The update of SPEC §4-5."""
+
+    section_name = "learner"
+    variant: Literal["tfdueling", "tfddqn", "tfdqn", "tdueling", "fdueling"] = knob(
+        "tfdueling", "Network and target of SPEC §4."
+    )
+    batch_size: int = knob(32, "Mini-batch size, sampled uniformly.")
+    gamma: float = knob(0.99, "Discount factor.")
+    learning_rate: float = knob(1e-4, "Adam learning rate.")
+    loss: Literal["squared", "huber"] = knob(
+        "squared", "TD loss: the paper's squared error, or Huber."
+    )
+    target_sync_updates: int = knob(
+        10_000, "Updates between copies of the online net to the target."
+    )
+    n_step: int = knob(1, "n of n-step returns (1 reproduces the paper).")
+    device: str = knob("cpu", "Torch device of the learner: 'cpu' or 'cuda'.")
+
+    def validate(self) -> None:
+        self._require(self.batch_size > 0, "batch_size", "> 0")
+        self._require(0.0 <= self.gamma <= 1.0, "gamma", "between 0 and 1")
+        self._require(self.learning_rate > 0, "learning_rate", "> 0")
+        self._require(self.target_sync_updates > 0, "target_sync_updates", "> 0")
+        self._require(self.n_step >= 1, "n_step", ">= 1")
+
+
+@dataclass(frozen=True)
+class ExplorationConfig(Section):
+    """epsilon-greedy exploration (SPEC §5, §7)."""
+
+    section_name = "exploration"
+    schedule: Literal["linear", "apex"] = knob(
+        "linear", "'linear': the paper's global schedule; 'apex': per-actor constants."
+    )
+    epsilon_start: float = knob(1.0, "epsilon at global step 0.")
+    epsilon_end: float = knob(0.1, "epsilon after the decay.")
+    epsilon_decay_steps: int = knob(800_000, "Global environment steps of the linear decay.")
+    eval_epsilon: float = knob(0.01, "epsilon of the test protocol.")
+
+    def validate(self) -> None:
+        for name in ("epsilon_start", "epsilon_end", "eval_epsilon"):
+            self._require(0.0 <= getattr(self, name) <= 1.0, name, "between 0 and 1")
+        self._require(self.epsilon_decay_steps > 0, "epsilon_decay_steps", "> 0")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration of a run, one attribute per TOML section."""
+
+    run: RunConfig = field(default_factory=RunConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+
+
+def section_types() -> dict[str, type[Section]]:
+    """Section name -> dataclass, in file order."""
+    hints = get_type_hints(Config)
+    return {f.name: hints[f.name] for f in dataclasses.fields(Config)}
+
+
+def preset_names() -> list[str]:
+    """Names of the presets shipped inside the package."""
+    folder = resources.files(PRESETS_PACKAGE) / PRESETS_DIR
+    return sorted(
+        p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml")
+    )
+
+
+def _read_toml(text: str, source: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from exc
+
+
+def read_preset_text(name: str) -> str:
+    """The TOML text of a shipped preset."""
+    if name not in preset_names():
+        raise ConfigError(f"unknown preset {name!r}; available: {', '.join(preset_names())}")
+    path = resources.files(PRESETS_PACKAGE) / PRESETS_DIR / f"{name}.toml"
+    return path.read_text(encoding="utf-8")
+
+
+def read_preset(name: str) -> dict[str, Any]:
+    """The raw table of a shipped preset."""
+    return _read_toml(read_preset_text(name), f"preset {name}")
+
+
+def read_file(path: Path) -> dict[str, Any]:
+    """The raw table of a TOML file given with ``--config``."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {path}: {exc.strerror}") from exc
+    return _read_toml(text, str(path))
+
+
+def parse_override(item: str) -> tuple[str, str, Any]:
+    """Split ``section.key=value``; the value is read as TOML, else taken as a bare string."""
+    dotted, sep, raw = item.partition("=")
+    section, dot, key = dotted.strip().partition(".")
+    if not sep or not dot or not section or not key:
+        raise ConfigError(f"--set {item!r}: expected section.key=value, e.g. world.num_robots=3")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return section, key, value
+
+
+def _merge(
+    layers: Sequence[tuple[str, Mapping[str, Any]]],
+) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
+    """Merge tables in order; returns values per section and the source of every key."""
+    sections = section_types()
+    values: dict[str, dict[str, Any]] = {name: {} for name in sections}
+    sources: dict[str, str] = {}
+    for source, table in layers:
+        for section, body in table.items():
+            if section not in sections:
+                known = ", ".join(sections)
+                raise ConfigError(f"{source}: unknown section [{section}]; known: {known}")
+            if not isinstance(body, Mapping):
+                raise ConfigError(f"{source}: [{section}] must be a table, got {body!r}")
+            names = {f.name for f in dataclasses.fields(cast(Any, sections[section]))}
+            for key, value in body.items():
+                if key not in names:
+                    raise ConfigError(
+                        f"{source}: unknown key {section}.{key}; known: {', '.join(sorted(names))}"
+                    )
+                values[section][key] = value
+                sources[f"{section}.{key}"] = source
+    return values, sources
+
+
+def build(layers: Sequence[tuple[str, Mapping[str, Any]]]) -> Config:
+    """A :class:`Config` from (source, table) layers, later layers winning."""
+    values, sources = _merge(layers)
+    built: dict[str, Section] = {}
+    for name, kind in section_types().items():
+        try:
+            built[name] = kind(**values[name])
+        except ConfigError as exc:
+            where = sources.get(exc.key or "")
+            raise ConfigError(f"{where}: {exc}" if where else str(exc)) from None
+    return Config(**built)  # type: ignore[arg-type]
+
+
+def load(
+    preset: str | None = None,
+    config_file: Path | None = None,
+    overrides: Sequence[str] = (),
+) -> Config:
+    """Resolve defaults < preset or file < ``--set`` overrides into one :class:`Config`."""
+    if preset is not None and config_file is not None:
+        raise ConfigError("give --preset or --config, not both")
+    layers: list[tuple[str, Mapping[str, Any]]] = []
+    if preset is not None:
+        layers.append((f"preset {preset}", read_preset(preset)))
+    if config_file is not None:
+        layers.append((str(config_file), read_file(config_file)))
+    for item in overrides:
+        section, key, value = parse_override(item)
+        layers.append((f"--set {item}", {section: {key: value}}))
+    return build(layers)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    return repr(value)
+
+
+def to_toml(config: Config, comments: bool = True) -> str:
+    """The resolved configuration as TOML; with ``comments`` each key carries its help line."""
+    lines: list[str] = []
+    for name in section_types():
+        section = getattr(config, name)
+        if lines:
+            lines.append("")
+        lines.append(f"[{name}]")
+        for f in dataclasses.fields(section):
+            if comments:
+                lines.append(f"# {f.metadata['help']}")
+            lines.append(f"{f.name} = {_toml_value(getattr(section, f.name))}")
+    return "\n".join(lines) + "\n"

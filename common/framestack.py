@@ -1,0 +1,65 @@
+"""Frame stacks of SPEC §3, shared by the actor (live stacks) and the replay/learner side (stacks
+rebuilt from stored frames).
+
+The rule, in one place: the state at step ``i`` of an episode is the frames ``i-3 .. i`` (oldest
+first); a frame before the episode's first is replaced by the first frame, so at reset the first
+frame appears four times (Algorithm 1).
+
+Example::
+
+    stack = FrameStack(depth=4)
+    s = stack.reset(first_frame)      # [4, 64, 64] uint8, four copies of first_frame
+    s_next = stack.push(next_frame)   # the oldest frame drops out
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+Frame = npt.NDArray[np.uint8]
+
+
+def stack_positions(step: int, depth: int) -> list[int]:
+    """Frame positions within an episode that make up the state at ``step`` (0-based).
+
+    >>> stack_positions(0, 4), stack_positions(2, 4), stack_positions(5, 4)
+    ([0, 0, 0, 0], [0, 0, 1, 2], [2, 3, 4, 5])
+    """
+    if step < 0 or depth < 1:
+        raise ValueError(f"need step >= 0 and depth >= 1, got step={step}, depth={depth}")
+    return [max(step - k, 0) for k in range(depth - 1, -1, -1)]
+
+
+class FrameStack:
+    """The last ``depth`` frames of one camera of one robot, oldest first."""
+
+    def __init__(self, depth: int = 4) -> None:
+        if depth < 1:
+            raise ValueError(f"depth must be >= 1, got {depth}")
+        self.depth = depth
+        self._frames: Frame | None = None
+
+    def reset(self, frame: Frame) -> Frame:
+        """Start an episode: the first frame repeated ``depth`` times. Returns a copy."""
+        self._frames = np.repeat(np.asarray(frame, dtype=np.uint8)[None], self.depth, axis=0)
+        return self._frames.copy()
+
+    def push(self, frame: Frame) -> Frame:
+        """Append the newest frame, dropping the oldest. Returns a copy of the stack."""
+        if self._frames is None:
+            raise RuntimeError("FrameStack.push before reset: call reset(first_frame) first")
+        if frame.shape != self._frames.shape[1:]:
+            raise ValueError(
+                f"frame shape {frame.shape} != stack frame shape {self._frames.shape[1:]}"
+            )
+        self._frames[:-1] = self._frames[1:]
+        self._frames[-1] = frame
+        return self._frames.copy()
+
+    @property
+    def state(self) -> Frame:
+        """The current stack ``[depth, H, W]`` (a copy)."""
+        if self._frames is None:
+            raise RuntimeError("FrameStack.state before reset")
+        return self._frames.copy()

@@ -1,0 +1,1 @@
+"""Services of tfdueling and the `tfd` command that starts them."""

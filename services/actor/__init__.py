@@ -1,0 +1,1 @@
+"""Simulator, policy and actor node (SPEC §1-3)."""

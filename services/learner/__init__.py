@@ -1,0 +1,1 @@
+"""The learner service (its issue builds it; see docs/architecture.md)."""

@@ -1,0 +1,1 @@
+"""The replay service (its issue builds it; see docs/architecture.md)."""

@@ -1,0 +1,1 @@
+"""The viewer service (its issue builds it; see docs/architecture.md)."""

@@ -1,0 +1,31 @@
+"""Shared fixtures: worlds built from the real simulator, closed after each test."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+
+from services.actor.env import MultiRobotEnv
+
+EnvFactory = Callable[..., MultiRobotEnv]
+
+# An arena with nothing in it but walls and targets: scenes for the rule tests are placed by hand.
+EMPTY = {"num_rock_heaps": 0, "num_plants": 0, "num_moving_obstacles": 0, "num_stains": 0}
+
+
+@pytest.fixture
+def make_env() -> Iterator[EnvFactory]:
+    """``make_env(**world_fields)`` -> a reset env; ``empty=True`` starts from an empty arena."""
+    made: list[MultiRobotEnv] = []
+
+    def factory(empty: bool = False, **fields: Any) -> MultiRobotEnv:
+        env = MultiRobotEnv(**({**EMPTY, **fields} if empty else fields))
+        made.append(env)
+        env.reset(seed=fields.get("seed", 0))
+        return env
+
+    yield factory
+    for env in made:
+        env.close()
