@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -20,6 +20,8 @@ import pybullet as p
 from common.config import RewardConfig, WorldConfig
 from services.actor.camera import render_rgba
 from services.actor.env import MultiRobotEnv
+from services.actor.scene import yaw_quaternion
+from services.actor.world import ROBOT_Z_M
 
 DEFAULT_ROBOTS = (2, 3, 4)
 
@@ -27,8 +29,9 @@ DEFAULT_ROBOTS = (2, 3, 4)
 @dataclass(frozen=True)
 class EnvBenchResult:
     robots: int
-    steps_per_s: float
+    steps_per_s: float  # env.step calls per second, resets not included
     bare_steps_per_s: float
+    reset_ms: float  # mean time of one env.reset (placement and first render)
 
     @property
     def ratio(self) -> float:
@@ -39,23 +42,39 @@ class EnvBenchResult:
             "steps_per_s": round(self.steps_per_s, 2),
             "bare_steps_per_s": round(self.bare_steps_per_s, 2),
             "ratio": round(self.ratio, 4),
+            "reset_ms": round(self.reset_ms, 2),
         }
 
 
 Poses = list[npt.NDArray[np.float64]]
 
 
-def _env_block(env: MultiRobotEnv, rng: np.random.Generator, steps: int) -> tuple[float, Poses]:
-    """Time ``steps`` environment steps; also returns the robot poses each step rendered."""
-    poses: Poses = []
-    start = time.perf_counter()
+@dataclass
+class EnvBlock:
+    """Time spent in ``step`` and in ``reset``, and the robot poses each step rendered."""
+
+    step_s: float = 0.0
+    reset_s: float = 0.0
+    resets: int = 0
+    poses: Poses = field(default_factory=list)
+
+
+def _env_block(env: MultiRobotEnv, rng: np.random.Generator, steps: int) -> EnvBlock:
+    """Run ``steps`` steps with random actions, resetting as episodes end."""
+    block = EnvBlock()
+    clock = time.perf_counter
     for _ in range(steps):
         if not env.agents:
+            t0 = clock()
             env.reset()
+            block.reset_s += clock() - t0
+            block.resets += 1
         actions = {a: int(rng.integers(3)) for a in env.agents}
+        t0 = clock()
         env.step(actions)
-        poses.append(env.world.robot_poses.copy())
-    return time.perf_counter() - start, poses
+        block.step_s += clock() - t0
+        block.poses.append(env.world.robot_poses.copy())
+    return block
 
 
 def _bare_block(env: MultiRobotEnv, poses: Poses) -> float:
@@ -64,8 +83,12 @@ def _bare_block(env: MultiRobotEnv, poses: Poses) -> float:
     top = env.top_camera
     fpv = env.fpv_camera
     views = [[fpv.view(float(x), float(y), float(h)) for x, y, h in step] for step in poses]
+    bodies = env.world.scene.robots
+    placements = [[((x, y, ROBOT_Z_M), yaw_quaternion(h)) for x, y, h in step] for step in poses]
     start = time.perf_counter()
-    for step_views in views:
+    for step_views, step_placements in zip(views, placements, strict=True):
+        for body, (pos, orn) in zip(bodies, step_placements, strict=True):
+            p.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=client)
         render_rgba(client, cfg.top_render_px, top.view, top.proj)
         for view in step_views:
             render_rgba(client, cfg.image_px, view, fpv.proj)
@@ -78,14 +101,18 @@ def run_one(cfg: WorldConfig, reward: RewardConfig, steps: int, rounds: int) -> 
     try:
         env.reset(seed=cfg.seed)
         rng = np.random.default_rng(cfg.seed)
-        _bare_block(env, _env_block(env, rng, 20)[1])  # warm-up
-        env_time = bare_time = 0.0
+        _bare_block(env, _env_block(env, rng, 20).poses)  # warm-up
+        env_time = bare_time = reset_time = 0.0
+        resets = 0
         for _ in range(rounds):
-            elapsed, poses = _env_block(env, rng, steps)
-            env_time += elapsed
-            bare_time += _bare_block(env, poses)
+            block = _env_block(env, rng, steps)
+            env_time += block.step_s
+            reset_time += block.reset_s
+            resets += block.resets
+            bare_time += _bare_block(env, block.poses)
         total = steps * rounds
-        return EnvBenchResult(cfg.num_robots, total / env_time, total / bare_time)
+        reset_ms = 1000 * reset_time / max(resets, 1)
+        return EnvBenchResult(cfg.num_robots, total / env_time, total / bare_time, reset_ms)
     finally:
         env.close()
 
@@ -108,9 +135,10 @@ def run(
 
 
 def format_table(results: list[EnvBenchResult]) -> str:
-    lines = ["robots  env steps/s  bare steps/s  ratio (target >= 0.85)"]
+    lines = ["robots  env steps/s  bare steps/s  ratio (target >= 0.85)  reset ms"]
     for r in results:
         lines.append(
-            f"{r.robots:>6}  {r.steps_per_s:>11.1f}  {r.bare_steps_per_s:>12.1f}  {r.ratio:>5.3f}"
+            f"{r.robots:>6}  {r.steps_per_s:>11.1f}  {r.bare_steps_per_s:>12.1f}  "
+            f"{r.ratio:>22.3f}  {r.reset_ms:>8.1f}"
         )
     return "\n".join(lines)

@@ -70,3 +70,4 @@ def test_bench_env_json_shape() -> None:
         row = data["robots"][n]
         assert row["steps_per_s"] > 0 and row["bare_steps_per_s"] > 0
         assert row["ratio"] == pytest.approx(row["steps_per_s"] / row["bare_steps_per_s"], rel=1e-3)
+        assert isinstance(row["reset_ms"], float)

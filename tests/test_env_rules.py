@@ -39,15 +39,19 @@ def test_free_step_and_forward_along_heading(make_env: EnvFactory) -> None:
     assert env.robot_poses[0, 2] == pytest.approx(math.pi / 2 - math.radians(15))
 
 
-def test_wall_collision_blocks_the_move(make_env: EnvFactory) -> None:
+@pytest.mark.parametrize("heading", [0.0, math.pi / 2, math.pi, -math.pi / 2])
+def test_wall_collision_blocks_the_move(make_env: EnvFactory, heading: float) -> None:
     env = make_env(empty=True, num_robots=1)
-    far_targets(env, 1)
-    env.place_robot(0, HALF - 0.25 - 0.05, 0.0, 0.0)  # 5 cm from the wall, facing it
+    env.place_target(0, 0.0, 0.0)
+    ux, uy = round(math.cos(heading)), round(math.sin(heading))
+    gap = HALF - 0.25 - 0.05  # 5 cm from the wall ahead, facing it
+    env.place_robot(0, ux * gap, uy * gap, heading)
     _, rew, _, _, info = env.step({"robot_0": FWD})
     assert info["robot_0"]["collision"] == "obstacle"
     assert rew["robot_0"] == pytest.approx(mix(-3.0, 1))
-    assert env.robot_poses[0, 0] == pytest.approx(HALF - 0.3)  # stayed
-    env.place_robot(0, HALF - 0.25 - 0.2, 0.0, 0.0)  # 20 cm: a 15 cm step fits
+    assert env.robot_poses[0, :2] == pytest.approx([ux * gap, uy * gap])  # stayed
+    gap = HALF - 0.25 - 0.2  # 20 cm: a 15 cm step fits
+    env.place_robot(0, ux * gap, uy * gap, heading)
     assert env.step({"robot_0": FWD})[4]["robot_0"]["collision"] == "none"
 
 

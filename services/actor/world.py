@@ -105,7 +105,10 @@ class World:
         return [(pt[7][0], pt[7][1]) for pt in points if pt[8] < 0.0]
 
     def _static_near(self, x: float, y: float, reach: float) -> list[int]:
-        bodies = list(self.scene.walls)
+        # walls are built +x, -x, +y, -y; a wall can only be touched within ``reach`` of its face
+        half = self.cfg.arena_side_m / 2 - reach - 0.05
+        near_wall = (x > half, x < -half, y > half, y < -half)
+        bodies = [wall for wall, near in zip(self.scene.walls, near_wall, strict=True) if near]
         for k, parts in enumerate(self.scene.obstacles):
             ox, oy = self.obstacle_xy[k]
             if math.hypot(x - ox, y - oy) < reach + self.layout.obstacles[k].radius + 0.05:
