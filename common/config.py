@@ -228,7 +228,16 @@ class LearnerConfig(Section):
         10_000, "Updates between copies of the online net to the target."
     )
     n_step: int = knob(1, "n of n-step returns (1 reproduces the paper).")
+    updates_per_env_step: float = knob(
+        1.0, "Gradient updates per environment step of all robots (Algorithm 1: 1)."
+    )
+    max_grad_norm: float = knob(0.0, "Clip the gradient norm to this; 0 turns clipping off.")
     device: str = knob("cpu", "Torch device of the learner: 'cpu' or 'cuda'.")
+    precision: Literal["fp32", "bf16"] = knob(
+        "fp32", "'bf16': bfloat16 autocast of the forward passes (fp32 weights and loss)."
+    )
+    seed: int = knob(0, "Seed of the network initialisation and of sampling.")
+    checkpoint_interval_s: float = knob(300.0, "Seconds between checkpoints (and one at the end).")
 
     def validate(self) -> None:
         self._require(self.batch_size > 0, "batch_size", "> 0")
@@ -236,6 +245,10 @@ class LearnerConfig(Section):
         self._require(self.learning_rate > 0, "learning_rate", "> 0")
         self._require(self.target_sync_updates > 0, "target_sync_updates", "> 0")
         self._require(self.n_step >= 1, "n_step", ">= 1")
+        self._require(self.updates_per_env_step > 0, "updates_per_env_step", "> 0")
+        self._require(self.max_grad_norm >= 0, "max_grad_norm", ">= 0")
+        self._require(self.checkpoint_interval_s > 0, "checkpoint_interval_s", "> 0")
+        self._require(self.device.split(":")[0] in ("cpu", "cuda"), "device", "'cpu' or 'cuda[:N]'")
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,8 @@ Example::
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 import numpy.typing as npt
 
@@ -63,3 +65,30 @@ class FrameStack:
         if self._frames is None:
             raise RuntimeError("FrameStack.state before reset")
         return self._frames.copy()
+
+
+class RobotStacks:
+    """Both cameras' stacks of every robot of one env, batched as the policy's input."""
+
+    def __init__(self, agents: list[str], depth: int = 4) -> None:
+        self.agents = list(agents)
+        self.top = {a: FrameStack(depth) for a in self.agents}
+        self.fpv = {a: FrameStack(depth) for a in self.agents}
+
+    def reset(self, obs: Mapping[str, Mapping[str, Frame]]) -> None:
+        """Episode start: each robot's first frames repeated."""
+        for a in self.agents:
+            self.top[a].reset(obs[a]["top"])
+            self.fpv[a].reset(obs[a]["fpv"])
+
+    def push(self, obs: Mapping[str, Mapping[str, Frame]]) -> None:
+        for a in self.agents:
+            self.top[a].push(obs[a]["top"])
+            self.fpv[a].push(obs[a]["fpv"])
+
+    def batch(self) -> tuple[Frame, Frame]:
+        """``[R, depth, H, W]`` uint8 for the top and the first-person camera."""
+        return (
+            np.stack([self.top[a].state for a in self.agents]),
+            np.stack([self.fpv[a].state for a in self.agents]),
+        )

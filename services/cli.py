@@ -10,6 +10,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from common import config as cfgmod
 from common.config import Config, ConfigError
@@ -53,7 +54,8 @@ def _cmd_preview(args: argparse.Namespace) -> int:
         extra += [f"world.scene_seed={args.seed}", f"world.seed={args.seed}"]
     config = _resolve(args, *extra)
     out = write_preview(config.world, args.out)
-    print(f"wrote {out} ({config.world.num_robots} robots, scene_seed {config.world.scene_seed})")
+    n = config.world.num_robots
+    print(f"wrote {out} ({n} robot{'s' * (n != 1)}, scene_seed {config.world.scene_seed})")
     return 0
 
 
@@ -89,15 +91,88 @@ def _cmd_bench_env(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="tfd",
-        description="tfdueling: multi-robot coordination from images with TFDueling "
-        "(Wang & Deng), run as a distributed actor-learner system.",
-        epilog="Run `tfd COMMAND --help` for the options of each command.",
-    )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+def _cmd_train(args: argparse.Namespace) -> int:
+    from services.local import Trainer
 
+    if not args.local:
+        print(
+            "tfd train: only --local exists so far (the distributed system comes with `tfd up`)",
+            file=sys.stderr,
+        )
+        return 2
+    extra = [f"run.name={args.run}"] if args.run else []
+    config = _resolve(args, *extra)
+    trainer = Trainer(config, fresh=args.fresh)
+    print(f"training {config.learner.variant} in {trainer.record.dir}", file=sys.stderr)
+    counters = trainer.run(max_env_steps=args.steps, max_seconds=args.seconds)
+    print(
+        f"stopped after {counters.global_step} env steps, {trainer.learner.updates} updates, "
+        f"{counters.episodes} episodes; checkpoint {trainer.record.checkpoint}"
+    )
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from services.evaluate import evaluate, load_policy
+    from services.learner.checkpoint import CheckpointError
+
+    try:
+        net, saved = load_policy(args.checkpoint)
+    except CheckpointError as exc:
+        print(f"tfd eval: {exc}", file=sys.stderr)
+        return 2
+    world = saved.world
+    if args.preset or args.config or args.overrides:
+        world = _resolve(args).world
+    result = evaluate(net, world, saved.reward, args.episodes, args.epsilon, args.seed)
+    if args.json:
+        print(json.dumps(result.as_dict()))
+    else:
+        print(
+            f"{result.successes} successes out of {result.episodes} episodes "
+            f"(epsilon {args.epsilon})"
+        )
+        print("cumulative: " + " ".join(str(n) for n in result.cumulative))
+    return 0
+
+
+def _cmd_bench_learner(args: argparse.Namespace) -> int:
+    from bench import learner_bench
+
+    config = _resolve(args)
+    result = learner_bench.run(config, args.updates, args.rounds)
+    if args.json:
+        out = {
+            "device": config.learner.device,
+            "updates_per_s": {k: round(v, 3) for k, v in result.updates_per_s.items()},
+            "full_step_per_s": round(result.full_step_per_s, 3),
+            "bare_update_per_s": round(result.bare_update_per_s, 3),
+            "ratio": round(result.ratio, 4),
+        }
+        print(json.dumps(out, indent=2))
+    else:
+        print(learner_bench.format_report(result, config.learner.device))
+    return 0
+
+
+def _cmd_bench_learn(args: argparse.Namespace) -> int:
+    from bench import learn_bench
+
+    preset = args.preset or (None if args.config else "smoke")
+    config = cfgmod.load(preset, args.config, ["run.name=bench-learn", *args.overrides])
+    result = learn_bench.run(config, args.seconds, args.episodes, args.epsilon)
+    if args.json:
+        print(json.dumps(result.as_dict(), indent=2))
+    else:
+        print(learn_bench.format_report(result))
+    return 0
+
+
+if TYPE_CHECKING:
+    Subparsers = argparse._SubParsersAction[argparse.ArgumentParser]
+
+
+def _add_preview(sub: Subparsers) -> None:
     preview = sub.add_parser(
         "preview",
         help="render one PNG sheet of the world and of each robot's network inputs",
@@ -112,6 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(preview)
     preview.set_defaults(func=_cmd_preview)
 
+
+def _add_config(sub: Subparsers) -> None:
     config = sub.add_parser(
         "config",
         help="show the resolved configuration or the presets",
@@ -131,6 +208,43 @@ def build_parser() -> argparse.ArgumentParser:
     presets = config_sub.add_parser("presets", help="list the shipped presets")
     presets.set_defaults(func=_cmd_config_presets)
 
+
+def _add_train(sub: Subparsers) -> None:
+    train = sub.add_parser(
+        "train",
+        help="train; --local runs all of Algorithm 1 in this one process",
+        description="Train a network. With --local: the simulator, a frame-once replay and the "
+        "learner in one process, writing runs/<run>/{config.toml,episodes.jsonl,learner.jsonl,"
+        "checkpoint.safetensors}. A run folder with a checkpoint is resumed unless --fresh. "
+        "Stops at --steps/--seconds, on Ctrl-C or SIGTERM, always leaving a checkpoint.",
+    )
+    train.add_argument("--local", action="store_true", help="single-process training (required)")
+    train.add_argument("--run", metavar="NAME", help="run name (default: the config's run.name)")
+    train.add_argument("--steps", type=int, metavar="N", help="stop after N environment steps")
+    train.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds")
+    train.add_argument("--fresh", action="store_true", help="discard the run's earlier record")
+    _add_config_args(train)
+    train.set_defaults(func=_cmd_train)
+
+
+def _add_eval(sub: Subparsers) -> None:
+    ev = sub.add_parser(
+        "eval",
+        help="the paper's test protocol on a checkpoint",
+        description="Successes out of N test episodes from random start poses (SPEC §5), and the "
+        "cumulative success curve of Fig. 8. The world is the one saved in the checkpoint unless "
+        "--preset/--config/--set say otherwise.",
+    )
+    ev.add_argument("--checkpoint", type=Path, required=True, metavar="PATH", help="a checkpoint")
+    ev.add_argument("--episodes", type=int, default=100, help="test episodes (default 100)")
+    ev.add_argument("--epsilon", type=float, default=0.01, help="exploration (default 0.01)")
+    ev.add_argument("--seed", type=int, default=1_000_000, help="seed of the start poses")
+    ev.add_argument("--json", action="store_true", help="print successes, episodes, cumulative")
+    _add_config_args(ev)
+    ev.set_defaults(func=_cmd_eval)
+
+
+def _add_bench(sub: Subparsers) -> None:
     bench = sub.add_parser(
         "bench",
         help="benchmarks that report a ratio against a baseline",
@@ -155,6 +269,48 @@ def build_parser() -> argparse.ArgumentParser:
     env.add_argument("--json", action="store_true", help="print one JSON object")
     _add_config_args(env)
     env.set_defaults(func=_cmd_bench_env)
+
+    learner = bench_sub.add_parser(
+        "learner",
+        help="updates/s per variant; full local training step vs bare update",
+        description="Updates/s (batch 32) of each variant on resident tensors, and the ratio of "
+        "a full local training step (sampling the frame-once store, decompression, tensor "
+        "build, update) to a bare update (target >= 0.9). --set learner.device=cuda for a GPU.",
+    )
+    learner.add_argument("--updates", type=int, default=20, help="updates per timed block")
+    learner.add_argument("--rounds", type=int, default=3, help="alternating blocks (default 3)")
+    learner.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_config_args(learner)
+    learner.set_defaults(func=_cmd_bench_learner)
+
+    learn = bench_sub.add_parser(
+        "learn",
+        help="train the smoke preset for a time budget, then test it against random",
+        description="Evidence that it learns: train (default preset smoke) for --seconds with the "
+        "local trainer, then test the network (epsilon 0.01) and a uniform-random policy on the "
+        "same 100 start poses. Target: greedy >= 3x random and >= 20 % success.",
+    )
+    learn.add_argument("--seconds", type=float, default=1500.0, help="training budget (1500)")
+    learn.add_argument("--episodes", type=int, default=100, help="test episodes (default 100)")
+    learn.add_argument("--epsilon", type=float, default=0.01, help="test exploration (0.01)")
+    learn.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_config_args(learn)
+    learn.set_defaults(func=_cmd_bench_learn)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tfd",
+        description="tfdueling: multi-robot coordination from images with TFDueling "
+        "(Wang & Deng), run as a distributed actor-learner system.",
+        epilog="Run `tfd COMMAND --help` for the options of each command.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    _add_preview(sub)
+    _add_config(sub)
+    _add_train(sub)
+    _add_eval(sub)
+    _add_bench(sub)
     return parser
 
 

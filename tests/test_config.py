@@ -53,7 +53,7 @@ def test_paper_presets_change_nothing_but_the_robot_count() -> None:
 def test_smoke_preset_is_small() -> None:
     c = cfgmod.load(preset="smoke")
     assert c.world.arena_side_m < 10 and c.world.num_rock_heaps < 6
-    assert c.replay.capacity_transitions <= 20_000 and c.replay.min_size_transitions <= 1_000
+    assert c.replay.capacity_transitions <= 50_000 and c.replay.min_size_transitions <= 1_000
 
 
 def test_precedence_defaults_file_set(tmp_path: Path) -> None:
@@ -140,3 +140,17 @@ def test_shown_config_loads_back_unchanged(tmp_path: Path) -> None:
     f.write_text(cfgmod.to_toml(c))
     assert cfgmod.load(config_file=f) == c
     assert "# Robots in the arena" in f.read_text()
+
+
+@pytest.mark.parametrize("name", cfgmod.preset_names())
+def test_every_preset_builds_its_world(name: str) -> None:
+    from services.actor.env import MultiRobotEnv
+
+    world = cfgmod.load(preset=name).world
+    for scene_seed in range(3):
+        env = MultiRobotEnv(world, scene_seed=scene_seed)
+        try:
+            env.reset(seed=scene_seed)
+            assert len(env.agents) == world.num_robots
+        finally:
+            env.close()

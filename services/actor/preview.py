@@ -49,7 +49,7 @@ def render_sheet(env: MultiRobotEnv) -> Image:
     canvas = np.full((height, width, 3), BACKGROUND, dtype=np.uint8)
     _label(
         canvas,
-        f"top view T ({env.cfg.num_robots} robots, scene_seed {env.cfg.scene_seed})",
+        f"top view T ({n} robot{'s' * (n != 1)}, scene_seed {env.cfg.scene_seed})",
         PAD,
         20,
     )

@@ -1,0 +1,125 @@
+"""``tfd bench learner``: learner updates/s (batch 32) per variant on resident tensors, and the
+ratio of a full local training step (sample from the frame-once store, decompress, build tensors,
+update) to a bare update, measured in alternating blocks in the same run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from common.batch import Batch, decode
+from common.codec import compress
+from common.config import Config
+from common.model import VARIANTS
+from services.actor.env import MultiRobotEnv
+from services.learner.update import Learner
+from services.replay.storage import FrameStore
+
+FILL_TRANSITIONS = 2000
+
+
+def resident_batch(batch: int, px: int = 64, depth: int = 4, seed: int = 0) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+
+    def frames() -> torch.Tensor:
+        return torch.randint(0, 256, (batch, depth, px, px), dtype=torch.uint8, generator=g)
+
+    return Batch(
+        frames(), frames(), frames(), frames(),
+        actions=torch.randint(0, 3, (batch,), generator=g),
+        rewards=torch.randn(batch, generator=g),
+        discounts=torch.full((batch,), 0.99),
+        ids=torch.arange(batch),
+        weights=torch.ones(batch),
+    )  # fmt: skip
+
+
+def fill_store(config: Config, transitions: int, seed: int = 0) -> FrameStore:
+    """A store filled by random play in the real simulator."""
+    env = MultiRobotEnv(config.world, config.reward)
+    store = FrameStore(transitions, config.world.frame_stack)
+    rng = np.random.default_rng(seed)
+    try:
+        while store.inserted < transitions:
+            obs, _ = env.reset()
+            for i, a in enumerate(env.possible_agents):
+                store.begin_episode(i, compress(obs[a]["top"]), compress(obs[a]["fpv"]))
+            while env.agents and store.inserted < transitions:
+                actions = {a: int(rng.integers(3)) for a in env.agents}
+                obs, rewards, terms, truncs, _ = env.step(actions)
+                for i, a in enumerate(env.possible_agents):
+                    store.append(
+                        i, compress(obs[a]["top"]), compress(obs[a]["fpv"]), actions[a], rewards[a],
+                        terminal=terms[a], truncated=truncs[a],
+                    )  # fmt: skip
+    finally:
+        env.close()
+    return store
+
+
+@dataclass(frozen=True)
+class LearnerBench:
+    updates_per_s: dict[str, float]
+    full_step_per_s: float
+    bare_update_per_s: float
+
+    @property
+    def ratio(self) -> float:
+        return self.full_step_per_s / self.bare_update_per_s
+
+
+def _time(fn: object, count: int) -> float:
+    start = time.perf_counter()
+    for _ in range(count):
+        fn()  # type: ignore[operator]
+    return time.perf_counter() - start
+
+
+def run(config: Config, updates: int = 20, rounds: int = 3, progress: bool = True) -> LearnerBench:
+    cfg = config.learner
+    batch = resident_batch(cfg.batch_size, config.world.image_px, config.world.frame_stack)
+    rates: dict[str, float] = {}
+    for variant in VARIANTS:
+        learner = Learner(dataclasses.replace(cfg, variant=variant))  # type: ignore[arg-type]
+        _time(lambda: learner.update(batch), 3)  # noqa: B023 - warm-up of this learner
+        seconds = _time(lambda: learner.update(batch), updates)  # noqa: B023
+        rates[variant] = updates / seconds
+        if progress:
+            print(f"bench learner: {variant}: {rates[variant]:.2f} updates/s", file=sys.stderr)
+    if progress:
+        print(
+            f"bench learner: filling a store with {FILL_TRANSITIONS} real transitions",
+            file=sys.stderr,
+        )
+    store = fill_store(config, FILL_TRANSITIONS)
+    rng = np.random.default_rng(0)
+    learner = Learner(cfg)
+
+    def full() -> None:
+        sample = store.sample(rng, cfg.batch_size)
+        learner.update(decode(sample, cfg.gamma, config.world.image_px))
+
+    _time(full, 3)
+    full_s = bare_s = 0.0
+    for _ in range(rounds):
+        full_s += _time(full, updates)
+        bare_s += _time(lambda: learner.update(batch), updates)
+    total = updates * rounds
+    return LearnerBench(rates, total / full_s, total / bare_s)
+
+
+def format_report(result: LearnerBench, device: str) -> str:
+    lines = [f"updates/s, batch 32, {device}, {torch.get_num_threads()} threads"]
+    lines += [f"  {variant:10} {rate:8.2f}" for variant, rate in result.updates_per_s.items()]
+    lines.append(
+        f"full local step {result.full_step_per_s:.2f}/s vs "
+        f"bare update {result.bare_update_per_s:.2f}/s: "
+        f"ratio {result.ratio:.3f} (target >= 0.9)"
+    )
+    return "\n".join(lines)

@@ -1,0 +1,75 @@
+"""Mini-batches: a sample as the replay holds it (compressed frames, index arrays) and the tensors
+the learner trains on. Decoding is the only place frames are decompressed; each unique frame is
+decoded once and the stacks of ``s`` and ``s'`` are gathered from the decoded frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from common.codec import Codec, decompress_into
+
+
+@dataclass(frozen=True)
+class Sample:
+    """A mini-batch as stored: unique frame blobs and, per row, indices into them."""
+
+    ids: npt.NDArray[np.int64]  # [B] transition ids (insert order, never reused)
+    actions: npt.NDArray[np.int64]  # [B]
+    rewards: npt.NDArray[np.float32]  # [B]
+    terminal: npt.NDArray[np.bool_]  # [B] no bootstrap
+    index: npt.NDArray[np.int64]  # [B, depth + 1] into the blob lists: s = [:, :-1], s' = [:, 1:]
+    top: list[bytes]  # [U] unique frames
+    fpv: list[bytes]  # [U]
+    weights: npt.NDArray[np.float32] | None = None  # [B] importance weights (prioritised replay)
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Tensors of one update; frames stay uint8 until the network scales them."""
+
+    top: torch.Tensor  # [B, 4, 64, 64] uint8, s
+    fpv: torch.Tensor  # [B, 4, 64, 64] uint8, s
+    next_top: torch.Tensor  # [B, 4, 64, 64] uint8, s'
+    next_fpv: torch.Tensor  # [B, 4, 64, 64] uint8, s'
+    actions: torch.Tensor  # [B] int64
+    rewards: torch.Tensor  # [B] float32
+    discounts: torch.Tensor  # [B] float32: gamma, or 0 after a terminal step
+    ids: torch.Tensor  # [B] int64
+    weights: torch.Tensor  # [B] float32, ones for uniform sampling
+
+    def to(self, device: str | torch.device) -> Batch:
+        move = {k: v.to(device, non_blocking=True) for k, v in self.__dict__.items()}
+        return Batch(**move)
+
+
+def decode_frames(blobs: list[bytes], px: int, codec: Codec) -> npt.NDArray[np.uint8]:
+    """``[U, px, px]`` uint8 from ``U`` compressed frames."""
+    frames = np.empty((len(blobs), px, px), dtype=np.uint8)
+    for k, blob in enumerate(blobs):
+        decompress_into(blob, frames[k], codec)
+    return frames
+
+
+def decode(sample: Sample, gamma: float, px: int = 64, codec: Codec = "lz4") -> Batch:
+    """Decompress each unique frame once and gather the stacks of ``s`` and ``s'``."""
+    top = decode_frames(sample.top, px, codec)  # [U, px, px]
+    fpv = decode_frames(sample.fpv, px, codec)
+    s, s_next = sample.index[:, :-1], sample.index[:, 1:]  # [B, depth]
+    rows = len(sample.ids)
+    weights = sample.weights if sample.weights is not None else np.ones(rows, np.float32)
+    return Batch(
+        top=torch.from_numpy(top[s]),
+        fpv=torch.from_numpy(fpv[s]),
+        next_top=torch.from_numpy(top[s_next]),
+        next_fpv=torch.from_numpy(fpv[s_next]),
+        actions=torch.from_numpy(sample.actions.astype(np.int64)),
+        rewards=torch.from_numpy(sample.rewards.astype(np.float32)),
+        discounts=torch.from_numpy(np.where(sample.terminal, 0.0, gamma).astype(np.float32)),
+        ids=torch.from_numpy(sample.ids.astype(np.int64)),
+        weights=torch.from_numpy(weights.astype(np.float32)),
+    )

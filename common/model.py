@@ -1,0 +1,151 @@
+"""The networks of SPEC §4 (paper §5.1, Fig. 5, eq. 4).
+
+Inputs are uint8 stacks ``[B, 4, 64, 64]`` scaled to [0, 1]; every convolution is unpadded with a
+ReLU after it. The top stream ends in 128 features, the first-person stream in 576, the dueling
+stream joins them (704) and computes ``Q = V + (A - mean(A))``. A one-stream variant ignores the
+other input.
+
+Example::
+
+    net = build("tfdueling")
+    q = net(top, fpv)          # [B, 3] float32
+    net.spec.double_q          # True: train it with the double-DQN target (eq. 5)
+
+On CPU the model and its inputs use ``torch.channels_last`` where :func:`preferred_memory_format`
+says it wins (measured by ``tfd bench learner``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import nn
+
+Variant = Literal["tfdueling", "tfddqn", "tfdqn", "tdueling", "fdueling"]
+NUM_ACTIONS = 3
+TOP_FEATURES = 128
+FPV_FEATURES = 576
+HIDDEN = 512
+
+
+@dataclass(frozen=True)
+class VariantSpec:
+    """What distinguishes the five variants the paper compares."""
+
+    top: bool  # uses the top-view stream
+    fpv: bool  # uses the first-person stream
+    dueling: bool  # dueling head, else a single FC 512 -> 3 head
+    double_q: bool  # double-DQN target (eq. 3/5), else DQN with a target network (eq. 2)
+
+
+VARIANTS: dict[str, VariantSpec] = {
+    "tfdueling": VariantSpec(top=True, fpv=True, dueling=True, double_q=True),
+    "tfddqn": VariantSpec(top=True, fpv=True, dueling=False, double_q=True),
+    "tfdqn": VariantSpec(top=True, fpv=True, dueling=False, double_q=False),
+    "tdueling": VariantSpec(top=True, fpv=False, dueling=True, double_q=True),
+    "fdueling": VariantSpec(top=False, fpv=True, dueling=True, double_q=True),
+}
+
+
+def top_stream(frames: int = 4) -> nn.Sequential:
+    """64 -> 30 -> 15 -> 7 -> 3 -> 1: 128 features."""
+    return nn.Sequential(
+        nn.Conv2d(frames, 64, 5, stride=2), nn.ReLU(), nn.MaxPool2d(2),
+        nn.Conv2d(64, 128, 3, stride=2), nn.ReLU(),
+        nn.Conv2d(128, 256, 3, stride=2), nn.ReLU(),
+        nn.Conv2d(256, 128, 3, stride=2), nn.ReLU(),
+        nn.Flatten(),
+    )  # fmt: skip
+
+
+def fpv_stream(frames: int = 4) -> nn.Sequential:
+    """64 -> 30 -> 15 -> 7 -> 3, 64 channels: 576 features."""
+    return nn.Sequential(
+        nn.Conv2d(frames, 64, 5, stride=2), nn.ReLU(), nn.MaxPool2d(2),
+        nn.Conv2d(64, 128, 3, stride=2), nn.ReLU(),
+        nn.Conv2d(128, 64, 3, stride=2), nn.ReLU(),
+        nn.Flatten(),
+    )  # fmt: skip
+
+
+class DuelingHead(nn.Module):
+    """Value FC 512 -> 1 and advantage FC 512 -> 3, joined as ``V + (A - mean(A))`` (eq. 4)."""
+
+    def __init__(self, features: int, actions: int = NUM_ACTIONS) -> None:
+        super().__init__()
+        self.value = nn.Sequential(nn.Linear(features, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, 1))
+        self.advantage = nn.Sequential(
+            nn.Linear(features, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, actions)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        v = self.value(x)  # [B, 1]
+        a = self.advantage(x)  # [B, A]
+        return dueling_combine(v, a)
+
+
+def dueling_combine(value: torch.Tensor, advantage: torch.Tensor) -> torch.Tensor:
+    """``Q = V + (A - mean_a A)``: ``[B, 1]`` and ``[B, A]`` -> ``[B, A]``."""
+    return value + advantage - advantage.mean(dim=1, keepdim=True)
+
+
+class SingleHead(nn.Module):
+    """FC 512 -> 3: the head of TFDQN and TFDDQN."""
+
+    def __init__(self, features: int, actions: int = NUM_ACTIONS) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(features, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, actions))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out: torch.Tensor = self.net(x)
+        return out
+
+
+class QNetwork(nn.Module):
+    """One of the five variants; ``forward(top, fpv)`` -> Q values ``[B, 3]``."""
+
+    def __init__(self, variant: str, frames: int = 4) -> None:
+        super().__init__()
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown variant {variant!r}; choose one of {', '.join(VARIANTS)}")
+        self.variant = variant
+        self.spec = VARIANTS[variant]
+        self.top = top_stream(frames) if self.spec.top else None
+        self.fpv = fpv_stream(frames) if self.spec.fpv else None
+        features = TOP_FEATURES * self.spec.top + FPV_FEATURES * self.spec.fpv
+        self.head: nn.Module = DuelingHead(features) if self.spec.dueling else SingleHead(features)
+
+    def features(self, top: torch.Tensor, fpv: torch.Tensor) -> torch.Tensor:
+        """The joined feature vector: ``[B, 704]`` for two streams, 128 or 576 for one."""
+        parts = []
+        if self.top is not None:
+            parts.append(self.top(top.float() / 255.0))  # [B, 128]
+        if self.fpv is not None:
+            parts.append(self.fpv(fpv.float() / 255.0))  # [B, 576]
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+
+    def forward(self, top: torch.Tensor, fpv: torch.Tensor) -> torch.Tensor:
+        """uint8 ``[B, 4, 64, 64]`` each -> float32 ``[B, 3]``."""
+        out: torch.Tensor = self.head(self.features(top, fpv))
+        return out
+
+
+def build(variant: str, device: str | torch.device = "cpu") -> QNetwork:
+    """A freshly initialised network of ``variant`` on ``device``, in its preferred layout."""
+    net = QNetwork(variant).to(device)
+    net.to(memory_format=preferred_memory_format(device))  # type: ignore[call-overload]
+    return net
+
+
+def preferred_memory_format(device: str | torch.device) -> torch.memory_format:
+    """``channels_last`` on CPU, where it roughly halves an update (see ``tfd bench learner``)."""
+    return torch.channels_last if torch.device(device).type == "cpu" else torch.contiguous_format
+
+
+def to_input(frames: torch.Tensor, device: str | torch.device = "cpu") -> torch.Tensor:
+    """A uint8 ``[B, 4, 64, 64]`` stack moved to ``device`` in the network's memory format."""
+    return frames.to(device, non_blocking=True).contiguous(
+        memory_format=preferred_memory_format(device)
+    )

@@ -1,0 +1,78 @@
+"""`tfd train --local` and `tfd eval` end to end on the smoke preset, as real subprocesses."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from services.learner import checkpoint
+
+TINY = [
+    "--preset", "smoke",
+    "--set", "replay.min_size_transitions=40",
+    "--set", "learner.batch_size=8",
+    "--set", "exploration.epsilon_decay_steps=100",
+]  # fmt: skip
+
+
+def tfd(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+
+
+def test_train_writes_the_run_record_and_resumes(tmp_path: Path) -> None:
+    root = ["--set", f"run.root_dir={tmp_path}"]
+    out = tfd("train", "--local", "--run", "t", "--steps", "100", *TINY, *root)
+    assert out.returncode == 0, out.stderr
+    run = tmp_path / "t"
+    assert "num_robots = 1" in (run / "config.toml").read_text()
+    episodes = [json.loads(line) for line in (run / "episodes.jsonl").read_text().splitlines()]
+    assert episodes, "100 random steps in the smoke arena end at least one episode"
+    keys = {"episode", "robots", "score", "success", "collisions", "steps", "global_step", "time"}
+    assert keys <= set(episodes[0]) and isinstance(episodes[0]["success"], bool)
+    assert [e["episode"] for e in episodes] == list(range(1, len(episodes) + 1))
+    info = checkpoint.read_info(run / checkpoint.FILENAME)
+    assert info.variant == "tfdueling" and info.counters["global_step"] == 100
+    first_updates = info.counters["updates"]
+    assert first_updates > 0  # 60 steps past the minimum at 0.5 updates per step
+
+    # a line written after the last checkpoint (as after a crash) is dropped on resume
+    with (run / "episodes.jsonl").open("a") as f:
+        f.write(json.dumps({**episodes[-1], "episode": len(episodes) + 1, "score": -12345}) + "\n")
+    again = tfd("train", "--local", "--run", "t", "--steps", "50", *TINY, *root)
+    assert again.returncode == 0, again.stderr
+    assert "resumed" in again.stderr
+    info = checkpoint.read_info(run / checkpoint.FILENAME)
+    assert info.counters["global_step"] == 150 and info.counters["updates"] > first_updates
+    more = [json.loads(line) for line in (run / "episodes.jsonl").read_text().splitlines()]
+    assert all(e["score"] != -12345 for e in more)
+    numbers = [e["episode"] for e in more]
+    assert numbers == list(range(1, len(numbers) + 1))  # numbering continues, no repeats
+
+    ev = tfd("eval", "--checkpoint", str(run / checkpoint.FILENAME), "--episodes", "3", "--json")
+    assert ev.returncode == 0, ev.stderr
+    result = json.loads(ev.stdout)
+    assert result["episodes"] == 3 and len(result["cumulative"]) == 3
+    assert result["successes"] == result["cumulative"][-1]
+
+
+def test_eval_of_a_bad_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.safetensors"
+    bad.write_text("hello")
+    out = tfd("eval", "--checkpoint", str(bad))
+    assert out.returncode == 2
+    assert (
+        "bad.safetensors: not a readable checkpoint" in out.stderr and "Traceback" not in out.stderr
+    )
+
+
+def test_train_without_local_says_what_exists() -> None:
+    out = tfd("train", "--steps", "1")
+    assert out.returncode == 2 and "--local" in out.stderr

@@ -1,0 +1,119 @@
+"""Targets and losses against plain per-row loops on hand-made numbers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from services.learner.losses import (
+    double_dqn_target,
+    dqn_target,
+    importance_weights,
+    n_step_returns,
+    q_taken,
+    td_loss,
+)
+
+R = torch.tensor([1.0, -3.0, 0.5])
+DISCOUNT = torch.tensor([0.99, 0.0, 0.99])  # row 1 ends in a terminal state
+Q_ONLINE_NEXT = torch.tensor([[1.0, 5.0, 2.0], [0.0, 1.0, 9.0], [4.0, 3.0, 2.0]])
+Q_TARGET_NEXT = torch.tensor([[7.0, 2.0, 3.0], [1.0, 1.0, 1.0], [0.5, 6.0, 1.0]])
+
+
+def test_dqn_target_against_a_loop() -> None:
+    y = dqn_target(R, DISCOUNT, Q_TARGET_NEXT)
+    expected = [float(R[i] + DISCOUNT[i] * max(Q_TARGET_NEXT[i].tolist())) for i in range(3)]
+    assert y.tolist() == pytest.approx(expected)
+    assert y.tolist() == pytest.approx([1 + 0.99 * 7, -3.0, 0.5 + 0.99 * 6])
+
+
+def test_double_dqn_target_uses_online_argmax_and_target_value() -> None:
+    y = double_dqn_target(R, DISCOUNT, Q_ONLINE_NEXT, Q_TARGET_NEXT)
+    expected = []
+    for i in range(3):
+        a_star = int(np.argmax(Q_ONLINE_NEXT[i].numpy()))
+        expected.append(float(R[i] + DISCOUNT[i] * Q_TARGET_NEXT[i, a_star]))
+    assert y.tolist() == pytest.approx(expected)
+    # online picks 1 and 0, the target values those: 2 and 0.5, not its own maxima 7 and 6
+    assert y.tolist() == pytest.approx([1 + 0.99 * 2, -3.0, 0.5 + 0.99 * 0.5])
+
+
+def test_q_taken() -> None:
+    q = torch.tensor([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    assert q_taken(q, torch.tensor([2, 0])).tolist() == [3.0, 4.0]
+
+
+def test_squared_and_huber_losses_with_weights() -> None:
+    q = torch.tensor([1.0, 2.0, 0.0], requires_grad=True)
+    y = torch.tensor([1.5, -1.0, 0.0])
+    w = torch.tensor([1.0, 0.5, 2.0])
+    loss, td = td_loss(q, y, "squared", w)
+    deltas = [0.5, -3.0, 0.0]
+    assert td.tolist() == pytest.approx(deltas)
+    assert loss.item() == pytest.approx(
+        sum(wi * d * d for wi, d in zip([1, 0.5, 2], deltas, strict=True)) / 3
+    )
+    loss, _ = td_loss(q, y, "huber", w)
+    huber = [0.5 * d * d if abs(d) <= 1 else abs(d) - 0.5 for d in deltas]
+    assert loss.item() == pytest.approx(
+        sum(wi * h for wi, h in zip([1, 0.5, 2], huber, strict=True)) / 3
+    )
+    loss.backward()  # type: ignore[no-untyped-call]
+    assert q.grad is not None
+    with pytest.raises(ValueError, match="unknown loss"):
+        td_loss(q, y, "l1")  # type: ignore[arg-type]
+
+
+def test_importance_weights_by_hand() -> None:
+    w = importance_weights(np.array([0.5, 0.25, 0.25]), size=4, beta=1.0)
+    # (4 * P) ** -1 = 0.5, 1, 1; divided by the max
+    assert w.tolist() == pytest.approx([0.5, 1.0, 1.0])
+    assert importance_weights(np.array([0.1, 0.9]), 2, 0.0).tolist() == [1.0, 1.0]
+
+
+def plain_n_step(rewards: list[float], terminated: list[bool], gamma: float, n: int):  # type: ignore[no-untyped-def]
+    out = []
+    for t in range(len(rewards)):
+        g, m, ended = 0.0, 0, False
+        for k in range(n):
+            if t + k >= len(rewards):
+                break
+            g += gamma**k * rewards[t + k]
+            m += 1
+            if terminated[t + k]:
+                ended = True
+                break
+        out.append((g, 0.0 if ended else gamma**m, t + m))
+    return out
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_n_step_returns_against_a_loop(n: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    steps = 12
+    rewards = rng.normal(size=steps)
+    terminated = np.zeros(steps, dtype=bool)
+    terminated[-1] = seed != 0  # seed 0: a truncated episode, it bootstraps at the end
+    returns, discounts, nxt = n_step_returns(rewards, terminated, 0.9, n)
+    expected = plain_n_step(rewards.tolist(), terminated.tolist(), 0.9, n)
+    assert returns.tolist() == pytest.approx([e[0] for e in expected])
+    assert discounts.tolist() == pytest.approx([e[1] for e in expected])
+    assert nxt.tolist() == [e[2] for e in expected]
+    assert (discounts[-1] == 0.0) == bool(terminated[-1])
+
+
+def test_one_step_returns_are_the_rewards() -> None:
+    rewards = np.array([1.0, 2.0, 3.0])
+    terminated = np.array([False, False, True])
+    returns, discounts, nxt = n_step_returns(rewards, terminated, 0.99, 1)
+    assert returns.tolist() == [1.0, 2.0, 3.0]
+    assert discounts.tolist() == pytest.approx([0.99, 0.99, 0.0])
+    assert nxt.tolist() == [1, 2, 3]
+    returns, discounts, _ = n_step_returns(rewards, terminated, 0.5, 2)
+    assert returns.tolist() == [2.0, 3.5, 3.0]
+    assert discounts.tolist() == [0.25, 0.0, 0.0]
+    assert math.isclose(float(returns[0]), 1 + 0.5 * 2)

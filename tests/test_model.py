@@ -1,0 +1,89 @@
+"""The five networks of SPEC §4: shapes layer by layer, the dueling join, parameter count."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from common.model import VARIANTS, QNetwork, build, dueling_combine, fpv_stream, top_stream
+
+
+def frames(batch: int = 2, value: int | None = None, seed: int = 0) -> torch.Tensor:
+    if value is not None:
+        return torch.full((batch, 4, 64, 64), value, dtype=torch.uint8)
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (batch, 4, 64, 64), dtype=torch.uint8, generator=g)
+
+
+def shapes(stream: torch.nn.Sequential, x: torch.Tensor) -> list[tuple[int, ...]]:
+    out = []
+    for layer in stream:
+        x = layer(x)
+        if not isinstance(layer, torch.nn.ReLU):
+            out.append(tuple(x.shape[1:]))
+    return out
+
+
+def test_top_stream_shapes() -> None:
+    got = shapes(top_stream(), frames().float())
+    assert got == [(64, 30, 30), (64, 15, 15), (128, 7, 7), (256, 3, 3), (128, 1, 1), (128,)]
+
+
+def test_first_person_stream_shapes() -> None:
+    got = shapes(fpv_stream(), frames().float())
+    assert got == [(64, 30, 30), (64, 15, 15), (128, 7, 7), (64, 3, 3), (576,)]
+
+
+@pytest.mark.parametrize(
+    "variant,features",
+    [("tfdueling", 704), ("tfddqn", 704), ("tfdqn", 704), ("tdueling", 128), ("fdueling", 576)],
+)
+def test_joined_features_and_q_shape(variant: str, features: int) -> None:
+    net = build(variant)
+    assert net.features(frames(), frames(seed=1)).shape == (2, features)
+    q = net(frames(), frames(seed=1))
+    assert q.shape == (2, 3) and q.dtype == torch.float32
+
+
+def test_variant_table_is_the_paper() -> None:
+    assert {k: (v.top, v.fpv, v.dueling, v.double_q) for k, v in VARIANTS.items()} == {
+        "tfdueling": (True, True, True, True),
+        "tfddqn": (True, True, False, True),
+        "tfdqn": (True, True, False, False),
+        "tdueling": (True, False, True, True),
+        "fdueling": (False, True, True, True),
+    }
+
+
+def test_one_stream_variants_ignore_the_other_input() -> None:
+    top, fpv, other = frames(), frames(seed=1), frames(seed=2)
+    t, f, tf = build("tdueling"), build("fdueling"), build("tfdueling")
+    with torch.no_grad():
+        assert torch.equal(t(top, fpv), t(top, other))
+        assert torch.equal(f(top, fpv), f(other, fpv))
+        assert not torch.equal(tf(top, fpv), tf(top, other))
+        assert not torch.equal(tf(top, fpv), tf(other, fpv))
+
+
+def test_dueling_combine_by_hand() -> None:
+    v = torch.tensor([[1.0], [-2.0]])
+    a = torch.tensor([[1.0, 2.0, 3.0], [0.0, 0.0, 3.0]])
+    assert dueling_combine(v, a).tolist() == [[0.0, 1.0, 2.0], [-3.0, -3.0, 0.0]]
+
+
+def test_parameter_count_of_tfdueling() -> None:
+    # top 670,528 + first-person 154,112 + value 361,473 + advantage 362,499 (counted by hand)
+    assert sum(p.numel() for p in QNetwork("tfdueling").parameters()) == 1_548_612
+
+
+def test_inputs_are_scaled_to_unit_range() -> None:
+    net = build("tdueling")
+    assert net.top is not None
+    with torch.no_grad():
+        expected = net.top(torch.ones(1, 4, 64, 64))
+        assert torch.allclose(net.features(frames(1, 255), frames(1, 0)), expected)
+
+
+def test_unknown_variant() -> None:
+    with pytest.raises(ValueError, match="unknown variant 'dueling'"):
+        build("dueling")
