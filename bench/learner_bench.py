@@ -9,6 +9,7 @@ import dataclasses
 import sys
 import time
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -22,6 +23,11 @@ from services.learner.update import Learner
 from services.replay.storage import FrameStore
 
 FILL_TRANSITIONS = 2000
+SETTINGS: tuple[tuple[str, bool, Literal["fp32", "bf16"]], ...] = (  # name, layout, precision
+    ("contiguous fp32", False, "fp32"),
+    ("channels_last fp32", True, "fp32"),
+    ("channels_last bf16", True, "bf16"),
+)
 
 
 def resident_batch(batch: int, px: int = 64, depth: int = 4, seed: int = 0) -> Batch:
@@ -65,7 +71,8 @@ def fill_store(config: Config, transitions: int, seed: int = 0) -> FrameStore:
 
 @dataclass(frozen=True)
 class LearnerBench:
-    updates_per_s: dict[str, float]
+    updates_per_s: dict[str, float]  # per variant, as configured
+    settings_per_s: dict[str, float]  # tfdueling under each memory layout and precision
     full_step_per_s: float
     bare_update_per_s: float
 
@@ -81,7 +88,13 @@ def _time(fn: object, count: int) -> float:
     return time.perf_counter() - start
 
 
-def run(config: Config, updates: int = 20, rounds: int = 3, progress: bool = True) -> LearnerBench:
+def run(
+    config: Config,
+    updates: int = 20,
+    rounds: int = 5,
+    fill: int = FILL_TRANSITIONS,
+    progress: bool = True,
+) -> LearnerBench:
     cfg = config.learner
     batch = resident_batch(cfg.batch_size, config.world.image_px, config.world.frame_stack)
     rates: dict[str, float] = {}
@@ -92,12 +105,22 @@ def run(config: Config, updates: int = 20, rounds: int = 3, progress: bool = Tru
         rates[variant] = updates / seconds
         if progress:
             print(f"bench learner: {variant}: {rates[variant]:.2f} updates/s", file=sys.stderr)
+    settings: dict[str, float] = {}
+    for name, channels_last, precision in SETTINGS:
+        setting = dataclasses.replace(
+            cfg, variant="tfdueling", channels_last=channels_last, precision=precision
+        )
+        learner = Learner(setting)
+        _time(lambda: learner.update(batch), 3)  # noqa: B023
+        settings[name] = updates / _time(lambda: learner.update(batch), updates)  # noqa: B023
+        if progress:
+            print(f"bench learner: tfdueling {name}: {settings[name]:.2f}/s", file=sys.stderr)
     if progress:
         print(
-            f"bench learner: filling a store with {FILL_TRANSITIONS} real transitions",
+            f"bench learner: filling a store with {fill} real transitions",
             file=sys.stderr,
         )
-    store = fill_store(config, FILL_TRANSITIONS)
+    store = fill_store(config, fill)
     rng = np.random.default_rng(0)
     learner = Learner(cfg)
 
@@ -111,12 +134,14 @@ def run(config: Config, updates: int = 20, rounds: int = 3, progress: bool = Tru
         full_s += _time(full, updates)
         bare_s += _time(lambda: learner.update(batch), updates)
     total = updates * rounds
-    return LearnerBench(rates, total / full_s, total / bare_s)
+    return LearnerBench(rates, settings, total / full_s, total / bare_s)
 
 
 def format_report(result: LearnerBench, device: str) -> str:
     lines = [f"updates/s, batch 32, {device}, {torch.get_num_threads()} threads"]
     lines += [f"  {variant:10} {rate:8.2f}" for variant, rate in result.updates_per_s.items()]
+    lines.append("tfdueling by memory layout and precision:")
+    lines += [f"  {name:20} {rate:8.2f}" for name, rate in result.settings_per_s.items()]
     lines.append(
         f"full local step {result.full_step_per_s:.2f}/s vs "
         f"bare update {result.bare_update_per_s:.2f}/s: "

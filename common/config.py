@@ -233,6 +233,7 @@ class LearnerConfig(Section):
     )
     max_grad_norm: float = knob(0.0, "Clip the gradient norm to this; 0 turns clipping off.")
     device: str = knob("cpu", "Torch device of the learner: 'cpu' or 'cuda'.")
+    channels_last: bool = knob(True, "On CPU, keep weights and inputs in channels_last layout.")
     precision: Literal["fp32", "bf16"] = knob(
         "fp32", "'bf16': bfloat16 autocast of the forward passes (fp32 weights and loss)."
     )

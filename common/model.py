@@ -11,8 +11,8 @@ Example::
     q = net(top, fpv)          # [B, 3] float32
     net.spec.double_q          # True: train it with the double-DQN target (eq. 5)
 
-On CPU the model and its inputs use ``torch.channels_last`` where :func:`preferred_memory_format`
-says it wins (measured by ``tfd bench learner``).
+On CPU the model and its inputs use ``torch.channels_last``, which wins there (``tfd bench learner``
+measures both layouts); :meth:`QNetwork.prepare` moves inputs to the network's device and layout.
 """
 
 from __future__ import annotations
@@ -116,6 +116,12 @@ class QNetwork(nn.Module):
         self.fpv = fpv_stream(frames) if self.spec.fpv else None
         features = TOP_FEATURES * self.spec.top + FPV_FEATURES * self.spec.fpv
         self.head: nn.Module = DuelingHead(features) if self.spec.dueling else SingleHead(features)
+        self.input_format = torch.contiguous_format
+
+    def prepare(self, frames: torch.Tensor) -> torch.Tensor:
+        """A uint8 stack ``[B, 4, 64, 64]`` on this network's device, in its memory format."""
+        device = next(self.parameters()).device
+        return frames.to(device, non_blocking=True).contiguous(memory_format=self.input_format)
 
     def features(self, top: torch.Tensor, fpv: torch.Tensor) -> torch.Tensor:
         """The joined feature vector: ``[B, 704]`` for two streams, 128 or 576 for one."""
@@ -132,20 +138,17 @@ class QNetwork(nn.Module):
         return out
 
 
-def build(variant: str, device: str | torch.device = "cpu") -> QNetwork:
-    """A freshly initialised network of ``variant`` on ``device``, in its preferred layout."""
+def build(
+    variant: str, device: str | torch.device = "cpu", channels_last: bool | None = None
+) -> QNetwork:
+    """A freshly initialised network of ``variant`` on ``device``.
+
+    ``channels_last`` (default: on CPU only) stores weights and inputs in that memory format;
+    ``tfd bench learner`` measures both layouts.
+    """
     net = QNetwork(variant).to(device)
-    net.to(memory_format=preferred_memory_format(device))  # type: ignore[call-overload]
+    if channels_last is None:
+        channels_last = torch.device(device).type == "cpu"
+    net.input_format = torch.channels_last if channels_last else torch.contiguous_format
+    net.to(memory_format=net.input_format)  # type: ignore[call-overload]
     return net
-
-
-def preferred_memory_format(device: str | torch.device) -> torch.memory_format:
-    """``channels_last`` on CPU, where it roughly halves an update (see ``tfd bench learner``)."""
-    return torch.channels_last if torch.device(device).type == "cpu" else torch.contiguous_format
-
-
-def to_input(frames: torch.Tensor, device: str | torch.device = "cpu") -> torch.Tensor:
-    """A uint8 ``[B, 4, 64, 64]`` stack moved to ``device`` in the network's memory format."""
-    return frames.to(device, non_blocking=True).contiguous(
-        memory_format=preferred_memory_format(device)
-    )

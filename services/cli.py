@@ -140,11 +140,12 @@ def _cmd_bench_learner(args: argparse.Namespace) -> int:
     from bench import learner_bench
 
     config = _resolve(args)
-    result = learner_bench.run(config, args.updates, args.rounds)
+    result = learner_bench.run(config, args.updates, args.rounds, args.fill)
     if args.json:
         out = {
             "device": config.learner.device,
             "updates_per_s": {k: round(v, 3) for k, v in result.updates_per_s.items()},
+            "tfdueling_settings_per_s": {k: round(v, 3) for k, v in result.settings_per_s.items()},
             "full_step_per_s": round(result.full_step_per_s, 3),
             "bare_update_per_s": round(result.bare_update_per_s, 3),
             "ratio": round(result.ratio, 4),
@@ -278,7 +279,10 @@ def _add_bench(sub: Subparsers) -> None:
         "build, update) to a bare update (target >= 0.9). --set learner.device=cuda for a GPU.",
     )
     learner.add_argument("--updates", type=int, default=20, help="updates per timed block")
-    learner.add_argument("--rounds", type=int, default=3, help="alternating blocks (default 3)")
+    learner.add_argument("--rounds", type=int, default=5, help="alternating blocks (default 5)")
+    learner.add_argument(
+        "--fill", type=int, default=2000, help="real transitions in the sampled store (2000)"
+    )
     learner.add_argument("--json", action="store_true", help="print one JSON object")
     _add_config_args(learner)
     learner.set_defaults(func=_cmd_bench_learner)

@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import TextIO
 
 import numpy as np
-import torch
 
 from common import config as cfgmod
 from common.config import RewardConfig, WorldConfig
@@ -58,7 +57,6 @@ def evaluate(
     """Run ``episodes`` test episodes; ``net=None`` is the uniform-random policy."""
     env = MultiRobotEnv(world, reward)
     rng = np.random.default_rng(seed)
-    device = next(net.parameters()).device if net is not None else torch.device("cpu")
     agents = env.possible_agents
     stacks = RobotStacks(agents, world.frame_stack)
     result = EvalResult()
@@ -72,7 +70,7 @@ def evaluate(
                     q = np.zeros((len(agents), 3), np.float32)
                     actions = epsilon_greedy(q, 1.0, rng)
                 else:
-                    actions = epsilon_greedy(q_values(net, *stacks.batch(), device), eps, rng)
+                    actions = epsilon_greedy(q_values(net, *stacks.batch()), eps, rng)
                 obs, rewards, _, _, infos = env.step(
                     {a: int(actions[i]) for i, a in enumerate(agents)}
                 )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -13,6 +15,17 @@ EnvFactory = Callable[..., MultiRobotEnv]
 
 # An arena with nothing in it but walls and targets: scenes for the rule tests are placed by hand.
 EMPTY = {"num_rock_heaps": 0, "num_plants": 0, "num_moving_obstacles": 0, "num_stains": 0}
+
+
+def tfd(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    """Run the `tfd` command as a user would, in a subprocess."""
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
 
 
 @pytest.fixture

@@ -3,27 +3,29 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-
-def tfd(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        check=False,
-    )
+from tests.conftest import tfd
 
 
 @pytest.mark.parametrize(
-    "args", [(), ("preview",), ("config",), ("config", "show"), ("bench",), ("bench", "env")]
+    "args",
+    [
+        (),
+        ("preview",),
+        ("config",),
+        ("config", "show"),
+        ("train",),
+        ("eval",),
+        ("bench",),
+        ("bench", "env"),
+        ("bench", "learner"),
+        ("bench", "learn"),
+    ],
 )
 def test_help_of_every_command(args: tuple[str, ...]) -> None:
     out = tfd(*args, "--help")
@@ -71,3 +73,16 @@ def test_bench_env_json_shape() -> None:
         assert row["steps_per_s"] > 0 and row["bare_steps_per_s"] > 0
         assert row["ratio"] == pytest.approx(row["steps_per_s"] / row["bare_steps_per_s"], rel=1e-3)
         assert isinstance(row["reset_ms"], float)
+
+
+def test_bench_learner_json_shape() -> None:
+    args = ("bench", "learner", "--updates", "1", "--rounds", "1", "--fill", "50", "--json")
+    out = tfd(*args, "--set", "learner.batch_size=4")
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    assert set(data["updates_per_s"]) == {"tfdueling", "tfddqn", "tfdqn", "tdueling", "fdueling"}
+    assert all(rate > 0 for rate in data["updates_per_s"].values())
+    assert len(data["tfdueling_settings_per_s"]) == 3
+    assert data["ratio"] == pytest.approx(
+        data["full_step_per_s"] / data["bare_update_per_s"], rel=1e-2
+    )

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 from services.learner import checkpoint
+from tests.conftest import tfd
 
 TINY = [
     "--preset", "smoke",
@@ -15,16 +14,6 @@ TINY = [
     "--set", "learner.batch_size=8",
     "--set", "exploration.epsilon_decay_steps=100",
 ]  # fmt: skip
-
-
-def tfd(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        check=False,
-    )
 
 
 def test_train_writes_the_run_record_and_resumes(tmp_path: Path) -> None:

@@ -17,7 +17,7 @@ import torch
 
 from common.batch import Batch
 from common.config import LearnerConfig
-from common.model import QNetwork, build, to_input
+from common.model import QNetwork, build
 from services.learner.losses import double_dqn_target, dqn_target, q_taken, td_loss
 
 
@@ -40,8 +40,12 @@ class Learner:
         self.cfg = cfg
         self.device = torch.device(cfg.device)
         torch.manual_seed(seed)
-        self.online = build(cfg.variant, self.device)
-        self.target = build(cfg.variant, self.device)
+        self.online = build(
+            cfg.variant, self.device, cfg.channels_last and self.device.type == "cpu"
+        )
+        self.target = build(
+            cfg.variant, self.device, cfg.channels_last and self.device.type == "cpu"
+        )
         sync_target(self.online, self.target)
         self.target.requires_grad_(False)
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.learning_rate)
@@ -50,8 +54,9 @@ class Learner:
     def update(self, batch: Batch) -> UpdateResult:
         """One gradient step; syncs the target network every ``target_sync_updates``."""
         dev = self.device
-        top, fpv = to_input(batch.top, dev), to_input(batch.fpv, dev)
-        next_top, next_fpv = to_input(batch.next_top, dev), to_input(batch.next_fpv, dev)
+        net = self.online
+        top, fpv = net.prepare(batch.top), net.prepare(batch.fpv)
+        next_top, next_fpv = net.prepare(batch.next_top), net.prepare(batch.next_fpv)
         rewards, discounts = batch.rewards.to(dev), batch.discounts.to(dev)
         with self._autocast():
             q = self.online(top, fpv).float()  # [B, 3]
@@ -88,15 +93,15 @@ class Learner:
     ) -> npt.NDArray[np.float32]:
         """Q values ``[R, 3]`` of stacks ``[R, 4, 64, 64]``, for acting."""
         with self._autocast():
-            return q_values(self.online, top, fpv, self.device)
+            return q_values(self.online, top, fpv)
 
 
 @torch.no_grad()
 def q_values(
-    net: QNetwork, top: npt.NDArray[np.uint8], fpv: npt.NDArray[np.uint8], device: torch.device
+    net: QNetwork, top: npt.NDArray[np.uint8], fpv: npt.NDArray[np.uint8]
 ) -> npt.NDArray[np.float32]:
     """Greedy-policy helper shared by the trainer and evaluation: ``[R, 3]`` float32."""
-    t = to_input(torch.from_numpy(np.ascontiguousarray(top)), device)
-    f = to_input(torch.from_numpy(np.ascontiguousarray(fpv)), device)
+    t = net.prepare(torch.from_numpy(np.ascontiguousarray(top)))
+    f = net.prepare(torch.from_numpy(np.ascontiguousarray(fpv)))
     out: npt.NDArray[np.float32] = net(t, f).float().cpu().numpy()
     return out
