@@ -1,0 +1,345 @@
+"""The wire contract: every message, key expression and codec that crosses a process boundary.
+
+Messages are msgpack maps ``{"v": SCHEMA_VERSION, "kind": ..., ...}``; arrays travel as
+``{"dtype", "shape", "data"}`` with raw bytes; frames as compressed blobs (``common.codec``).
+No pickle anywhere. :func:`decode` checks the size, the version, the kind and every field, and
+raises :class:`WireError` with a short ``reason`` (one of :data:`REASONS`) and a message that says
+what and where; nothing that fails reaches storage.
+
+Transition semantics (one robot, one episode): ``obs[t]`` is the observation before step ``t``;
+``action[t]`` is taken at ``obs[t]``; ``reward[t]`` and ``terminal[t]`` are its result and
+``obs[t + 1]`` the observation after it. ``terminal`` means no bootstrap; a truncation (the step
+limit) ends the episode but still bootstraps from ``obs[t + 1]``.
+
+A :class:`Chunk` carries the transitions ``first_step .. first_step + K - 1`` of one robot's
+episode and the frames ``obs[first_step - context + 1] .. obs[first_step + K]``, where
+``context = min(first_step, depth - 1) + 1``: the frames needed to rebuild its first stacks, so
+a chunk is self-contained; the replay stores a context frame only if it does not hold it yet.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import msgpack
+import numpy as np
+import numpy.typing as npt
+
+from common.batch import Sample
+
+SCHEMA_VERSION = 1
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+MAX_FRAME_BYTES = 64 * 1024
+DEPTH = 4
+REASONS = ("oversized", "malformed", "version", "kind", "field", "dtype", "shape")
+NAMESPACE = "tfd"
+
+
+class WireError(ValueError):
+    """A message that fails validation; ``reason`` is one of :data:`REASONS`."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(f"{reason}: {message}")
+        self.reason = reason
+
+
+# ----------------------------------------------------------------- key expressions
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one run: two runs on one Zenoh network never see each other."""
+
+    run: str
+
+    def __post_init__(self) -> None:
+        if not self.run or any(c in self.run for c in "/*$?#"):
+            raise ValueError(f"run name {self.run!r} cannot be used in a key expression")
+
+    @property
+    def prefix(self) -> str:
+        return f"{NAMESPACE}/{self.run}"
+
+    @property
+    def insert(self) -> str:
+        return f"{self.prefix}/replay/insert"
+
+    @property
+    def sample(self) -> str:
+        return f"{self.prefix}/replay/sample"
+
+    @property
+    def priorities(self) -> str:
+        return f"{self.prefix}/replay/priorities"
+
+    @property
+    def stats(self) -> str:
+        return f"{self.prefix}/replay/stats"
+
+    def status(self, service: str, ident: int | str = 0) -> str:
+        return f"{self.prefix}/status/{service}/{ident}"
+
+    def alive(self, service: str, ident: int | str = 0) -> str:
+        return f"{self.prefix}/alive/{service}/{ident}"
+
+
+# ----------------------------------------------------------------- messages
+@dataclass(frozen=True)
+class Chunk:
+    """Consecutive transitions of one robot's episode, self-contained (see the module doc)."""
+
+    actor: int
+    seq: int  # per actor, increasing; a resend keeps its number
+    robot: int
+    episode: int  # per actor and robot
+    first_step: int
+    top: list[bytes]  # [context + K] compressed frames
+    fpv: list[bytes]
+    actions: npt.NDArray[np.uint8]  # [K]
+    rewards: npt.NDArray[np.float32]  # [K]
+    terminal: npt.NDArray[np.bool_]  # [K], only the last may be true
+    truncated: bool = False  # the episode ends after the last step, bootstrapping
+
+    @property
+    def context(self) -> int:
+        return min(self.first_step, DEPTH - 1) + 1
+
+    @property
+    def steps(self) -> int:
+        return len(self.actions)
+
+    @property
+    def ends_episode(self) -> bool:
+        return bool(self.terminal[-1]) or self.truncated
+
+
+@dataclass(frozen=True)
+class Ack:
+    actor: int
+    seq: int
+    stored: int  # transitions stored by this insert; 0 for a duplicate
+    duplicate: bool = False
+
+
+@dataclass(frozen=True)
+class SampleRequest:
+    batch: int
+
+
+@dataclass(frozen=True)
+class Priorities:
+    ids: npt.NDArray[np.int64]
+    priorities: npt.NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class Stats:
+    service: str
+    values: dict[str, float] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)  # e.g. rejections by reason
+
+
+@dataclass(frozen=True)
+class ErrorReply:
+    reason: str
+    message: str
+
+
+Message = Chunk | Ack | SampleRequest | Sample | Priorities | Stats | ErrorReply
+KINDS: dict[type[Any], str] = {
+    Chunk: "chunk",
+    Ack: "ack",
+    SampleRequest: "sample_request",
+    Sample: "sample",
+    Priorities: "priorities",
+    Stats: "stats",
+    ErrorReply: "error",
+}
+M = TypeVar("M")
+
+
+def _array(a: npt.NDArray[Any]) -> dict[str, Any]:
+    a = np.ascontiguousarray(a)
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+
+
+def encode(msg: Message) -> bytes:
+    """The msgpack bytes of ``msg``."""
+    body: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": KINDS[type(msg)]}
+    if isinstance(msg, Chunk):
+        body |= {
+            "actor": msg.actor, "seq": msg.seq, "robot": msg.robot, "episode": msg.episode,
+            "first_step": msg.first_step, "top": msg.top, "fpv": msg.fpv,
+            "actions": _array(msg.actions), "rewards": _array(msg.rewards),
+            "terminal": _array(msg.terminal), "truncated": msg.truncated,
+        }  # fmt: skip
+    elif isinstance(msg, Sample):
+        weights = msg.weights if msg.weights is not None else np.ones(len(msg.ids), np.float32)
+        body |= {
+            "ids": _array(msg.ids), "actions": _array(msg.actions.astype(np.uint8)),
+            "rewards": _array(msg.rewards), "terminal": _array(msg.terminal),
+            "index": _array(msg.index.astype(np.int32)), "top": msg.top, "fpv": msg.fpv,
+            "weights": _array(weights),
+        }  # fmt: skip
+    elif isinstance(msg, Priorities):
+        body |= {"ids": _array(msg.ids), "priorities": _array(msg.priorities)}
+    else:
+        body |= msg.__dict__
+    packed: bytes = msgpack.packb(body, use_bin_type=True)
+    return packed
+
+
+# ----------------------------------------------------------------- validation
+class _Reader:
+    """Typed access to the fields of one decoded map, raising WireError naming the field."""
+
+    def __init__(self, body: dict[str, Any], kind: str) -> None:
+        self.body, self.kind = body, kind
+
+    def _get(self, name: str) -> Any:
+        if name not in self.body:
+            raise WireError("field", f"{self.kind}: missing field {name!r}")
+        return self.body[name]
+
+    def integer(self, name: str, minimum: int = 0) -> int:
+        value = self._get(name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+            raise WireError("field", f"{self.kind}.{name}: expected an integer >= {minimum}")
+        return value
+
+    def boolean(self, name: str) -> bool:
+        value = self._get(name)
+        if not isinstance(value, bool):
+            raise WireError("field", f"{self.kind}.{name}: expected a boolean")
+        return value
+
+    def text(self, name: str) -> str:
+        value = self._get(name)
+        if not isinstance(value, str):
+            raise WireError("field", f"{self.kind}.{name}: expected a string")
+        return value
+
+    def blobs(self, name: str) -> list[bytes]:
+        value = self._get(name)
+        if not isinstance(value, list) or not all(isinstance(b, bytes) for b in value):
+            raise WireError("field", f"{self.kind}.{name}: expected a list of byte strings")
+        if any(len(b) > MAX_FRAME_BYTES or not b for b in value):
+            raise WireError("field", f"{self.kind}.{name}: a frame blob is empty or too large")
+        return value
+
+    def numbers(self, name: str) -> dict[str, Any]:
+        value = self._get(name)
+        if not isinstance(value, dict) or not all(
+            isinstance(k, str) and isinstance(v, int | float) and not isinstance(v, bool)
+            for k, v in value.items()
+        ):
+            raise WireError("field", f"{self.kind}.{name}: expected a map of names to numbers")
+        return value
+
+    def array(self, name: str, dtype: str, shape: tuple[int | None, ...]) -> npt.NDArray[Any]:
+        obj = self._get(name)
+        where = f"{self.kind}.{name}"
+        if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
+            raise WireError("field", f"{where}: expected an array map (dtype, shape, data)")
+        if obj["dtype"] != np.dtype(dtype).str:
+            raise WireError(
+                "dtype", f"{where}: dtype {obj['dtype']!r}, expected {np.dtype(dtype).str!r}"
+            )
+        got = obj["shape"]
+        if (
+            not isinstance(got, list)
+            or len(got) != len(shape)
+            or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in got)
+            or any(want is not None and d != want for d, want in zip(got, shape, strict=True))
+        ):
+            raise WireError("shape", f"{where}: shape {got!r}, expected {list(shape)}")
+        data = obj["data"]
+        count = int(np.prod(got)) if got else 1
+        if not isinstance(data, bytes) or len(data) != count * np.dtype(dtype).itemsize:
+            raise WireError(
+                "shape",
+                f"{where}: {len(data) if isinstance(data, bytes) else '?'} bytes for shape {got}",
+            )
+        return np.frombuffer(data, dtype=dtype).reshape(got).copy()
+
+
+def _chunk(r: _Reader) -> Chunk:
+    actions = r.array("actions", "u1", (None,))
+    steps = len(actions)
+    if steps == 0:
+        raise WireError("shape", "chunk.actions: a chunk holds at least one step")
+    first_step = r.integer("first_step")
+    chunk = Chunk(
+        actor=r.integer("actor"), seq=r.integer("seq"), robot=r.integer("robot"),
+        episode=r.integer("episode"),
+        first_step=first_step, top=r.blobs("top"), fpv=r.blobs("fpv"), actions=actions,
+        rewards=r.array("rewards", "<f4", (steps,)), terminal=r.array("terminal", "|b1", (steps,)),
+        truncated=r.boolean("truncated"),
+    )  # fmt: skip
+    frames = chunk.context + steps
+    if len(chunk.top) != frames or len(chunk.fpv) != frames:
+        raise WireError(
+            "shape", f"chunk: {len(chunk.top)} top / {len(chunk.fpv)} fpv frames, expected {frames}"
+        )
+    if int(actions.max()) > 2:
+        raise WireError("field", f"chunk.actions: action {int(actions.max())} is not 0, 1 or 2")
+    if chunk.terminal[:-1].any() or (chunk.truncated and chunk.terminal[-1]):
+        raise WireError("field", "chunk.terminal: only the last step may end the episode, once")
+    if not np.isfinite(chunk.rewards).all():
+        raise WireError("field", "chunk.rewards: not finite")
+    return chunk
+
+
+def _sample(r: _Reader) -> Sample:
+    ids = r.array("ids", "<i8", (None,))
+    rows = len(ids)
+    index = r.array("index", "<i4", (rows, DEPTH + 1)).astype(np.int64)
+    top, fpv = r.blobs("top"), r.blobs("fpv")
+    if len(top) != len(fpv) or (rows and (index.min() < 0 or index.max() >= len(top))):
+        raise WireError("shape", "sample: frame index out of range of the frames sent")
+    return Sample(
+        ids=ids, actions=r.array("actions", "u1", (rows,)).astype(np.int64),
+        rewards=r.array("rewards", "<f4", (rows,)), terminal=r.array("terminal", "|b1", (rows,)),
+        index=index, top=top, fpv=fpv, weights=r.array("weights", "<f4", (rows,)),
+    )  # fmt: skip
+
+
+def _priorities(r: _Reader) -> Priorities:
+    ids = r.array("ids", "<i8", (None,))
+    return Priorities(ids, r.array("priorities", "<f4", (len(ids),)))
+
+
+_PARSERS: dict[str, Callable[[_Reader], Message]] = {
+    "chunk": _chunk,
+    "sample": _sample,
+    "priorities": _priorities,
+    "ack": lambda r: Ack(
+        r.integer("actor"), r.integer("seq"), r.integer("stored"), r.boolean("duplicate")
+    ),
+    "sample_request": lambda r: SampleRequest(r.integer("batch", minimum=1)),
+    "stats": lambda r: Stats(r.text("service"), r.numbers("values"), r.numbers("counts")),
+    "error": lambda r: ErrorReply(r.text("reason"), r.text("message")),
+}
+
+
+def decode(data: bytes, expected: type[M]) -> M:
+    """Validate ``data`` as a message of type ``expected``; raise :class:`WireError` if not."""
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise WireError("oversized", f"{len(data)} bytes > limit {MAX_MESSAGE_BYTES}")
+    try:
+        body = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:
+        raise WireError("malformed", f"not a msgpack message ({exc.__class__.__name__})") from exc
+    if not isinstance(body, dict):
+        raise WireError("malformed", "a message is a msgpack map")
+    if body.get("v") != SCHEMA_VERSION:
+        raise WireError(
+            "version", f"schema version {body.get('v')!r}, this build speaks {SCHEMA_VERSION}"
+        )
+    kind = body.get("kind")
+    want = KINDS[expected]
+    if kind != want:
+        raise WireError("kind", f"kind {kind!r}, expected {want!r}")
+    msg = _PARSERS[want](_Reader(body, want))
+    assert isinstance(msg, expected)
+    return msg

@@ -1,0 +1,142 @@
+"""Wire messages: round trips, and every rejection reason with a message naming the field."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from common.batch import Sample
+from common.wire import (
+    MAX_MESSAGE_BYTES,
+    Ack,
+    Chunk,
+    ErrorReply,
+    Keys,
+    Priorities,
+    SampleRequest,
+    Stats,
+    WireError,
+    decode,
+    encode,
+)
+
+
+def chunk(first_step: int = 0, steps: int = 3, **kw: Any) -> Chunk:
+    context = min(first_step, 3) + 1
+    frames = [bytes([k + 1]) * 10 for k in range(context + steps)]
+    fields: dict[str, Any] = {
+        "actor": 2, "seq": 7, "robot": 1, "episode": 4, "first_step": first_step,
+        "top": frames, "fpv": [f + b"f" for f in frames],
+        "actions": np.arange(steps, dtype=np.uint8) % 3,
+        "rewards": np.linspace(-1, 1, steps).astype(np.float32),
+        "terminal": np.zeros(steps, dtype=bool),
+    }  # fmt: skip
+    return Chunk(**(fields | kw))
+
+
+def test_chunk_round_trip() -> None:
+    c = chunk(first_step=5, terminal=np.array([False, False, True]))
+    back = decode(encode(c), Chunk)
+    assert back.context == 4 and len(back.top) == 7 and back.ends_episode
+    assert back.top == c.top and back.fpv == c.fpv
+    assert np.array_equal(back.actions, c.actions) and np.array_equal(back.rewards, c.rewards)
+    assert (back.actor, back.seq, back.robot, back.episode, back.first_step) == (2, 7, 1, 4, 5)
+
+
+def test_other_round_trips() -> None:
+    assert decode(encode(Ack(1, 2, 3, False)), Ack) == Ack(1, 2, 3, False)
+    assert decode(encode(SampleRequest(32)), SampleRequest).batch == 32
+    p = decode(encode(Priorities(np.array([4, 9]), np.array([0.5, 2.0], np.float32))), Priorities)
+    assert p.ids.tolist() == [4, 9] and p.priorities.tolist() == [0.5, 2.0]
+    s = Stats("replay", {"insert_per_s": 10.5}, {"rejected_shape": 2})
+    assert decode(encode(s), Stats) == s
+    assert decode(encode(ErrorReply("shape", "x")), ErrorReply) == ErrorReply("shape", "x")
+    sample = Sample(
+        ids=np.array([3, 8]), actions=np.array([0, 2]), rewards=np.array([1.0, -3.0], np.float32),
+        terminal=np.array([False, True]), index=np.array([[0, 0, 0, 0, 1], [0, 1, 1, 1, 1]]),
+        top=[b"a", b"b"], fpv=[b"c", b"d"], weights=np.array([1.0, 0.5], np.float32),
+    )  # fmt: skip
+    back = decode(encode(sample), Sample)
+    assert back.index.tolist() == sample.index.tolist() and back.top == [b"a", b"b"]
+    assert back.weights is not None and back.weights.tolist() == [1.0, 0.5]
+
+
+def tamper(msg: bytes, **changes: Any) -> bytes:
+    body = msgpack.unpackb(msg, raw=False)
+    for key, value in changes.items():
+        if value is None:
+            del body[key]
+        else:
+            body[key] = value
+    return bytes(msgpack.packb(body, use_bin_type=True))
+
+
+GOOD = encode(chunk())
+
+
+@pytest.mark.parametrize(
+    "data,reason,where",
+    [
+        (b"\xc1\x00garbage", "malformed", "msgpack"),
+        (msgpack.packb([1, 2, 3]), "malformed", "map"),
+        (tamper(GOOD, v=99), "version", "99"),
+        (tamper(GOOD, kind="ack"), "kind", "'ack'"),
+        (tamper(GOOD, seq=None), "field", "chunk: missing field 'seq'"),
+        (tamper(GOOD, seq=-1), "field", "chunk.seq"),
+        (tamper(GOOD, truncated="no"), "field", "chunk.truncated"),
+        (tamper(GOOD, top=[b"x"] * 3), "shape", "frames, expected 4"),
+        (tamper(GOOD, top="frames"), "field", "chunk.top"),
+        (tamper(GOOD, top=[b""] * 4), "field", "empty"),
+        (
+            tamper(GOOD, actions={"dtype": "<f8", "shape": [3], "data": bytes(24)}),
+            "dtype",
+            "chunk.actions",
+        ),
+        (
+            tamper(GOOD, rewards={"dtype": "<f4", "shape": [4], "data": bytes(16)}),
+            "shape",
+            "chunk.rewards",
+        ),
+        (
+            tamper(GOOD, rewards={"dtype": "<f4", "shape": [3], "data": bytes(5)}),
+            "shape",
+            "chunk.rewards",
+        ),
+        (
+            tamper(GOOD, actions={"dtype": "|u1", "shape": [3], "data": bytes([0, 7, 1])}),
+            "field",
+            "action 7",
+        ),
+        (
+            tamper(GOOD, terminal={"dtype": "|b1", "shape": [3], "data": bytes([1, 0, 0])}),
+            "field",
+            "last step",
+        ),
+        (b"\x00" * (MAX_MESSAGE_BYTES + 1), "oversized", "limit"),
+    ],
+)
+def test_rejections(data: bytes, reason: str, where: str) -> None:
+    with pytest.raises(WireError) as err:
+        decode(data, Chunk)
+    assert err.value.reason == reason
+    assert where in str(err.value)
+
+
+def test_sample_index_out_of_range_is_rejected() -> None:
+    sample = Sample(
+        ids=np.array([1]), actions=np.array([0]), rewards=np.zeros(1, np.float32),
+        terminal=np.zeros(1, bool), index=np.array([[0, 0, 0, 0, 5]]), top=[b"a"], fpv=[b"b"],
+    )  # fmt: skip
+    with pytest.raises(WireError, match="frame index out of range"):
+        decode(encode(sample), Sample)
+
+
+def test_keys_are_namespaced_by_run() -> None:
+    a, b = Keys("run-a"), Keys("run-b")
+    assert a.insert == "tfd/run-a/replay/insert" and a.insert != b.insert
+    assert a.alive("actor", 3) == "tfd/run-a/alive/actor/3"
+    with pytest.raises(ValueError, match="key expression"):
+        Keys("a/b")
