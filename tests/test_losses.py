@@ -11,7 +11,6 @@ import torch
 from services.learner.losses import (
     double_dqn_target,
     dqn_target,
-    importance_weights,
     n_step_returns,
     q_taken,
     td_loss,
@@ -65,13 +64,6 @@ def test_squared_and_huber_losses_with_weights() -> None:
     assert q.grad is not None
     with pytest.raises(ValueError, match="unknown loss"):
         td_loss(q, y, "l1")  # type: ignore[arg-type]
-
-
-def test_importance_weights_by_hand() -> None:
-    w = importance_weights(np.array([0.5, 0.25, 0.25]), size=4, beta=1.0)
-    # (4 * P) ** -1 = 0.5, 1, 1; divided by the max
-    assert w.tolist() == pytest.approx([0.5, 1.0, 1.0])
-    assert importance_weights(np.array([0.1, 0.9]), 2, 0.0).tolist() == [1.0, 1.0]
 
 
 def plain_n_step(rewards: list[float], terminated: list[bool], gamma: float, n: int):  # type: ignore[no-untyped-def]

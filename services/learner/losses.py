@@ -62,15 +62,6 @@ def td_loss(
     return per_row.mean(), td_error.detach()
 
 
-def importance_weights(
-    probabilities: npt.NDArray[np.float64], size: int, beta: float
-) -> npt.NDArray[np.float32]:
-    """Prioritised-replay weights ``(size * P(i)) ** -beta``, divided by their maximum."""
-    w = np.power(size * probabilities, -beta)
-    out: npt.NDArray[np.float32] = (w / w.max()).astype(np.float32)
-    return out
-
-
 def n_step_returns(
     rewards: npt.NDArray[np.floating],
     terminated: npt.NDArray[np.bool_],

@@ -27,6 +27,9 @@ import numpy as np
 import numpy.typing as npt
 
 from common.batch import Sample
+from common.wire import Chunk
+
+SEEN_WINDOW = 8192
 
 
 class FrameStore:
@@ -49,6 +52,8 @@ class FrameStore:
         self._count: list[int] = []  # references to each frame slot
         self._free: list[int] = []
         self._windows: dict[Hashable, list[int]] = {}  # open episodes: their last `depth` slots
+        self._streams: dict[Hashable, tuple[int, int]] = {}  # chunked stream: (episode, next step)
+        self._seen: dict[int, tuple[int, set[int]]] = {}  # actor: (floor, stored sequence numbers)
         self.frame_bytes = 0  # compressed bytes of the frames held
 
     # ----------------------------------------------------------------- frames
@@ -83,9 +88,14 @@ class FrameStore:
     # ----------------------------------------------------------------- episodes
     def begin_episode(self, key: Hashable, top: bytes, fpv: bytes) -> None:
         """Start (or restart) stream ``key`` with its first frames."""
+        self._begin_from(key, [top], [fpv])
+
+    def _begin_from(self, key: Hashable, tops: list[bytes], fpvs: list[bytes]) -> None:
+        """Open stream ``key`` from its last ``1..depth`` frames (oldest first); with fewer than
+        ``depth`` the first is the episode's start and is repeated, as the stack rule says."""
         self.end_episode(key)
-        slot = self._new_frame(top, fpv)
-        window = [slot] * self.depth
+        slots = [self._new_frame(t, f) for t, f in zip(tops, fpvs, strict=True)]
+        window = [slots[max(j, 0)] for j in range(len(slots) - self.depth, len(slots))]
         self._hold(window)
         self._windows[key] = window
 
@@ -129,6 +139,52 @@ class FrameStore:
         if terminal or truncated:
             self.end_episode(key)
         return self.inserted - 1
+
+    # ----------------------------------------------------------------- chunks
+    def insert_chunk(self, chunk: Chunk) -> list[int] | None:
+        """Store a chunk's transitions; ``None`` if this (actor, seq) was stored before.
+
+        A chunk that continues the stream where the store left it reuses the frames it holds;
+        otherwise (first chunk, a gap, a restart) its context frames open the stream.
+        """
+        if self._seen_before(chunk.actor, chunk.seq):
+            return None
+        key = (chunk.actor, chunk.robot)
+        ctx = chunk.context
+        if self._streams.get(key) != (chunk.episode, chunk.first_step) or key not in self._windows:
+            self._begin_from(key, chunk.top[:ctx], chunk.fpv[:ctx])
+        last = chunk.steps - 1
+        ids = [
+            self.append(
+                key, chunk.top[ctx + k], chunk.fpv[ctx + k], int(chunk.actions[k]),
+                float(chunk.rewards[k]), bool(chunk.terminal[k]), k == last and chunk.truncated,
+            )
+            for k in range(chunk.steps)
+        ]  # fmt: skip
+        if chunk.ends_episode:
+            self._streams.pop(key, None)
+        else:
+            self._streams[key] = (chunk.episode, chunk.first_step + chunk.steps)
+        self._mark_seen(chunk.actor, chunk.seq)
+        return ids
+
+    def _seen_before(self, actor: int, seq: int) -> bool:
+        floor, seen = self._seen.get(actor, (0, set()))
+        return seq < floor or seq in seen
+
+    def _mark_seen(self, actor: int, seq: int) -> None:
+        """Remember stored sequence numbers; far older ones collapse into a floor (an actor's
+        resend buffer is bounded, so it never resends that far back)."""
+        floor, seen = self._seen.setdefault(actor, (0, set()))
+        seen.add(seq)
+        if len(seen) > SEEN_WINDOW:
+            floor = max(seen) - SEEN_WINDOW // 2
+            self._seen[actor] = (floor, {s for s in seen if s >= floor})
+
+    def position(self, transition_id: int) -> int | None:
+        """Ring position of a transition id, or ``None`` if it has been evicted."""
+        pos = transition_id % self.capacity
+        return pos if transition_id >= 0 and self.ids[pos] == transition_id else None
 
     # ----------------------------------------------------------------- sampling
     def gather(self, positions: npt.NDArray[np.int64]) -> Sample:

@@ -1,0 +1,107 @@
+"""Samplers over the ring positions of a :class:`~services.replay.storage.FrameStore`.
+
+- :class:`UniformSampler`: the paper's uniform mini-batches.
+- :class:`PrioritizedSampler`: proportional prioritised replay (Schaul et al.): position ``i`` is
+  drawn with probability ``p_i**alpha / sum_k p_k**alpha`` from a :class:`SumTree`, new
+  transitions get the largest priority seen so far, and rows carry importance weights
+  ``(N * P(i)) ** -beta / max``. Priorities are updated by transition id; an id whose position
+  has since been overwritten is ignored.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+Positions = npt.NDArray[np.int64]
+
+
+def importance_weights(
+    probabilities: npt.NDArray[np.float64], size: int, beta: float
+) -> npt.NDArray[np.float32]:
+    """Prioritised-replay weights ``(size * P(i)) ** -beta``, divided by their maximum."""
+    w = np.power(size * probabilities, -beta)
+    out: npt.NDArray[np.float32] = (w / w.max()).astype(np.float32)
+    return out
+
+
+class SumTree:
+    """A binary tree of sums over ``capacity`` leaves, in one array; sampling is vectorised."""
+
+    def __init__(self, capacity: int) -> None:
+        self.leaves = 1 << max(capacity - 1, 1).bit_length()
+        self.capacity = capacity
+        self.tree = np.zeros(2 * self.leaves, dtype=np.float64)
+
+    @property
+    def total(self) -> float:
+        return float(self.tree[1])
+
+    def get(self, positions: Positions) -> npt.NDArray[np.float64]:
+        return self.tree[self.leaves + positions]
+
+    def set(self, positions: Positions, values: npt.NDArray[np.float64]) -> None:
+        """Set leaves and refresh their ancestors (duplicates: the last value wins)."""
+        nodes = self.leaves + np.asarray(positions, dtype=np.int64)
+        self.tree[nodes] = values
+        nodes = np.unique(nodes // 2)
+        while nodes[0] >= 1:
+            self.tree[nodes] = self.tree[2 * nodes] + self.tree[2 * nodes + 1]
+            if nodes[0] == 1:
+                break
+            nodes = np.unique(nodes // 2)
+
+    def find(self, mass: npt.NDArray[np.float64]) -> Positions:
+        """For each value in ``[0, total)``: the leaf where the running sum passes it."""
+        nodes = np.ones(len(mass), dtype=np.int64)
+        mass = mass.copy()
+        while nodes[0] < self.leaves:
+            left = 2 * nodes
+            go_right = mass >= self.tree[left]
+            mass = np.where(go_right, mass - self.tree[left], mass)
+            nodes = np.where(go_right, left + 1, left)
+        return np.minimum(nodes - self.leaves, self.capacity - 1)
+
+
+class UniformSampler:
+    """Uniform over the occupied positions ``[0, size)``."""
+
+    def insert(self, position: int) -> None:
+        """Nothing to remember."""
+
+    def sample(
+        self, rng: np.random.Generator, batch: int, size: int
+    ) -> tuple[Positions, npt.NDArray[np.float32]]:
+        return rng.integers(size, size=batch), np.ones(batch, dtype=np.float32)
+
+    def update(self, positions: Positions, td_error: npt.NDArray[np.float32]) -> None:
+        """Uniform sampling ignores priorities."""
+
+
+class PrioritizedSampler:
+    """Proportional prioritisation with a sum tree."""
+
+    def __init__(
+        self, capacity: int, alpha: float = 0.6, beta: float = 0.4, eps: float = 1e-3
+    ) -> None:
+        self.tree = SumTree(capacity)
+        self.alpha, self.beta, self.eps = alpha, beta, eps
+        self.max_priority = 1.0
+
+    def insert(self, position: int) -> None:
+        self.tree.set(np.array([position]), np.array([self.max_priority**self.alpha]))
+
+    def sample(
+        self, rng: np.random.Generator, batch: int, size: int
+    ) -> tuple[Positions, npt.NDArray[np.float32]]:
+        """Stratified: one draw in each of ``batch`` equal slices of the total mass."""
+        total = self.tree.total
+        mass = (np.arange(batch) + rng.random(batch)) * (total / batch)
+        positions = self.tree.find(mass)
+        probabilities = self.tree.get(positions) / total
+        return positions, importance_weights(probabilities, size, self.beta)
+
+    def update(self, positions: Positions, td_error: npt.NDArray[np.float32]) -> None:
+        priority = np.abs(td_error.astype(np.float64)) + self.eps
+        self.max_priority = max(self.max_priority, float(priority.max()))
+        self.tree.set(positions, priority**self.alpha)

@@ -1,0 +1,177 @@
+"""Replay internals without sockets: chunks and duplicates, samplers, snapshots."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from common.codec import compress, decompress
+from common.wire import Chunk
+from services.replay import snapshot
+from services.replay.sampler import PrioritizedSampler, SumTree, UniformSampler, importance_weights
+from services.replay.snapshot import SnapshotError
+from services.replay.storage import FrameStore
+
+
+def blob(i: int) -> bytes:
+    return compress(np.full((64, 64), i % 256, dtype=np.uint8))
+
+
+def value(b: bytes) -> int:
+    return int(decompress(b)[0, 0])
+
+
+def chunk(
+    seq: int, first_step: int, steps: int, base: int = 0, end: bool = False, **kw: Any
+) -> Chunk:
+    """Frames carry value base + step; the chunk carries its context frames."""
+    context = min(first_step, 3) + 1
+    steps_of_frames = range(first_step - context + 1, first_step + steps + 1)
+    terminal = np.zeros(steps, dtype=bool)
+    terminal[-1] = end
+    fields: dict[str, Any] = {
+        "actor": 0, "seq": seq, "robot": 0, "episode": 0, "first_step": first_step,
+        "top": [blob(base + s) for s in steps_of_frames],
+        "fpv": [blob(base + s + 100) for s in steps_of_frames],
+        "actions": np.zeros(steps, np.uint8),
+        "rewards": np.arange(steps, dtype=np.float32) + first_step,
+        "terminal": terminal,
+    }  # fmt: skip
+    return Chunk(**(fields | kw))
+
+
+def stacks_by_id(store: FrameStore) -> dict[int, tuple[list[int], list[int]]]:
+    sample = store.gather(np.arange(store.size))
+    out = {}
+    for row, tid in enumerate(sample.ids.tolist()):
+        vals = [value(sample.top[k]) for k in sample.index[row]]
+        out[tid] = (vals[:-1], vals[1:])
+    return out
+
+
+def test_consecutive_chunks_store_each_frame_once() -> None:
+    store = FrameStore(100)
+    assert store.insert_chunk(chunk(0, 0, 3)) == [0, 1, 2]
+    assert store.insert_chunk(chunk(1, 3, 3, end=True)) == [3, 4, 5]
+    assert store.frames_held == 7  # frames 0..6, the second chunk's context reused
+    got = stacks_by_id(store)
+    assert got[0] == ([0, 0, 0, 0], [0, 0, 0, 1])
+    assert got[3] == ([0, 1, 2, 3], [1, 2, 3, 4])
+    assert got[5] == ([2, 3, 4, 5], [3, 4, 5, 6]) and store.terminal[5]
+
+
+def test_a_chunk_after_a_gap_opens_from_its_context() -> None:
+    store = FrameStore(100)
+    store.insert_chunk(chunk(0, 0, 3))
+    store.insert_chunk(chunk(2, 10, 2))  # seq 1 (steps 3..9) never arrived
+    got = stacks_by_id(store)
+    assert got[3] == ([7, 8, 9, 10], [8, 9, 10, 11])
+    assert store.insert_chunk(chunk(1, 3, 7)) is not None  # late arrival: stored, self-contained
+    assert stacks_by_id(store)[5] == ([0, 1, 2, 3], [1, 2, 3, 4])
+
+
+def test_duplicates_are_stored_once_per_actor() -> None:
+    store = FrameStore(100)
+    assert store.insert_chunk(chunk(5, 0, 2)) == [0, 1]
+    assert store.insert_chunk(chunk(5, 0, 2)) is None
+    assert store.insert_chunk(chunk(5, 0, 2, actor=1)) == [2, 3]  # another actor's seq 5
+    assert store.size == 4
+
+
+def test_two_robots_of_one_actor_are_separate_streams() -> None:
+    store = FrameStore(100)
+    store.insert_chunk(chunk(0, 0, 2, base=0, robot=0))
+    store.insert_chunk(chunk(1, 0, 2, base=50, robot=1))
+    store.insert_chunk(chunk(2, 2, 1, base=0, robot=0))
+    assert stacks_by_id(store)[4] == ([0, 0, 1, 2], [0, 1, 2, 3])
+
+
+def test_position_of_ids_and_eviction() -> None:
+    store = FrameStore(4)
+    store.insert_chunk(chunk(0, 0, 6))
+    assert store.position(5) == 1 and store.position(1) is None and store.position(-1) is None
+
+
+def test_sum_tree_sums_and_finds() -> None:
+    tree = SumTree(5)
+    tree.set(np.arange(5), np.array([1.0, 2.0, 3.0, 4.0, 0.0]))
+    assert tree.total == 10.0
+    assert tree.find(np.array([0.0, 0.99, 1.0, 2.99, 3.0, 5.99, 6.0, 9.99])).tolist() == [
+        0,
+        0,
+        1,
+        1,
+        2,
+        2,
+        3,
+        3,
+    ]
+    tree.set(np.array([1, 1]), np.array([5.0, 7.0]))  # the last value wins
+    assert tree.total == 15.0 and tree.get(np.array([1])).tolist() == [7.0]
+
+
+def test_prioritized_frequencies_follow_priorities() -> None:
+    sampler = PrioritizedSampler(capacity=4, alpha=1.0, beta=1.0, eps=0.0)
+    for pos in range(4):
+        sampler.insert(pos)
+    sampler.update(np.arange(4), np.array([1.0, 2.0, 3.0, 4.0], np.float32))
+    rng = np.random.default_rng(0)
+    counts = np.zeros(4)
+    for _ in range(500):
+        positions, weights = sampler.sample(rng, 32, size=4)
+        counts += np.bincount(positions, minlength=4)
+    assert (counts / counts.sum()).tolist() == pytest.approx([0.1, 0.2, 0.3, 0.4], abs=0.01)
+    _, weights = sampler.sample(rng, 4, size=4)
+    assert weights.max() == pytest.approx(1.0)
+    sampler.insert(0)  # a new transition gets the largest priority so far
+    assert sampler.tree.get(np.array([0])).tolist() == [4.0]
+
+
+def test_uniform_sampler_and_weights() -> None:
+    positions, weights = UniformSampler().sample(np.random.default_rng(0), 1000, size=7)
+    assert positions.min() == 0 and positions.max() == 6 and np.all(weights == 1.0)
+    w = importance_weights(np.array([0.5, 0.25, 0.25]), size=4, beta=1.0)
+    assert w.tolist() == pytest.approx([0.5, 1.0, 1.0])  # (4 P) ** -1 over its maximum
+
+
+def test_snapshot_round_trip(tmp_path: Path) -> None:
+    store = FrameStore(6)
+    store.insert_chunk(chunk(0, 0, 4))
+    store.insert_chunk(chunk(1, 4, 4))  # wraps: 8 inserted, 6 kept, the episode still open
+    path = tmp_path / "replay.snap"
+    priorities = np.arange(8, dtype=np.float64)
+    snapshot.write(path, store, {"tree": priorities})
+    back, extra = snapshot.read(path, capacity=6)
+    assert stacks_by_id(back) == stacks_by_id(store)
+    assert (back.size, back.inserted, back.frames_held, back.frame_bytes) == (
+        store.size, store.inserted, store.frames_held, store.frame_bytes
+    )  # fmt: skip
+    assert extra["tree"].tolist() == priorities.tolist()
+    assert back.insert_chunk(chunk(1, 4, 4)) is None  # the duplicate filter came back too
+    assert back.insert_chunk(chunk(2, 8, 1)) == [8]  # and the open stream continues
+    assert stacks_by_id(back)[8] == ([5, 6, 7, 8], [6, 7, 8, 9])
+
+
+def test_bad_snapshots_are_clear_errors_and_kept(tmp_path: Path) -> None:
+    store = FrameStore(6)
+    store.insert_chunk(chunk(0, 0, 4))
+    path = tmp_path / "replay.snap"
+    snapshot.write(path, store)
+    raw = bytearray(path.read_bytes())
+    raw[-10] ^= 0xFF
+    bad = tmp_path / "bad.snap"
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(SnapshotError, match=r"bad\.snap: checksum mismatch"):
+        snapshot.read(bad)
+    assert bad.exists()
+    junk = tmp_path / "junk.snap"
+    junk.write_bytes(b"hello world")
+    with pytest.raises(SnapshotError, match="not a tfdueling replay snapshot"):
+        snapshot.read(junk)
+    with pytest.raises(SnapshotError, match="capacity 6 != configured 10"):
+        snapshot.read(path, capacity=10)
+    with pytest.raises(SnapshotError, match="cannot read"):
+        snapshot.read(tmp_path / "missing.snap")
