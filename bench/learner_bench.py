@@ -51,17 +51,21 @@ def fill_store(config: Config, transitions: int, seed: int = 0) -> FrameStore:
     env = MultiRobotEnv(config.world, config.reward)
     store = FrameStore(transitions, config.world.frame_stack)
     rng = np.random.default_rng(seed)
+    codec = config.replay.codec
     try:
         while store.inserted < transitions:
             obs, _ = env.reset()
             for i, a in enumerate(env.possible_agents):
-                store.begin_episode(i, compress(obs[a]["top"]), compress(obs[a]["fpv"]))
+                store.begin_episode(
+                    i, compress(obs[a]["top"], codec), compress(obs[a]["fpv"], codec)
+                )
             while env.agents and store.inserted < transitions:
                 actions = {a: int(rng.integers(3)) for a in env.agents}
                 obs, rewards, terms, truncs, _ = env.step(actions)
                 for i, a in enumerate(env.possible_agents):
                     store.append(
-                        i, compress(obs[a]["top"]), compress(obs[a]["fpv"]), actions[a], rewards[a],
+                        i, compress(obs[a]["top"], codec), compress(obs[a]["fpv"], codec),
+                        actions[a], rewards[a],
                         terminal=terms[a], truncated=truncs[a],
                     )  # fmt: skip
     finally:
@@ -126,7 +130,7 @@ def run(
 
     def full() -> None:
         sample = store.sample(rng, cfg.batch_size)
-        learner.update(decode(sample, cfg.gamma, config.world.image_px))
+        learner.update(decode(sample, cfg.gamma, config.world.image_px, config.replay.codec))
 
     _time(full, 3)
     full_s = bare_s = 0.0

@@ -195,14 +195,36 @@ class RewardConfig(Section):
 
 @dataclass(frozen=True)
 class ReplayConfig(Section):
-    """Experience replay D (SPEC §5)."""
+    """Experience replay D (SPEC §5) and the replay service."""
 
     section_name = "replay"
     capacity_transitions: int = knob(400_000, "Transitions kept; the oldest are evicted first.")
     min_size_transitions: int = knob(50_000, "Transitions stored before learning starts.")
+    codec: Literal["lz4", "zstd"] = knob(
+        "zstd", "Frame compression: zstd is ~30 % smaller on our frames, lz4 faster."
+    )
+    sampler: Literal["uniform", "prioritized"] = knob(
+        "uniform", "'uniform' (the paper) or proportional prioritised replay."
+    )
+    priority_alpha: float = knob(0.6, "Prioritised replay: priority exponent alpha.")
+    priority_beta: float = knob(0.4, "Prioritised replay: importance-weight exponent beta.")
+    priority_eps: float = knob(1e-3, "Prioritised replay: added to |TD error|.")
+    samples_per_insert: float = knob(
+        0.0,
+        "Rate limiter target of sampled per inserted transitions; 0 means batch_size / "
+        "num_robots (one update per environment step, Algorithm 1); negative turns it off.",
+    )
+    rate_error_buffer: float = knob(
+        3200.0, "Rate limiter tolerance, in sampled transitions either side of the target."
+    )
+    snapshot_interval_s: float = knob(300.0, "Seconds between snapshots (and one on SIGTERM).")
+    stats_interval_s: float = knob(2.0, "Seconds between published stats.")
 
     def validate(self) -> None:
         self._require(self.capacity_transitions > 0, "capacity_transitions", "> 0")
+        self._require(self.rate_error_buffer > 0, "rate_error_buffer", "> 0")
+        self._require(self.snapshot_interval_s > 0, "snapshot_interval_s", "> 0")
+        self._require(self.stats_interval_s > 0, "stats_interval_s", "> 0")
         self._require(
             0 < self.min_size_transitions <= self.capacity_transitions,
             "min_size_transitions",
@@ -272,6 +294,21 @@ class ExplorationConfig(Section):
 
 
 @dataclass(frozen=True)
+class NetworkConfig(Section):
+    """How a service joins the Zenoh network (see docs/operations.md)."""
+
+    section_name = "network"
+    mode: Literal["peer", "client", "router"] = knob("peer", "Zenoh session mode.")
+    connect: str = knob("", "Comma-separated endpoints to connect to, e.g. tcp/127.0.0.1:7447.")
+    listen: str = knob("", "Comma-separated endpoints to listen on.")
+    multicast_scouting: bool = knob(False, "Find peers by multicast (off: give endpoints).")
+    timeout_s: float = knob(10.0, "How long a request (insert, sample) waits for its reply.")
+
+    def validate(self) -> None:
+        self._require(self.timeout_s > 0, "timeout_s", "> 0")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration of a run, one attribute per TOML section."""
 
@@ -281,6 +318,7 @@ class Config:
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
 
 
 def section_types() -> dict[str, type[Section]]:

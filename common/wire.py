@@ -43,6 +43,7 @@ class WireError(ValueError):
     def __init__(self, reason: str, message: str) -> None:
         super().__init__(f"{reason}: {message}")
         self.reason = reason
+        self.detail = message
 
 
 # ----------------------------------------------------------------- key expressions

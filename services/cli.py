@@ -91,6 +91,32 @@ def _cmd_bench_env(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from services.replay import node
+    from services.replay.snapshot import SnapshotError
+
+    _log_to_stderr()
+    config = _resolve(args)
+    try:
+        return node.main(config, start_empty=args.start_empty)
+    except SnapshotError as exc:
+        print(
+            f"tfd replay: {exc}\n(the file is kept; pass --start-empty to start without it)",
+            file=sys.stderr,
+        )
+        return 2
+
+
+def _log_to_stderr() -> None:
+    import logging
+
+    logging.basicConfig(
+        level=logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from services.local import Trainer
 
@@ -210,6 +236,24 @@ def _add_config(sub: Subparsers) -> None:
     presets.set_defaults(func=_cmd_config_presets)
 
 
+def _add_replay(sub: Subparsers) -> None:
+    replay = sub.add_parser(
+        "replay",
+        help="the replay service: stores experience, answers sample queries over Zenoh",
+        description="Serve the run's replay over Zenoh: acknowledged chunk inserts (duplicates "
+        "stored once), sample queries, priority updates, stats and a status queryable, with "
+        "the rate limiter of [replay]. Snapshots to runs/<run>/replay.snap every "
+        "replay.snapshot_interval_s and on SIGTERM, restored at start.",
+    )
+    replay.add_argument(
+        "--start-empty",
+        action="store_true",
+        help="start empty if the snapshot is corrupt or does not match (the file is kept)",
+    )
+    _add_config_args(replay)
+    replay.set_defaults(func=_cmd_replay)
+
+
 def _add_train(sub: Subparsers) -> None:
     train = sub.add_parser(
         "train",
@@ -312,6 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_preview(sub)
     _add_config(sub)
+    _add_replay(sub)
     _add_train(sub)
     _add_eval(sub)
     _add_bench(sub)

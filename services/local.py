@@ -133,10 +133,15 @@ class Trainer:
         self._mean_qs: list[float] = []
         self._last_log = time.monotonic()
 
+    def _compress(self, frame: np.ndarray) -> bytes:
+        return compress(frame, self.config.replay.codec)
+
     def _begin_episode(self, obs: dict[str, Obs], stacks: RobotStacks) -> None:
         stacks.reset(obs)
         for i, a in enumerate(self.env.possible_agents):
-            self.store.begin_episode(i, compress(obs[a]["top"]), compress(obs[a]["fpv"]))
+            self.store.begin_episode(
+                i, self._compress(obs[a]["top"]), self._compress(obs[a]["fpv"])
+            )
 
     def _request_stop(self, signum: int, frame: FrameType | None) -> None:
         self._stop = True
@@ -208,7 +213,7 @@ class Trainer:
         step = {a: int(actions[i]) for i, a in enumerate(agents)}
         obs, rewards, terms, truncs, infos = self.env.step(step)
         for i, a in enumerate(agents):
-            top_blob, fpv_blob = compress(obs[a]["top"]), compress(obs[a]["fpv"])
+            top_blob, fpv_blob = self._compress(obs[a]["top"]), self._compress(obs[a]["fpv"])
             self.store.append(i, top_blob, fpv_blob, step[a], rewards[a], terms[a], truncs[a])
         stacks.push(obs)
         self.counters.global_step += 1
@@ -219,7 +224,8 @@ class Trainer:
     def _update(self) -> None:
         cfg = self.config
         sample = self.store.sample(self.rng, cfg.learner.batch_size)
-        result = self.learner.update(decode(sample, cfg.learner.gamma, cfg.world.image_px))
+        batch = decode(sample, cfg.learner.gamma, cfg.world.image_px, cfg.replay.codec)
+        result = self.learner.update(batch)
         self._losses.append(result.loss)
         self._mean_qs.append(result.mean_q)
         if len(self._losses) >= LEARNER_LOG_EVERY:

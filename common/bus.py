@@ -1,0 +1,170 @@
+"""Zenoh plumbing shared by the services' nodes: session configuration, the replay client
+(acknowledged inserts, sample queries, priority updates, status) and the learner's prefetcher.
+
+Only node modules and this one import zenoh. Example::
+
+    with zenoh.open(session_config(config.network)) as session:
+        replay = ReplayClient(session, Keys(config.run.name), timeout_s=10)
+        ack = replay.insert(chunk)              # blocks while the replay holds the ack back
+        sample = replay.sample(32)              # compressed frames + index arrays
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+from collections.abc import Callable
+
+import numpy as np
+import numpy.typing as npt
+import zenoh
+
+from common.batch import Batch, Sample, decode
+from common.codec import Codec
+from common.config import NetworkConfig
+from common.wire import (
+    Ack,
+    Chunk,
+    ErrorReply,
+    Keys,
+    M,
+    Priorities,
+    SampleRequest,
+    Stats,
+    WireError,
+    encode,
+)
+from common.wire import decode as decode_message
+
+
+def session_config(net: NetworkConfig) -> zenoh.Config:
+    """A Zenoh configuration from the ``[network]`` section (multicast scouting off by default;
+    shared memory off: PITFALLS notes a race that drops replies under load)."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(net.mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(net.multicast_scouting))
+    conf.insert_json5("transport/shared_memory/enabled", "false")
+    if net.connect:
+        endpoints = [e.strip() for e in net.connect.split(",") if e.strip()]
+        conf.insert_json5("connect/endpoints", json.dumps(endpoints))
+    if net.listen:
+        endpoints = [e.strip() for e in net.listen.split(",") if e.strip()]
+        conf.insert_json5("listen/endpoints", json.dumps(endpoints))
+    return conf
+
+
+class ReplayError(RuntimeError):
+    """The replay answered with an error, or (``timed_out``) did not answer in time."""
+
+    def __init__(self, message: str, timed_out: bool = False) -> None:
+        super().__init__(message)
+        self.timed_out = timed_out
+
+
+class ReplayClient:
+    """Requests to the replay service of one run."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, timeout_s: float = 10.0) -> None:
+        self.session = session
+        self.keys = keys
+        self.timeout_s = timeout_s
+        self._priorities = session.declare_publisher(
+            keys.priorities, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+
+    def _request(self, key: str, payload: bytes, expected: type[M], timeout_s: float | None) -> M:
+        replies = self.session.get(
+            key,
+            payload=payload,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout_s or self.timeout_s,
+        )
+        for reply in replies:
+            if reply.ok is not None:
+                try:
+                    return decode_message(reply.ok.payload.to_bytes(), expected)
+                except WireError as exc:
+                    raise ReplayError(f"{key}: bad reply ({exc})") from exc
+            if reply.err is not None:
+                raw = reply.err.payload.to_bytes()
+                try:
+                    err = decode_message(raw, ErrorReply)
+                except WireError:  # not the replay's: Zenoh's own, a timeout
+                    text = raw.decode(errors="replace")
+                    raise ReplayError(
+                        f"{key}: no reply within {timeout_s or self.timeout_s:g} s ({text})", True
+                    ) from None
+                raise ReplayError(f"{key}: rejected ({err.reason}: {err.message})")
+        raise ReplayError(f"{key}: no reply within {timeout_s or self.timeout_s:g} s", True)
+
+    def insert(self, chunk: Chunk, timeout_s: float | None = None) -> Ack:
+        return self._request(self.keys.insert, encode(chunk), Ack, timeout_s)
+
+    def insert_raw(self, payload: bytes, timeout_s: float | None = None) -> Ack:
+        """Send bytes as they are (tests use it for bad input)."""
+        return self._request(self.keys.insert, payload, Ack, timeout_s)
+
+    def sample(self, batch: int, timeout_s: float | None = None) -> Sample:
+        return self._request(self.keys.sample, encode(SampleRequest(batch)), Sample, timeout_s)
+
+    def status(self, timeout_s: float | None = None) -> Stats:
+        return self._request(self.keys.status("replay"), b"", Stats, timeout_s)
+
+    def update_priorities(
+        self, ids: npt.NDArray[np.int64], td_error: npt.NDArray[np.float32]
+    ) -> None:
+        msg = Priorities(ids.astype(np.int64), np.abs(td_error).astype(np.float32))
+        self._priorities.put(encode(msg))
+
+
+class Prefetcher:
+    """Keeps ``depth`` sample queries in flight and decodes replies into tensors on its own
+    threads, so the training loop only takes ready batches: ``batch = prefetcher.next()``."""
+
+    def __init__(
+        self,
+        fetch: Callable[[], Sample],
+        gamma: float,
+        px: int,
+        codec: Codec,
+        depth: int = 2,
+    ) -> None:
+        self._fetch = fetch
+        self._gamma, self._px, self._codec = gamma, px, codec
+        self._ready: queue.Queue[Batch | BaseException] = queue.Queue(maxsize=depth)
+        self._stop = threading.Event()
+        self._threads = [
+            threading.Thread(target=self._run, name=f"prefetch-{k}", daemon=True)
+            for k in range(depth)
+        ]
+        for t in self._threads:
+            t.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                item: Batch | BaseException = decode(
+                    self._fetch(), self._gamma, self._px, self._codec
+                )
+            except ReplayError as exc:
+                if exc.timed_out:  # the replay holds samples back (too small, or rate limit)
+                    continue
+                item = exc
+            while not self._stop.is_set():
+                try:
+                    self._ready.put(item, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+
+    def next(self, timeout_s: float | None = None) -> Batch:
+        item = self._ready.get(timeout=timeout_s)
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=5)

@@ -1,0 +1,163 @@
+"""The replay service as a real process on loopback, talked to by real Zenoh sessions."""
+
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from common.bus import Prefetcher, ReplayClient, ReplayError, session_config
+from common.codec import compress
+from common.config import NetworkConfig
+from common.wire import Chunk, Keys
+from services.replay.node import RateLimiter
+
+RUN = "svc-test"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Service:
+    """`tfd replay` in a subprocess; its log is printed if a test fails."""
+
+    def __init__(self, root: Path, port: int) -> None:
+        self.root, self.port = root, port
+        self.log = root / "replay.log"
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self, *extra: str) -> None:
+        args = [
+            sys.executable, "-m", "services.cli", "replay", "--preset", "smoke",
+            "--set", f"run.name={RUN}", "--set", f"run.root_dir={self.root}",
+            "--set", f"network.listen=tcp/127.0.0.1:{self.port}",
+            "--set", "replay.min_size_transitions=20", "--set", "replay.capacity_transitions=500",
+            "--set", "replay.samples_per_insert=-1", *extra,
+        ]  # fmt: skip
+        with open(self.log, "ab") as log:
+            self.proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)
+
+    def stop(self, timeout: float = 20) -> int:
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGTERM)
+        return self.proc.wait(timeout=timeout)
+
+
+@pytest.fixture
+def service(tmp_path: Path) -> Iterator[Service]:
+    svc = Service(tmp_path, free_port())
+    svc.start()
+    try:
+        yield svc
+    finally:
+        if svc.proc is not None and svc.proc.poll() is None:
+            svc.proc.kill()
+        print(svc.log.read_text(errors="replace"))  # shown by pytest when a test fails
+
+
+@pytest.fixture
+def session(service: Service) -> Iterator[zenoh.Session]:
+    with zenoh.open(session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{service.port}"))) as s:
+        wait_alive(s)
+        yield s
+
+
+def wait_alive(s: zenoh.Session, timeout: float = 30) -> None:
+    """Until the replay's liveliness token is seen (no sleeps standing in for readiness)."""
+    deadline = time.monotonic() + timeout
+    key = Keys(RUN).alive("replay")
+    while time.monotonic() < deadline:
+        if any(r.ok is not None for r in s.liveliness().get(key, timeout=1)):
+            return
+        time.sleep(0.1)
+    raise TimeoutError("replay never became alive")
+
+
+def chunk(actor: int, seq: int, first_step: int, steps: int, base: int) -> Chunk:
+    context = min(first_step, 3) + 1
+    frames = [
+        compress(np.full((64, 64), (base + k) % 256, np.uint8), "zstd")
+        for k in range(first_step - context + 1, first_step + steps + 1)
+    ]
+    return Chunk(
+        actor=actor, seq=seq, robot=0, episode=0, first_step=first_step, top=frames, fpv=frames,
+        actions=np.zeros(steps, np.uint8), rewards=np.full(steps, float(actor), np.float32),
+        terminal=np.zeros(steps, bool),
+    )  # fmt: skip
+
+
+def test_inserts_duplicates_sampling_and_restart(service: Service, session: zenoh.Session) -> None:
+    a = ReplayClient(session, Keys(RUN), timeout_s=10)
+    with zenoh.open(session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{service.port}"))) as s2:
+        b = ReplayClient(s2, Keys(RUN), timeout_s=10)
+        assert a.insert(chunk(0, 0, 0, 16, base=0)).stored == 16
+        assert b.insert(chunk(1, 0, 0, 16, base=100)).stored == 16
+        again = b.insert(chunk(1, 0, 0, 16, base=100))  # a resend after a lost ack
+        assert again.duplicate and again.stored == 0
+        assert a.insert(chunk(0, 1, 16, 8, base=0)).stored == 8
+    status = a.status()
+    assert status.values["size"] == 40 and status.values["duplicates"] == 1
+    sample = a.sample(32)
+    assert len(sample.ids) == 32 and set(sample.ids.tolist()) <= set(range(40))
+    assert {float(r) for r in sample.rewards} <= {0.0, 1.0}
+
+    assert service.stop() == 0  # SIGTERM: snapshot, clean exit
+    assert (service.root / RUN / "replay.snap").exists()
+    service.start()
+    wait_alive(session)
+    restored = a.status(timeout_s=20)
+    assert restored.values["size"] == 40 and restored.values["inserted"] == 40
+    assert a.insert(chunk(1, 0, 0, 16, base=100)).duplicate  # the filter survived the restart
+    assert a.insert(chunk(0, 2, 24, 4, base=0)).stored == 4  # the open stream continues
+
+
+def test_bad_input_is_rejected_and_counted(session: zenoh.Session) -> None:
+    client = ReplayClient(session, Keys(RUN), timeout_s=10)
+    with pytest.raises(ReplayError, match="rejected \\(malformed"):
+        client.insert_raw(b"\xc1 not msgpack")
+    good = chunk(0, 0, 0, 4, base=0)
+    bad_shape = Chunk(**{**good.__dict__, "top": good.top[:-1]})
+    with pytest.raises(ReplayError, match="rejected \\(shape"):
+        client.insert(bad_shape)
+    assert client.insert(good).stored == 4  # still serving, nothing of the bad ones stored
+    status = client.status()
+    assert status.values["size"] == 4
+    assert status.counts == {"rejected_malformed": 1, "rejected_shape": 1}
+
+
+def test_samples_wait_for_the_minimum_size_and_prefetch(session: zenoh.Session) -> None:
+    client = ReplayClient(session, Keys(RUN), timeout_s=10)
+    client.insert(chunk(0, 0, 0, 10, base=0))
+    with pytest.raises(ReplayError, match="no reply") as err:
+        client.sample(4, timeout_s=1.0)  # 10 < min size 20: the reply is held back
+    assert err.value.timed_out
+    prefetch = Prefetcher(lambda: client.sample(8, timeout_s=2.0), 0.99, 64, "zstd", depth=2)
+    try:
+        client.insert(chunk(0, 1, 10, 20, base=0))
+        batch = prefetch.next(timeout_s=20)
+        assert batch.top.shape == (8, 4, 64, 64) and batch.weights.tolist() == [1.0] * 8
+    finally:
+        prefetch.close()
+
+
+def test_rate_limiter_rules() -> None:
+    limiter = RateLimiter(samples_per_insert=2.0, min_size=10, buffer=8)
+    assert limiter.can_insert(inserted=5, sampled=0, size=5)
+    assert not limiter.can_sample(inserted=5, sampled=0, size=5, batch=4)  # below min size
+    assert limiter.can_sample(inserted=14, sampled=0, size=14, batch=4)  # 8 owed, 4 taken
+    assert not limiter.can_sample(inserted=14, sampled=8, size=14, batch=12)  # learner ahead
+    assert limiter.can_insert(inserted=14, sampled=0, size=14)  # 8 owed: at the buffer
+    assert not limiter.can_insert(inserted=15, sampled=0, size=15)  # actors ahead
+    off = RateLimiter(samples_per_insert=-1, min_size=10, buffer=8)
+    assert off.can_insert(1000, 0, 1000) and off.can_sample(1000, 10**6, 1000, 32)
