@@ -26,6 +26,13 @@ class Sample:
     top: list[bytes]  # [U] unique frames
     fpv: list[bytes]  # [U]
     weights: npt.NDArray[np.float32] | None = None  # [B] importance weights (prioritised replay)
+    next_index: npt.NDArray[np.int64] | None = None  # [B, depth] s' of an n-step sample
+    discounts: npt.NDArray[np.float32] | None = None  # [B] gamma**m or 0, for n-step samples
+
+    def state_index(self) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+        """Frame indices of ``s`` and ``s'``, ``[B, depth]`` each."""
+        s = self.index[:, :-1]
+        return s, self.index[:, 1:] if self.next_index is None else self.next_index
 
 
 @dataclass(frozen=True)
@@ -38,7 +45,7 @@ class Batch:
     next_fpv: torch.Tensor  # [B, 4, 64, 64] uint8, s'
     actions: torch.Tensor  # [B] int64
     rewards: torch.Tensor  # [B] float32
-    discounts: torch.Tensor  # [B] float32: gamma, or 0 after a terminal step
+    discounts: torch.Tensor  # [B] float32: gamma ** n, or 0 after a terminal step
     ids: torch.Tensor  # [B] int64
     weights: torch.Tensor  # [B] float32, ones for uniform sampling
 
@@ -59,9 +66,13 @@ def decode(sample: Sample, gamma: float, px: int = 64, codec: Codec = "lz4") -> 
     """Decompress each unique frame once and gather the stacks of ``s`` and ``s'``."""
     top = decode_frames(sample.top, px, codec)  # [U, px, px]
     fpv = decode_frames(sample.fpv, px, codec)
-    s, s_next = sample.index[:, :-1], sample.index[:, 1:]  # [B, depth]
+    s, s_next = sample.state_index()  # [B, depth] each
     rows = len(sample.ids)
     weights = sample.weights if sample.weights is not None else np.ones(rows, np.float32)
+    if sample.discounts is not None:
+        discounts = sample.discounts.astype(np.float32)
+    else:
+        discounts = np.where(sample.terminal, 0.0, gamma).astype(np.float32)
     return Batch(
         top=torch.from_numpy(top[s]),
         fpv=torch.from_numpy(fpv[s]),
@@ -69,7 +80,16 @@ def decode(sample: Sample, gamma: float, px: int = 64, codec: Codec = "lz4") -> 
         next_fpv=torch.from_numpy(fpv[s_next]),
         actions=torch.from_numpy(sample.actions.astype(np.int64)),
         rewards=torch.from_numpy(sample.rewards.astype(np.float32)),
-        discounts=torch.from_numpy(np.where(sample.terminal, 0.0, gamma).astype(np.float32)),
+        discounts=torch.from_numpy(discounts),
         ids=torch.from_numpy(sample.ids.astype(np.int64)),
         weights=torch.from_numpy(weights.astype(np.float32)),
     )
+
+
+def split(batch: Batch, rows: int) -> list[Batch]:
+    """Cut a decoded batch into consecutive batches of ``rows`` (the last may be smaller)."""
+    total = len(batch.ids)
+    return [
+        Batch(**{k: v[start : start + rows] for k, v in batch.__dict__.items()})
+        for start in range(0, total, rows)
+    ]

@@ -20,7 +20,7 @@ import numpy as np
 import numpy.typing as npt
 import zenoh
 
-from common.batch import Batch, Sample, decode
+from common.batch import Batch, Sample, decode, split
 from common.codec import Codec
 from common.config import NetworkConfig
 from common.wire import (
@@ -119,20 +119,26 @@ class ReplayClient:
 
 
 class Prefetcher:
-    """Keeps ``depth`` sample queries in flight and decodes replies into tensors on its own
-    threads, so the training loop only takes ready batches: ``batch = prefetcher.next()``."""
+    """Keeps ``depth`` sample queries in flight, each for ``batches_per_request`` mini-batches,
+    and decodes replies into tensors on its own threads, so the training loop only takes ready
+    batches: ``batch = prefetcher.next()``."""
 
     def __init__(
         self,
-        fetch: Callable[[], Sample],
+        fetch: Callable[[int], Sample],
+        batch: int,
         gamma: float,
         px: int,
         codec: Codec,
         depth: int = 2,
+        batches_per_request: int = 1,
     ) -> None:
         self._fetch = fetch
+        self._batch, self._per_request = batch, batches_per_request
         self._gamma, self._px, self._codec = gamma, px, codec
-        self._ready: queue.Queue[Batch | BaseException] = queue.Queue(maxsize=depth)
+        self._ready: queue.Queue[Batch | BaseException] = queue.Queue(
+            maxsize=depth * batches_per_request
+        )
         self._stop = threading.Event()
         self._threads = [
             threading.Thread(target=self._run, name=f"prefetch-{k}", daemon=True)
@@ -143,20 +149,21 @@ class Prefetcher:
 
     def _run(self) -> None:
         while not self._stop.is_set():
+            items: list[Batch | BaseException]
             try:
-                item: Batch | BaseException = decode(
-                    self._fetch(), self._gamma, self._px, self._codec
-                )
+                sample = self._fetch(self._batch * self._per_request)
+                items = list(split(decode(sample, self._gamma, self._px, self._codec), self._batch))
             except ReplayError as exc:
                 if exc.timed_out:  # the replay holds samples back (too small, or rate limit)
                     continue
-                item = exc
-            while not self._stop.is_set():
-                try:
-                    self._ready.put(item, timeout=0.1)
-                    break
-                except queue.Full:
-                    continue
+                items = [exc]
+            for item in items:
+                while not self._stop.is_set():
+                    try:
+                        self._ready.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
 
     def next(self, timeout_s: float | None = None) -> Batch:
         item = self._ready.get(timeout=timeout_s)

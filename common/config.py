@@ -261,6 +261,10 @@ class LearnerConfig(Section):
     )
     seed: int = knob(0, "Seed of the network initialisation and of sampling.")
     checkpoint_interval_s: float = knob(300.0, "Seconds between checkpoints (and one at the end).")
+    prefetch_depth: int = knob(2, "Sample queries the learner keeps in flight.")
+    batches_per_request: int = knob(
+        4, "Mini-batches fetched by one sample query (fewer round trips through Zenoh)."
+    )
 
     def validate(self) -> None:
         self._require(self.batch_size > 0, "batch_size", "> 0")
@@ -271,6 +275,8 @@ class LearnerConfig(Section):
         self._require(self.updates_per_env_step > 0, "updates_per_env_step", "> 0")
         self._require(self.max_grad_norm >= 0, "max_grad_norm", ">= 0")
         self._require(self.checkpoint_interval_s > 0, "checkpoint_interval_s", "> 0")
+        self._require(self.prefetch_depth >= 1, "prefetch_depth", ">= 1")
+        self._require(self.batches_per_request >= 1, "batches_per_request", ">= 1")
         self._require(self.device.split(":")[0] in ("cpu", "cuda"), "device", "'cpu' or 'cuda[:N]'")
 
 

@@ -182,6 +182,9 @@ def encode(msg: Message) -> bytes:
             "index": _array(msg.index.astype(np.int32)), "top": msg.top, "fpv": msg.fpv,
             "weights": _array(weights),
         }  # fmt: skip
+        if msg.next_index is not None and msg.discounts is not None:
+            body["next_index"] = _array(msg.next_index.astype(np.int32))
+            body["discounts"] = _array(msg.discounts.astype(np.float32))
     elif isinstance(msg, Priorities):
         body |= {"ids": _array(msg.ids), "priorities": _array(msg.priorities)}
     else:
@@ -296,12 +299,18 @@ def _sample(r: _Reader) -> Sample:
     rows = len(ids)
     index = r.array("index", "<i4", (rows, DEPTH + 1)).astype(np.int64)
     top, fpv = r.blobs("top"), r.blobs("fpv")
-    if len(top) != len(fpv) or (rows and (index.min() < 0 or index.max() >= len(top))):
+    next_index = discounts = None
+    if "next_index" in r.body:
+        next_index = r.array("next_index", "<i4", (rows, DEPTH)).astype(np.int64)
+        discounts = r.array("discounts", "<f4", (rows,))
+    every = index if next_index is None else np.concatenate([index, next_index], axis=1)
+    if len(top) != len(fpv) or (rows and (every.min() < 0 or every.max() >= len(top))):
         raise WireError("shape", "sample: frame index out of range of the frames sent")
     return Sample(
         ids=ids, actions=r.array("actions", "u1", (rows,)).astype(np.int64),
         rewards=r.array("rewards", "<f4", (rows,)), terminal=r.array("terminal", "|b1", (rows,)),
         index=index, top=top, fpv=fpv, weights=r.array("weights", "<f4", (rows,)),
+        next_index=next_index, discounts=discounts,
     )  # fmt: skip
 
 

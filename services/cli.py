@@ -182,6 +182,16 @@ def _cmd_bench_learner(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_replay(args: argparse.Namespace) -> int:
+    from bench import replay_bench
+
+    result = replay_bench.run(_resolve(args), args.transitions)
+    print(
+        json.dumps(result.as_dict(), indent=2) if args.json else replay_bench.format_report(result)
+    )
+    return 0
+
+
 def _cmd_bench_learn(args: argparse.Namespace) -> int:
     from bench import learn_bench
 
@@ -330,6 +340,21 @@ def _add_bench(sub: Subparsers) -> None:
     learner.add_argument("--json", action="store_true", help="print one JSON object")
     _add_config_args(learner)
     learner.set_defaults(func=_cmd_bench_learner)
+
+    replay = bench_sub.add_parser(
+        "replay",
+        help="replay memory per transition, Zenoh insert/sample rates, snapshot times",
+        description="On frames rendered by the simulator: bytes held per stored transition "
+        "(the store's count and RSS growth) against stacked uint8 arrays; inserted and sampled "
+        "transitions/s through a real `tfd replay` on loopback (batches of 32) against "
+        "in-process sampling of stacked arrays; snapshot write and restore times.",
+    )
+    replay.add_argument(
+        "--transitions", type=int, default=400_000, help="store size for memory and snapshots"
+    )
+    replay.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_config_args(replay)
+    replay.set_defaults(func=_cmd_bench_replay)
 
     learn = bench_sub.add_parser(
         "learn",

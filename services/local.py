@@ -107,8 +107,6 @@ class Trainer:
     """One process, one simulator, one store, one learner."""
 
     def __init__(self, config: Config, fresh: bool = False, out: TextIO = sys.stderr) -> None:
-        if config.learner.n_step != 1:
-            raise NotImplementedError("learner.n_step > 1 is not supported by the local store yet")
         self.config = config
         self.out = out
         self.env = MultiRobotEnv(config.world, config.reward)
@@ -223,7 +221,12 @@ class Trainer:
 
     def _update(self) -> None:
         cfg = self.config
-        sample = self.store.sample(self.rng, cfg.learner.batch_size)
+        positions = self.rng.integers(self.store.size, size=cfg.learner.batch_size)
+        n, gamma = cfg.learner.n_step, cfg.learner.gamma
+        if n == 1:
+            sample = self.store.gather(positions)
+        else:
+            sample = self.store.gather_n_step(positions, n, gamma)
         batch = decode(sample, cfg.learner.gamma, cfg.world.image_px, cfg.replay.codec)
         result = self.learner.update(batch)
         self._losses.append(result.loss)

@@ -175,3 +175,31 @@ def test_bad_snapshots_are_clear_errors_and_kept(tmp_path: Path) -> None:
         snapshot.read(path, capacity=10)
     with pytest.raises(SnapshotError, match="cannot read"):
         snapshot.read(tmp_path / "missing.snap")
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5])
+def test_n_step_samples_match_the_pure_returns(n: int) -> None:
+    from common.batch import decode
+    from services.learner.losses import n_step_returns
+
+    store = FrameStore(100)
+    store.insert_chunk(chunk(0, 0, 4))
+    store.insert_chunk(chunk(1, 4, 4, end=True))  # 8 steps, terminal at the end, two chunks
+    store.insert_chunk(chunk(0, 0, 6, actor=1, base=50, truncated=True))  # truncated: bootstraps
+    gamma = 0.9
+    sample = store.gather_n_step(np.arange(14), n, gamma)
+    batch = decode(sample, gamma, codec="lz4")
+    for first, steps, ids, terminal_end, base in (
+        (0, 8, range(8), True, 0),
+        (8, 6, range(8, 14), False, 50),
+    ):
+        rewards = store.rewards[list(ids)]
+        terminated = np.zeros(steps, dtype=bool)
+        terminated[-1] = terminal_end
+        returns, discounts, nxt = n_step_returns(rewards, terminated, gamma, n)
+        rows = list(ids)
+        assert batch.rewards[rows].numpy() == pytest.approx(returns.astype(np.float32))
+        assert batch.discounts[rows].numpy() == pytest.approx(discounts.astype(np.float32))
+        for row, t in zip(rows, range(steps), strict=True):
+            expected_next = [base + max(j, 0) for j in range(int(nxt[t]) - 3, int(nxt[t]) + 1)]
+            assert batch.next_top[row, :, 0, 0].tolist() == expected_next

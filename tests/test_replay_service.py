@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from common.batch import Sample
 from common.bus import Prefetcher, ReplayClient, ReplayError, session_config
 from common.codec import compress
 from common.config import NetworkConfig
@@ -142,11 +143,17 @@ def test_samples_wait_for_the_minimum_size_and_prefetch(session: zenoh.Session) 
     with pytest.raises(ReplayError, match="no reply") as err:
         client.sample(4, timeout_s=1.0)  # 10 < min size 20: the reply is held back
     assert err.value.timed_out
-    prefetch = Prefetcher(lambda: client.sample(8, timeout_s=2.0), 0.99, 64, "zstd", depth=2)
+
+    def fetch(rows: int) -> Sample:
+        return client.sample(rows, timeout_s=2.0)
+
+    prefetch = Prefetcher(fetch, 8, 0.99, 64, "zstd", depth=2, batches_per_request=3)
     try:
         client.insert(chunk(0, 1, 10, 20, base=0))
-        batch = prefetch.next(timeout_s=20)
-        assert batch.top.shape == (8, 4, 64, 64) and batch.weights.tolist() == [1.0] * 8
+        for _ in range(4):  # one query brings 3 batches of 8
+            batch = prefetch.next(timeout_s=20)
+            assert batch.top.shape == (8, 4, 64, 64) and batch.weights.tolist() == [1.0] * 8
+            assert set(batch.ids.tolist()) <= set(range(30))
     finally:
         prefetch.close()
 

@@ -183,7 +183,12 @@ class ReplayNode:
                 if self.stop.is_set():
                     return
                 positions, weights = self.sampler.sample(self.rng, request.batch, self.store.size)
-                sample = self.store.gather(positions)
+                n, gamma = self.config.learner.n_step, self.config.learner.gamma
+                sample = (
+                    self.store.gather(positions)
+                    if n == 1
+                    else self.store.gather_n_step(positions, n, gamma)
+                )
                 self.counters.sampled += request.batch
                 self.lock.notify_all()
             reply = Sample(**{**sample.__dict__, "weights": weights})

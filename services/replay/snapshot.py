@@ -60,7 +60,8 @@ def write(path: Path, store: FrameStore, extra: dict[str, npt.NDArray[Any]] | No
     fpv, fpv_len = _blobs(store._fpv)
     arrays: dict[str, npt.NDArray[Any]] = {
         "refs": store.refs, "actions": store.actions, "rewards": store.rewards,
-        "terminal": store.terminal, "ids": store.ids, "top": top, "top_len": top_len,
+        "terminal": store.terminal, "ids": store.ids, "next_ids": store.next_ids,
+        "top": top, "top_len": top_len,
         "fpv": fpv, "fpv_len": fpv_len, "count": np.asarray(store._count, dtype=np.int64),
         "free": np.asarray(store._free, dtype=np.int64),
     }  # fmt: skip
@@ -81,6 +82,7 @@ def write(path: Path, store: FrameStore, extra: dict[str, npt.NDArray[Any]] | No
         "capacity": store.capacity, "depth": store.depth, "size": store.size,
         "inserted": store.inserted, "frame_bytes": store.frame_bytes,
         "windows": [[_key_to_json(k), v] for k, v in store._windows.items()],
+        "last": [[_key_to_json(k), v] for k, v in store._last.items()],
         "streams": [[_key_to_json(k), list(v)] for k, v in store._streams.items()],
         "seen": [[a, floor, sorted(seen)] for a, (floor, seen) in store._seen.items()],
     }  # fmt: skip
@@ -131,7 +133,11 @@ def read(path: Path, capacity: int | None = None) -> tuple[FrameStore, dict[str,
         )
     store = FrameStore(header["capacity"], header["depth"])
     store.refs, store.actions, store.rewards = arrays["refs"], arrays["actions"], arrays["rewards"]
-    store.terminal, store.ids = arrays["terminal"], arrays["ids"]
+    store.terminal, store.ids, store.next_ids = (
+        arrays["terminal"],
+        arrays["ids"],
+        arrays["next_ids"],
+    )
     store.size, store.inserted, store.frame_bytes = (
         header["size"],
         header["inserted"],
@@ -142,6 +148,7 @@ def read(path: Path, capacity: int | None = None) -> tuple[FrameStore, dict[str,
     store._count = arrays["count"].tolist()
     store._free = arrays["free"].tolist()
     store._windows = {_key_from_json(k): list(v) for k, v in header["windows"]}
+    store._last = {_key_from_json(k): int(v) for k, v in header["last"]}
     store._streams = {_key_from_json(k): (v[0], v[1]) for k, v in header["streams"]}
     store._seen = {int(a): (int(floor), set(seen)) for a, floor, seen in header["seen"]}
     extra = {k.removeprefix("extra."): v for k, v in arrays.items() if k.startswith("extra.")}

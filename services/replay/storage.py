@@ -45,6 +45,7 @@ class FrameStore:
         self.rewards = np.zeros(capacity, dtype=np.float32)
         self.terminal = np.zeros(capacity, dtype=np.bool_)
         self.ids = np.full(capacity, -1, dtype=np.int64)
+        self.next_ids = np.full(capacity, -1, dtype=np.int64)  # the stream's next transition
         self.size = 0
         self.inserted = 0  # transitions ever inserted; the next id
         self._top: list[bytes] = []
@@ -52,6 +53,7 @@ class FrameStore:
         self._count: list[int] = []  # references to each frame slot
         self._free: list[int] = []
         self._windows: dict[Hashable, list[int]] = {}  # open episodes: their last `depth` slots
+        self._last: dict[Hashable, int] = {}  # open episodes: id of their latest transition
         self._streams: dict[Hashable, tuple[int, int]] = {}  # chunked stream: (episode, next step)
         self._seen: dict[int, tuple[int, set[int]]] = {}  # actor: (floor, stored sequence numbers)
         self.frame_bytes = 0  # compressed bytes of the frames held
@@ -102,6 +104,7 @@ class FrameStore:
     def end_episode(self, key: Hashable) -> None:
         """Forget an open episode (its stored transitions stay)."""
         window = self._windows.pop(key, None)
+        self._last.pop(key, None)
         if window is not None:
             self._release(window)
 
@@ -132,6 +135,11 @@ class FrameStore:
         self.rewards[pos] = reward
         self.terminal[pos] = terminal
         self.ids[pos] = self.inserted
+        self.next_ids[pos] = -1
+        previous = self.position(self._last.get(key, -1))
+        if previous is not None:
+            self.next_ids[previous] = self.inserted
+        self._last[key] = self.inserted
         self.inserted += 1
         self._hold([new])
         self._release([window[0]])
@@ -200,6 +208,35 @@ class FrameStore:
             top=[self._top[s] for s in slots.tolist()],
             fpv=[self._fpv[s] for s in slots.tolist()],
         )
+
+    def gather_n_step(self, positions: npt.NDArray[np.int64], n: int, gamma: float) -> Sample:
+        """n-step transitions from ``positions``: rewards ``sum_k gamma**k r[t+k]`` along the
+        stream's links, stopping at a terminal step, the episode's end or a gap (a shorter
+        window); ``discounts`` is ``gamma**m`` (0 after a terminal step) and ``s'`` is the state
+        after the window's last step."""
+        last = positions.astype(np.int64).copy()
+        returns = self.rewards[last].astype(np.float64)
+        open_ = ~self.terminal[last]
+        discounts = np.where(open_, gamma, 0.0)
+        for k in range(1, n):
+            nxt = self.next_ids[last]
+            nxt_pos = np.where(nxt >= 0, nxt, 0) % self.capacity
+            step = open_ & (nxt >= 0) & (self.ids[nxt_pos] == nxt)
+            returns[step] += gamma**k * self.rewards[nxt_pos[step]]
+            last[step] = nxt_pos[step]
+            ends = step & self.terminal[nxt_pos]
+            discounts[step] = np.where(ends[step], 0.0, gamma ** (k + 1))
+            open_ = step & ~ends
+        first = self.gather(positions)
+        refs = np.concatenate([self.refs[positions, :-1], self.refs[last, 1:]], axis=1)
+        slots, inverse = np.unique(refs, return_inverse=True)
+        index = inverse.reshape(refs.shape).astype(np.int64)
+        return Sample(
+            ids=first.ids, actions=first.actions, rewards=returns.astype(np.float32),
+            terminal=discounts == 0.0, index=index[:, : self.depth + 1],
+            top=[self._top[s] for s in slots.tolist()], fpv=[self._fpv[s] for s in slots.tolist()],
+            next_index=index[:, self.depth :], discounts=discounts.astype(np.float32),
+        )  # fmt: skip
 
     def sample(self, rng: np.random.Generator, batch: int) -> Sample:
         """``batch`` transitions drawn uniformly (with replacement) from those stored."""

@@ -1,0 +1,293 @@
+"""``tfd bench replay``: memory per stored transition, insert and sample rates through Zenoh on
+loopback, snapshot times, all on frames rendered by the real simulator, each against a baseline
+measured in the same run: an in-process store of stacked uint8 arrays (what a plain replay keeps).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common.bus import ReplayClient, session_config
+from common.codec import CODECS, Codec, compress, decompress
+from common.config import Config, NetworkConfig
+from common.wire import Chunk, Keys
+from services.actor.env import MultiRobotEnv
+from services.replay import snapshot
+from services.replay.storage import FrameStore
+
+CHUNK_STEPS = 32
+ACTORS = 2
+PAGE = os.sysconf("SC_PAGE_SIZE")
+
+
+def rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * PAGE
+
+
+@dataclass
+class ReplayBench:
+    frames_rendered: int
+    codec: str
+    frame_pair_bytes: dict[str, float]  # mean compressed top + fpv, per codec
+    compress_us: dict[str, float]
+    decompress_us: dict[str, float]
+    transitions: int
+    bytes_per_transition: float  # the store's own count
+    rss_bytes_per_transition: float
+    baseline_bytes_per_transition: float
+    memory_ratio: float  # baseline / ours
+    insert_per_s: float
+    sample_transitions_per_s: float
+    baseline_sample_transitions_per_s: float
+    sample_ratio: float  # ours through Zenoh / in-process baseline
+    snapshot_transitions: int
+    snapshot_s: float
+    restore_s: float
+    snapshot_bytes: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return {k: round(v, 3) if isinstance(v, float) else v for k, v in asdict(self).items()}
+
+
+def render_frames(config: Config, count: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``count`` (top, fpv) frame pairs from random play in the real simulator."""
+    env = MultiRobotEnv(config.world, config.reward)
+    rng = np.random.default_rng(seed)
+    frames: list[tuple[np.ndarray, np.ndarray]] = []
+    try:
+        env.reset(seed=seed)
+        while len(frames) < count:
+            if not env.agents:
+                env.reset()
+            obs, *_ = env.step({a: int(rng.integers(3)) for a in env.agents})
+            frames += [(o["top"], o["fpv"]) for o in obs.values()]
+    finally:
+        env.close()
+    return frames[:count]
+
+
+def _codec_figures(frames: list[tuple[np.ndarray, np.ndarray]]) -> tuple[dict[str, float], ...]:
+    sizes: dict[str, float] = {}
+    comp: dict[str, float] = {}
+    decomp: dict[str, float] = {}
+    for codec in CODECS:
+        t0 = time.perf_counter()
+        blobs = [(compress(t, codec), compress(f, codec)) for t, f in frames]
+        t1 = time.perf_counter()
+        for t, f in blobs:
+            decompress(t, codec=codec)
+            decompress(f, codec=codec)
+        t2 = time.perf_counter()
+        sizes[codec] = float(np.mean([len(t) + len(f) for t, f in blobs]))
+        comp[codec] = (t1 - t0) / (2 * len(frames)) * 1e6
+        decomp[codec] = (t2 - t1) / (2 * len(frames)) * 1e6
+    return sizes, comp, decomp
+
+
+def fill(store: FrameStore, blobs: list[tuple[bytes, bytes]], transitions: int) -> None:
+    """Episodes of 200 steps from the pool; every stored blob is its own object, as on the wire."""
+    step, k = 0, 0
+    while store.inserted < transitions:
+        if step == 0:
+            top, fpv = blobs[k % len(blobs)]
+            store.begin_episode(0, bytes(bytearray(top)), bytes(bytearray(fpv)))
+            k += 1
+        top, fpv = blobs[k % len(blobs)]
+        k += 1
+        step = (step + 1) % 200
+        store.append(0, bytes(bytearray(top)), bytes(bytearray(fpv)), k % 3, 0.03, False, step == 0)
+
+
+def store_bytes(store: FrameStore) -> int:
+    """What the store holds: frame payloads, bytes-object and list overhead, the index arrays."""
+    arrays = store.refs.nbytes + store.actions.nbytes + store.rewards.nbytes
+    arrays += store.terminal.nbytes + store.ids.nbytes
+    per_object = sys.getsizeof(b"") + 8  # header of a bytes object + its list slot
+    return store.frame_bytes + 2 * store.frames_held * per_object + 8 * len(store._count) + arrays
+
+
+def baseline_sampling(
+    frames: list[tuple[np.ndarray, np.ndarray]], capacity: int, seconds: float
+) -> tuple[float, int]:
+    """A plain replay: stacked ``s`` and ``s'`` of both views as uint8; returns (rate, bytes)."""
+    px = frames[0][0].shape[0]
+    shape = (capacity, 4, px, px)
+    states = {k: np.empty(shape, np.uint8) for k in ("top", "fpv", "next_top", "next_fpv")}
+    for i in range(capacity):
+        t, f = frames[i % len(frames)]
+        for k in ("top", "next_top"):
+            states[k][i] = t
+        for k in ("fpv", "next_fpv"):
+            states[k][i] = f
+    held = sum(a.nbytes for a in states.values()) // capacity
+    rng = np.random.default_rng(0)
+    count, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        idx = rng.integers(capacity, size=32)
+        _ = [a[idx] for a in states.values()]
+        count += 32
+    return count / (time.perf_counter() - start), held
+
+
+def _chunks(blobs: list[tuple[bytes, bytes]], count: int, actor: int) -> list[Chunk]:
+    out = []
+    for seq in range(count):
+        first = seq * CHUNK_STEPS
+        context = min(first, 3) + 1
+        idx = [(first + j) % len(blobs) for j in range(-context + 1, CHUNK_STEPS + 1)]
+        fields: dict[str, Any] = {
+            "actor": actor, "seq": seq, "robot": 0, "episode": 0, "first_step": first,
+            "top": [blobs[i][0] for i in idx], "fpv": [blobs[i][1] for i in idx],
+            "actions": np.zeros(CHUNK_STEPS, np.uint8),
+            "rewards": np.zeros(CHUNK_STEPS, np.float32),
+            "terminal": np.zeros(CHUNK_STEPS, bool),
+        }  # fmt: skip
+        out.append(Chunk(**fields))
+    return out
+
+
+def _parallel(work: list[Callable[[], int]]) -> float:
+    """Run each callable on its own thread; returns items done per second in all."""
+    done = [0] * len(work)
+
+    def run_one(k: int) -> None:
+        done[k] = work[k]()
+
+    threads = [threading.Thread(target=run_one, args=(k,)) for k in range(len(work))]
+    start = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return sum(done) / (time.perf_counter() - start)
+
+
+def _start_replay(root: str, port: int, capacity: int, codec: Codec) -> subprocess.Popen[bytes]:
+    args = [
+        sys.executable, "-m", "services.cli", "replay", "--set", "run.name=bench",
+        "--set", f"run.root_dir={root}", "--set", f"network.listen=tcp/127.0.0.1:{port}",
+        "--set", f"replay.capacity_transitions={capacity}",
+        "--set", "replay.min_size_transitions=1000", "--set", "replay.samples_per_insert=-1",
+        "--set", f"replay.codec={codec}",
+    ]  # fmt: skip
+    return subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def zenoh_rates(
+    config: Config, blobs: list[tuple[bytes, bytes]], transitions: int, seconds: float
+) -> tuple[float, float]:
+    """Insert (ACTORS clients in parallel, chunks of 32), then sample the way the learner does
+    (``prefetch_depth`` queries in flight of ``batches_per_request`` x 32), through a real
+    `tfd replay` process on loopback."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    root = tempfile.mkdtemp(prefix="tfd-bench-replay-")
+    proc = _start_replay(root, port, transitions, config.replay.codec)
+    lc = config.learner
+    try:
+        conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))
+        with zenoh.open(conf) as session:
+            keys = Keys("bench")
+            deadline = time.monotonic() + 60
+            while not any(r.ok for r in session.liveliness().get(keys.alive("replay"), timeout=1)):
+                if time.monotonic() > deadline:
+                    raise RuntimeError("bench replay: the replay service did not start")
+                time.sleep(0.1)
+            client = ReplayClient(session, keys, timeout_s=30)
+            per_actor = transitions // CHUNK_STEPS // ACTORS
+
+            def insert_all(actor: int) -> Callable[[], int]:
+                chunks = _chunks(blobs, per_actor, actor)
+                return lambda: sum(client.insert(c).stored for c in chunks)
+
+            insert_rate = _parallel([insert_all(a) for a in range(ACTORS)])
+            rows = lc.batch_size * lc.batches_per_request
+
+            def sample_for(limit: float) -> int:
+                count = 0
+                while time.perf_counter() < limit:
+                    count += len(client.sample(rows).ids)
+                return count
+
+            limit = time.perf_counter() + seconds
+            sample_rate = _parallel([lambda: sample_for(limit)] * lc.prefetch_depth)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+    return insert_rate, sample_rate
+
+
+def run(config: Config, transitions: int = 400_000, progress: bool = True) -> ReplayBench:
+    def say(msg: str) -> None:
+        if progress:
+            print(f"bench replay: {msg}", file=sys.stderr, flush=True)
+
+    codec = config.replay.codec
+    say("rendering 4000 frame pairs with the simulator")
+    frames = render_frames(config, 4000)
+    sizes, comp, decomp = _codec_figures(frames)
+    blobs = [(compress(t, codec), compress(f, codec)) for t, f in frames]
+    say(f"filling a store with {transitions} transitions ({codec})")
+    before = rss_bytes()
+    store = FrameStore(transitions)
+    fill(store, blobs, transitions)
+    rss = (rss_bytes() - before) / transitions
+    ours = store_bytes(store) / transitions
+    say("snapshot write and restore")
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bench.snap"
+        t0 = time.perf_counter()
+        size = snapshot.write(path, store)
+        t1 = time.perf_counter()
+        del store
+        snapshot.read(path, transitions)
+        t2 = time.perf_counter()
+    say("baseline: stacked uint8 arrays, 10000 transitions")
+    base_rate, base_bytes = baseline_sampling(frames, 10_000, seconds=3.0)
+    say("inserting and sampling through Zenoh on loopback")
+    insert_rate, sample_rate = zenoh_rates(config, blobs, 64_000, seconds=5.0)
+    return ReplayBench(
+        frames_rendered=len(frames), codec=codec, frame_pair_bytes=sizes, compress_us=comp,
+        decompress_us=decomp, transitions=transitions, bytes_per_transition=ours,
+        rss_bytes_per_transition=rss, baseline_bytes_per_transition=float(base_bytes),
+        memory_ratio=base_bytes / ours, insert_per_s=insert_rate,
+        sample_transitions_per_s=sample_rate, baseline_sample_transitions_per_s=base_rate,
+        sample_ratio=sample_rate / base_rate, snapshot_transitions=transitions,
+        snapshot_s=t1 - t0, restore_s=t2 - t1, snapshot_bytes=size,
+    )  # fmt: skip
+
+
+def format_report(r: ReplayBench) -> str:
+    codecs = ", ".join(
+        f"{c} {r.frame_pair_bytes[c]:.0f} B/pair "
+        f"({r.compress_us[c]:.1f} us in, {r.decompress_us[c]:.1f} us out)"
+        for c in r.frame_pair_bytes
+    )
+    return "\n".join([
+        f"real frames, per top+fpv pair: {codecs}",
+        f"memory: {r.bytes_per_transition:.0f} B/transition by the store's count, "
+        f"{r.rss_bytes_per_transition:.0f} B by RSS growth, at {r.transitions} transitions "
+        f"(target <= 1500); stacked baseline {r.baseline_bytes_per_transition:.0f} B: "
+        f"{r.memory_ratio:.1f}x less",
+        f"through Zenoh: {r.insert_per_s:.0f} inserted/s (target >= 20000), "
+        f"{r.sample_transitions_per_s:.0f} sampled/s (target >= 30000); in-process stacked "
+        f"baseline {r.baseline_sample_transitions_per_s:.0f} sampled/s: ratio {r.sample_ratio:.2f}",
+        f"snapshot of {r.snapshot_transitions}: write {r.snapshot_s:.2f} s, restore "
+        f"{r.restore_s:.2f} s, {r.snapshot_bytes / 1e6:.0f} MB (target <= 15 s each)",
+    ])  # fmt: skip
