@@ -189,10 +189,7 @@ def test_n_step_samples_match_the_pure_returns(n: int) -> None:
     gamma = 0.9
     sample = store.gather_n_step(np.arange(14), n, gamma)
     batch = decode(sample, gamma, codec="lz4")
-    for first, steps, ids, terminal_end, base in (
-        (0, 8, range(8), True, 0),
-        (8, 6, range(8, 14), False, 50),
-    ):
+    for steps, ids, terminal_end, base in ((8, range(8), True, 0), (6, range(8, 14), False, 50)):
         rewards = store.rewards[list(ids)]
         terminated = np.zeros(steps, dtype=bool)
         terminated[-1] = terminal_end
