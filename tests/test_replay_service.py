@@ -10,6 +10,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -18,7 +19,7 @@ from common.batch import Sample
 from common.bus import Prefetcher, ReplayClient, ReplayError, session_config
 from common.codec import compress
 from common.config import NetworkConfig
-from common.wire import Chunk, Keys
+from common.wire import Chunk, Keys, encode
 from services.replay.node import RateLimiter
 
 RUN = "svc-test"
@@ -118,7 +119,8 @@ def test_inserts_duplicates_sampling_and_restart(service: Service, session: zeno
     service.start()
     wait_alive(session)
     restored = a.status(timeout_s=20)
-    assert restored.values["size"] == 40 and restored.values["inserted"] == 40
+    for key in ("size", "inserted", "frames_held", "frame_bytes"):
+        assert restored.values[key] == status.values[key], key
     assert a.insert(chunk(1, 0, 0, 16, base=100)).duplicate  # the filter survived the restart
     assert a.insert(chunk(0, 2, 24, 4, base=0)).stored == 4  # the open stream continues
 
@@ -131,10 +133,34 @@ def test_bad_input_is_rejected_and_counted(session: zenoh.Session) -> None:
     bad_shape = Chunk(**{**good.__dict__, "top": good.top[:-1]})
     with pytest.raises(ReplayError, match="rejected \\(shape"):
         client.insert(bad_shape)
+    old_version = msgpack.packb({**msgpack.unpackb(encode(good)), "v": 0}, use_bin_type=True)
+    with pytest.raises(ReplayError, match="rejected \\(version"):
+        client.insert_raw(old_version)
     assert client.insert(good).stored == 4  # still serving, nothing of the bad ones stored
     status = client.status()
     assert status.values["size"] == 4
-    assert status.counts == {"rejected_malformed": 1, "rejected_shape": 1}
+    assert status.counts == {"rejected_malformed": 1, "rejected_shape": 1, "rejected_version": 1}
+
+
+def test_corrupt_snapshot_stops_the_start_unless_told(tmp_path: Path) -> None:
+    svc = Service(tmp_path, free_port())
+    snap = tmp_path / RUN / "replay.snap"
+    snap.parent.mkdir(parents=True)
+    snap.write_bytes(b"TFDSNAP\x01 but then garbage")
+    svc.start()
+    assert svc.proc is not None and svc.proc.wait(timeout=60) == 2
+    assert "replay.snap: damaged snapshot header" in svc.log.read_text()
+    assert snap.read_bytes().endswith(b"garbage")  # kept as it was
+    svc.start("--start-empty")
+    try:
+        conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{svc.port}"))
+        with zenoh.open(conf) as s:
+            wait_alive(s)
+            assert ReplayClient(s, Keys(RUN)).status().values["size"] == 0
+        assert svc.stop() == 0
+    finally:
+        if svc.proc.poll() is None:
+            svc.proc.kill()
 
 
 def test_samples_wait_for_the_minimum_size_and_prefetch(session: zenoh.Session) -> None:
