@@ -1,6 +1,6 @@
 """``tfd bench learner``: learner updates/s (batch 32) per variant on resident tensors, and the
 ratio of a full local training step (sample from the frame-once store, decompress, build tensors,
-update) to a bare update, measured in alternating blocks in the same run.
+update) to a bare update, timed alternately one update at a time in the same run.
 """
 
 from __future__ import annotations
@@ -134,10 +134,10 @@ def run(
 
     _time(full, 3)
     full_s = bare_s = 0.0
-    for _ in range(rounds):
-        full_s += _time(full, updates)
-        bare_s += _time(lambda: learner.update(batch), updates)
     total = updates * rounds
+    for _ in range(total):  # alternate one by one: both see the same machine load
+        full_s += _time(full, 1)
+        bare_s += _time(lambda: learner.update(batch), 1)
     return LearnerBench(rates, settings, total / full_s, total / bare_s)
 
 

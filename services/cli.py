@@ -333,7 +333,7 @@ def _add_bench(sub: Subparsers) -> None:
         "build, update) to a bare update (target >= 0.9). --set learner.device=cuda for a GPU.",
     )
     learner.add_argument("--updates", type=int, default=20, help="updates per timed block")
-    learner.add_argument("--rounds", type=int, default=5, help="alternating blocks (default 5)")
+    learner.add_argument("--rounds", type=int, default=5, help="rounds of --updates (default 5)")
     learner.add_argument(
         "--fill", type=int, default=2000, help="real transitions in the sampled store (2000)"
     )
