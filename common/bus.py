@@ -106,7 +106,9 @@ class ReplayClient:
         return self._request(self.keys.insert, payload, Ack, timeout_s)
 
     def sample(self, batch: int, timeout_s: float | None = None) -> Sample:
-        return self._request(self.keys.sample, encode(SampleRequest(batch)), Sample, timeout_s)
+        timeout_ms = int(1000 * (timeout_s or self.timeout_s))
+        request = encode(SampleRequest(batch, timeout_ms))
+        return self._request(self.keys.sample, request, Sample, timeout_s)
 
     def status(self, timeout_s: float | None = None) -> Stats:
         return self._request(self.keys.status("replay"), b"", Stats, timeout_s)
@@ -156,6 +158,8 @@ class Prefetcher:
             except ReplayError as exc:
                 if exc.timed_out:  # the replay holds samples back (too small, or rate limit)
                     continue
+                items = [exc]
+            except Exception as exc:  # e.g. a corrupt frame: surface it, keep the thread alive
                 items = [exc]
             for item in items:
                 while not self._stop.is_set():

@@ -163,6 +163,7 @@ class WorldConfig(Section):
         self._require(
             self.robot_width_m <= self.robot_length_m, "robot_width_m", "<= robot_length_m"
         )
+        self._require(self.frame_stack == 4, "frame_stack", "4 (the paper's, and the wire's)")
 
     @property
     def target_radius_m(self) -> float:
@@ -418,7 +419,22 @@ def build(layers: Sequence[tuple[str, Mapping[str, Any]]]) -> Config:
         except ConfigError as exc:
             where = sources.get(exc.key or "")
             raise ConfigError(f"{where}: {exc}" if where else str(exc)) from None
-    return Config(**built)  # type: ignore[arg-type]
+    config = Config(**built)  # type: ignore[arg-type]
+    _check_across(config, sources)
+    return config
+
+
+def _check_across(config: Config, sources: dict[str, str]) -> None:
+    """Rules that tie keys of different sections together."""
+    rows = config.learner.batch_size * config.learner.batches_per_request
+    if config.replay.samples_per_insert >= 0 and config.replay.rate_error_buffer < 2 * rows:
+        key = "replay.rate_error_buffer"
+        where = sources.get(key) or sources.get("learner.batches_per_request") or "config"
+        raise ConfigError(
+            f"{where}: {key} must be at least 2 x learner.batch_size x "
+            f"learner.batches_per_request = {2 * rows}, got {config.replay.rate_error_buffer:g}",
+            key,
+        )
 
 
 def load(

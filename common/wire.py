@@ -32,6 +32,7 @@ from common.batch import Sample
 SCHEMA_VERSION = 1
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_FRAME_BYTES = 64 * 1024
+MAX_SAMPLE_ROWS = 4096
 DEPTH = 4
 REASONS = ("oversized", "malformed", "version", "kind", "field", "dtype", "shape")
 NAMESPACE = "tfd"
@@ -125,6 +126,7 @@ class Ack:
 @dataclass(frozen=True)
 class SampleRequest:
     batch: int
+    timeout_ms: int = 10_000  # the asker waits this long; later the replay drops the request
 
 
 @dataclass(frozen=True)
@@ -316,7 +318,17 @@ def _sample(r: _Reader) -> Sample:
 
 def _priorities(r: _Reader) -> Priorities:
     ids = r.array("ids", "<i8", (None,))
-    return Priorities(ids, r.array("priorities", "<f4", (len(ids),)))
+    priorities = r.array("priorities", "<f4", (len(ids),))
+    if not np.isfinite(priorities).all() or (priorities < 0).any():
+        raise WireError("field", "priorities.priorities: must be finite and >= 0")
+    return Priorities(ids, priorities)
+
+
+def _sample_request(r: _Reader) -> SampleRequest:
+    batch = r.integer("batch", minimum=1)
+    if batch > MAX_SAMPLE_ROWS:
+        raise WireError("field", f"sample_request.batch: {batch} > limit {MAX_SAMPLE_ROWS}")
+    return SampleRequest(batch, r.integer("timeout_ms"))
 
 
 _PARSERS: dict[str, Callable[[_Reader], Message]] = {
@@ -326,7 +338,7 @@ _PARSERS: dict[str, Callable[[_Reader], Message]] = {
     "ack": lambda r: Ack(
         r.integer("actor"), r.integer("seq"), r.integer("stored"), r.boolean("duplicate")
     ),
-    "sample_request": lambda r: SampleRequest(r.integer("batch", minimum=1)),
+    "sample_request": _sample_request,
     "stats": lambda r: Stats(r.text("service"), r.numbers("values"), r.numbers("counts")),
     "error": lambda r: ErrorReply(r.text("reason"), r.text("message")),
 }

@@ -14,6 +14,7 @@ anew).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import sys
@@ -34,6 +35,7 @@ from common.framestack import RobotStacks
 from services.actor.env import MultiRobotEnv, Obs
 from services.learner import checkpoint
 from services.learner.update import Learner
+from services.replay.sampler import PrioritizedSampler, UniformSampler
 from services.replay.storage import FrameStore
 
 PROGRESS_EVERY_S = 10.0
@@ -112,6 +114,14 @@ class Trainer:
         self.env = MultiRobotEnv(config.world, config.reward)
         self.record = RunRecord(config, fresh)
         self.store = FrameStore(config.replay.capacity_transitions, config.world.frame_stack)
+        rc = config.replay
+        self.sampler: UniformSampler | PrioritizedSampler = (
+            PrioritizedSampler(
+                rc.capacity_transitions, rc.priority_alpha, rc.priority_beta, rc.priority_eps
+            )
+            if rc.sampler == "prioritized"
+            else UniformSampler()
+        )
         self.learner = Learner(config.learner, seed=config.learner.seed)
         self.rng = np.random.default_rng(config.learner.seed)
         self.counters = Counters()
@@ -212,7 +222,8 @@ class Trainer:
         obs, rewards, terms, truncs, infos = self.env.step(step)
         for i, a in enumerate(agents):
             top_blob, fpv_blob = self._compress(obs[a]["top"]), self._compress(obs[a]["fpv"])
-            self.store.append(i, top_blob, fpv_blob, step[a], rewards[a], terms[a], truncs[a])
+            tid = self.store.append(i, top_blob, fpv_blob, step[a], rewards[a], terms[a], truncs[a])
+            self.sampler.insert(tid % self.store.capacity)
         stacks.push(obs)
         self.counters.global_step += 1
         episode.steps += 1
@@ -221,14 +232,16 @@ class Trainer:
 
     def _update(self) -> None:
         cfg = self.config
-        positions = self.rng.integers(self.store.size, size=cfg.learner.batch_size)
+        positions, weights = self.sampler.sample(self.rng, cfg.learner.batch_size, self.store.size)
         n, gamma = cfg.learner.n_step, cfg.learner.gamma
         if n == 1:
             sample = self.store.gather(positions)
         else:
             sample = self.store.gather_n_step(positions, n, gamma)
+        sample = dataclasses.replace(sample, weights=weights)
         batch = decode(sample, cfg.learner.gamma, cfg.world.image_px, cfg.replay.codec)
         result = self.learner.update(batch)
+        self.sampler.update(positions, result.td_error)
         self._losses.append(result.loss)
         self._mean_qs.append(result.mean_q)
         if len(self._losses) >= LEARNER_LOG_EVERY:

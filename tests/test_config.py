@@ -154,3 +154,13 @@ def test_every_preset_builds_its_world(name: str) -> None:
             assert len(env.agents) == world.num_robots
         finally:
             env.close()
+
+
+def test_cross_section_rules() -> None:
+    with pytest.raises(ConfigError, match="world.frame_stack must be 4"):
+        cfgmod.load(overrides=["world.frame_stack=3"])
+    with pytest.raises(
+        ConfigError, match=r"--set replay.rate_error_buffer=100: replay.rate_error_buffer"
+    ):
+        cfgmod.load(overrides=["replay.rate_error_buffer=100"])
+    assert cfgmod.load(overrides=["replay.rate_error_buffer=100", "replay.samples_per_insert=-1"])

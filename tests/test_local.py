@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
+import numpy as np
+
 from services.learner import checkpoint
+from services.replay.sampler import PrioritizedSampler
 from tests.conftest import tfd
 
 TINY = [
@@ -65,3 +69,21 @@ def test_eval_of_a_bad_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
 def test_train_without_local_says_what_exists() -> None:
     out = tfd("train", "--steps", "1")
     assert out.returncode == 2 and "--local" in out.stderr
+
+
+def test_prioritized_replay_in_the_local_trainer(tmp_path: Path) -> None:
+    from common import config as cfgmod
+    from services.local import Trainer
+
+    overrides = [a for a in TINY[2:] if a != "--set"] + [
+        "replay.sampler=prioritized",
+        f"run.root_dir={tmp_path}",
+        "learner.checkpoint_interval_s=1000",
+    ]
+    trainer = Trainer(cfgmod.load(preset="smoke", overrides=overrides), fresh=True, out=sys.stderr)
+    trainer.run(max_env_steps=60)
+    assert trainer.learner.updates > 0
+    assert isinstance(trainer.sampler, PrioritizedSampler)
+    # priorities were updated from TD errors: the leaves are no longer all the insert value
+    leaves = trainer.sampler.tree.get(np.arange(trainer.store.size))
+    assert len(set(np.round(leaves, 6).tolist())) > 1

@@ -200,3 +200,41 @@ def test_n_step_samples_match_the_pure_returns(n: int) -> None:
         for row, t in zip(rows, range(steps), strict=True):
             expected_next = [base + max(j, 0) for j in range(int(nxt[t]) - 3, int(nxt[t]) + 1)]
             assert batch.next_top[row, :, 0, 0].tolist() == expected_next
+
+
+def test_snapshot_of_an_empty_store(tmp_path: Path) -> None:
+    path = tmp_path / "empty.snap"
+    snapshot.write(path, FrameStore(8))
+    back, _ = snapshot.read(path, capacity=8, depth=4)
+    assert back.size == 0 and back.frames_held == 0
+    assert back.insert_chunk(chunk(0, 0, 2)) == [0, 1]
+
+
+def test_a_tampered_header_fails_the_checksum(tmp_path: Path) -> None:
+    store = FrameStore(6)
+    store.insert_chunk(chunk(0, 0, 4))
+    path = tmp_path / "s.snap"
+    snapshot.write(path, store)
+    raw = path.read_bytes()
+    bad = tmp_path / "bad.snap"
+    bad.write_bytes(raw.replace(b'"size": 4', b'"size": 6', 1))
+    with pytest.raises(SnapshotError, match="checksum mismatch"):
+        snapshot.read(bad)
+    with pytest.raises(SnapshotError, match="frame stack 4 != configured 6"):
+        snapshot.read(path, depth=6)
+
+
+def test_non_finite_td_errors_do_not_poison_the_tree() -> None:
+    sampler = PrioritizedSampler(capacity=4, alpha=1.0, eps=0.5)
+    for pos in range(4):
+        sampler.insert(pos)
+    sampler.update(np.arange(4), np.array([np.nan, np.inf, -np.inf, 2.0], np.float32))
+    assert np.isfinite(sampler.tree.total) and sampler.max_priority == 2.5
+    _, weights = sampler.sample(np.random.default_rng(0), 8, size=4)
+    assert np.isfinite(weights).all()
+
+
+def test_a_stream_opens_from_at_most_depth_frames() -> None:
+    store = FrameStore(10)
+    with pytest.raises(ValueError, match="1 to 4 frames"):
+        store._begin_from("k", [blob(0)] * 5, [blob(0)] * 5)

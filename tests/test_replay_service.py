@@ -114,13 +114,15 @@ def test_inserts_duplicates_sampling_and_restart(service: Service, session: zeno
     assert len(sample.ids) == 32 and set(sample.ids.tolist()) <= set(range(40))
     assert {float(r) for r in sample.rewards} <= {0.0, 1.0}
 
+    before = a.status()
+    assert before.values["sampled"] == 32
     assert service.stop() == 0  # SIGTERM: snapshot, clean exit
     assert (service.root / RUN / "replay.snap").exists()
     service.start()
     wait_alive(session)
     restored = a.status(timeout_s=20)
-    for key in ("size", "inserted", "frames_held", "frame_bytes"):
-        assert restored.values[key] == status.values[key], key
+    for key in ("size", "inserted", "sampled", "frames_held", "frame_bytes"):
+        assert restored.values[key] == before.values[key], key
     assert a.insert(chunk(1, 0, 0, 16, base=100)).duplicate  # the filter survived the restart
     assert a.insert(chunk(0, 2, 24, 4, base=0)).stored == 4  # the open stream continues
 
@@ -169,13 +171,15 @@ def test_samples_wait_for_the_minimum_size_and_prefetch(session: zenoh.Session) 
     with pytest.raises(ReplayError, match="no reply") as err:
         client.sample(4, timeout_s=1.0)  # 10 < min size 20: the reply is held back
     assert err.value.timed_out
+    client.insert(chunk(0, 1, 10, 10, base=0))  # now 20: the given-up request is not served
+    assert client.status().values["sampled"] == 0
 
     def fetch(rows: int) -> Sample:
         return client.sample(rows, timeout_s=2.0)
 
     prefetch = Prefetcher(fetch, 8, 0.99, 64, "zstd", depth=2, batches_per_request=3)
     try:
-        client.insert(chunk(0, 1, 10, 20, base=0))
+        client.insert(chunk(0, 2, 20, 10, base=0))
         for _ in range(4):  # one query brings 3 batches of 8
             batch = prefetch.next(timeout_s=20)
             assert batch.top.shape == (8, 4, 64, 64) and batch.weights.tolist() == [1.0] * 8

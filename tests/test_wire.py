@@ -140,3 +140,11 @@ def test_keys_are_namespaced_by_run() -> None:
     assert a.alive("actor", 3) == "tfd/run-a/alive/actor/3"
     with pytest.raises(ValueError, match="key expression"):
         Keys("a/b")
+
+
+def test_limits_of_sample_requests_and_priorities() -> None:
+    with pytest.raises(WireError, match="sample_request.batch: 5000 > limit"):
+        decode(encode(SampleRequest(5000)), SampleRequest)
+    bad = Priorities(np.array([1, 2]), np.array([1.0, np.nan], np.float32))
+    with pytest.raises(WireError, match="must be finite"):
+        decode(encode(bad), Priorities)

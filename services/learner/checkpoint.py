@@ -130,6 +130,8 @@ def load(path: Path, learner: Learner) -> dict[str, Any]:
         learner.optimizer.load_state_dict({"state": state, "param_groups": groups})
     except (ValueError, KeyError) as exc:
         raise CheckpointError(f"{path}: optimiser state does not fit this network ({exc})") from exc
+    for group in learner.optimizer.param_groups:  # the configured rate wins over the saved one
+        group["lr"] = learner.cfg.learning_rate
     learner.updates = int(info.counters.get("updates", 0))
     return info.counters
 

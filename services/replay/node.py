@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -95,7 +96,7 @@ class ReplayNode:
         self.stop = threading.Event()
         self.store, self.sampler = self._restore(start_empty)
         self._inserts: queue.Queue[zenoh.Query] = queue.Queue()
-        self._samples: queue.Queue[zenoh.Query] = queue.Queue()
+        self._samples: queue.Queue[tuple[float, zenoh.Query]] = queue.Queue()
         self._status: queue.Queue[zenoh.Query] = queue.Queue()
         self._priority_updates: queue.Queue[bytes] = queue.Queue()
         self._logged: set[str] = set()
@@ -114,7 +115,9 @@ class ReplayNode:
         sampler = self._new_sampler()
         if self.snapshot_path.exists():
             try:
-                store, extra = snapshot.read(self.snapshot_path, cfg.capacity_transitions)
+                store, extra = snapshot.read(
+                    self.snapshot_path, cfg.capacity_transitions, self.config.world.frame_stack
+                )
             except snapshot.SnapshotError:
                 if not start_empty:
                     raise
@@ -122,16 +125,23 @@ class ReplayNode:
                     "snapshot %s unusable; starting empty as asked (file kept)", self.snapshot_path
                 )
             else:
-                if isinstance(sampler, PrioritizedSampler) and "tree" in extra:
-                    sampler.tree.tree[:] = extra["tree"]
-                    sampler.max_priority = float(extra["max_priority"][0])
+                if isinstance(sampler, PrioritizedSampler):
+                    if "tree" in extra and len(extra["tree"]) == len(sampler.tree.tree):
+                        sampler.tree.tree[:] = extra["tree"]
+                        sampler.max_priority = float(extra["max_priority"][0])
+                    else:  # saved by a uniform replay: every stored transition equally likely
+                        for pos in range(store.size):
+                            sampler.insert(pos)
+                if "sampled" in extra:  # the rate limiter continues where it stopped
+                    self.counters.sampled = int(extra["sampled"][0])
                 log.info("restored %d transitions from %s", store.size, self.snapshot_path)
                 return store, sampler
         return FrameStore(cfg.capacity_transitions, self.config.world.frame_stack), sampler
 
     # ----------------------------------------------------------------- handlers
     def _reject(self, query: zenoh.Query, exc: WireError) -> None:
-        self.counters.rejections[exc.reason] += 1
+        with self.lock:
+            self.counters.rejections[exc.reason] += 1
         if exc.reason not in self._logged:
             self._logged.add(exc.reason)
             log.warning("rejected a message (%s); further ones are only counted", exc)
@@ -166,21 +176,32 @@ class ReplayNode:
             ack = Ack(chunk.actor, chunk.seq, len(ids or []), ids is None)
             query.reply(query.key_expr, encode(ack))
 
-    def on_sample(self, query: zenoh.Query) -> None:
+    def on_sample(self, job: tuple[float, zenoh.Query]) -> None:
+        arrived, query = job
         with query:
             try:
                 request = decode(self._payload(query), SampleRequest)
             except WireError as exc:
                 self._reject(query, exc)
                 return
+            deadline = arrived + request.timeout_ms / 1000
             with self.lock:
                 waited = self._wait(
-                    lambda: self.limiter.can_sample(
-                        self.store.inserted, self.counters.sampled, self.store.size, request.batch
+                    lambda: (
+                        time.monotonic() >= deadline
+                        or self.limiter.can_sample(
+                            self.store.inserted,
+                            self.counters.sampled,
+                            self.store.size,
+                            request.batch,
+                        )
                     )
                 )
                 self.counters.sample_blocked_s += waited
                 if self.stop.is_set():
+                    return
+                if time.monotonic() >= deadline:  # the asker has given up: sample nothing
+                    query.reply_err(encode(ErrorReply("timeout", "no sample before the deadline")))
                     return
                 positions, weights = self.sampler.sample(self.rng, request.batch, self.store.size)
                 n, gamma = self.config.learner.n_step, self.config.learner.gamma
@@ -198,7 +219,8 @@ class ReplayNode:
         try:
             msg = decode(payload, Priorities)
         except WireError as exc:
-            self.counters.rejections[exc.reason] += 1
+            with self.lock:
+                self.counters.rejections[exc.reason] += 1
             return
         with self.lock:
             known = [
@@ -240,17 +262,17 @@ class ReplayNode:
         """Write the snapshot under the lock; returns the seconds it took."""
         start = time.monotonic()
         with self.lock:
-            extra = {}
+            extra: dict[str, np.ndarray] = {
+                "sampled": np.array([self.counters.sampled], dtype=np.int64)
+            }
             if isinstance(self.sampler, PrioritizedSampler):
-                extra = {
-                    "tree": self.sampler.tree.tree,
-                    "max_priority": np.array([self.sampler.max_priority]),
-                }
+                extra["tree"] = self.sampler.tree.tree
+                extra["max_priority"] = np.array([self.sampler.max_priority])
             snapshot.write(self.snapshot_path, self.store, extra)
         return time.monotonic() - start
 
     # ----------------------------------------------------------------- the service
-    def _worker(self, jobs: queue.Queue[zenoh.Query], handle: object) -> None:
+    def _worker(self, jobs: queue.Queue[Any], handle: object) -> None:
         while not self.stop.is_set():
             try:
                 query = jobs.get(timeout=POLL_S)
@@ -274,7 +296,9 @@ class ReplayNode:
         with zenoh.open(session_config(self.config.network)) as session:
             token = session.liveliness().declare_token(self.keys.alive("replay"))
             insert_q = session.declare_queryable(self.keys.insert, self._inserts.put)
-            sample_q = session.declare_queryable(self.keys.sample, self._samples.put)
+            sample_q = session.declare_queryable(
+                self.keys.sample, lambda q: self._samples.put((time.monotonic(), q))
+            )
             status_q = session.declare_queryable(self.keys.status("replay"), self._status.put)
             prio_sub = session.declare_subscriber(
                 self.keys.priorities, lambda s: self._priority_updates.put(s.payload.to_bytes())
@@ -304,7 +328,10 @@ class ReplayNode:
                     stats_pub.put(encode(self.stats()))
                     last_stats = now
                 if now - last_snapshot >= cfg.snapshot_interval_s:
-                    log.info("snapshot written in %.2f s", self.write_snapshot())
+                    try:
+                        log.info("snapshot written in %.2f s", self.write_snapshot())
+                    except OSError as exc:  # e.g. a full disk: keep serving, try again later
+                        log.error("snapshot failed: %s", exc)
                     last_snapshot = now
             with self.lock:
                 self.lock.notify_all()

@@ -102,6 +102,7 @@ class PrioritizedSampler:
         return positions, importance_weights(probabilities, size, self.beta)
 
     def update(self, positions: Positions, td_error: npt.NDArray[np.float32]) -> None:
-        priority = np.abs(td_error.astype(np.float64)) + self.eps
+        finite = np.nan_to_num(np.abs(td_error.astype(np.float64)), nan=0.0, posinf=0.0)
+        priority = finite + self.eps
         self.max_priority = max(self.max_priority, float(priority.max()))
         self.tree.set(positions, priority**self.alpha)

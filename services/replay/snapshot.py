@@ -45,8 +45,18 @@ def _blobs(blobs: list[bytes]) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.in
 def _split(data: npt.NDArray[np.uint8], lengths: npt.NDArray[np.int64]) -> list[bytes]:
     raw = data.tobytes()
     ends = np.cumsum(lengths).tolist()
-    starts = [0, *ends[:-1]]
+    starts = [0, *ends][: len(ends)]
     return [raw[a:b] for a, b in zip(starts, ends, strict=True)]
+
+
+def _checksum(header: dict[str, Any], body: memoryview | None = None) -> Any:
+    """SHA-256 over the header's state (all but the checksum itself) and then the body."""
+    digest = hashlib.sha256()
+    state = {k: v for k, v in header.items() if k != "sha256"}
+    digest.update(json.dumps(state, sort_keys=True).encode())
+    if body is not None:
+        digest.update(body)
+    return digest
 
 
 def _bytes_of(array: npt.NDArray[Any]) -> memoryview:
@@ -68,16 +78,13 @@ def write(path: Path, store: FrameStore, extra: dict[str, npt.NDArray[Any]] | No
     for name, value in (extra or {}).items():
         arrays[f"extra.{name}"] = value
     specs, offset = {}, 0
-    digest = hashlib.sha256()
     for name, value in arrays.items():
         array = np.ascontiguousarray(value)
         arrays[name] = array
         specs[name] = {"dtype": array.dtype.str, "shape": list(array.shape), "offset": offset}
         offset += array.nbytes
-        digest.update(_bytes_of(array))
-    header = {
+    header: dict[str, Any] = {
         "version": VERSION,
-        "sha256": digest.hexdigest(),
         "arrays": specs,
         "capacity": store.capacity, "depth": store.depth, "size": store.size,
         "inserted": store.inserted, "frame_bytes": store.frame_bytes,
@@ -86,6 +93,10 @@ def write(path: Path, store: FrameStore, extra: dict[str, npt.NDArray[Any]] | No
         "streams": [[_key_to_json(k), list(v)] for k, v in store._streams.items()],
         "seen": [[a, floor, sorted(seen)] for a, (floor, seen) in store._seen.items()],
     }  # fmt: skip
+    digest = _checksum(header)
+    for array in arrays.values():
+        digest.update(_bytes_of(array))
+    header["sha256"] = digest.hexdigest()
     head = json.dumps(header).encode()
     tmp = path.with_name(path.name + ".tmp")
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -99,8 +110,21 @@ def write(path: Path, store: FrameStore, extra: dict[str, npt.NDArray[Any]] | No
     return len(MAGIC) + 8 + len(head) + offset
 
 
-def read(path: Path, capacity: int | None = None) -> tuple[FrameStore, dict[str, npt.NDArray[Any]]]:
+def read(
+    path: Path, capacity: int | None = None, depth: int | None = None
+) -> tuple[FrameStore, dict[str, npt.NDArray[Any]]]:
     """Restore a store (and the extra arrays) from ``path``; check everything first."""
+    try:
+        return _read(path, capacity, depth)
+    except SnapshotError:
+        raise
+    except (KeyError, ValueError, TypeError, IndexError) as exc:
+        raise SnapshotError(f"{path}: damaged snapshot ({exc.__class__.__name__}: {exc})") from exc
+
+
+def _read(
+    path: Path, capacity: int | None, depth: int | None
+) -> tuple[FrameStore, dict[str, npt.NDArray[Any]]]:
     try:
         raw = path.read_bytes()
     except OSError as exc:
@@ -121,8 +145,10 @@ def read(path: Path, capacity: int | None = None) -> tuple[FrameStore, dict[str,
         raise SnapshotError(
             f"{path}: snapshot capacity {header['capacity']} != configured {capacity}"
         )
+    if depth is not None and header["depth"] != depth:
+        raise SnapshotError(f"{path}: snapshot frame stack {header['depth']} != configured {depth}")
     body = memoryview(raw)[start + length :]
-    if hashlib.sha256(body).hexdigest() != header["sha256"]:
+    if _checksum(header, body).hexdigest() != header.get("sha256"):
         raise SnapshotError(f"{path}: checksum mismatch: the snapshot is corrupt")
     arrays = {}
     for name, spec in header["arrays"].items():

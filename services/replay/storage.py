@@ -95,6 +95,8 @@ class FrameStore:
     def _begin_from(self, key: Hashable, tops: list[bytes], fpvs: list[bytes]) -> None:
         """Open stream ``key`` from its last ``1..depth`` frames (oldest first); with fewer than
         ``depth`` the first is the episode's start and is repeated, as the stack rule says."""
+        if not 1 <= len(tops) <= self.depth:
+            raise ValueError(f"a stream opens from 1 to {self.depth} frames, got {len(tops)}")
         self.end_episode(key)
         slots = [self._new_frame(t, f) for t, f in zip(tops, fpvs, strict=True)]
         window = [slots[max(j, 0)] for j in range(len(slots) - self.depth, len(slots))]
