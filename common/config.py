@@ -301,6 +301,25 @@ class ExplorationConfig(Section):
 
 
 @dataclass(frozen=True)
+class ActorConfig(Section):
+    """An actor service: one simulator, a CPU copy of the network."""
+
+    section_name = "actor"
+    actors: int = knob(1, "Actors in the run (for the Ape-X epsilon ladder).")
+    chunk_steps: int = knob(32, "Steps of one robot per experience chunk sent to the replay.")
+    resend_buffer_chunks: int = knob(
+        256, "Unacknowledged chunks kept for resending; when full the actor waits."
+    )
+    retry_s: float = knob(1.0, "Wait before resending after the replay did not answer.")
+
+    def validate(self) -> None:
+        self._require(self.actors >= 1, "actors", ">= 1")
+        self._require(self.chunk_steps >= 1, "chunk_steps", ">= 1")
+        self._require(self.resend_buffer_chunks >= 1, "resend_buffer_chunks", ">= 1")
+        self._require(self.retry_s > 0, "retry_s", "> 0")
+
+
+@dataclass(frozen=True)
 class NetworkConfig(Section):
     """How a service joins the Zenoh network (see docs/operations.md)."""
 
@@ -325,6 +344,7 @@ class Config:
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
 

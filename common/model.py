@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import safetensors.torch
 import torch
 from torch import nn
 
@@ -136,6 +137,31 @@ class QNetwork(nn.Module):
         """uint8 ``[B, 4, 64, 64]`` each -> float32 ``[B, 3]``."""
         out: torch.Tensor = self.head(self.features(top, fpv))
         return out
+
+
+def weights_to_bytes(net: QNetwork) -> bytes:
+    """The network's tensors as safetensors bytes (contiguous, on the CPU): no pickle."""
+    tensors = {k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}
+    return bytes(safetensors.torch.save(tensors))
+
+
+def load_weights(net: QNetwork, data: bytes) -> None:
+    """Load safetensors bytes into ``net``; ``ValueError`` naming the first mismatch."""
+    try:
+        given = safetensors.torch.load(data)
+    except Exception as exc:  # safetensors raises its own error types
+        raise ValueError(f"not safetensors data ({exc})") from exc
+    expected = net.state_dict()
+    if set(given) != set(expected):
+        missing = sorted(set(expected) - set(given))[:3]
+        extra = sorted(set(given) - set(expected))[:3]
+        raise ValueError(f"tensors differ: missing {missing}, unexpected {extra}")
+    for key, value in given.items():
+        if value.shape != expected[key].shape:
+            raise ValueError(
+                f"{key}: shape {tuple(value.shape)}, expected {tuple(expected[key].shape)}"
+            )
+    net.load_state_dict(given)
 
 
 def build(

@@ -78,6 +78,18 @@ class Keys:
     def stats(self) -> str:
         return f"{self.prefix}/replay/stats"
 
+    @property
+    def weights(self) -> str:
+        return f"{self.prefix}/weights"
+
+    @property
+    def weights_latest(self) -> str:
+        return f"{self.prefix}/weights/latest"
+
+    @property
+    def telemetry_poses(self) -> str:
+        return f"{self.prefix}/telemetry/poses"
+
     def status(self, service: str, ident: int | str = 0) -> str:
         return f"{self.prefix}/status/{service}/{ident}"
 
@@ -91,7 +103,7 @@ class Chunk:
     """Consecutive transitions of one robot's episode, self-contained (see the module doc)."""
 
     actor: int
-    seq: int  # per actor, increasing; a resend keeps its number
+    seq: int  # per actor, increasing, also across the actor's restarts; a resend keeps it
     robot: int
     episode: int  # per actor and robot
     first_step: int
@@ -143,12 +155,32 @@ class Stats:
 
 
 @dataclass(frozen=True)
+class Weights:
+    """Network weights as safetensors bytes; ``version`` increases with every publication."""
+
+    version: int
+    update: int
+    variant: str
+    tensors: bytes
+
+
+@dataclass(frozen=True)
+class Poses:
+    """Telemetry, fire-and-forget: one actor's robot poses after a step."""
+
+    actor: int
+    episode: int
+    step: int
+    poses: npt.NDArray[np.float32]  # [N, 3] x, y, heading
+
+
+@dataclass(frozen=True)
 class ErrorReply:
     reason: str
     message: str
 
 
-Message = Chunk | Ack | SampleRequest | Sample | Priorities | Stats | ErrorReply
+Message = Chunk | Ack | SampleRequest | Sample | Priorities | Stats | Weights | Poses | ErrorReply
 KINDS: dict[type[Any], str] = {
     Chunk: "chunk",
     Ack: "ack",
@@ -156,6 +188,8 @@ KINDS: dict[type[Any], str] = {
     Sample: "sample",
     Priorities: "priorities",
     Stats: "stats",
+    Weights: "weights",
+    Poses: "poses",
     ErrorReply: "error",
 }
 M = TypeVar("M")
@@ -189,6 +223,9 @@ def encode(msg: Message) -> bytes:
             body["discounts"] = _array(msg.discounts.astype(np.float32))
     elif isinstance(msg, Priorities):
         body |= {"ids": _array(msg.ids), "priorities": _array(msg.priorities)}
+    elif isinstance(msg, Poses):
+        body |= {"actor": msg.actor, "episode": msg.episode, "step": msg.step}
+        body["poses"] = _array(msg.poses.astype(np.float32))
     else:
         body |= msg.__dict__
     packed: bytes = msgpack.packb(body, use_bin_type=True)
@@ -223,6 +260,12 @@ class _Reader:
         value = self._get(name)
         if not isinstance(value, str):
             raise WireError("field", f"{self.kind}.{name}: expected a string")
+        return value
+
+    def data(self, name: str) -> bytes:
+        value = self._get(name)
+        if not isinstance(value, bytes):
+            raise WireError("field", f"{self.kind}.{name}: expected bytes")
         return value
 
     def blobs(self, name: str) -> list[bytes]:
@@ -341,6 +384,15 @@ _PARSERS: dict[str, Callable[[_Reader], Message]] = {
     "sample_request": _sample_request,
     "stats": lambda r: Stats(r.text("service"), r.numbers("values"), r.numbers("counts")),
     "error": lambda r: ErrorReply(r.text("reason"), r.text("message")),
+    "weights": lambda r: Weights(
+        r.integer("version"), r.integer("update"), r.text("variant"), r.data("tensors")
+    ),
+    "poses": lambda r: Poses(
+        r.integer("actor"),
+        r.integer("episode"),
+        r.integer("step"),
+        r.array("poses", "<f4", (None, 3)),
+    ),
 }
 
 

@@ -117,6 +117,13 @@ def _log_to_stderr() -> None:
     )
 
 
+def _cmd_actor(args: argparse.Namespace) -> int:
+    from services.actor import node
+
+    _log_to_stderr()
+    return node.main(_resolve(args), args.id, args.steps)
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from services.local import Trainer
 
@@ -264,6 +271,22 @@ def _add_replay(sub: Subparsers) -> None:
     replay.set_defaults(func=_cmd_replay)
 
 
+def _add_actor(sub: Subparsers) -> None:
+    actor = sub.add_parser(
+        "actor",
+        help="an actor service: one simulator sending experience to the replay",
+        description="Step one simulator with epsilon-greedy actions from a CPU copy of the "
+        "network, send each robot's steps to the replay as acknowledged chunks (kept and resent "
+        "until acknowledged; when the buffer is full the actor waits and says so), apply the "
+        "learner's weights between steps, publish robot poses. Prints its counters as JSON "
+        "at exit.",
+    )
+    actor.add_argument("--id", type=int, default=0, help="actor id, unique in the run (0)")
+    actor.add_argument("--steps", type=int, metavar="N", help="stop after N environment steps")
+    _add_config_args(actor)
+    actor.set_defaults(func=_cmd_actor)
+
+
 def _add_train(sub: Subparsers) -> None:
     train = sub.add_parser(
         "train",
@@ -382,6 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_preview(sub)
     _add_config(sub)
     _add_replay(sub)
+    _add_actor(sub)
     _add_train(sub)
     _add_eval(sub)
     _add_bench(sub)

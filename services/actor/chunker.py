@@ -1,0 +1,99 @@
+"""Cutting each robot's episode into self-contained :class:`~common.wire.Chunk` messages.
+
+Pure: no sockets, no clocks. Frames arrive compressed, once each. A chunk holds up to
+``chunk_steps`` consecutive steps of one robot's episode, is cut early when the episode ends,
+and carries the ``min(first_step, depth - 1) + 1`` frames that end at its first observation, so
+the replay can rebuild its first stacks whatever it holds.
+
+Example::
+
+    chunks = ChunkBuilder(actor=3, robots=2, chunk_steps=32, first_seq=seq_base())
+    chunks.begin(robot, episode, top0, fpv0)
+    chunk = chunks.step(robot, top, fpv, action, reward, terminal, truncated)  # None or a Chunk
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.wire import DEPTH, Chunk
+
+SEQ_COUNTER_BITS = 20
+
+
+def seq_base(now_s: float | None = None) -> int:
+    """A first sequence number above any an earlier run of this actor used: the start time in
+    milliseconds, shifted left (an actor sends far fewer than a million chunks a millisecond)."""
+    millis = int(1000 * (time.time() if now_s is None else now_s))
+    return millis << SEQ_COUNTER_BITS
+
+
+@dataclass
+class _Episode:
+    episode: int
+    first_step: int = 0  # step index of the first pending transition
+    frames: list[tuple[bytes, bytes]] = field(default_factory=list)  # context, then pending
+    actions: list[int] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+
+
+class ChunkBuilder:
+    """Per-robot episode buffers of one actor."""
+
+    def __init__(self, actor: int, robots: int, chunk_steps: int, first_seq: int = 0) -> None:
+        if chunk_steps < 1:
+            raise ValueError(f"chunk_steps must be >= 1, got {chunk_steps}")
+        self.actor = actor
+        self.chunk_steps = chunk_steps
+        self.next_seq = first_seq
+        self._open: list[_Episode | None] = [None] * robots
+
+    def begin(self, robot: int, episode: int, top: bytes, fpv: bytes) -> None:
+        """A robot's new episode with its first observation (a running one is dropped)."""
+        self._open[robot] = _Episode(episode, frames=[(top, fpv)])
+
+    def step(
+        self,
+        robot: int,
+        top: bytes,
+        fpv: bytes,
+        action: int,
+        reward: float,
+        terminal: bool,
+        truncated: bool = False,
+    ) -> Chunk | None:
+        """Record one step of ``robot``; returns a chunk when one is complete."""
+        ep = self._open[robot]
+        if ep is None:
+            raise RuntimeError(f"robot {robot}: step before begin")
+        ep.frames.append((top, fpv))
+        ep.actions.append(action)
+        ep.rewards.append(reward)
+        ends = terminal or truncated
+        if len(ep.actions) < self.chunk_steps and not ends:
+            return None
+        chunk = self._cut(robot, ep, terminal, truncated)
+        if ends:
+            self._open[robot] = None
+        return chunk
+
+    def _cut(self, robot: int, ep: _Episode, terminal: bool, truncated: bool) -> Chunk:
+        steps = len(ep.actions)
+        context = min(ep.first_step, DEPTH - 1) + 1
+        frames = ep.frames[-(context + steps) :]
+        done = np.zeros(steps, dtype=bool)
+        done[-1] = terminal
+        chunk = Chunk(
+            actor=self.actor, seq=self.next_seq, robot=robot, episode=ep.episode,
+            first_step=ep.first_step, top=[t for t, _ in frames], fpv=[f for _, f in frames],
+            actions=np.asarray(ep.actions, dtype=np.uint8),
+            rewards=np.asarray(ep.rewards, dtype=np.float32), terminal=done, truncated=truncated,
+        )  # fmt: skip
+        self.next_seq += 1
+        ep.first_step += steps
+        ep.frames = ep.frames[-DEPTH:]  # context of the next chunk
+        ep.actions, ep.rewards = [], []
+        return chunk
