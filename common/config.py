@@ -262,6 +262,7 @@ class LearnerConfig(Section):
     )
     seed: int = knob(0, "Seed of the network initialisation and of sampling.")
     checkpoint_interval_s: float = knob(300.0, "Seconds between checkpoints (and one at the end).")
+    publish_every_updates: int = knob(100, "Updates between weight publications to the actors.")
     prefetch_depth: int = knob(2, "Sample queries the learner keeps in flight.")
     batches_per_request: int = knob(
         4, "Mini-batches fetched by one sample query (fewer round trips through Zenoh)."
@@ -277,6 +278,7 @@ class LearnerConfig(Section):
         self._require(self.max_grad_norm >= 0, "max_grad_norm", ">= 0")
         self._require(self.checkpoint_interval_s > 0, "checkpoint_interval_s", "> 0")
         self._require(self.prefetch_depth >= 1, "prefetch_depth", ">= 1")
+        self._require(self.publish_every_updates >= 1, "publish_every_updates", ">= 1")
         self._require(self.batches_per_request >= 1, "batches_per_request", ">= 1")
         self._require(self.device.split(":")[0] in ("cpu", "cuda"), "device", "'cpu' or 'cuda[:N]'")
 

@@ -90,6 +90,10 @@ class Keys:
     def telemetry_poses(self) -> str:
         return f"{self.prefix}/telemetry/poses"
 
+    @property
+    def telemetry_episodes(self) -> str:
+        return f"{self.prefix}/telemetry/episodes"
+
     def status(self, service: str, ident: int | str = 0) -> str:
         return f"{self.prefix}/status/{service}/{ident}"
 
@@ -175,12 +179,37 @@ class Poses:
 
 
 @dataclass(frozen=True)
+class EpisodeEnd:
+    """Telemetry: one finished episode of one actor (a line of ``episodes.jsonl``)."""
+
+    actor: int
+    episode: int
+    robots: int
+    score: float
+    success: bool
+    collisions: int
+    steps: int
+    global_step: int
+
+
+@dataclass(frozen=True)
 class ErrorReply:
     reason: str
     message: str
 
 
-Message = Chunk | Ack | SampleRequest | Sample | Priorities | Stats | Weights | Poses | ErrorReply
+Message = (
+    Chunk
+    | Ack
+    | SampleRequest
+    | Sample
+    | Priorities
+    | Stats
+    | Weights
+    | Poses
+    | EpisodeEnd
+    | ErrorReply
+)
 KINDS: dict[type[Any], str] = {
     Chunk: "chunk",
     Ack: "ack",
@@ -190,6 +219,7 @@ KINDS: dict[type[Any], str] = {
     Stats: "stats",
     Weights: "weights",
     Poses: "poses",
+    EpisodeEnd: "episode",
     ErrorReply: "error",
 }
 M = TypeVar("M")
@@ -275,6 +305,12 @@ class _Reader:
         if any(len(b) > MAX_FRAME_BYTES or not b for b in value):
             raise WireError("field", f"{self.kind}.{name}: a frame blob is empty or too large")
         return value
+
+    def number(self, name: str) -> float:
+        value = self._get(name)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise WireError("field", f"{self.kind}.{name}: expected a number")
+        return float(value)
 
     def numbers(self, name: str) -> dict[str, Any]:
         value = self._get(name)
@@ -386,6 +422,16 @@ _PARSERS: dict[str, Callable[[_Reader], Message]] = {
     "error": lambda r: ErrorReply(r.text("reason"), r.text("message")),
     "weights": lambda r: Weights(
         r.integer("version"), r.integer("update"), r.text("variant"), r.data("tensors")
+    ),
+    "episode": lambda r: EpisodeEnd(
+        r.integer("actor"),
+        r.integer("episode"),
+        r.integer("robots"),
+        r.number("score"),
+        r.boolean("success"),
+        r.integer("collisions"),
+        r.integer("steps"),
+        r.integer("global_step"),
     ),
     "poses": lambda r: Poses(
         r.integer("actor"),

@@ -124,6 +124,13 @@ def _cmd_actor(args: argparse.Namespace) -> int:
     return node.main(_resolve(args), args.id, args.steps)
 
 
+def _cmd_learner(args: argparse.Namespace) -> int:
+    from services.learner import node
+
+    _log_to_stderr()
+    return node.main(_resolve(args), args.updates)
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from services.local import Trainer
 
@@ -287,6 +294,20 @@ def _add_actor(sub: Subparsers) -> None:
     actor.set_defaults(func=_cmd_actor)
 
 
+def _add_learner(sub: Subparsers) -> None:
+    learner = sub.add_parser(
+        "learner",
+        help="the learner service: trains on batches from the replay, publishes weights",
+        description="Train on mini-batches sampled from the replay (prefetched, decoded off the "
+        "training thread), send priorities back when the replay is prioritised, publish weights "
+        "every learner.publish_every_updates, checkpoint to runs/<run>/checkpoint.safetensors "
+        "every learner.checkpoint_interval_s and on SIGTERM, resume from it at start.",
+    )
+    learner.add_argument("--updates", type=int, metavar="N", help="stop after N updates")
+    _add_config_args(learner)
+    learner.set_defaults(func=_cmd_learner)
+
+
 def _add_train(sub: Subparsers) -> None:
     train = sub.add_parser(
         "train",
@@ -406,6 +427,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(sub)
     _add_replay(sub)
     _add_actor(sub)
+    _add_learner(sub)
     _add_train(sub)
     _add_eval(sub)
     _add_bench(sub)

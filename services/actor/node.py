@@ -30,7 +30,17 @@ from common.config import Config
 from common.exploration import epsilon, epsilon_greedy
 from common.framestack import RobotStacks
 from common.model import build, load_weights
-from common.wire import Chunk, Keys, Poses, Stats, Weights, WireError, decode, encode
+from common.wire import (
+    Chunk,
+    EpisodeEnd,
+    Keys,
+    Poses,
+    Stats,
+    Weights,
+    WireError,
+    decode,
+    encode,
+)
 from services.actor.chunker import ChunkBuilder, seq_base
 from services.actor.env import MultiRobotEnv
 
@@ -70,6 +80,8 @@ class ActorNode:
         self.global_step = 0  # from the replay's stats
         self.rng = np.random.default_rng(config.world.seed + 7919 * actor_id)
         self._started = time.monotonic()
+        self._score, self._steps = 0.0, 0
+        self._episodes_pub: zenoh.Publisher | None = None
 
     # ----------------------------------------------------------------- weights
     def on_weights(self, msg: Weights) -> None:
@@ -153,7 +165,7 @@ class ActorNode:
         with torch.no_grad():
             q = self.net(*(self.net.prepare(torch.from_numpy(x)) for x in self.stacks.batch()))
         actions = epsilon_greedy(q.numpy(), eps, self.rng)
-        obs, rewards, terms, truncs, _ = self.env.step(
+        obs, rewards, terms, truncs, infos = self.env.step(
             {a: int(actions[i]) for i, a in enumerate(agents)}
         )
         self.stacks.push(obs)
@@ -168,7 +180,17 @@ class ActorNode:
         publisher.put(
             encode(Poses(self.id, self.counters.episodes, self.counters.env_steps, poses))
         )
+        self._score += sum(rewards.values())
+        self._steps += 1
         if not self.env.agents:
+            info = infos[agents[0]]
+            end = EpisodeEnd(
+                self.id, self.counters.episodes, len(agents), self._score, bool(info["success"]),
+                int(info["collisions"]), self._steps, self.global_step,
+            )  # fmt: skip
+            if self._episodes_pub is not None:
+                self._episodes_pub.put(encode(end))
+            self._score, self._steps = 0.0, 0
             self.counters.episodes += 1
             self._begin_episodes()
 
@@ -201,6 +223,9 @@ class ActorNode:
             )
             poses_pub = session.declare_publisher(
                 self.keys.telemetry_poses, congestion_control=zenoh.CongestionControl.DROP
+            )
+            self._episodes_pub = session.declare_publisher(
+                self.keys.telemetry_episodes, congestion_control=zenoh.CongestionControl.BLOCK
             )
             for reply in session.get(self.keys.weights_latest, timeout=2.0):
                 if reply.ok is not None:

@@ -1,0 +1,174 @@
+"""The learner service: the only learner module that touches Zenoh.
+
+Batches come from the replay through a :class:`~common.bus.Prefetcher` (queries in flight,
+decompression on its threads); each update's TD errors go back as priorities when the replay is
+prioritised; weights are published every ``publish_every_updates`` (safetensors bytes with a
+version) and answered on ``weights/latest`` for late joiners; the target syncs every
+``target_sync_updates``; a checkpoint is written every ``checkpoint_interval_s`` and on SIGTERM
+and resumed at start. ``learner.jsonl`` and ``episodes.jsonl`` (from the actors' episode
+telemetry) are written to the run record.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import time
+from types import FrameType
+
+import numpy as np
+import zenoh
+
+from common.bus import Prefetcher, ReplayClient, session_config
+from common.config import Config, to_toml
+from common.model import weights_to_bytes
+from common.wire import EpisodeEnd, Keys, Stats, Weights, WireError, decode, encode
+from services.learner import checkpoint
+from services.learner.record import RunRecord
+from services.learner.update import Learner
+
+log = logging.getLogger("tfd.learner")
+LOG_EVERY = 100
+
+
+class LearnerNode:
+    """One learner: networks, optimiser, prefetcher, publications, checkpoints."""
+
+    def __init__(self, config: Config) -> None:
+        self.config = config
+        self.keys = Keys(config.run.name)
+        self.learner = Learner(config.learner, seed=config.learner.seed)
+        self.record = RunRecord(config, fresh=False)
+        self.episodes = 0
+        if self.record.checkpoint.exists():
+            counters = checkpoint.load(self.record.checkpoint, self.learner)
+            self.episodes = int(counters.get("episodes", 0))
+            self.record.trim(self.episodes, self.learner.updates)
+            log.info("resumed %s at update %d", self.record.checkpoint, self.learner.updates)
+        self.version = self.learner.updates // config.learner.publish_every_updates
+        self.latest = self._weights()
+        self.stop = False
+        self._episode_queue: queue.Queue[bytes] = queue.Queue()
+        self._started = time.monotonic()
+        self._start_updates = self.learner.updates
+
+    def _weights(self) -> bytes:
+        lc = self.config.learner
+        msg = Weights(
+            self.version, self.learner.updates, lc.variant, weights_to_bytes(self.learner.online)
+        )
+        return encode(msg)
+
+    def save(self) -> None:
+        counters = {"episodes": self.episodes}
+        checkpoint.save(self.record.checkpoint, self.learner, counters, to_toml(self.config))
+
+    def status(self) -> Stats:
+        elapsed = max(time.monotonic() - self._started, 1e-9)
+        values = {
+            "updates": self.learner.updates, "weights_version": self.version,
+            "updates_per_s": (self.learner.updates - self._start_updates) / elapsed,
+            "episodes": self.episodes,
+        }  # fmt: skip
+        return Stats("learner", {k: float(v) for k, v in values.items()})
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        with query:
+            query.reply(query.key_expr, encode(self.status()))
+
+    def _on_latest(self, query: zenoh.Query) -> None:
+        with query:
+            query.reply(query.key_expr, self.latest)
+
+    def _drain_episodes(self) -> None:
+        while True:
+            try:
+                raw = self._episode_queue.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                ep = decode(raw, EpisodeEnd)
+            except WireError as exc:
+                log.warning("dropped an episode message: %s", exc)
+                continue
+            self.episodes += 1
+            self.record.episode({
+                "episode": self.episodes, "actor": ep.actor, "actor_episode": ep.episode,
+                "robots": ep.robots, "score": round(ep.score, 4), "success": ep.success,
+                "collisions": ep.collisions, "steps": ep.steps, "global_step": ep.global_step,
+                "time": round(time.monotonic() - self._started, 2),
+            })  # fmt: skip
+
+    def serve(self, max_updates: int | None = None) -> int:
+        """Train until ``max_updates`` more updates, SIGTERM or Ctrl-C; returns updates done."""
+        cfg, lc = self.config, self.config.learner
+        prioritized = cfg.replay.sampler == "prioritized"
+        with zenoh.open(session_config(cfg.network)) as session:
+            token = session.liveliness().declare_token(self.keys.alive("learner"))
+            replay = ReplayClient(session, self.keys, cfg.network.timeout_s)
+            weights_pub = session.declare_publisher(
+                self.keys.weights, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            latest_q = session.declare_queryable(self.keys.weights_latest, self._on_latest)
+            status_q = session.declare_queryable(self.keys.status("learner"), self._on_status)
+            episodes_sub = session.declare_subscriber(
+                self.keys.telemetry_episodes,
+                lambda s: self._episode_queue.put(s.payload.to_bytes()),
+            )
+            prefetch = Prefetcher(
+                replay.sample, lc.batch_size, lc.gamma, cfg.world.image_px, cfg.replay.codec,
+                lc.prefetch_depth, lc.batches_per_request,
+            )  # fmt: skip
+            weights_pub.put(self.latest)
+            log.info("learner of run %r at update %d", cfg.run.name, self.learner.updates)
+            last_checkpoint = time.monotonic()
+            losses: list[float] = []
+            done = 0
+            try:
+                while not self.stop and (max_updates is None or done < max_updates):
+                    self._drain_episodes()
+                    if time.monotonic() - last_checkpoint >= lc.checkpoint_interval_s:
+                        self.save()
+                        last_checkpoint = time.monotonic()
+                    try:
+                        batch = prefetch.next(timeout_s=0.5)
+                    except queue.Empty:
+                        continue
+                    result = self.learner.update(batch)
+                    done += 1
+                    losses.append(result.loss)
+                    if prioritized:
+                        replay.update_priorities(batch.ids.numpy(), result.td_error)
+                    if self.learner.updates % lc.publish_every_updates == 0:
+                        self.version += 1
+                        self.latest = self._weights()
+                        weights_pub.put(self.latest)
+                    if len(losses) >= LOG_EVERY:
+                        status = self.status().values
+                        self.record.learner({
+                            "update": self.learner.updates, "loss": float(np.mean(losses)),
+                            "updates_per_s": round(status["updates_per_s"], 3),
+                            "weights_version": self.version,
+                        })  # fmt: skip
+                        losses.clear()
+            finally:
+                prefetch.close()
+                self._drain_episodes()
+                self.save()
+                log.info("stopped at update %d; checkpoint written", self.learner.updates)
+            del token, latest_q, status_q, episodes_sub, weights_pub
+        self.record.close()
+        return done
+
+    def request_stop(self, signum: int = 0, frame: FrameType | None = None) -> None:
+        self.stop = True
+
+
+def main(config: Config, max_updates: int | None = None) -> int:
+    """``tfd learner``: train until SIGTERM or Ctrl-C, then checkpoint."""
+    node = LearnerNode(config)
+    signal.signal(signal.SIGTERM, node.request_stop)
+    signal.signal(signal.SIGINT, node.request_stop)
+    node.serve(max_updates)
+    return 0
