@@ -14,8 +14,12 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	@touch $(STAMP)
 
-## Start the system. Until the services land this renders the world preview sheet.
+## Start the system: router, replay, learner and 2 actors under supervisord (Ctrl-C stops it).
 run: $(STAMP)
+	$(BIN)/tfd up
+
+## Render the world preview sheet.
+preview: $(STAMP)
 	$(BIN)/tfd preview --out runs/preview.png
 
 ## Everything CI checks: lint, format, strict typing, the test suite.

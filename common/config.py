@@ -313,12 +313,16 @@ class ActorConfig(Section):
         256, "Unacknowledged chunks kept for resending; when full the actor waits."
     )
     retry_s: float = knob(1.0, "Wait before resending after the replay did not answer.")
+    drain_s: float = knob(
+        5.0, "On stop, how long the actor still tries to deliver its buffered chunks."
+    )
 
     def validate(self) -> None:
         self._require(self.actors >= 1, "actors", ">= 1")
         self._require(self.chunk_steps >= 1, "chunk_steps", ">= 1")
         self._require(self.resend_buffer_chunks >= 1, "resend_buffer_chunks", ">= 1")
         self._require(self.retry_s > 0, "retry_s", "> 0")
+        self._require(self.drain_s >= 0, "drain_s", ">= 0")
 
 
 @dataclass(frozen=True)
@@ -327,7 +331,9 @@ class NetworkConfig(Section):
 
     section_name = "network"
     mode: Literal["peer", "client", "router"] = knob("peer", "Zenoh session mode.")
-    connect: str = knob("", "Comma-separated endpoints to connect to, e.g. tcp/127.0.0.1:7447.")
+    connect: str = knob(
+        "tcp/127.0.0.1:7447", "Comma-separated endpoints to connect to (the router's by default)."
+    )
     listen: str = knob("", "Comma-separated endpoints to listen on.")
     multicast_scouting: bool = knob(False, "Find peers by multicast (off: give endpoints).")
     timeout_s: float = knob(10.0, "How long a request (insert, sample) waits for its reply.")

@@ -131,6 +131,32 @@ def _cmd_learner(args: argparse.Namespace) -> int:
     return node.main(_resolve(args), args.updates)
 
 
+def _cmd_router(args: argparse.Namespace) -> int:
+    from services import up
+
+    return up.router(_resolve(args).network)
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    from services import up
+
+    extra = [f"run.name={args.run}"] if args.run else []
+    extra.append(f"actor.actors={args.first_actor + args.actors}")
+    config = _resolve(args, *extra)
+    return up.up(config, args.role, args.actors, args.first_actor, args.connect)
+
+
+def _cmd_status(args: argparse.Namespace) -> int:
+    from services import up
+
+    extra = [f"run.name={args.run}"] if args.run else []
+    if args.connect:
+        extra.append(f"network.connect={args.connect}")
+    result = up.status(_resolve(args, *extra))
+    print(up.status_json(result) if args.json else up.format_status(result))
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from services.local import Trainer
 
@@ -308,6 +334,50 @@ def _add_learner(sub: Subparsers) -> None:
     learner.set_defaults(func=_cmd_learner)
 
 
+def _add_system(sub: Subparsers) -> None:
+    up = sub.add_parser(
+        "up",
+        help="start the whole system under supervisord (Ctrl-C stops it cleanly)",
+        description="Write runs/<run>/supervisord.conf for the router, the replay, the learner and "
+        "N actors and run supervisord in the foreground. Ctrl-C or SIGTERM stops every service "
+        "with SIGTERM (replay snapshot and learner checkpoint written); a crashed service is "
+        "restarted. --role actors runs only actors, e.g. on a second machine with "
+        "--connect tcp/HOST:7447 (see docs/operations.md).",
+    )
+    up.add_argument("--actors", type=int, default=2, help="actors on this host (default 2)")
+    up.add_argument("--run", metavar="NAME", help="run name (default: the config's run.name)")
+    up.add_argument("--role", choices=["all", "actors"], default="all", help="what to run here")
+    up.add_argument(
+        "--connect", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
+        help="the router's endpoint (where --role all starts it); default tcp/127.0.0.1:7447",
+    )  # fmt: skip
+    up.add_argument("--first-actor", type=int, default=0, help="id of this host's first actor")
+    _add_config_args(up)
+    up.set_defaults(func=_cmd_up)
+
+    router = sub.add_parser(
+        "router",
+        help="a Zenoh router that every service connects to",
+        description="Run a Zenoh session in router mode on network.listen "
+        "(default tcp/127.0.0.1:7447) until SIGTERM or Ctrl-C.",
+    )
+    _add_config_args(router)
+    router.set_defaults(func=_cmd_router)
+
+    status = sub.add_parser(
+        "status",
+        help="who is alive in a run and each service's figures",
+        description="List the run's live services (liveliness tokens) and ask each for its "
+        "figures: replay size, inserted, sampled; learner updates and weights version; each "
+        "actor's env steps, episodes, weights version and steps/s.",
+    )
+    status.add_argument("--run", metavar="NAME", help="run name (default: the config's run.name)")
+    status.add_argument("--connect", metavar="ENDPOINT", help="router endpoint to ask through")
+    status.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_config_args(status)
+    status.set_defaults(func=_cmd_status)
+
+
 def _add_train(sub: Subparsers) -> None:
     train = sub.add_parser(
         "train",
@@ -425,6 +495,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_preview(sub)
     _add_config(sub)
+    _add_system(sub)
     _add_replay(sub)
     _add_actor(sub)
     _add_learner(sub)

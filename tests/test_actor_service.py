@@ -23,7 +23,8 @@ def actor_args(port: int, root: Path, steps: int, *extra: str) -> list[str]:
         sys.executable, "-m", "services.cli", "actor", "--id", "3", "--steps", str(steps),
         "--preset", "smoke", "--set", f"run.name={RUN}", "--set", f"run.root_dir={root}",
         "--set", f"network.connect=tcp/127.0.0.1:{port}", "--set", "network.timeout_s=2",
-        "--set", "actor.chunk_steps=16", "--set", "actor.retry_s=0.2", *extra,
+        "--set", "actor.chunk_steps=16", "--set", "actor.retry_s=0.2",
+        "--set", "actor.drain_s=60", *extra,
     ]  # fmt: skip
 
 

@@ -243,14 +243,14 @@ class ActorNode:
                     inserted = decode(stats.payload.to_bytes(), Stats).values.get("inserted", 0.0)
                     self.global_step = int(inserted) // self.config.world.num_robots
                 self._step(poses_pub)
-            self._drain()
+            self._drain(self.config.actor.drain_s)
             self._halt.set()
             sender.join(timeout=5)
             del token, weights_sub, stats_sub, status_q, poses_pub
         self.env.close()
         return self.counters
 
-    def _drain(self, timeout_s: float = 30.0) -> None:
+    def _drain(self, timeout_s: float) -> None:
         """Give the sender a bounded time to deliver the outbox before exiting."""
         deadline = time.monotonic() + timeout_s
         with self.cond:

@@ -29,7 +29,9 @@ class RunRecord:
         if fresh:
             for name in ("episodes.jsonl", "learner.jsonl", checkpoint.FILENAME):
                 (self.dir / name).unlink(missing_ok=True)
-        (self.dir / "config.toml").write_text(to_toml(config))
+        tmp = self.dir / "config.toml.tmp"  # other services may be reading it: swap it whole
+        tmp.write_text(to_toml(config))
+        tmp.replace(self.dir / "config.toml")
         self._episodes: TextIO = open(self.dir / "episodes.jsonl", "a", encoding="utf-8")  # noqa: SIM115
         self._learner: TextIO = open(self.dir / "learner.jsonl", "a", encoding="utf-8")  # noqa: SIM115
 

@@ -1,0 +1,200 @@
+"""``tfd up``, ``tfd router`` and ``tfd status``: the whole system under supervisord.
+
+``tfd up`` resolves the configuration once into ``runs/<run>/config.toml``, writes
+``runs/<run>/supervisord.conf`` with one program per service (router, replay, learner, N actors,
+each ``tfd <service> --config runs/<run>/config.toml`` plus its network flags) and runs
+supervisord in the foreground in its place: Ctrl-C or SIGTERM stops every service with SIGTERM
+(the replay writes its snapshot, the learner its checkpoint), and a service that dies is
+restarted. ``--role actors --connect tcp/HOST:7447`` runs only actors, for a second machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import zenoh
+
+from common.bus import session_config
+from common.config import Config, NetworkConfig, to_toml
+from common.wire import Keys, Stats, WireError, decode
+
+STOP_WAIT_S = 60
+
+PROGRAM = """
+[program:{name}]
+command={command}
+priority={priority}
+autostart=true
+autorestart=true
+startsecs=2
+startretries=10
+stopsignal=TERM
+stopwaitsecs={stop_wait}
+stopasgroup=true
+killasgroup=true
+redirect_stderr=true
+stdout_logfile={log}
+stdout_logfile_maxbytes=50MB
+stdout_logfile_backups=3
+"""
+
+HEADER = """; written by `tfd up`; edit the run's config.toml instead and start again
+[supervisord]
+nodaemon=true
+logfile={dir}/supervisord.log
+pidfile={dir}/supervisord.pid
+childlogdir={dir}/logs
+
+[unix_http_server]
+file={dir}/supervisor.sock
+
+[rpcinterface:supervisor]
+supervisor.rpcinterface_factory = supervisor.rpcinterface:make_main_rpcinterface
+
+[supervisorctl]
+serverurl=unix://{dir}/supervisor.sock
+"""
+
+
+@dataclass(frozen=True)
+class Service:
+    name: str
+    args: list[str]
+    priority: int
+
+
+def services(role: str, actors: int, first_actor: int, router: str) -> list[Service]:
+    """What runs on this host: everything (``all``) or only actors."""
+    connect = ["--set", f"network.connect={router}"]
+    out: list[Service] = []
+    if role == "all":
+        out.append(Service("router", ["router", "--set", f"network.listen={router}"], 10))
+        out.append(Service("replay", ["replay", *connect], 20))
+        out.append(Service("learner", ["learner", *connect], 30))
+    for k in range(actors):
+        ident = first_actor + k
+        out.append(Service(f"actor-{ident}", ["actor", "--id", str(ident), *connect], 40))
+    return out
+
+
+def write_supervisor_config(
+    config: Config, role: str, actors: int, first_actor: int, router: str
+) -> Path:
+    """Write ``config.toml`` and ``supervisord.conf`` into the run folder; returns the latter."""
+    run_dir = (Path(config.run.root_dir) / config.run.name).resolve()
+    (run_dir / "logs").mkdir(parents=True, exist_ok=True)
+    config_file = run_dir / "config.toml"
+    config_file.write_text(to_toml(config))
+    parts = [HEADER.format(dir=run_dir)]
+    for svc in services(role, actors, first_actor, router):
+        argv = [sys.executable, "-m", "services.cli", *svc.args, "--config", str(config_file)]
+        parts.append(
+            PROGRAM.format(
+                name=svc.name,
+                command=shlex.join(argv),
+                priority=svc.priority,
+                stop_wait=STOP_WAIT_S,
+                log=run_dir / "logs" / f"{svc.name}.log",
+            )
+        )
+    path = run_dir / "supervisord.conf"
+    path.write_text("".join(parts))
+    return path
+
+
+def up(config: Config, role: str, actors: int, first_actor: int, router: str) -> int:
+    """Replace this process with supervisord running the run's services in the foreground."""
+    path = write_supervisor_config(config, role, actors, first_actor, router)
+    print(f"tfd up: {len(services(role, actors, first_actor, router))} services of run "
+          f"{config.run.name!r}; logs in {path.parent / 'logs'}; Ctrl-C stops them all",
+          file=sys.stderr, flush=True)  # fmt: skip
+    os.execv(
+        sys.executable, [sys.executable, "-m", "supervisor.supervisord", "-n", "-c", str(path)]
+    )
+    return 0  # not reached
+
+
+def router(net: NetworkConfig) -> int:
+    """``tfd router``: a Zenoh session in router mode until SIGTERM or Ctrl-C."""
+    endpoint = net.listen or "tcp/127.0.0.1:7447"
+    conf = session_config(
+        NetworkConfig(mode="router", listen=endpoint, multicast_scouting=net.multicast_scouting)
+    )
+    stop = False
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    with zenoh.open(conf):
+        print(f"tfd router: listening on {endpoint}", file=sys.stderr, flush=True)
+        while not stop:
+            time.sleep(0.2)
+    return 0
+
+
+def status(config: Config, timeout_s: float = 3.0) -> dict[str, Any]:
+    """Who is alive in the run and each service's figures."""
+    keys = Keys(config.run.name)
+    out: dict[str, Any] = {"run": config.run.name, "alive": [], "actors": []}
+    with zenoh.open(session_config(config.network)) as session:
+        deadline = time.monotonic() + timeout_s  # the session connects in the background
+        while not out["alive"] and time.monotonic() < deadline:
+            for reply in session.liveliness().get(f"{keys.prefix}/alive/**", timeout=1.0):
+                if reply.ok is not None:
+                    name = str(reply.ok.key_expr).removeprefix(f"{keys.prefix}/alive/")
+                    out["alive"].append(name)
+            if not out["alive"]:
+                time.sleep(0.2)
+        replies = session.get(
+            f"{keys.prefix}/status/**",
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout_s,
+        )
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            try:
+                stats = decode(reply.ok.payload.to_bytes(), Stats)
+            except WireError:
+                continue
+            values = {k: int(v) if float(v).is_integer() else v for k, v in stats.values.items()}
+            if stats.service == "actor":
+                out["actors"].append(values)
+            else:
+                out[stats.service] = values
+    out["alive"].sort()
+    out["actors"].sort(key=lambda a: a.get("id", 0))
+    return out
+
+
+def format_status(s: dict[str, Any]) -> str:
+    lines = [f"run {s['run']}: alive {', '.join(s['alive']) or 'nobody'}"]
+    if "replay" in s:
+        r = s["replay"]
+        lines.append(f"replay: size {r['size']}, inserted {r['inserted']}, sampled {r['sampled']}")
+    if "learner" in s:
+        ln = s["learner"]
+        lines.append(f"learner: updates {ln['updates']}, weights v{ln['weights_version']}")
+    for a in s["actors"]:
+        lines.append(
+            f"actor {a['id']}: {a['env_steps']} env steps ({a['steps_per_s']:.1f}/s), "
+            f"{a['episodes']} episodes, weights v{a['weights_version']}"
+        )
+    return "\n".join(lines)
+
+
+def status_json(s: dict[str, Any]) -> str:
+    return json.dumps(s, indent=2)

@@ -1,0 +1,85 @@
+"""`tfd up`: the whole stack under a real supervisord, for a bounded time."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from common import config as cfgmod
+from services.up import status
+from tests.test_replay_service import free_port
+
+RUN = "up-test"
+
+
+def wait_for(read: Any, check: Any, timeout: float, what: str) -> Any:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = read()
+        if check(value):
+            return value
+        time.sleep(1)
+    raise TimeoutError(f"{what}: last seen {value}")
+
+
+def test_the_whole_stack_trains_restarts_a_killed_actor_and_stops_cleanly(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    overrides = [
+        f"run.root_dir={tmp_path}", "replay.min_size_transitions=200",
+        "learner.publish_every_updates=5", "learner.batch_size=8",
+        "learner.batches_per_request=2", "actor.chunk_steps=16",
+    ]  # fmt: skip
+    args = ["up", "--preset", "smoke", "--actors", "2", "--run", RUN, "--connect", endpoint]
+    for item in overrides:
+        args += ["--set", item]
+    log = tmp_path / "up.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", *args], stdout=out, stderr=out
+        )
+    config = cfgmod.load(
+        "smoke", None, [*overrides, f"run.name={RUN}", f"network.connect={endpoint}"]
+    )
+    try:
+        first = wait_for(
+            lambda: status(config),
+            lambda s: (
+                s.get("replay", {}).get("size", 0) > 0
+                and s.get("learner", {}).get("updates", 0) > 0
+                and len(s["actors"]) == 2
+                and all(a["weights_version"] >= 1 for a in s["actors"])
+            ),
+            240,
+            "the stack did not train with both actors on learned weights",
+        )
+        assert set(first["alive"]) == {"replay/0", "learner/0", "actor/0", "actor/1"}
+        pids = subprocess.run(
+            ["pgrep", "-f", f"services.cli actor --id 0 .*{RUN}"],
+            capture_output=True,
+            text=True,
+            check=False,
+        ).stdout.split()
+        assert pids, "actor 0 not found"
+        os.kill(int(pids[0]), signal.SIGKILL)
+        steps_before = next(a["env_steps"] for a in first["actors"] if a["id"] == 0)
+        wait_for(
+            lambda: status(config),
+            lambda s: any(a["id"] == 0 and a["env_steps"] < steps_before for a in s["actors"]),
+            120,
+            "supervisord did not restart the killed actor",
+        )
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=90) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        subprocess.run(["pkill", "-9", "-f", f"{RUN}/config.toml"], check=False)
+        print(log.read_text(errors="replace"))
+    run_dir = tmp_path / RUN
+    assert (run_dir / "replay.snap").exists() and (run_dir / "checkpoint.safetensors").exists()
+    assert "stopped: snapshot of" in (run_dir / "logs" / "replay.log").read_text()
