@@ -7,6 +7,7 @@ measure both on real frames).
 
 from __future__ import annotations
 
+import threading
 from typing import Literal
 
 import lz4.block
@@ -17,8 +18,21 @@ import zstandard
 Codec = Literal["lz4", "zstd"]
 CODECS: tuple[Codec, ...] = ("lz4", "zstd")
 ZSTD_LEVEL = 3
-_zstd_c = zstandard.ZstdCompressor(level=ZSTD_LEVEL, write_content_size=False, write_checksum=False)
-_zstd_d = zstandard.ZstdDecompressor()
+_local = threading.local()  # zstandard's (de)compressor objects are not thread-safe
+
+
+def _zstd_c() -> zstandard.ZstdCompressor:
+    if not hasattr(_local, "c"):
+        _local.c = zstandard.ZstdCompressor(
+            level=ZSTD_LEVEL, write_content_size=False, write_checksum=False
+        )
+    return _local.c  # type: ignore[no-any-return]
+
+
+def _zstd_d() -> zstandard.ZstdDecompressor:
+    if not hasattr(_local, "d"):
+        _local.d = zstandard.ZstdDecompressor()
+    return _local.d  # type: ignore[no-any-return]
 
 
 class CodecError(ValueError):
@@ -30,7 +44,7 @@ def compress(frame: npt.NDArray[np.uint8], codec: Codec = "lz4") -> bytes:
     if codec == "lz4":
         return bytes(lz4.block.compress(raw, store_size=False))
     if codec == "zstd":
-        return _zstd_c.compress(raw)
+        return _zstd_c().compress(raw)
     raise CodecError(f"unknown codec {codec!r}; choose one of {', '.join(CODECS)}")
 
 
@@ -41,7 +55,7 @@ def decompress_into(blob: bytes, out: npt.NDArray[np.uint8], codec: Codec = "lz4
         if codec == "lz4":
             raw = lz4.block.decompress(blob, uncompressed_size=size)
         elif codec == "zstd":
-            raw = _zstd_d.decompress(blob, max_output_size=size)
+            raw = _zstd_d().decompress(blob, max_output_size=size)
         else:
             raise CodecError(f"unknown codec {codec!r}; choose one of {', '.join(CODECS)}")
     except (lz4.block.LZ4BlockError, zstandard.ZstdError) as exc:

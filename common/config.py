@@ -313,6 +313,7 @@ class ActorConfig(Section):
         256, "Unacknowledged chunks kept for resending; when full the actor waits."
     )
     retry_s: float = knob(1.0, "Wait before resending after the replay did not answer.")
+    torch_threads: int = knob(1, "Torch threads of the actor's policy (one core per actor).")
     drain_s: float = knob(
         5.0, "On stop, how long the actor still tries to deliver its buffered chunks."
     )
@@ -322,6 +323,7 @@ class ActorConfig(Section):
         self._require(self.chunk_steps >= 1, "chunk_steps", ">= 1")
         self._require(self.resend_buffer_chunks >= 1, "resend_buffer_chunks", ">= 1")
         self._require(self.retry_s > 0, "retry_s", "> 0")
+        self._require(self.torch_threads >= 1, "torch_threads", ">= 1")
         self._require(self.drain_s >= 0, "drain_s", ">= 0")
 
 

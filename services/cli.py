@@ -232,6 +232,19 @@ def _cmd_bench_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_e2e(args: argparse.Namespace) -> int:
+    from bench import e2e_bench
+
+    config_args = (["--preset", args.preset] if args.preset else []) + (
+        ["--config", str(args.config)] if args.config else []
+    )
+    for item in args.overrides:
+        config_args += ["--set", item]
+    result = e2e_bench.run(_resolve(args), config_args, args.steps, args.updates)
+    print(json.dumps(result.as_dict(), indent=2) if args.json else e2e_bench.format_report(result))
+    return 0
+
+
 def _cmd_bench_learn(args: argparse.Namespace) -> int:
     from bench import learn_bench
 
@@ -469,6 +482,20 @@ def _add_bench(sub: Subparsers) -> None:
     replay.add_argument("--json", action="store_true", help="print one JSON object")
     _add_config_args(replay)
     replay.set_defaults(func=_cmd_bench_replay)
+
+    e2e = bench_sub.add_parser(
+        "e2e",
+        help="actors, learner and weights through the real services vs their parts",
+        description="Env steps/s of 1 and 2 actor processes stepping through a real replay "
+        "service, each against the bare simulator loop; learner updates/s on batches "
+        "prefetched from the replay vs on resident tensors; weights publish -> applied by every "
+        "actor, for the full-size network.",
+    )
+    e2e.add_argument("--steps", type=int, default=300, help="env steps per actor (300)")
+    e2e.add_argument("--updates", type=int, default=30, help="learner updates of each kind (30)")
+    e2e.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_config_args(e2e)
+    e2e.set_defaults(func=_cmd_bench_e2e)
 
     learn = bench_sub.add_parser(
         "learn",

@@ -149,13 +149,17 @@ def status(config: Config, timeout_s: float = 3.0) -> dict[str, Any]:
     keys = Keys(config.run.name)
     out: dict[str, Any] = {"run": config.run.name, "alive": [], "actors": []}
     with zenoh.open(session_config(config.network)) as session:
-        deadline = time.monotonic() + timeout_s  # the session connects in the background
-        while not out["alive"] and time.monotonic() < deadline:
+        alive: set[str] = set()
+
+        def read_alive() -> None:
             for reply in session.liveliness().get(f"{keys.prefix}/alive/**", timeout=1.0):
                 if reply.ok is not None:
-                    name = str(reply.ok.key_expr).removeprefix(f"{keys.prefix}/alive/")
-                    out["alive"].append(name)
-            if not out["alive"]:
+                    alive.add(str(reply.ok.key_expr).removeprefix(f"{keys.prefix}/alive/"))
+
+        deadline = time.monotonic() + timeout_s  # the session connects in the background
+        while not alive and time.monotonic() < deadline:
+            read_alive()
+            if not alive:
                 time.sleep(0.2)
         replies = session.get(
             f"{keys.prefix}/status/**",
@@ -175,7 +179,8 @@ def status(config: Config, timeout_s: float = 3.0) -> dict[str, Any]:
                 out["actors"].append(values)
             else:
                 out[stats.service] = values
-    out["alive"].sort()
+        read_alive()  # again, now that the session has seen every token
+        out["alive"] = sorted(alive)
     out["actors"].sort(key=lambda a: a.get("id", 0))
     return out
 

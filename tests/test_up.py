@@ -53,11 +53,11 @@ def test_the_whole_stack_trains_restarts_a_killed_actor_and_stops_cleanly(tmp_pa
                 and s.get("learner", {}).get("updates", 0) > 0
                 and len(s["actors"]) == 2
                 and all(a["weights_version"] >= 1 for a in s["actors"])
+                and set(s["alive"]) == {"replay/0", "learner/0", "actor/0", "actor/1"}
             ),
             240,
-            "the stack did not train with both actors on learned weights",
+            "the stack did not train with all its services alive on learned weights",
         )
-        assert set(first["alive"]) == {"replay/0", "learner/0", "actor/0", "actor/1"}
         pids = subprocess.run(
             ["pgrep", "-f", f"services.cli actor --id 0 .*{RUN}"],
             capture_output=True,

@@ -148,3 +148,29 @@ def test_limits_of_sample_requests_and_priorities() -> None:
     bad = Priorities(np.array([1, 2]), np.array([1.0, np.nan], np.float32))
     with pytest.raises(WireError, match="must be finite"):
         decode(encode(bad), Priorities)
+
+
+def test_codecs_are_safe_across_threads() -> None:
+    import threading
+
+    from common.codec import compress, decompress
+
+    frames = [
+        np.random.default_rng(k).integers(0, 4, (64, 64), dtype=np.uint8) * 60 for k in range(8)
+    ]
+    failures: list[str] = []
+
+    def work(k: int) -> None:
+        for _ in range(300):
+            for codec in ("zstd", "lz4"):
+                if not np.array_equal(
+                    decompress(compress(frames[k], codec), codec=codec), frames[k]
+                ):
+                    failures.append(codec)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert failures == []

@@ -57,6 +57,7 @@ class ActorCounters:
     transitions_sent: int = 0
     resends: int = 0
     waited_full_s: float = 0.0
+    stepping_s: float = 0.0
 
 
 class ActorNode:
@@ -67,6 +68,7 @@ class ActorNode:
         self.id = actor_id
         self.keys = Keys(config.run.name)
         self.env = MultiRobotEnv(config.world, config.reward)
+        torch.set_num_threads(config.actor.torch_threads)
         self.net = build(config.learner.variant, "cpu").eval()
         self.stacks = RobotStacks(self.env.possible_agents, config.world.frame_stack)
         self.chunks = ChunkBuilder(
@@ -234,6 +236,7 @@ class ActorNode:
             sender.start()
             self._begin_episodes()
             log.info("actor %d of run %r stepping", self.id, self.config.run.name)
+            self._started = time.monotonic()  # steps/s counts the stepping only
             while not self.stop.is_set():
                 if max_env_steps is not None and self.counters.env_steps >= max_env_steps:
                     break
@@ -243,6 +246,7 @@ class ActorNode:
                     inserted = decode(stats.payload.to_bytes(), Stats).values.get("inserted", 0.0)
                     self.global_step = int(inserted) // self.config.world.num_robots
                 self._step(poses_pub)
+            self.counters.stepping_s = time.monotonic() - self._started
             self._drain(self.config.actor.drain_s)
             self._halt.set()
             sender.join(timeout=5)

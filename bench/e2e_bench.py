@@ -1,0 +1,247 @@
+"""``tfd bench e2e``: the distributed system against its parts, in one run.
+
+- Actors: env steps/s of 1 and then 2 ``tfd actor`` processes stepping through a real
+  ``tfd replay`` (acknowledged inserts, rate limiter off), each against the bare simulator loop
+  (``MultiRobotEnv.step`` with random actions, no policy, no network) measured in this process.
+- Learner: updates/s on batches prefetched from the replay service against updates on resident
+  tensors, alternating one update at a time.
+- Weights: a full-size network published on ``tfd/<run>/weights`` until every actor's status
+  reports it applied (the status is polled every few milliseconds).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from bench.learner_bench import resident_batch
+from bench.replay_bench import _chunks, render_frames
+from common.bus import Prefetcher, ReplayClient, session_config
+from common.codec import compress
+from common.config import Config, NetworkConfig
+from common.model import build, weights_to_bytes
+from common.wire import Keys, Stats, Weights, decode, encode
+from services.actor.env import MultiRobotEnv
+from services.learner.update import Learner
+
+RUN = "bench-e2e"
+
+
+@dataclass
+class E2EBench:
+    bare_steps_per_s: float
+    actor_steps_per_s: dict[str, list[float]]  # "1" / "2" actors -> each actor's rate
+    actor_ratio: dict[str, float]  # the slowest actor / bare
+    learner_fed_updates_per_s: float
+    learner_resident_updates_per_s: float
+    learner_ratio: float
+    weights_ms: list[float]  # publish -> applied by every actor, per trial
+    weights_bytes: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "services.cli", *args]
+
+
+def _common(root: str, port: int) -> list[str]:
+    return ["--set", f"run.name={RUN}", "--set", f"run.root_dir={root}",
+            "--set", f"network.connect=tcp/127.0.0.1:{port}"]  # fmt: skip
+
+
+def bare_rate(config: Config, steps: int) -> float:
+    env = MultiRobotEnv(config.world, config.reward)
+    rng = np.random.default_rng(0)
+    try:
+        env.reset(seed=0)
+        start = time.perf_counter()
+        for _ in range(steps):
+            if not env.agents:
+                env.reset()
+            env.step({a: int(rng.integers(3)) for a in env.agents})
+        return steps / (time.perf_counter() - start)
+    finally:
+        env.close()
+
+
+def _status(s: zenoh.Session, key: str) -> Stats | None:
+    for reply in s.get(key, timeout=2):
+        if reply.ok is not None:
+            return decode(reply.ok.payload.to_bytes(), Stats)
+    return None
+
+
+def _wait_alive(s: zenoh.Session, key: str, timeout: float = 60) -> None:
+    deadline = time.monotonic() + timeout
+    while not any(r.ok for r in s.liveliness().get(key, timeout=1)):
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"bench e2e: {key} never came up")
+        time.sleep(0.1)
+
+
+def actors_rates(
+    config_args: list[str], root: str, port: int, actors: int, steps: int
+) -> list[float]:
+    procs = [
+        subprocess.Popen(
+            _cli(
+                "actor", "--id", str(k), "--steps", str(steps), *config_args, *_common(root, port)
+            ),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+        )
+        for k in range(actors)
+    ]
+    rates = []
+    for p in procs:
+        out, _ = p.communicate(timeout=600)
+        counters = json.loads(out.decode().strip().splitlines()[-1])
+        rates.append(counters["env_steps"] / counters["stepping_s"])
+    return rates
+
+
+def say(msg: str) -> None:
+    print(f"bench e2e: {msg}", file=sys.stderr, flush=True)
+
+
+def run(config: Config, config_args: list[str], steps: int = 300, updates: int = 30) -> E2EBench:
+    root = tempfile.mkdtemp(prefix="tfd-bench-e2e-")
+    port = _port()
+    say(f"bare simulator loop, {steps} steps")
+    bare = bare_rate(config, steps)
+    replay_args = [
+        *config_args, "--set", f"run.name={RUN}", "--set", f"run.root_dir={root}",
+        "--set", f"network.listen=tcp/127.0.0.1:{port}", "--set", "replay.samples_per_insert=-1",
+        "--set", "replay.min_size_transitions=1000",
+    ]  # fmt: skip
+    replay = subprocess.Popen(
+        _cli("replay", *replay_args), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    try:
+        conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))
+        with zenoh.open(conf) as s:
+            keys = Keys(RUN)
+            _wait_alive(s, keys.alive("replay"))
+            rates: dict[str, list[float]] = {}
+            for n in (1, 2):
+                say(f"{n} actor(s) through the replay, {steps} steps each")
+                rates[str(n)] = actors_rates(config_args, root, port, n, steps)
+            say("learner: batches from the replay vs resident tensors")
+            client = ReplayClient(s, keys, timeout_s=30)
+            frames = render_frames(config, 2000)
+            blobs = [
+                (compress(t, config.replay.codec), compress(f, config.replay.codec))
+                for t, f in frames
+            ]
+            for chunk in _chunks(blobs, 100, actor=99):
+                client.insert(chunk)
+            lc = config.learner
+            learner = Learner(lc)
+            prefetch = Prefetcher(
+                client.sample, lc.batch_size, lc.gamma, config.world.image_px, config.replay.codec,
+                lc.prefetch_depth, lc.batches_per_request,
+            )  # fmt: skip
+            resident = resident_batch(lc.batch_size)
+            fed_s = bare_s = 0.0
+            try:
+                learner.update(prefetch.next(timeout_s=60))
+                for _ in range(updates):
+                    t0 = time.perf_counter()
+                    learner.update(prefetch.next(timeout_s=60))
+                    t1 = time.perf_counter()
+                    learner.update(resident)
+                    fed_s += t1 - t0
+                    bare_s += time.perf_counter() - t1
+            finally:
+                prefetch.close()
+            say("weights: publish -> applied by every actor")
+            weights_ms, size = _weights_latency(s, keys, config, config_args, root, port)
+    finally:
+        replay.send_signal(signal.SIGTERM)
+        replay.wait(timeout=60)
+    return E2EBench(
+        bare, rates, {k: min(v) / bare for k, v in rates.items()},
+        updates / fed_s, updates / bare_s, bare_s / fed_s, weights_ms, size,
+    )  # fmt: skip
+
+
+def _weights_latency(
+    s: zenoh.Session,
+    keys: Keys,
+    config: Config,
+    config_args: list[str],
+    root: str,
+    port: int,
+    trials: int = 5,
+) -> tuple[list[float], int]:
+    procs = [
+        subprocess.Popen(
+            _cli("actor", "--id", str(10 + k), *config_args, *_common(root, port)),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        for k in range(2)
+    ]
+    try:
+        for k in range(2):
+            _wait_alive(s, keys.alive("actor", 10 + k))
+        pub = s.declare_publisher(keys.weights, congestion_control=zenoh.CongestionControl.BLOCK)
+        tensors = weights_to_bytes(build(config.learner.variant))
+        out = []
+        for version in range(1, trials + 1):
+            payload = encode(Weights(1000 + version, 0, config.learner.variant, tensors))
+            start = time.perf_counter()
+            pub.put(payload)
+            pending = {10, 11}
+            while pending and time.perf_counter() - start < 30:
+                for k in list(pending):
+                    st = _status(s, keys.status("actor", k))
+                    if st is not None and st.values["weights_version"] >= 1000 + version:
+                        pending.discard(k)
+            out.append(1000 * (time.perf_counter() - start))
+            time.sleep(0.5)
+        return out, len(payload)
+    finally:
+        for p in procs:
+            p.send_signal(signal.SIGTERM)
+        for p in procs:
+            p.wait(timeout=60)
+
+
+def format_report(r: E2EBench) -> str:
+    lines = [f"bare simulator loop: {r.bare_steps_per_s:.1f} env steps/s"]
+    for n, rates in r.actor_steps_per_s.items():
+        each = ", ".join(f"{x:.1f}" for x in rates)
+        lines.append(
+            f"{n} actor(s): {each} env steps/s; slowest / bare {r.actor_ratio[n]:.3f} "
+            "(target >= 0.85)"
+        )
+    lines.append(
+        f"learner: {r.learner_fed_updates_per_s:.2f} updates/s fed by the replay vs "
+        f"{r.learner_resident_updates_per_s:.2f} on resident tensors: "
+        f"ratio {r.learner_ratio:.3f} (target >= 0.9)"
+    )
+    ms = ", ".join(f"{x:.0f}" for x in r.weights_ms)
+    lines.append(
+        f"weights ({r.weights_bytes / 1e6:.1f} MB) publish -> applied by both actors: {ms} ms "
+        "(target <= 100)"
+    )
+    return "\n".join(lines)
