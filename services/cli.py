@@ -192,7 +192,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         world = _resolve(args).world
     result = evaluate(net, world, saved.reward, args.episodes, args.epsilon, args.seed)
     if args.json:
-        print(json.dumps(result.as_dict()))
+        labels = {"variant": saved.learner.variant, "robots": world.num_robots}
+        print(json.dumps({**result.as_dict(), **labels, "checkpoint": str(args.checkpoint)}))
     else:
         print(
             f"{result.successes} successes out of {result.episodes} episodes "
@@ -200,6 +201,15 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         )
         print("cumulative: " + " ".join(str(n) for n in result.cumulative))
     return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from services.report.command import report
+
+    if not args.runs and not args.eval:
+        print("tfd report: give at least one RUN_DIR or --eval FILE", file=sys.stderr)
+        return 2
+    return report(args.runs, args.eval, args.out, args.json, sys.stdout, sys.stderr)
 
 
 def _cmd_bench_learner(args: argparse.Namespace) -> int:
@@ -421,9 +431,56 @@ def _add_eval(sub: Subparsers) -> None:
     ev.add_argument("--episodes", type=int, default=100, help="test episodes (default 100)")
     ev.add_argument("--epsilon", type=float, default=0.01, help="exploration (default 0.01)")
     ev.add_argument("--seed", type=int, default=1_000_000, help="seed of the start poses")
-    ev.add_argument("--json", action="store_true", help="print successes, episodes, cumulative")
+    ev.add_argument(
+        "--json", action="store_true",
+        help="print one JSON object: successes, episodes, cumulative, variant, robots, checkpoint",
+    )  # fmt: skip
     _add_config_args(ev)
     ev.set_defaults(func=_cmd_eval)
+
+
+REPORT_HELP = """\
+Definitions (SPEC §6). Episodes are ordered by their `episode` field; k is a 0-based position.
+  number of successes at k: successful episodes among positions k-99 .. k (fewer at the start).
+  Max: its largest value over the run.
+  Avg, Var: mean and population variance (ddof 0) of the number of successes over the 1,000
+    episodes centred on the FIRST position m of Max: positions [m-500, m+500) intersected with
+    the run's range [0, n) (500 before m, m itself, 499 after).
+Written to --out: table1.md (Table 1, one row per run, beside the paper's figures where the paper
+has that variant and robot count), fig6-<run>.png per run (score per episode and its trailing
+1,000-episode average; the number of successes with the Avg/Var window shaded), fig7.png (every
+run's number of successes), fig8.png (cumulative test successes from each --eval file).
+A malformed line of episodes.jsonl (also an unfinished last line of a run still being written)
+is reported as FILE:LINE and skipped. A run that cannot be read (no episodes.jsonl, no episodes)
+is named on stderr, the others are still reported, and the exit code is 2.
+Example: tfd report runs/paper-3-* --out report/ --eval eval-tfdueling.json eval-tfddqn.json
+"""
+
+
+def _add_report(sub: Subparsers) -> None:
+    report = sub.add_parser(
+        "report",
+        help="Table 1 and Fig. 6-8 of the paper from run records and tfd eval --json files",
+        description="Read RUN_DIR/episodes.jsonl (and RUN_DIR/config.toml for the variant and\n"
+        "the robots) of each run, print Table 1 as Markdown beside the paper's figures, and\n"
+        "write it with the PNG figures to --out. Works on a run that is still going.",
+        epilog=REPORT_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    report.add_argument("runs", nargs="*", metavar="RUN_DIR", help="run directories (runs/<run>)")
+    report.add_argument(
+        "--out", type=Path, default=Path("report"), metavar="DIR",
+        help="folder for table1.md and the figures (default: report/, created)",
+    )  # fmt: skip
+    report.add_argument(
+        "--json", action="store_true",
+        help='print {RUN_DIR: {"max", "avg", "var", "episodes", ...}} instead of the table',
+    )  # fmt: skip
+    report.add_argument(
+        "--eval", nargs="+", default=[], metavar="FILE.json",
+        help="tfd eval --json outputs for Fig. 8 (give them after the run directories)",
+    )  # fmt: skip
+    report.set_defaults(func=_cmd_report)
 
 
 def _add_bench(sub: Subparsers) -> None:
@@ -528,6 +585,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_learner(sub)
     _add_train(sub)
     _add_eval(sub)
+    _add_report(sub)
     _add_bench(sub)
     return parser
 

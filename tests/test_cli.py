@@ -25,6 +25,7 @@ from tests.conftest import tfd
         ("bench", "env"),
         ("bench", "learner"),
         ("bench", "learn"),
+        ("report",),
     ],
 )
 def test_help_of_every_command(args: tuple[str, ...]) -> None:
@@ -62,6 +63,25 @@ def test_config_show_and_presets() -> None:
     assert "num_robots = 3" in out.stdout and 'variant = "tdueling"' in out.stdout
     listing = tfd("config", "presets").stdout
     assert all(name in listing for name in ("paper-2", "paper-3", "paper-4", "smoke"))
+    assert "paper-4-tfdueling Table 1, Fig. 6(c, f), Fig. 8: TFDueling with 4 robots" in listing
+
+
+def test_eval_json_names_variant_robots_and_checkpoint(tmp_path: Path) -> None:
+    from common import config as cfgmod
+    from services.learner import checkpoint
+    from services.learner.update import Learner
+
+    saved = cfgmod.load(preset="smoke", overrides=["learner.variant=tfddqn"])
+    path = tmp_path / "untrained.safetensors"
+    checkpoint.save(path, Learner(saved.learner), {"global_step": 0}, cfgmod.to_toml(saved))
+    # the world evaluated is the --set one (2 robots), not the checkpoint's (1 robot)
+    world = ["--preset", "smoke", "--set", "world.num_robots=2", "--set", "world.max_steps=5"]
+    out = tfd("eval", "--checkpoint", str(path), "--episodes", "2", "--json", *world)
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    assert (data["variant"], data["robots"], data["checkpoint"]) == ("tfddqn", 2, str(path))
+    assert data["episodes"] == 2 and len(data["cumulative"]) == 2
+    assert data["successes"] == data["cumulative"][-1]
 
 
 def test_bench_env_json_shape() -> None:

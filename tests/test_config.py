@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -48,6 +49,33 @@ def test_paper_presets_change_nothing_but_the_robot_count() -> None:
         assert (c.reward, c.replay, c.learner, c.exploration) == (
             Config().reward, Config().replay, Config().learner, Config().exploration
         )  # fmt: skip
+
+
+# SPEC §6: Table 1 and Fig. 6 (2, 3, 4 robots x three networks), Fig. 7 (3 robots, one stream)
+TABLE1 = [(n, v) for n in (2, 3, 4) for v in ("tfdqn", "tfddqn", "tfdueling")]
+EXPERIMENTS = [*TABLE1, (3, "tdueling"), (3, "fdueling")]
+
+
+def test_every_experiment_of_the_paper_has_a_preset() -> None:
+    experiments = {f"paper-{n}-{variant}" for n, variant in EXPERIMENTS}
+    paper = {name for name in cfgmod.preset_names() if name.startswith("paper-")}
+    assert paper == experiments | {"paper-2", "paper-3", "paper-4"}
+
+
+@pytest.mark.parametrize("robots,variant", EXPERIMENTS)
+def test_experiment_presets_differ_from_paper_n_only_in_name_and_variant(
+    robots: int, variant: str
+) -> None:
+    name = f"paper-{robots}-{variant}"
+    c = cfgmod.load(preset=name)
+    assert (c.run.name, c.world.num_robots, c.learner.variant) == (name, robots, variant)
+    base = cfgmod.load(preset=f"paper-{robots}")
+    assert c == dataclasses.replace(
+        base,
+        run=dataclasses.replace(base.run, name=name),
+        learner=dataclasses.replace(base.learner, variant=c.learner.variant),
+    )
+    assert cfgmod.read_preset_text(name).startswith("# ")  # says which experiment it is
 
 
 def test_smoke_preset_is_small() -> None:
@@ -118,7 +146,8 @@ def test_bad_file_names_file_and_key(tmp_path: Path) -> None:
 
 def test_unknown_preset_lists_the_known_ones() -> None:
     with pytest.raises(
-        ConfigError, match=r"unknown preset 'paper-9'.*paper-2, paper-3, paper-4, smoke"
+        ConfigError,
+        match=r"unknown preset 'paper-9'; available: paper-2, paper-2-tfddqn, .*, smoke",
     ):
         cfgmod.load(preset="paper-9")
 

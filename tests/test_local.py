@@ -54,6 +54,8 @@ def test_train_writes_the_run_record_and_resumes(tmp_path: Path) -> None:
     result = json.loads(ev.stdout)
     assert result["episodes"] == 3 and len(result["cumulative"]) == 3
     assert result["successes"] == result["cumulative"][-1]
+    assert (result["variant"], result["robots"]) == ("tfdueling", 1)
+    assert result["checkpoint"] == str(run / checkpoint.FILENAME)
 
 
 def test_eval_of_a_bad_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
