@@ -1,11 +1,12 @@
 # The two commands a newcomer needs: `make run` and `make test`. Both create the virtual
-# environment on first use; nothing outside this folder is installed.
+# environment on first use. `make test` also installs Debian's chromium when it is missing (the
+# viewer test loads the web viewer in a real headless browser); nothing else outside this folder.
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test lint typecheck pytest preview bench clean
+.PHONY: run test lint typecheck pytest browser preview bench clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python >= 3.11 is required (set PYTHON=...)")'
@@ -14,7 +15,8 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	@touch $(STAMP)
 
-## Start the system: router, replay, learner and 2 actors under supervisord (Ctrl-C stops it).
+## Start the system: router, replay, learner, 2 actors and the viewer under supervisord
+## (Ctrl-C stops it; the live view's address is printed at start).
 run: $(STAMP)
 	$(BIN)/tfd up
 
@@ -32,8 +34,16 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-pytest: $(STAMP)
+pytest: $(STAMP) browser
 	$(BIN)/pytest
+
+## A headless browser for the viewer test: Debian's chromium, installed when missing.
+browser:
+	@command -v chromium >/dev/null || command -v chromium-browser >/dev/null || { \
+	  echo "installing chromium (apt-get) for the viewer test"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq chromium >/dev/null; }
 
 bench: $(STAMP)
 	$(BIN)/tfd bench env

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal, TypeVar, cast, get_args, get_origin, get_type_hints
+from urllib.parse import quote
 
 T = TypeVar("T")
 
@@ -317,6 +318,9 @@ class ActorConfig(Section):
     drain_s: float = knob(
         5.0, "On stop, how long the actor still tries to deliver its buffered chunks."
     )
+    image_period_s: float = knob(
+        1.0, "Seconds between observation images sent to the viewer (0: never)."
+    )
 
     def validate(self) -> None:
         self._require(self.actors >= 1, "actors", ">= 1")
@@ -325,6 +329,7 @@ class ActorConfig(Section):
         self._require(self.retry_s > 0, "retry_s", "> 0")
         self._require(self.torch_threads >= 1, "torch_threads", ">= 1")
         self._require(self.drain_s >= 0, "drain_s", ">= 0")
+        self._require(self.image_period_s >= 0, "image_period_s", ">= 0")
 
 
 @dataclass(frozen=True)
@@ -345,6 +350,45 @@ class NetworkConfig(Section):
 
 
 @dataclass(frozen=True)
+class ViewerConfig(Section):
+    """The Rerun viewer service (``tfd viewer``, started by ``tfd up``)."""
+
+    section_name = "viewer"
+    enabled: bool = knob(True, "Whether `tfd up` starts the viewer.")
+    host: str = knob("127.0.0.1", "Address the web viewer and its data port listen on.")
+    web_port: int = knob(9090, "HTTP port of the Rerun web viewer page.")
+    grpc_port: int = knob(9876, "Port the browser reads the data from (Rerun gRPC).")
+    memory_limit: str = knob(
+        "1GiB", "Data the viewer keeps for the browser; older data is dropped beyond it."
+    )
+    pose_hz: float = knob(
+        10.0, "Most pose updates drawn per actor per second (trajectories keep every step)."
+    )
+    poll_s: float = knob(2.0, "Seconds between reads of the services' figures for the plots.")
+    queue_messages: int = knob(
+        10_000, "Telemetry messages waiting to be drawn; beyond it new ones are dropped."
+    )
+
+    def validate(self) -> None:
+        for name in ("web_port", "grpc_port"):
+            self._require(1 <= getattr(self, name) <= 65535, name, "a port number")
+        self._require(self.web_port != self.grpc_port, "grpc_port", "different from web_port")
+        self._require(self.pose_hz > 0, "pose_hz", "> 0")
+        self._require(self.poll_s > 0, "poll_s", "> 0")
+        self._require(self.queue_messages >= 1, "queue_messages", ">= 1")
+
+    @property
+    def data_url(self) -> str:
+        """Where the browser reads the data from (Rerun's gRPC proxy)."""
+        return f"rerun+http://{self.host}:{self.grpc_port}/proxy"
+
+    @property
+    def url(self) -> str:
+        """The address a person opens: the web viewer page, told where the data is."""
+        return f"http://{self.host}:{self.web_port}/?url={quote(self.data_url, safe=':/')}"
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration of a run, one attribute per TOML section."""
 
@@ -356,6 +400,7 @@ class Config:
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
     actor: ActorConfig = field(default_factory=ActorConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
+    viewer: ViewerConfig = field(default_factory=ViewerConfig)
 
 
 def section_types() -> dict[str, type[Section]]:

@@ -29,7 +29,7 @@ import numpy.typing as npt
 
 from common.batch import Sample
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: poses carry movers and targets; frames for the viewer
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_FRAME_BYTES = 64 * 1024
 MAX_SAMPLE_ROWS = 4096
@@ -93,6 +93,10 @@ class Keys:
     @property
     def telemetry_episodes(self) -> str:
         return f"{self.prefix}/telemetry/episodes"
+
+    @property
+    def telemetry_frames(self) -> str:
+        return f"{self.prefix}/telemetry/frames"
 
     def status(self, service: str, ident: int | str = 0) -> str:
         return f"{self.prefix}/status/{service}/{ident}"
@@ -170,12 +174,28 @@ class Weights:
 
 @dataclass(frozen=True)
 class Poses:
-    """Telemetry, fire-and-forget: one actor's robot poses after a step."""
+    """Telemetry, fire-and-forget: one actor's world after a reset or a step.
+
+    ``step`` is the actor's env-step count; the first message of an episode holds its start.
+    """
 
     actor: int
     episode: int
     step: int
-    poses: npt.NDArray[np.float32]  # [N, 3] x, y, heading
+    poses: npt.NDArray[np.float32]  # [N, 3] robots: x, y, heading (rad)
+    movers: npt.NDArray[np.float32]  # [M, 3] moving obstacles: x, y, direction (rad)
+    targets: npt.NDArray[np.float32]  # [N, 2] target centres
+
+
+@dataclass(frozen=True)
+class Frames:
+    """Telemetry, fire-and-forget: the single frames each robot saw at ``step`` (for a person)."""
+
+    actor: int
+    episode: int
+    step: int
+    top: npt.NDArray[np.uint8]  # [N, H, W] grayscale
+    fpv: npt.NDArray[np.uint8]  # [N, H, W]
 
 
 @dataclass(frozen=True)
@@ -207,6 +227,7 @@ Message = (
     | Stats
     | Weights
     | Poses
+    | Frames
     | EpisodeEnd
     | ErrorReply
 )
@@ -219,6 +240,7 @@ KINDS: dict[type[Any], str] = {
     Stats: "stats",
     Weights: "weights",
     Poses: "poses",
+    Frames: "frames",
     EpisodeEnd: "episode",
     ErrorReply: "error",
 }
@@ -255,7 +277,11 @@ def encode(msg: Message) -> bytes:
         body |= {"ids": _array(msg.ids), "priorities": _array(msg.priorities)}
     elif isinstance(msg, Poses):
         body |= {"actor": msg.actor, "episode": msg.episode, "step": msg.step}
-        body["poses"] = _array(msg.poses.astype(np.float32))
+        for name in ("poses", "movers", "targets"):
+            body[name] = _array(getattr(msg, name).astype(np.float32))
+    elif isinstance(msg, Frames):
+        body |= {"actor": msg.actor, "episode": msg.episode, "step": msg.step}
+        body |= {"top": _array(msg.top), "fpv": _array(msg.fpv)}
     else:
         body |= msg.__dict__
     packed: bytes = msgpack.packb(body, use_bin_type=True)
@@ -410,6 +436,25 @@ def _sample_request(r: _Reader) -> SampleRequest:
     return SampleRequest(batch, r.integer("timeout_ms"))
 
 
+def _poses(r: _Reader) -> Poses:
+    poses = r.array("poses", "<f4", (None, 3))
+    msg = Poses(
+        r.integer("actor"), r.integer("episode"), r.integer("step"), poses,
+        r.array("movers", "<f4", (None, 3)), r.array("targets", "<f4", (len(poses), 2)),
+    )  # fmt: skip
+    if not all(np.isfinite(a).all() for a in (msg.poses, msg.movers, msg.targets)):
+        raise WireError("field", "poses: not finite")
+    return msg
+
+
+def _frames(r: _Reader) -> Frames:
+    top = r.array("top", "u1", (None, None, None))
+    return Frames(
+        r.integer("actor"), r.integer("episode"), r.integer("step"), top,
+        r.array("fpv", "u1", top.shape),
+    )  # fmt: skip
+
+
 _PARSERS: dict[str, Callable[[_Reader], Message]] = {
     "chunk": _chunk,
     "sample": _sample,
@@ -433,12 +478,8 @@ _PARSERS: dict[str, Callable[[_Reader], Message]] = {
         r.integer("steps"),
         r.integer("global_step"),
     ),
-    "poses": lambda r: Poses(
-        r.integer("actor"),
-        r.integer("episode"),
-        r.integer("step"),
-        r.array("poses", "<f4", (None, 3)),
-    ),
+    "poses": _poses,
+    "frames": _frames,
 }
 
 

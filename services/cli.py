@@ -65,9 +65,11 @@ def _cmd_config_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_config_presets(args: argparse.Namespace) -> int:
-    for name in cfgmod.preset_names():
+    names = cfgmod.preset_names()
+    width = max(len(n) for n in names)
+    for name in names:
         first = cfgmod.read_preset_text(name).splitlines()[0].lstrip("# ")
-        print(f"{name:10} {first}")
+        print(f"{name:{width}}  {first}")
     return 0
 
 
@@ -131,6 +133,18 @@ def _cmd_learner(args: argparse.Namespace) -> int:
     return node.main(_resolve(args), args.updates)
 
 
+def _cmd_viewer(args: argparse.Namespace) -> int:
+    from services.viewer import node
+
+    _log_to_stderr()
+    if args.no_serve and args.save is None:
+        print(
+            "tfd viewer: --no-serve needs --save FILE.rrd (else nothing is kept)", file=sys.stderr
+        )
+        return 2
+    return node.main(_resolve(args), args.save, not args.no_serve, args.seconds)
+
+
 def _cmd_router(args: argparse.Namespace) -> int:
     from services import up
 
@@ -190,7 +204,19 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     world = saved.world
     if args.preset or args.config or args.overrides:
         world = _resolve(args).world
-    result = evaluate(net, world, saved.reward, args.episodes, args.epsilon, args.seed)
+    recorder = None
+    if args.record is not None:
+        from services.viewer.recorder import RunRecorder
+
+        recorder = RunRecorder.to_file(args.record, world, f"eval-{args.checkpoint.stem}")
+    try:
+        result = evaluate(
+            net, world, saved.reward, args.episodes, args.epsilon, args.seed, recorder=recorder
+        )
+    finally:
+        if recorder is not None:
+            recorder.close()
+            print(f"tfd eval: recorded to {args.record}", file=sys.stderr)
     if args.json:
         labels = {"variant": saved.learner.variant, "robots": world.num_robots}
         print(json.dumps({**result.as_dict(), **labels, "checkpoint": str(args.checkpoint)}))
@@ -357,6 +383,29 @@ def _add_learner(sub: Subparsers) -> None:
     learner.set_defaults(func=_cmd_learner)
 
 
+def _add_viewer(sub: Subparsers) -> None:
+    viewer = sub.add_parser(
+        "viewer",
+        help="the live view: the run's telemetry drawn in Rerun's web viewer",
+        description="Subscribe to the run's telemetry (robot poses, moving obstacles, targets, "
+        "observation images, episode results) and the services' figures, and draw them in "
+        "Rerun: each actor's arena with trajectories, the images, and plots of score, "
+        "successes in the last 100 episodes, length, collisions, learner loss, mean Q, "
+        "updates/s, replay size and rates, actor steps/s and weights lag. Serves the web viewer "
+        "on viewer.web_port (data on viewer.grpc_port) and prints the address to open. "
+        "`tfd up` starts it.",
+    )
+    viewer.add_argument(
+        "--save", type=Path, metavar="FILE.rrd", help="also record everything to this file"
+    )
+    viewer.add_argument(
+        "--no-serve", action="store_true", help="do not serve the web viewer (needs --save)"
+    )
+    viewer.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds")
+    _add_config_args(viewer)
+    viewer.set_defaults(func=_cmd_viewer)
+
+
 def _add_system(sub: Subparsers) -> None:
     up = sub.add_parser(
         "up",
@@ -431,6 +480,10 @@ def _add_eval(sub: Subparsers) -> None:
     ev.add_argument("--episodes", type=int, default=100, help="test episodes (default 100)")
     ev.add_argument("--epsilon", type=float, default=0.01, help="exploration (default 0.01)")
     ev.add_argument("--seed", type=int, default=1_000_000, help="seed of the start poses")
+    ev.add_argument(
+        "--record", type=Path, metavar="FILE.rrd",
+        help="record the test episodes for Rerun (poses each step, images, results)",
+    )  # fmt: skip
     ev.add_argument(
         "--json", action="store_true",
         help="print one JSON object: successes, episodes, cumulative, variant, robots, checkpoint",
@@ -583,6 +636,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_replay(sub)
     _add_actor(sub)
     _add_learner(sub)
+    _add_viewer(sub)
     _add_train(sub)
     _add_eval(sub)
     _add_report(sub)

@@ -10,7 +10,7 @@ import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TextIO
+from typing import Protocol, TextIO
 
 import numpy as np
 
@@ -19,11 +19,36 @@ from common.config import RewardConfig, WorldConfig
 from common.exploration import epsilon_greedy
 from common.framestack import RobotStacks
 from common.model import QNetwork, build
+from common.wire import EpisodeEnd, Frames, Poses
 from services.actor.env import MultiRobotEnv
 from services.learner.checkpoint import load_network, read_info
 from services.learner.update import q_values
 
 EVAL_SEED = 1_000_000  # far from the training episodes' seeds
+FRAMES_EVERY_STEPS = 10  # observation images in a recording
+
+
+class Recorder(Protocol):
+    """What ``--record`` draws with (``services.viewer.recorder.RunRecorder``)."""
+
+    def on_poses(self, msg: Poses) -> None: ...
+    def on_frames(self, msg: Frames) -> None: ...
+    def on_episode(self, msg: EpisodeEnd) -> None: ...
+
+
+def _record_step(
+    recorder: Recorder, env: MultiRobotEnv, obs: dict[str, dict[str, np.ndarray]], k: int, t: int
+) -> None:
+    f32 = np.float32
+    recorder.on_poses(
+        Poses(0, k, t, env.robot_poses.astype(f32), env.moving_obstacle_poses.astype(f32),
+              env.target_positions.astype(f32))
+    )  # fmt: skip
+    if t % FRAMES_EVERY_STEPS == 0:
+        agents = env.possible_agents
+        top = np.stack([obs[a]["top"] for a in agents])
+        fpv = np.stack([obs[a]["fpv"] for a in agents])
+        recorder.on_frames(Frames(0, k, t, top, fpv))
 
 
 @dataclass
@@ -53,8 +78,10 @@ def evaluate(
     eps: float,
     seed: int = EVAL_SEED,
     out: TextIO | None = sys.stderr,
+    recorder: Recorder | None = None,
 ) -> EvalResult:
-    """Run ``episodes`` test episodes; ``net=None`` is the uniform-random policy."""
+    """Run ``episodes`` test episodes; ``net=None`` is the uniform-random policy. With a
+    ``recorder``, every pose, some frames and each episode's end are drawn (``--record``)."""
     env = MultiRobotEnv(world, reward)
     rng = np.random.default_rng(seed)
     agents = env.possible_agents
@@ -64,7 +91,10 @@ def evaluate(
         for k in range(episodes):
             obs, _ = env.reset(seed=seed + k)
             stacks.reset(obs)
-            score, success, steps = 0.0, False, 0
+            score, success, steps, collisions = 0.0, False, 0, 0
+            total_steps = sum(result.steps)
+            if recorder is not None:
+                _record_step(recorder, env, obs, k, total_steps)
             while env.agents:
                 if net is None:
                     q = np.zeros((len(agents), 3), np.float32)
@@ -77,12 +107,20 @@ def evaluate(
                 stacks.push(obs)
                 score += sum(rewards.values())
                 success = bool(infos[agents[0]]["success"])
+                collisions = int(infos[agents[0]]["collisions"])
                 steps += 1
+                if recorder is not None:
+                    _record_step(recorder, env, obs, k, total_steps + steps)
             result.episodes += 1
             result.successes += int(success)
             result.cumulative.append(result.successes)
             result.scores.append(score)
             result.steps.append(steps)
+            if recorder is not None:
+                end = EpisodeEnd(
+                    0, k, len(agents), score, success, collisions, steps, total_steps + steps
+                )
+                recorder.on_episode(end)
             if out is not None and (k + 1) % 10 == 0:
                 print(
                     f"eval: {k + 1}/{episodes} episodes, {result.successes} successes",

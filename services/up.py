@@ -72,14 +72,18 @@ class Service:
     priority: int
 
 
-def services(role: str, actors: int, first_actor: int, router: str) -> list[Service]:
-    """What runs on this host: everything (``all``) or only actors."""
+def services(
+    role: str, actors: int, first_actor: int, router: str, viewer: bool = True
+) -> list[Service]:
+    """What runs on this host: everything (``all``, with the viewer if asked) or only actors."""
     connect = ["--set", f"network.connect={router}"]
     out: list[Service] = []
     if role == "all":
         out.append(Service("router", ["router", "--set", f"network.listen={router}"], 10))
         out.append(Service("replay", ["replay", *connect], 20))
         out.append(Service("learner", ["learner", *connect], 30))
+        if viewer:
+            out.append(Service("viewer", ["viewer", *connect], 50))
     for k in range(actors):
         ident = first_actor + k
         out.append(Service(f"actor-{ident}", ["actor", "--id", str(ident), *connect], 40))
@@ -95,7 +99,7 @@ def write_supervisor_config(
     config_file = run_dir / "config.toml"
     config_file.write_text(to_toml(config))
     parts = [HEADER.format(dir=run_dir)]
-    for svc in services(role, actors, first_actor, router):
+    for svc in services(role, actors, first_actor, router, config.viewer.enabled):
         argv = [sys.executable, "-m", "services.cli", *svc.args, "--config", str(config_file)]
         parts.append(
             PROGRAM.format(
@@ -114,9 +118,11 @@ def write_supervisor_config(
 def up(config: Config, role: str, actors: int, first_actor: int, router: str) -> int:
     """Replace this process with supervisord running the run's services in the foreground."""
     path = write_supervisor_config(config, role, actors, first_actor, router)
-    print(f"tfd up: {len(services(role, actors, first_actor, router))} services of run "
-          f"{config.run.name!r}; logs in {path.parent / 'logs'}; Ctrl-C stops them all",
-          file=sys.stderr, flush=True)  # fmt: skip
+    count = len(services(role, actors, first_actor, router, config.viewer.enabled))
+    print(f"tfd up: {count} services of run {config.run.name!r}; logs in {path.parent / 'logs'}; "
+          "Ctrl-C stops them all", file=sys.stderr, flush=True)  # fmt: skip
+    if role == "all" and config.viewer.enabled:
+        print(f"tfd up: live view at {config.viewer.url}", file=sys.stderr, flush=True)
     os.execv(
         sys.executable, [sys.executable, "-m", "supervisor.supervisord", "-n", "-c", str(path)]
     )
@@ -193,6 +199,9 @@ def format_status(s: dict[str, Any]) -> str:
     if "learner" in s:
         ln = s["learner"]
         lines.append(f"learner: updates {ln['updates']}, weights v{ln['weights_version']}")
+    if "viewer" in s:
+        v = s["viewer"]
+        lines.append(f"viewer: {v['drawn']} messages drawn, {v['dropped']} dropped")
     for a in s["actors"]:
         lines.append(
             f"actor {a['id']}: {a['env_steps']} env steps ({a['steps_per_s']:.1f}/s), "

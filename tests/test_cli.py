@@ -63,7 +63,9 @@ def test_config_show_and_presets() -> None:
     assert "num_robots = 3" in out.stdout and 'variant = "tdueling"' in out.stdout
     listing = tfd("config", "presets").stdout
     assert all(name in listing for name in ("paper-2", "paper-3", "paper-4", "smoke"))
-    assert "paper-4-tfdueling Table 1, Fig. 6(c, f), Fig. 8: TFDueling with 4 robots" in listing
+    line = next(ln for ln in listing.splitlines() if ln.startswith("paper-4-tfdueling "))
+    assert line.split(maxsplit=1)[1] == "Table 1, Fig. 6(c, f), Fig. 8: TFDueling with 4 robots"
+    assert len({ln.index(ln.split()[1]) for ln in listing.splitlines()}) == 1  # one column
 
 
 def test_eval_json_names_variant_robots_and_checkpoint(tmp_path: Path) -> None:

@@ -33,6 +33,7 @@ def test_the_whole_stack_trains_restarts_a_killed_actor_and_stops_cleanly(tmp_pa
         f"run.root_dir={tmp_path}", "replay.min_size_transitions=200",
         "learner.publish_every_updates=5", "learner.batch_size=8",
         "learner.batches_per_request=2", "actor.chunk_steps=16",
+        f"viewer.web_port={free_port()}", f"viewer.grpc_port={free_port()}",
     ]  # fmt: skip
     args = ["up", "--preset", "smoke", "--actors", "2", "--run", RUN, "--connect", endpoint]
     for item in overrides:
@@ -53,7 +54,7 @@ def test_the_whole_stack_trains_restarts_a_killed_actor_and_stops_cleanly(tmp_pa
                 and s.get("learner", {}).get("updates", 0) > 0
                 and len(s["actors"]) == 2
                 and all(a["weights_version"] >= 1 for a in s["actors"])
-                and set(s["alive"]) == {"replay/0", "learner/0", "actor/0", "actor/1"}
+                and set(s["alive"]) == {"replay/0", "learner/0", "actor/0", "actor/1", "viewer/0"}
             ),
             240,
             "the stack did not train with all its services alive on learned weights",
@@ -75,6 +76,10 @@ def test_the_whole_stack_trains_restarts_a_killed_actor_and_stops_cleanly(tmp_pa
         )
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=90) == 0
+        said = log.read_text()
+        web, grpc = config.viewer.web_port, config.viewer.grpc_port
+        url = f"http://127.0.0.1:{web}/?url=rerun%2Bhttp://127.0.0.1:{grpc}/proxy"
+        assert f"live view at {url}" in said
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -14,7 +14,9 @@ from common.wire import (
     Ack,
     Chunk,
     ErrorReply,
+    Frames,
     Keys,
+    Poses,
     Priorities,
     SampleRequest,
     Stats,
@@ -62,6 +64,28 @@ def test_other_round_trips() -> None:
     back = decode(encode(sample), Sample)
     assert back.index.tolist() == sample.index.tolist() and back.top == [b"a", b"b"]
     assert back.weights is not None and back.weights.tolist() == [1.0, 0.5]
+
+
+def test_telemetry_round_trips_and_rejections() -> None:
+    poses = Poses(
+        1, 2, 3, np.array([[0.5, -1.0, 3.0], [1.0, 2.0, 0.0]], np.float32),
+        np.zeros((0, 3), np.float32), np.array([[1.0, 1.0], [-2.0, 0.5]], np.float32),
+    )  # fmt: skip
+    back = decode(encode(poses), Poses)
+    assert (back.actor, back.episode, back.step) == (1, 2, 3)
+    assert back.poses.tolist() == poses.poses.tolist() and back.movers.shape == (0, 3)
+    assert back.targets.tolist() == poses.targets.tolist()
+    one_target = {"dtype": "<f4", "shape": [1, 2], "data": bytes(8)}
+    with pytest.raises(WireError, match="poses.targets"):
+        decode(tamper(encode(poses), targets=one_target), Poses)
+    nan = {"dtype": "<f4", "shape": [2, 3], "data": np.full(6, np.nan, np.float32).tobytes()}
+    with pytest.raises(WireError, match="not finite"):
+        decode(tamper(encode(poses), poses=nan), Poses)
+    top = np.arange(2 * 8 * 8, dtype=np.uint8).reshape(2, 8, 8)
+    frames = decode(encode(Frames(0, 1, 9, top, top[::-1].copy())), Frames)
+    assert np.array_equal(frames.top, top) and np.array_equal(frames.fpv, top[::-1])
+    with pytest.raises(WireError, match="frames.fpv"):
+        decode(encode(Frames(0, 1, 9, top, top[:1].copy())), Frames)
 
 
 def tamper(msg: bytes, **changes: Any) -> bytes:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import math
 import signal
 import threading
 import time
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 from types import FrameType
 
 import numpy as np
+import numpy.typing as npt
 import torch
 import zenoh
 
@@ -33,6 +35,7 @@ from common.model import build, load_weights
 from common.wire import (
     Chunk,
     EpisodeEnd,
+    Frames,
     Keys,
     Poses,
     Stats,
@@ -84,6 +87,9 @@ class ActorNode:
         self._started = time.monotonic()
         self._score, self._steps = 0.0, 0
         self._episodes_pub: zenoh.Publisher | None = None
+        self._poses_pub: zenoh.Publisher | None = None
+        self._frames_pub: zenoh.Publisher | None = None
+        self._last_frames = -math.inf
 
     # ----------------------------------------------------------------- weights
     def on_weights(self, msg: Weights) -> None:
@@ -159,8 +165,29 @@ class ActorNode:
         for i, a in enumerate(self.env.possible_agents):
             top, fpv = compress(obs[a]["top"], codec), compress(obs[a]["fpv"], codec)
             self.chunks.begin(i, self.counters.episodes, top, fpv)
+        self._telemetry(obs)
 
-    def _step(self, publisher: zenoh.Publisher) -> None:
+    def _telemetry(self, obs: dict[str, dict[str, npt.NDArray[np.uint8]]]) -> None:
+        """Poses every step and frames now and then, for the viewer; never waits for it."""
+        if self._poses_pub is None:
+            return
+        env, c = self.env, self.counters
+        f32 = np.float32
+        poses = Poses(
+            self.id, c.episodes, c.env_steps, env.robot_poses.astype(f32),
+            env.moving_obstacle_poses.astype(f32), env.target_positions.astype(f32),
+        )  # fmt: skip
+        self._poses_pub.put(encode(poses))
+        period = self.config.actor.image_period_s
+        now = time.monotonic()
+        if self._frames_pub is not None and period > 0 and now - self._last_frames >= period:
+            self._last_frames = now
+            agents = env.possible_agents
+            top = np.stack([obs[a]["top"] for a in agents])
+            fpv = np.stack([obs[a]["fpv"] for a in agents])
+            self._frames_pub.put(encode(Frames(self.id, c.episodes, c.env_steps, top, fpv)))
+
+    def _step(self) -> None:
         cfg = self.config
         eps = epsilon(cfg.exploration, self.global_step, self.id, cfg.actor.actors)
         agents = self.env.possible_agents
@@ -178,10 +205,7 @@ class ActorNode:
             chunk = self.chunks.step(i, top, fpv, int(actions[i]), rewards[a], terms[a], truncs[a])
             if chunk is not None:
                 self._enqueue(chunk)
-        poses = self.env.robot_poses.astype(np.float32)
-        publisher.put(
-            encode(Poses(self.id, self.counters.episodes, self.counters.env_steps, poses))
-        )
+        self._telemetry(obs)
         self._score += sum(rewards.values())
         self._steps += 1
         if not self.env.agents:
@@ -223,8 +247,12 @@ class ActorNode:
             status_q = session.declare_queryable(
                 self.keys.status("actor", self.id), self._on_status
             )
-            poses_pub = session.declare_publisher(
-                self.keys.telemetry_poses, congestion_control=zenoh.CongestionControl.DROP
+            drop = zenoh.CongestionControl.DROP
+            self._poses_pub = session.declare_publisher(
+                self.keys.telemetry_poses, congestion_control=drop
+            )
+            self._frames_pub = session.declare_publisher(
+                self.keys.telemetry_frames, congestion_control=drop
             )
             self._episodes_pub = session.declare_publisher(
                 self.keys.telemetry_episodes, congestion_control=zenoh.CongestionControl.BLOCK
@@ -245,12 +273,13 @@ class ActorNode:
                 if stats is not None:
                     inserted = decode(stats.payload.to_bytes(), Stats).values.get("inserted", 0.0)
                     self.global_step = int(inserted) // self.config.world.num_robots
-                self._step(poses_pub)
+                self._step()
             self.counters.stepping_s = time.monotonic() - self._started
             self._drain(self.config.actor.drain_s)
             self._halt.set()
             sender.join(timeout=5)
-            del token, weights_sub, stats_sub, status_q, poses_pub
+            self._poses_pub = self._frames_pub = self._episodes_pub = None
+            del token, weights_sub, stats_sub, status_q
         self.env.close()
         return self.counters
 

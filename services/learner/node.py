@@ -41,6 +41,7 @@ class LearnerNode:
         self.learner = Learner(config.learner, seed=config.learner.seed)
         self.record = RunRecord(config, fresh=False)
         self.episodes = 0
+        self.recent = (0.0, 0.0)  # loss and mean Q of the last update, for the viewer
         if self.record.checkpoint.exists():
             counters = checkpoint.load(self.record.checkpoint, self.learner)
             self.episodes = int(counters.get("episodes", 0))
@@ -69,7 +70,7 @@ class LearnerNode:
         values = {
             "updates": self.learner.updates, "weights_version": self.version,
             "updates_per_s": (self.learner.updates - self._start_updates) / elapsed,
-            "episodes": self.episodes,
+            "episodes": self.episodes, "loss": self.recent[0], "mean_q": self.recent[1],
         }  # fmt: skip
         return Stats("learner", {k: float(v) for k, v in values.items()})
 
@@ -136,6 +137,7 @@ class LearnerNode:
                     except queue.Empty:
                         continue
                     result = self.learner.update(batch)
+                    self.recent = (result.loss, result.mean_q)
                     done += 1
                     losses.append(result.loss)
                     if prioritized:

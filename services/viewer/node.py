@@ -1,0 +1,167 @@
+"""``tfd viewer``: the run's telemetry from Zenoh, drawn live in Rerun's web viewer.
+
+The node subscribes to the actors' poses, frames and episode ends and to the replay's stats, and
+asks every service for its figures each ``viewer.poll_s``. Zenoh callbacks only enqueue (never
+block: a slow viewer drops messages and counts them, and the actors publish poses and frames
+fire-and-forget, so they never wait for it); one loop decodes and draws.
+
+Rerun serves the data on ``viewer.grpc_port`` (bounded by ``viewer.memory_limit``; the oldest
+data goes first) and its web viewer on ``viewer.web_port``; ``--save FILE.rrd`` also records
+everything to a file.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import queue
+import signal
+import threading
+import time
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import rerun as rr
+import zenoh
+
+from common.bus import session_config
+from common.config import Config
+from common.wire import EpisodeEnd, Frames, Keys, Poses, Stats, WireError, decode, encode
+from services.viewer.recorder import RunRecorder
+
+log = logging.getLogger("tfd.viewer")
+KINDS: dict[str, type[Any]] = {
+    "poses": Poses,
+    "frames": Frames,
+    "episode": EpisodeEnd,
+    "stats": Stats,
+}
+
+
+class ViewerNode:
+    """Zenoh subscriptions feeding a :class:`RunRecorder` through a bounded queue."""
+
+    def __init__(self, config: Config, save: Path | None = None, serve: bool = True) -> None:
+        self.config, self.save, self.serve_web = config, save, serve
+        self.keys = Keys(config.run.name)
+        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(config.viewer.queue_messages)
+        self.stop = threading.Event()
+        self.drawn = self.dropped = self.rejected = 0
+        self.rec = rr.RecordingStream("tfdueling", recording_id=config.run.name)
+        self.recorder: RunRecorder | None = None  # made once the sinks are set
+
+    def _put(self, kind: str, sample: zenoh.Sample) -> None:
+        try:
+            self.inbox.put_nowait((kind, sample.payload.to_bytes()))
+        except queue.Full:
+            self.dropped += 1
+
+    def _sinks(self) -> list[Any]:
+        vc = self.config.viewer
+        sinks: list[Any] = []
+        if self.serve_web:
+            # Rerun lets only pages from localhost read the data: allow the page it serves too
+            local = vc.host in ("127.0.0.1", "localhost", "::1")
+            origins = None if local else [f"http://{vc.host}:{vc.web_port}"]
+            limit = vc.memory_limit
+            server = rr.GrpcServerSink(
+                vc.host, vc.grpc_port, server_memory_limit=limit, cors_allow_origin=origins
+            )
+            sinks.append(server)
+        if self.save is not None:
+            self.save.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(str(self.save)))
+        return sinks
+
+    def _poll(self, session: zenoh.Session) -> None:
+        """Every ``poll_s``: each service's status reply, for the learner and actor plots."""
+        while not self.stop.wait(self.config.viewer.poll_s):
+            replies = session.get(
+                f"{self.keys.prefix}/status/**",
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=self.config.viewer.poll_s,
+            )
+            for reply in replies:
+                if reply.ok is not None:
+                    self._put("stats", reply.ok)
+
+    def draw(self, kind: str, payload: bytes) -> None:
+        assert self.recorder is not None, "draw() before serve()"
+        try:
+            msg = decode(payload, KINDS[kind])
+        except WireError as exc:
+            self.rejected += 1
+            log.warning("ignored a %s message: %s", kind, exc)
+            return
+        if isinstance(msg, Poses):
+            self.recorder.on_poses(msg)
+        elif isinstance(msg, Frames):
+            self.recorder.on_frames(msg)
+        elif isinstance(msg, EpisodeEnd):
+            self.recorder.on_episode(msg)
+        elif isinstance(msg, Stats):
+            self.recorder.on_stats(msg)
+        self.drawn += 1
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        values = {"drawn": self.drawn, "dropped": self.dropped, "rejected": self.rejected}
+        reply = encode(Stats("viewer", {k: float(v) for k, v in values.items()}))
+        with query:
+            query.reply(query.key_expr, reply)
+
+    def serve(self, max_seconds: float | None = None) -> int:
+        """Draw until SIGTERM, Ctrl-C or ``max_seconds``; then flush the recording."""
+        vc = self.config.viewer
+        self.rec.set_sinks(*self._sinks())
+        self.recorder = RunRecorder(
+            self.rec, self.config.world, vc.pose_hz, self.config.actor.actors
+        )
+        if self.serve_web:
+            rr.serve_web_viewer(web_port=vc.web_port, open_browser=False, connect_to=vc.data_url)
+            print(f"tfd viewer: open {vc.url}", flush=True)
+        if self.save is not None:
+            print(f"tfd viewer: recording to {self.save}", flush=True)
+        deadline = None if max_seconds is None else time.monotonic() + max_seconds
+        with zenoh.open(session_config(self.config.network)) as session:
+            subs = [
+                session.declare_subscriber(key, functools.partial(self._put, kind))
+                for key, kind in (
+                    (self.keys.telemetry_poses, "poses"),
+                    (self.keys.telemetry_frames, "frames"),
+                    (self.keys.telemetry_episodes, "episode"),
+                    (self.keys.stats, "stats"),
+                )
+            ]
+            status_q = session.declare_queryable(self.keys.status("viewer"), self._on_status)
+            token = session.liveliness().declare_token(self.keys.alive("viewer"))  # subscribed
+            poller = threading.Thread(target=self._poll, args=(session,), daemon=True)
+            poller.start()
+            log.info("viewer of run %r drawing", self.config.run.name)
+            while not self.stop.is_set():
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                try:
+                    kind, payload = self.inbox.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                self.draw(kind, payload)
+            self.stop.set()
+            poller.join(timeout=self.config.viewer.poll_s + 1)
+            del token, status_q, subs
+        self.recorder.close()
+        self.recorder = None
+        log.info("viewer stopped: %d drawn, %d dropped", self.drawn, self.dropped)
+        return 0
+
+    def request_stop(self, signum: int = 0, frame: FrameType | None = None) -> None:
+        self.stop.set()
+
+
+def main(config: Config, save: Path | None, serve: bool, max_seconds: float | None) -> int:
+    """``tfd viewer``: draw the run until SIGTERM or Ctrl-C."""
+    node = ViewerNode(config, save, serve)
+    signal.signal(signal.SIGTERM, node.request_stop)
+    signal.signal(signal.SIGINT, node.request_stop)
+    return node.serve(max_seconds)

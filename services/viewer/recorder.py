@@ -1,0 +1,306 @@
+"""Drawing a run in Rerun from telemetry messages: no sockets, no threads; fed by the viewer
+node (from Zenoh) and by ``tfd eval --record`` (directly).
+
+Entity tree (each actor's arena is shifted along x so that several actors never overlap)::
+
+    world/actor_<a>/scene/...                floor, walls, rocks, plants, stains (static)
+    world/actor_<a>/targets                  white boxes, logged when they move
+    world/actor_<a>/robots, .../headings     a box and a heading arrow per robot
+    world/actor_<a>/movers                   the moving obstacles
+    world/actor_<a>/trajectory/robot_<i>     points of the current episode, one colour per robot
+    world/actor_<a>/last_episode/robot_<i>   every point of the episode that just ended (Fig. 9)
+    images/actor_<a>                         top crops (upper row) and first-person views
+    plots/episodes/{score,successes_last_100,length,collisions}
+    plots/learner/{loss,mean_q,updates_per_s}, plots/replay/{size,insert_per_s,sample_per_s}
+    plots/actors/actor_<a>/{steps_per_s,weights_lag}
+    log                                      a line per finished episode
+
+Timelines: ``time`` (wall clock, on everything), ``step`` (the actor's env steps, on world and
+images), ``episode`` (finished episodes of the run, on the episode plots). Poses are drawn at
+most ``pose_hz`` times a second per actor; trajectories still keep every step.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from common.config import WorldConfig
+from common.wire import EpisodeEnd, Frames, Poses, Stats
+from services.actor.scene import ROBOT_HEIGHT_M, TARGET_RGBA
+from services.viewer.arena import arena, heading_arrows, rgba8
+
+# One colour per robot, as in the paper's Fig. 9 (Tableau 10).
+ROBOT_COLOURS = (
+    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+    (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
+)  # fmt: skip
+MOVER_COLOUR = (217, 115, 26)
+ARENA_GAP_M = 2.0
+POINT_Z_M = 0.03
+SUCCESS_WINDOW = 100
+
+
+def robot_colour(i: int) -> tuple[int, int, int]:
+    return ROBOT_COLOURS[i % len(ROBOT_COLOURS)]
+
+
+def mosaic(top: np.ndarray, fpv: np.ndarray) -> np.ndarray:
+    """[N, H, W] top crops and first-person views -> one [2H + 2, N(W + 2) - 2] image."""
+    n, h, w = top.shape
+    out = np.full((2 * h + 2, n * (w + 2) - 2), 128, np.uint8)
+    for i in range(n):
+        out[:h, i * (w + 2) : i * (w + 2) + w] = top[i]
+        out[h + 2 :, i * (w + 2) : i * (w + 2) + w] = fpv[i]
+    return out
+
+
+@dataclass
+class _Track:
+    """What the recorder keeps of one actor: its episode and the points drawn so far."""
+
+    offset_x: float
+    episode: int = -1
+    step: int = 0
+    points: list[list[tuple[float, float, float]]] = field(default_factory=list)
+    targets: np.ndarray | None = None
+    drawn_at: float = -np.inf
+    closed: bool = False  # the episode's whole trajectory is logged
+    expected: int = -1  # its number of poses, once its EpisodeEnd said how many steps it had
+
+
+class RunRecorder:
+    """Logs telemetry to ``rec``; see the module docstring for what goes where."""
+
+    def __init__(
+        self,
+        rec: rr.RecordingStream,
+        world: WorldConfig,
+        pose_hz: float = 10.0,
+        actors: int = 1,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.rec, self.world, self.clock = rec, world, clock
+        self.actors_shown = actors
+        rec.send_blueprint(blueprint(actors))
+        self.pose_period_s = 1.0 / pose_hz
+        self.tracks: dict[int, _Track] = {}
+        self.episodes = 0
+        self.recent: collections.deque[bool] = collections.deque(maxlen=SUCCESS_WINDOW)
+        self.learner_version: int | None = None
+        self._arena = arena(world)
+
+    def _now(self, step: int | None = None) -> None:
+        self.rec.reset_time()  # no timeline of the previous message carries over
+        self.rec.set_time("time", timestamp=self.clock())
+        if step is not None:
+            self.rec.set_time("step", sequence=step)
+
+    def _track(self, actor: int) -> _Track:
+        track = self.tracks.get(actor)
+        if track is None:
+            w = self.world
+            offset = actor * (w.arena_side_m + 2 * w.wall_thickness_m + ARENA_GAP_M)
+            track = self.tracks[actor] = _Track(offset)
+            if actor >= self.actors_shown:  # e.g. actors added on another machine
+                self.actors_shown = actor + 1
+                self.rec.send_blueprint(blueprint(self.actors_shown))
+            base = f"world/actor_{actor}"
+            self.rec.log(base, rr.Transform3D(translation=(offset, 0.0, 0.0)), static=True)
+            for path, archetype in self._arena.items():
+                self.rec.log(f"{base}/scene/{path}", archetype, static=True)
+        return track
+
+    @classmethod
+    def to_file(cls, path: Path, world: WorldConfig, recording_id: str) -> RunRecorder:
+        """A recorder writing to ``path`` alone, drawing every pose (``tfd eval --record``)."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rec = rr.RecordingStream("tfdueling", recording_id=recording_id)
+        rec.set_sinks(rr.FileSink(str(path)))
+        return cls(rec, world, pose_hz=1e9)
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Flush what is logged and end the recording (a file is complete after this)."""
+        self.rec.flush(timeout_sec=timeout_s)
+        self.rec.disconnect()
+
+    # ----------------------------------------------------------------- telemetry
+    def on_poses(self, msg: Poses) -> None:
+        track = self._track(msg.actor)
+        base = f"world/actor_{msg.actor}"
+        self._now(msg.step)
+        new_episode = msg.episode != track.episode
+        if new_episode:
+            self._close_episode(msg.actor, track)
+            track.episode, track.closed, track.expected = msg.episode, False, -1
+            track.points = [[] for _ in range(len(msg.poses))]
+        track.step = msg.step
+        for i, (x, y, _) in enumerate(msg.poses):
+            track.points[i].append((float(x), float(y), POINT_Z_M))
+        if len(track.points[0]) == track.expected:  # the last pose came after the EpisodeEnd
+            self._close_episode(msg.actor, track)
+        if track.targets is None or not np.array_equal(track.targets, msg.targets):
+            track.targets = msg.targets.copy()
+            self._log_targets(base, msg.targets)
+        now = time.monotonic()
+        if not new_episode and now - track.drawn_at < self.pose_period_s:
+            return
+        track.drawn_at = now
+        self._log_robots(base, msg)
+        for i, points in enumerate(track.points):
+            self.rec.log(
+                f"{base}/trajectory/robot_{i}",
+                rr.Points3D(points, colors=robot_colour(i), radii=0.04),
+            )
+
+    def _log_targets(self, base: str, targets: np.ndarray) -> None:
+        side, height = self.world.target_side_m / 2, self.world.target_height_m / 2
+        self.rec.log(
+            f"{base}/targets",
+            rr.Boxes3D(
+                centers=[(float(x), float(y), height) for x, y in targets],
+                half_sizes=[(side, side, height)] * len(targets),
+                colors=[rgba8(TARGET_RGBA)] * len(targets),
+                fill_mode="solid",
+            ),
+        )
+
+    def _log_robots(self, base: str, msg: Poses) -> None:
+        half = (self.world.robot_length_m / 2, self.world.robot_width_m / 2, ROBOT_HEIGHT_M / 2)
+        colours = [robot_colour(i) for i in range(len(msg.poses))]
+        self.rec.log(
+            f"{base}/robots",
+            rr.Boxes3D(
+                centers=[(float(x), float(y), half[2]) for x, y, _ in msg.poses],
+                half_sizes=[half] * len(msg.poses),
+                rotation_axis_angles=[
+                    rr.RotationAxisAngle(axis=(0.0, 0.0, 1.0), radians=float(h))
+                    for h in msg.poses[:, 2]
+                ],
+                colors=colours,
+                labels=[f"robot {i}" for i in range(len(msg.poses))],
+                fill_mode="solid",
+            ),
+        )
+        self.rec.log(f"{base}/headings", heading_arrows(msg.poses, 0.6, colours))
+        if len(msg.movers):
+            self.rec.log(
+                f"{base}/movers",
+                rr.Boxes3D(
+                    centers=[(float(x), float(y), 0.2) for x, y, _ in msg.movers],
+                    half_sizes=[(0.2, 0.2, 0.2)] * len(msg.movers),
+                    colors=[MOVER_COLOUR] * len(msg.movers),
+                    fill_mode="solid",
+                ),
+            )
+
+    def _close_episode(self, actor: int, track: _Track) -> None:
+        """Log every point of the episode that ended, once: when its ``EpisodeEnd`` and all of
+        its poses are in (they travel apart and may cross), or else when the next episode's
+        first poses arrive."""
+        if track.episode < 0 or not track.points or track.closed:
+            return
+        track.closed = True
+        for i, points in enumerate(track.points):
+            self.rec.log(
+                f"world/actor_{actor}/last_episode/robot_{i}",
+                rr.Points3D(points, colors=robot_colour(i), radii=0.03),
+            )
+
+    def on_frames(self, msg: Frames) -> None:
+        self._now(msg.step)
+        image = rr.Image(mosaic(msg.top, msg.fpv), color_model="L").compress(jpeg_quality=90)
+        self.rec.log(f"images/actor_{msg.actor}", image)
+
+    def on_episode(self, msg: EpisodeEnd) -> None:
+        track = self.tracks.get(msg.actor)
+        if track is not None and track.episode == msg.episode:
+            track.expected = msg.steps + 1
+            if track.points and len(track.points[0]) >= track.expected:
+                self._now(track.step)
+                self._close_episode(msg.actor, track)
+        self.episodes += 1
+        self.recent.append(msg.success)
+        self._now()
+        self.rec.set_time("episode", sequence=self.episodes)
+        values = {
+            "score": msg.score, "successes_last_100": float(sum(self.recent)),
+            "length": float(msg.steps), "collisions": float(msg.collisions),
+        }  # fmt: skip
+        for name, value in values.items():
+            self.rec.log(f"plots/episodes/{name}", rr.Scalars(value))
+        outcome = "success" if msg.success else "no success"
+        self.rec.log(
+            "log",
+            rr.TextLog(
+                f"actor {msg.actor} episode {msg.episode}: {outcome}, score {msg.score:.2f}, "
+                f"{msg.steps} steps, {msg.collisions} collisions",
+                level="INFO" if msg.success else "DEBUG",
+            ),
+        )
+
+    def on_stats(self, stats: Stats) -> None:
+        """Figures of the replay, the learner or an actor (their status replies)."""
+        v = stats.values
+        self._now()
+        names: dict[str, float] = {}
+        if stats.service == "replay":
+            base = "plots/replay"
+            names = {k: v[k] for k in ("size", "insert_per_s", "sample_per_s") if k in v}
+        elif stats.service == "learner":
+            base = "plots/learner"
+            names = {k: v[k] for k in ("loss", "mean_q", "updates_per_s") if k in v}
+            if "weights_version" in v:
+                self.learner_version = int(v["weights_version"])
+        elif stats.service == "actor" and "id" in v:
+            base = f"plots/actors/actor_{int(v['id'])}"
+            if "steps_per_s" in v:
+                names["steps_per_s"] = v["steps_per_s"]
+            if self.learner_version is not None and "weights_version" in v:
+                names["weights_lag"] = float(self.learner_version - int(v["weights_version"]))
+        for name, value in names.items():
+            self.rec.log(f"{base}/{name}", rr.Scalars(value))
+
+
+def _series(name: str, *paths: str) -> rrb.TimeSeriesView:
+    return rrb.TimeSeriesView(origin="/plots", contents=list(paths), name=name)
+
+
+def blueprint(actors: int, image_actors: int = 4) -> rrb.Blueprint:
+    """The layout a person sees first: the arenas, the plots and each actor's images."""
+    e, ln, rp = "/plots/episodes", "/plots/learner", "/plots/replay"
+    ids = range(actors)
+    plots = [
+        _series("episode score", f"{e}/score"),
+        _series("successes in the last 100 episodes", f"{e}/successes_last_100"),
+        _series("episode length, collisions", f"{e}/length", f"{e}/collisions"),
+        _series("learner loss, mean Q", f"{ln}/loss", f"{ln}/mean_q"),
+        _series("learner updates/s", f"{ln}/updates_per_s"),
+        _series("replay size", f"{rp}/size"),
+        _series("replay insert, sample rates", f"{rp}/insert_per_s", f"{rp}/sample_per_s"),
+        _series("actor steps/s", *(f"/plots/actors/actor_{a}/steps_per_s" for a in ids)),
+        _series(
+            "actor weights lag (versions)", *(f"/plots/actors/actor_{a}/weights_lag" for a in ids)
+        ),
+    ]
+    images = [
+        rrb.Spatial2DView(origin=f"/images/actor_{a}", name=f"actor {a}: top / first-person")
+        for a in range(min(actors, image_actors))
+    ]
+    left = rrb.Vertical(
+        rrb.Spatial3DView(origin="/world", name="arena"),
+        rrb.Horizontal(*images, rrb.TextLogView(origin="/log", name="episodes")),
+        row_shares=[3, 1],
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(left, rrb.Grid(*plots, grid_columns=2), column_shares=[3, 2]),
+        rrb.TimePanel(timeline="time"),
+        collapse_panels=True,
+    )

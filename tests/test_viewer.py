@@ -1,0 +1,296 @@
+"""The Rerun viewer: recordings read back with the Rerun SDK's own reader, and the served web
+viewer loaded by a real headless Chromium."""
+
+from __future__ import annotations
+
+import base64
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import rerun as rr
+import zenoh
+from rerun.chunk import RrdReader
+from websockets.sync.client import connect
+
+from common import config as cfgmod
+from common.bus import session_config
+from common.config import NetworkConfig
+from common.wire import EpisodeEnd, Frames, Poses, Stats
+from services.actor.env import MultiRobotEnv
+from services.viewer.recorder import RunRecorder, mosaic
+from tests.conftest import tfd
+from tests.test_replay_service import RUN, Service, free_port, wait_alive
+
+Rows = dict[str, list[dict[str, Any]]]
+
+
+def read_recording(path: Path) -> Rows:
+    """Entity path -> its rows in logging order, each a dict of column -> value."""
+    rows: Rows = defaultdict(list)
+    for chunk in RrdReader(path).stream():
+        batch = chunk.to_record_batch()  # timeline columns (ns timestamps) are left out
+        names = [n for n in batch.schema.names if ":" in n or n in ("step", "episode")]
+        rows[chunk.entity_path].extend(batch.select(names).to_pylist())
+    for entity in rows:  # in logging order: by step or episode, where the entity has one
+        rows[entity].sort(key=lambda r: (r.get("step") or 0, r.get("episode") or 0))
+    return rows
+
+
+def test_mosaic_puts_top_crops_above_first_person_views() -> None:
+    top = np.stack([np.full((4, 4), 10 + i, np.uint8) for i in range(3)])
+    fpv = np.stack([np.full((4, 4), 20 + i, np.uint8) for i in range(3)])
+    out = mosaic(top, fpv)
+    assert out.shape == (10, 16)
+    assert (out[:4, 6:10] == 11).all() and (out[6:, 12:16] == 22).all()
+    assert (out[4:6] == 128).all() and (out[:, 4:6] == 128).all()
+
+
+def poses_of(env: MultiRobotEnv, actor: int, episode: int, step: int) -> Poses:
+    f32 = np.float32
+    return Poses(
+        actor, episode, step, env.robot_poses.astype(f32),
+        env.moving_obstacle_poses.astype(f32), env.target_positions.astype(f32),
+    )  # fmt: skip
+
+
+def test_recorder_keeps_every_point_of_each_episode_however_slowly_it_draws(
+    tmp_path: Path,
+) -> None:
+    config = cfgmod.load("smoke", None, ["world.num_robots=2", "world.max_steps=12"])
+    path = tmp_path / "unit.rrd"
+    rec = rr.RecordingStream("tfdueling", recording_id="unit")
+    rec.set_sinks(rr.FileSink(str(path)))
+    # pose_hz so low that, but for episode starts, no pose is drawn: trajectories stay whole
+    recorder = RunRecorder(rec, config.world, pose_hz=1e-6)
+    env = MultiRobotEnv(config.world, config.reward)
+    lengths, step = [], 0
+    try:
+        for episode in range(3):
+            obs, _ = env.reset(seed=episode)
+            recorder.on_poses(poses_of(env, 0, episode, step))
+            length = 0
+            while env.agents:
+                obs, _, _, _, _ = env.step({a: 0 for a in env.agents})
+                step += 1
+                length += 1
+                recorder.on_poses(poses_of(env, 0, episode, step))
+            lengths.append(length)
+            agents = env.possible_agents
+            top = np.stack([obs[a]["top"] for a in agents])
+            fpv = np.stack([obs[a]["fpv"] for a in agents])
+            recorder.on_frames(Frames(0, episode, step, top, fpv))
+            recorder.on_episode(EpisodeEnd(0, episode, 2, 0.5, episode == 1, 0, lengths[-1], step))
+        env.reset(seed=99)
+        recorder.on_poses(poses_of(env, 0, 3, step))  # already closed by its EpisodeEnd
+        recorder.on_stats(Stats("learner", {"weights_version": 7.0, "loss": 0.25}))
+        recorder.on_stats(Stats("actor", {"id": 0.0, "steps_per_s": 50.0, "weights_version": 5.0}))
+    finally:
+        env.close()
+    rec.flush(timeout_sec=10)
+    rec.disconnect()
+    rows = read_recording(path)
+    for i in range(2):
+        finished = rows[f"/world/actor_0/last_episode/robot_{i}"]
+        assert [len(r["Points3D:positions"]) for r in finished] == [n + 1 for n in lengths]
+    assert len(rows["/world/actor_0/robots"]) == 4  # drawn at each episode start only
+    assert "/world/actor_0/scene/walls" in rows and "/world/actor_0/scene/floor" in rows
+    assert len(rows["/world/actor_0/targets"][0]["Boxes3D:centers"]) == 2
+    assert len(rows["/images/actor_0"]) == 3
+    successes = [r["Scalars:scalars"][0] for r in rows["/plots/episodes/successes_last_100"]]
+    assert successes == [0.0, 1.0, 1.0]
+    assert [r["Scalars:scalars"][0] for r in rows["/plots/actors/actor_0/weights_lag"]] == [2.0]
+
+
+def test_an_episode_without_its_end_message_is_closed_by_the_next_one(tmp_path: Path) -> None:
+    world = cfgmod.load("smoke", None, []).world
+    path = tmp_path / "gap.rrd"
+    recorder = RunRecorder.to_file(path, world, "gap")
+    targets = np.zeros((1, 2), np.float32)
+    for step in range(3):
+        pose = np.array([[step, 0.0, 0.0]], np.float32)
+        recorder.on_poses(Poses(2, 0, step, pose, np.zeros((0, 3), np.float32), targets))
+    start = np.array([[0.0, 1.0, 0.0]], np.float32)
+    recorder.on_poses(Poses(2, 1, 3, start, np.zeros((0, 3), np.float32), targets))
+    recorder.close()
+    rows = read_recording(path)
+    (closed,) = rows["/world/actor_2/last_episode/robot_0"]
+    assert [p[0] for p in closed["Points3D:positions"]] == [0.0, 1.0, 2.0]
+    assert rows["/world/actor_2/trajectory/robot_0"][-1]["Points3D:positions"][0][:2] == [0, 1]
+
+
+def test_eval_record_writes_every_test_episode(tmp_path: Path) -> None:
+    from services.learner import checkpoint
+    from services.learner.update import Learner
+
+    saved = cfgmod.load("smoke", None, ["world.num_robots=2", "world.max_steps=8"])
+    ckpt = tmp_path / "untrained.safetensors"
+    checkpoint.save(ckpt, Learner(saved.learner), {"global_step": 0}, cfgmod.to_toml(saved))
+    path = tmp_path / "eval.rrd"
+    out = tfd("eval", "--checkpoint", str(ckpt), "--episodes", "3", "--json", "--record", str(path))
+    assert out.returncode == 0, out.stderr
+    rows = read_recording(path)
+    lengths = [int(r["Scalars:scalars"][0]) for r in rows["/plots/episodes/length"]]
+    assert len(lengths) == 3 and json.loads(out.stdout)["mean_steps"] == sum(lengths) / 3
+    for i in range(2):
+        finished = rows[f"/world/actor_0/last_episode/robot_{i}"]
+        assert [len(r["Points3D:positions"]) for r in finished] == [n + 1 for n in lengths]
+    assert len(rows["/world/actor_0/robots"]) == sum(lengths) + 3  # every pose is drawn
+    assert rows["/images/actor_0"]
+
+
+class Proc:
+    """A `tfd` service in a subprocess whose log is printed when the test ends."""
+
+    def __init__(self, name: str, root: Path, *args: str) -> None:
+        self.log = root / f"{name}.log"
+        with open(self.log, "wb") as out:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "services.cli", *args], stdout=out, stderr=out
+            )
+
+    def stop(self, timeout: float = 30) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        return self.proc.wait(timeout=timeout)
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        print(f"--- {self.log.name}\n{self.log.read_text(errors='replace')}")
+
+
+def wait_token(s: zenoh.Session, key: str, timeout: float = 60) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if any(r.ok is not None for r in s.liveliness().get(key, timeout=1.0)):
+            return
+        time.sleep(0.3)
+    raise TimeoutError(f"no liveliness token {key}")
+
+
+def established(port: int) -> int:
+    """TCP connections to ``port`` on this machine in state ESTABLISHED (from /proc/net/tcp)."""
+    count = 0
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        fields = line.split()
+        if int(fields[1].split(":")[1], 16) == port and fields[3] == "01":
+            count += 1
+    return count
+
+
+class Browser:
+    """Headless Chromium driven over the DevTools protocol (software rendering, no GPU)."""
+
+    def __init__(self, binary: str) -> None:
+        self.debug_port = free_port()
+        self.profile = tempfile.mkdtemp(prefix="tfd-chromium-")
+        args = [
+            binary, "--headless=new", "--no-sandbox", "--enable-unsafe-swiftshader",
+            "--use-angle=swiftshader", f"--user-data-dir={self.profile}",
+            f"--remote-debugging-port={self.debug_port}", "--window-size=1600,1000",
+            "about:blank",
+        ]  # fmt: skip
+        self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 30
+        pages: list[dict[str, Any]] = []
+        while not pages and time.monotonic() < deadline:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{self.debug_port}/json") as r:
+                    pages = [t for t in json.load(r) if t["type"] == "page"]
+            except OSError:
+                time.sleep(0.3)
+        assert pages, "chromium did not open its DevTools port"
+        self._connection = connect(pages[0]["webSocketDebuggerUrl"], max_size=None)
+        self.ws = self._connection.__enter__()
+        self.calls = 0
+
+    def call(self, method: str, **params: Any) -> dict[str, Any]:
+        self.calls += 1
+        self.ws.send(json.dumps({"id": self.calls, "method": method, "params": params}))
+        while True:
+            reply: dict[str, Any] = json.loads(self.ws.recv(timeout=60))
+            if reply.get("id") == self.calls:
+                assert "error" not in reply, reply
+                return reply["result"]  # type: ignore[no-any-return]
+
+    def close(self) -> None:
+        self._connection.__exit__(None, None, None)
+        self.proc.terminate()
+        self.proc.wait(timeout=20)
+        shutil.rmtree(self.profile, ignore_errors=True)
+
+
+def test_a_live_run_is_served_to_a_browser_and_recorded_whole(tmp_path: Path) -> None:
+    binary = shutil.which("chromium") or shutil.which("chromium-browser")
+    assert binary, "chromium is missing: `make test` installs it (apt-get install chromium)"
+    port, web, grpc = free_port(), free_port(), free_port()
+    common = [
+        "--preset", "smoke", "--set", f"run.name={RUN}", "--set", f"run.root_dir={tmp_path}",
+        "--set", f"network.connect=tcp/127.0.0.1:{port}", "--set", "world.num_robots=2",
+        "--set", "world.max_steps=25",
+    ]  # fmt: skip
+    replay = Service(tmp_path, port)
+    replay.start()
+    save = tmp_path / "live.rrd"
+    viewer = Proc(
+        "viewer", tmp_path, "viewer", "--save", str(save), *common,
+        "--set", f"viewer.web_port={web}", "--set", f"viewer.grpc_port={grpc}",
+        "--set", "viewer.poll_s=0.5",
+    )  # fmt: skip
+    actor: Proc | None = None
+    browser: Browser | None = None
+    try:
+        with zenoh.open(session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))) as s:
+            wait_alive(s)
+            wait_token(s, f"tfd/{RUN}/alive/viewer/0")
+            steps = 150
+            actor = Proc(
+                "actor", tmp_path, "actor", "--steps", str(steps), *common,
+                "--set", "actor.image_period_s=0.2", "--set", "actor.drain_s=30",
+            )  # fmt: skip
+            assert actor.proc.wait(timeout=180) == 0
+        browser = Browser(binary)
+        browser.call("Page.enable")
+        url = cfgmod.load(
+            None, None, [f"viewer.web_port={web}", f"viewer.grpc_port={grpc}"]
+        ).viewer.url
+        browser.call("Page.navigate", url=url)
+        deadline = time.monotonic() + 90
+        while established(grpc) == 0 and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert established(grpc) > 0, "the web viewer page never connected to the data port"
+        time.sleep(10)  # let the software rasteriser draw the scene
+        shot = base64.b64decode(browser.call("Page.captureScreenshot", format="png")["data"])
+        (tmp_path / "viewer.png").write_bytes(shot)
+        shutil.copy(tmp_path / "viewer.png", Path(tempfile.gettempdir()) / "tfd-viewer.png")
+        image = cv2.imdecode(np.frombuffer(shot, np.uint8), cv2.IMREAD_COLOR)
+        assert image is not None and image.shape[1] == 1600 and image.std() > 10
+        assert viewer.stop() == 0
+    finally:
+        if browser is not None:
+            browser.close()
+        for proc in (actor, viewer):
+            if proc is not None:
+                proc.kill()
+        replay.stop()
+    rows = read_recording(save)
+    lengths = [int(r["Scalars:scalars"][0]) for r in rows["/plots/episodes/length"]]
+    assert len(lengths) >= 3 and sum(lengths) <= steps
+    for i in range(2):
+        finished = rows[f"/world/actor_0/last_episode/robot_{i}"]
+        assert [len(r["Points3D:positions"]) for r in finished] == [n + 1 for n in lengths]
+        assert rows[f"/world/actor_0/trajectory/robot_{i}"]
+    assert "/world/actor_0/scene/walls" in rows and rows["/world/actor_0/targets"]
+    assert len(rows["/images/actor_0"]) >= 2
+    assert rows["/plots/replay/size"] and rows["/plots/actors/actor_0/steps_per_s"]
