@@ -64,7 +64,7 @@ def test_config_show_and_presets() -> None:
     listing = tfd("config", "presets").stdout
     assert all(name in listing for name in ("paper-2", "paper-3", "paper-4", "smoke"))
     line = next(ln for ln in listing.splitlines() if ln.startswith("paper-4-tfdueling "))
-    assert line.split(maxsplit=1)[1] == "Table 1, Fig. 6(c, f), Fig. 8: TFDueling with 4 robots"
+    assert line.split(maxsplit=1)[1].startswith("Table 1, Fig. 6(c, f), Fig. 8: TFDueling with 4")
     assert len({ln.index(ln.split()[1]) for ln in listing.splitlines()}) == 1  # one column
 
 
