@@ -281,6 +281,16 @@ def _cmd_bench_e2e(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_viewer(args: argparse.Namespace) -> int:
+    from bench import viewer_bench
+
+    result = viewer_bench.run(_resolve(args), args.actors, args.rate, args.seconds)
+    print(
+        json.dumps(result.as_dict(), indent=2) if args.json else viewer_bench.format_report(result)
+    )
+    return 0
+
+
 def _cmd_bench_learn(args: argparse.Namespace) -> int:
     from bench import learn_bench
 
@@ -606,6 +616,22 @@ def _add_bench(sub: Subparsers) -> None:
     e2e.add_argument("--json", action="store_true", help="print one JSON object")
     _add_config_args(e2e)
     e2e.set_defaults(func=_cmd_bench_e2e)
+
+    viewer = bench_sub.add_parser(
+        "viewer",
+        help="the live view under a flood of telemetry: actor publish cost, viewer memory",
+        description="Simulated actors publish poses each step and frames once a second "
+        "through a real router, first to nobody, then to a real `tfd viewer`: the publish cost "
+        "with and without the viewer (ratio), what it drew and dropped, and its resident "
+        "memory once a second (it must level off; --set viewer.memory_limit=64MiB shows it "
+        "sooner).",
+    )
+    viewer.add_argument("--actors", type=int, default=8, help="simulated actors (8)")
+    viewer.add_argument("--rate", type=float, default=100.0, help="steps/s of each (100)")
+    viewer.add_argument("--seconds", type=float, default=60.0, help="seconds each way (60)")
+    viewer.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_config_args(viewer)
+    viewer.set_defaults(func=_cmd_bench_viewer)
 
     learn = bench_sub.add_parser(
         "learn",

@@ -129,6 +129,20 @@ def test_an_episode_without_its_end_message_is_closed_by_the_next_one(tmp_path: 
     assert rows["/world/actor_2/trajectory/robot_0"][-1]["Points3D:positions"][0][:2] == [0, 1]
 
 
+def test_a_taken_port_is_a_clear_error() -> None:
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        out = tfd("viewer", "--set", f"viewer.grpc_port={port}", "--seconds", "1", timeout=60)
+    assert out.returncode == 2
+    assert f"127.0.0.1:{port} (viewer.grpc_port)" in out.stderr and "--set viewer" in out.stderr
+    refused = tfd("viewer", "--no-serve", timeout=60)
+    assert refused.returncode == 2 and "--no-serve needs --save" in refused.stderr
+
+
 def test_eval_record_writes_every_test_episode(tmp_path: Path) -> None:
     from services.learner import checkpoint
     from services.learner.update import Learner
@@ -294,3 +308,11 @@ def test_a_live_run_is_served_to_a_browser_and_recorded_whole(tmp_path: Path) ->
     assert "/world/actor_0/scene/walls" in rows and rows["/world/actor_0/targets"]
     assert len(rows["/images/actor_0"]) >= 2
     assert rows["/plots/replay/size"] and rows["/plots/actors/actor_0/steps_per_s"]
+
+
+def test_bench_viewer_json_shape() -> None:
+    out = tfd("bench", "viewer", "--actors", "2", "--rate", "20", "--seconds", "3", "--json")
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    assert data["drawn"] > 0 and data["dropped"] == 0 and len(data["rss_mb"]) >= 2
+    assert data["put_ratio"] > 0 and data["published_per_s_with"] > 0

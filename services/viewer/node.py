@@ -16,6 +16,8 @@ import functools
 import logging
 import queue
 import signal
+import socket
+import sys
 import threading
 import time
 from pathlib import Path
@@ -37,6 +39,20 @@ KINDS: dict[str, type[Any]] = {
     "episode": EpisodeEnd,
     "stats": Stats,
 }
+
+
+def port_in_use(host: str, port: int, key: str) -> str | None:
+    """Why ``viewer.<key>`` cannot be listened on, or None when it is free."""
+    with socket.socket() as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            return (
+                f"cannot listen on {host}:{port} (viewer.{key}): {exc.strerror}; is another "
+                f"viewer running? choose another with --set viewer.{key}=PORT"
+            )
+    return None
 
 
 class ViewerNode:
@@ -114,6 +130,13 @@ class ViewerNode:
     def serve(self, max_seconds: float | None = None) -> int:
         """Draw until SIGTERM, Ctrl-C or ``max_seconds``; then flush the recording."""
         vc = self.config.viewer
+        if self.serve_web:
+            busy = port_in_use(vc.host, vc.grpc_port, "grpc_port") or port_in_use(
+                "0.0.0.0", vc.web_port, "web_port"
+            )
+            if busy:
+                print(f"tfd viewer: {busy}", file=sys.stderr, flush=True)
+                return 2
         self.rec.set_sinks(*self._sinks())
         self.recorder = RunRecorder(
             self.rec, self.config.world, vc.pose_hz, self.config.actor.actors

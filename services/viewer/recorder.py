@@ -23,6 +23,7 @@ most ``pose_hz`` times a second per actor; trajectories still keep every step.
 from __future__ import annotations
 
 import collections
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -37,6 +38,7 @@ from common.wire import EpisodeEnd, Frames, Poses, Stats
 from services.actor.scene import ROBOT_HEIGHT_M, TARGET_RGBA
 from services.viewer.arena import arena, heading_arrows, rgba8
 
+log = logging.getLogger("tfd.viewer")
 # One colour per robot, as in the paper's Fig. 9 (Tableau 10).
 ROBOT_COLOURS = (
     (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
@@ -128,7 +130,10 @@ class RunRecorder:
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Flush what is logged and end the recording (a file is complete after this)."""
-        self.rec.flush(timeout_sec=timeout_s)
+        try:
+            self.rec.flush(timeout_sec=timeout_s)
+        except RuntimeError as exc:  # e.g. the data server is gone: nothing more to deliver
+            log.warning("could not flush the recording: %s", exc)
         self.rec.disconnect()
 
     # ----------------------------------------------------------------- telemetry

@@ -1,0 +1,191 @@
+"""``tfd bench viewer``: the live view under a flood of telemetry, against no viewer at all.
+
+Simulated actors (no simulator: random-walk poses of the configured world, an episode every
+``episode_steps``) publish ``Poses`` each step and ``Frames`` once a second through a real
+``tfd router``, first with nobody listening (the baseline) and then to a real ``tfd viewer``.
+It reports what an actor pays per publication in both cases (fire-and-forget: the ratio should
+stay near 1), what the viewer drew and dropped, and the viewer's resident memory over time (it
+must level off near ``viewer.memory_limit`` plus the process's own size, not keep growing).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from bench.e2e_bench import _port
+from common.bus import session_config
+from common.config import Config, NetworkConfig
+from common.wire import Frames, Keys, Poses, Stats, decode, encode
+
+RUN = "bench-viewer"
+
+
+@dataclass
+class ViewerBench:
+    actors: int
+    steps_per_s_each: float
+    seconds: float
+    memory_limit: str
+    published_per_s_without: float
+    published_per_s_with: float
+    put_us_without: float  # mean time of one Poses put, nobody subscribed
+    put_us_with: float  # ... with the viewer subscribed
+    put_ratio: float  # with / without
+    drawn: int
+    dropped: int
+    rss_mb: list[float]  # the viewer's resident memory, once a second
+    rss_growth_mb_per_min_last_half: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class _Tally:
+    sent: int = 0
+    puts: int = 0
+    put_s: float = 0.0
+    elapsed_s: float = 0.0
+
+    @property
+    def per_s(self) -> float:
+        return self.sent / max(self.elapsed_s, 1e-9)
+
+    @property
+    def put_us(self) -> float:
+        return self.put_s / max(self.puts, 1) * 1e6
+
+
+def _publish(
+    session: zenoh.Session,
+    config: Config,
+    actors: int,
+    rate_hz: float,
+    seconds: float,
+    tally: _Tally,
+    first_step: int = 0,
+) -> int:
+    """Publish for ``seconds`` into ``tally``; returns the next step."""  # fmt: skip
+    keys, world = Keys(RUN), config.world
+    drop = zenoh.CongestionControl.DROP
+    poses_pub = session.declare_publisher(keys.telemetry_poses, congestion_control=drop)
+    frames_pub = session.declare_publisher(keys.telemetry_frames, congestion_control=drop)
+    rng = np.random.default_rng(0)
+    n, half = world.num_robots, world.arena_side_m / 2 - 0.5
+    robots = rng.uniform(-half, half, (actors, n, 3)).astype(np.float32)
+    movers = rng.uniform(-half, half, (actors, world.num_moving_obstacles, 3)).astype(np.float32)
+    targets = rng.uniform(-half, half, (n, 2)).astype(np.float32)
+    frames = rng.integers(0, 255, (n, world.image_px, world.image_px), dtype=np.uint8)
+    episode_steps = world.max_steps
+    step = first_step
+    start = time.monotonic()
+    while (now := time.monotonic()) - start < seconds:
+        for a in range(actors):
+            robots[a, :, :2] = np.clip(robots[a, :, :2] + rng.normal(0, 0.05, (n, 2)), -half, half)
+            episode = step // episode_steps
+            msg = encode(Poses(a, episode, step, robots[a], movers[a], targets))
+            t = time.perf_counter()
+            poses_pub.put(msg)
+            tally.put_s += time.perf_counter() - t
+            tally.puts += 1
+            if step % max(1, int(rate_hz)) == 0:
+                frames_pub.put(encode(Frames(a, episode, step, frames, frames)))
+                tally.sent += 1
+            tally.sent += 1
+        step += 1
+        pause = start + (step - first_step) / rate_hz - now
+        if pause > 0:
+            time.sleep(pause)
+    tally.elapsed_s += time.monotonic() - start
+    del poses_pub, frames_pub
+    return step
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _viewer_status(session: zenoh.Session) -> dict[str, float]:
+    for reply in session.get(Keys(RUN).status("viewer"), timeout=5.0):
+        if reply.ok is not None:
+            return decode(reply.ok.payload.to_bytes(), Stats).values
+    return {}
+
+
+def run(config: Config, actors: int, rate_hz: float, seconds: float) -> ViewerBench:
+    port = _port()
+    root = tempfile.mkdtemp(prefix="tfd-bench-viewer-")
+    common = ["--set", f"run.name={RUN}", "--set", f"run.root_dir={root}"]
+    cli = [sys.executable, "-m", "services.cli"]
+    router = subprocess.Popen(
+        [*cli, "router", "--set", f"network.listen=tcp/127.0.0.1:{port}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    viewer: subprocess.Popen[bytes] | None = None
+    conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))
+    try:
+        time.sleep(2)
+        with zenoh.open(conf) as session:
+            print("bench viewer: publishing with no viewer", file=sys.stderr, flush=True)
+            without, with_viewer = _Tally(), _Tally()
+            _publish(session, config, actors, rate_hz, seconds, without)
+            vc = config.viewer
+            viewer = subprocess.Popen(
+                [*cli, "viewer", *common, "--set", f"network.connect=tcp/127.0.0.1:{port}",
+                 "--set", f"viewer.web_port={_port()}", "--set", f"viewer.grpc_port={_port()}",
+                 "--set", f"viewer.memory_limit={vc.memory_limit}",
+                 "--set", f"world.num_robots={config.world.num_robots}"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            )  # fmt: skip
+            deadline = time.monotonic() + 60
+            while not _viewer_status(session) and time.monotonic() < deadline:
+                time.sleep(0.5)
+            print("bench viewer: publishing to the viewer", file=sys.stderr, flush=True)
+            rss: list[float] = []
+            stop, step = time.monotonic() + seconds, 0
+            while time.monotonic() < stop:  # one-second slices, reading RSS in between
+                slice_s = min(1.0, stop - time.monotonic())
+                step = _publish(session, config, actors, rate_hz, slice_s, with_viewer, step)
+                rss.append(round(_rss_mb(viewer.pid), 1))
+            time.sleep(2)  # let the viewer drain its queue
+            status = _viewer_status(session)
+    finally:
+        for proc in (viewer, router):
+            if proc is not None:
+                proc.terminate()
+                proc.wait(timeout=30)
+    half = rss[len(rss) // 2 :]
+    growth = (half[-1] - half[0]) / max(len(half) - 1, 1) * 60 if len(half) > 1 else 0.0
+    return ViewerBench(
+        actors=actors, steps_per_s_each=rate_hz, seconds=seconds, memory_limit=vc.memory_limit,
+        published_per_s_without=round(without.per_s), published_per_s_with=round(with_viewer.per_s),
+        put_us_without=without.put_us, put_us_with=with_viewer.put_us,
+        put_ratio=with_viewer.put_us / max(without.put_us, 1e-9),
+        drawn=int(status.get("drawn", 0)),
+        dropped=int(status.get("dropped", 0)), rss_mb=rss,
+        rss_growth_mb_per_min_last_half=round(growth, 2),
+    )  # fmt: skip
+
+
+def format_report(r: ViewerBench) -> str:
+    return "\n".join([
+        f"{r.actors} simulated actors x {r.steps_per_s_each:g} steps/s, {r.seconds:g} s each way",
+        f"publish cost per Poses: {r.put_us_without:.1f} us with no viewer, "
+        f"{r.put_us_with:.1f} us with the viewer (ratio {r.put_ratio:.2f})",
+        f"viewer drew {r.drawn} messages, dropped {r.dropped}",
+        f"viewer RSS (memory_limit {r.memory_limit}): start {r.rss_mb[0]:.0f} MB, "
+        f"peak {max(r.rss_mb):.0f} MB, end {r.rss_mb[-1]:.0f} MB, growth over the last half "
+        f"{r.rss_growth_mb_per_min_last_half:.1f} MB/min",
+    ])  # fmt: skip
