@@ -1,15 +1,18 @@
 """``tfd bench viewer``: the live view under a flood of telemetry, against no viewer at all.
 
-Simulated actors (no simulator: random-walk poses of the configured world, an episode every
-``episode_steps``) publish ``Poses`` each step and ``Frames`` once a second through a real
-``tfd router``, first with nobody listening (the baseline) and then to a real ``tfd viewer``.
-It reports what an actor pays per publication in both cases (fire-and-forget: the ratio should
-stay near 1), what the viewer drew and dropped, and the viewer's resident memory over time (it
-must level off near ``viewer.memory_limit`` plus the process's own size, not keep growing).
+Simulated actors (no simulator: random-walk poses of the configured world, a new episode every
+``world.max_steps``) publish ``Poses`` each step and ``Frames`` once a second through a real
+``tfd router``: first with nobody listening (the baseline), then to a real ``tfd viewer``, then
+to that viewer frozen by SIGSTOP. It reports what an actor pays per publication in each case
+(fire-and-forget: a stuck viewer must not make publishing slower), what the viewer drew and
+dropped, and its resident memory once a second (it must level off near
+``viewer.memory_limit`` plus the process's own size, not keep growing).
 """
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -40,6 +43,8 @@ class ViewerBench:
     put_us_without: float  # mean time of one Poses put, nobody subscribed
     put_us_with: float  # ... with the viewer subscribed
     put_ratio: float  # with / without
+    put_us_frozen: float  # ... with the viewer subscribed but stopped (SIGSTOP): a stuck viewer
+    frozen_ratio: float  # frozen / with: fire-and-forget means near 1, never a stall
     drawn: int
     dropped: int
     rss_mb: list[float]  # the viewer's resident memory, once a second
@@ -161,6 +166,13 @@ def run(config: Config, actors: int, rate_hz: float, seconds: float) -> ViewerBe
                 rss.append(round(_rss_mb(viewer.pid), 1))
             time.sleep(2)  # let the viewer drain its queue
             status = _viewer_status(session)
+            print("bench viewer: publishing to a stopped viewer", file=sys.stderr, flush=True)
+            frozen = _Tally()
+            os.kill(viewer.pid, signal.SIGSTOP)
+            try:
+                _publish(session, config, actors, rate_hz, min(seconds, 20.0), frozen, step)
+            finally:
+                os.kill(viewer.pid, signal.SIGCONT)
     finally:
         for proc in (viewer, router):
             if proc is not None:
@@ -172,7 +184,8 @@ def run(config: Config, actors: int, rate_hz: float, seconds: float) -> ViewerBe
         actors=actors, steps_per_s_each=rate_hz, seconds=seconds, memory_limit=vc.memory_limit,
         published_per_s_without=round(without.per_s), published_per_s_with=round(with_viewer.per_s),
         put_us_without=without.put_us, put_us_with=with_viewer.put_us,
-        put_ratio=with_viewer.put_us / max(without.put_us, 1e-9),
+        put_ratio=with_viewer.put_us / max(without.put_us, 1e-9), put_us_frozen=frozen.put_us,
+        frozen_ratio=frozen.put_us / max(with_viewer.put_us, 1e-9),
         drawn=int(status.get("drawn", 0)),
         dropped=int(status.get("dropped", 0)), rss_mb=rss,
         rss_growth_mb_per_min_last_half=round(growth, 2),
@@ -183,7 +196,9 @@ def format_report(r: ViewerBench) -> str:
     return "\n".join([
         f"{r.actors} simulated actors x {r.steps_per_s_each:g} steps/s, {r.seconds:g} s each way",
         f"publish cost per Poses: {r.put_us_without:.1f} us with no viewer, "
-        f"{r.put_us_with:.1f} us with the viewer (ratio {r.put_ratio:.2f})",
+        f"{r.put_us_with:.1f} us with the viewer (ratio {r.put_ratio:.2f}), "
+        f"{r.put_us_frozen:.1f} us with the viewer stopped (ratio to running "
+        f"{r.frozen_ratio:.2f})",
         f"viewer drew {r.drawn} messages, dropped {r.dropped}",
         f"viewer RSS (memory_limit {r.memory_limit}): start {r.rss_mb[0]:.0f} MB, "
         f"peak {max(r.rss_mb):.0f} MB, end {r.rss_mb[-1]:.0f} MB, growth over the last half "

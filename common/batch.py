@@ -6,12 +6,15 @@ decoded once and the stacks of ``s`` and ``s'`` are gathered from the decoded fr
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
-import torch
 
 from common.codec import Codec, decompress_into
+
+if TYPE_CHECKING:  # torch is imported where tensors are made: the wire, the replay service and
+    import torch  # the viewer use Sample alone and stay ~300 MB smaller without it
 
 
 @dataclass(frozen=True)
@@ -64,6 +67,8 @@ def decode_frames(blobs: list[bytes], px: int, codec: Codec) -> npt.NDArray[np.u
 
 def decode(sample: Sample, gamma: float, px: int = 64, codec: Codec = "lz4") -> Batch:
     """Decompress each unique frame once and gather the stacks of ``s`` and ``s'``."""
+    import torch
+
     top = decode_frames(sample.top, px, codec)  # [U, px, px]
     fpv = decode_frames(sample.fpv, px, codec)
     s, s_next = sample.state_index()  # [B, depth] each

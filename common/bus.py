@@ -22,7 +22,7 @@ import zenoh
 
 from common.batch import Batch, Sample, decode, split
 from common.codec import Codec
-from common.config import NetworkConfig
+from common.config import ConfigError, NetworkConfig
 from common.wire import (
     Ack,
     Chunk,
@@ -40,8 +40,17 @@ from common.wire import decode as decode_message
 
 def session_config(net: NetworkConfig) -> zenoh.Config:
     """A Zenoh configuration from the ``[network]`` section (multicast scouting off by default;
-    shared memory off: PITFALLS notes a race that drops replies under load)."""
+    shared memory off: PITFALLS notes a race that drops replies under load), starting from
+    ``network.zenoh_config`` when one is given (TLS, authentication, access control)."""
     conf = zenoh.Config()
+    if net.zenoh_config:
+        try:
+            conf = zenoh.Config.from_file(net.zenoh_config)
+        except Exception as exc:  # zenoh raises its own ZError for syntax and unknown keys
+            key = "network.zenoh_config"
+            raise ConfigError(
+                f"{key}: {net.zenoh_config} is not a usable Zenoh config: {exc}", key
+            ) from exc
     conf.insert_json5("mode", json.dumps(net.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(net.multicast_scouting))
     conf.insert_json5("transport/shared_memory/enabled", "false")

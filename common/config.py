@@ -344,9 +344,17 @@ class NetworkConfig(Section):
     listen: str = knob("", "Comma-separated endpoints to listen on.")
     multicast_scouting: bool = knob(False, "Find peers by multicast (off: give endpoints).")
     timeout_s: float = knob(10.0, "How long a request (insert, sample) waits for its reply.")
+    zenoh_config: str = knob(
+        "",
+        "A Zenoh JSON5 config file (TLS, user/password, access control: deploy/zenoh/) that "
+        "every session starts from; the keys above are written over it.",
+    )
 
     def validate(self) -> None:
         self._require(self.timeout_s > 0, "timeout_s", "> 0")
+        if self.zenoh_config and not Path(self.zenoh_config).is_file():
+            key = "network.zenoh_config"
+            raise ConfigError(f"{key}: no such file {self.zenoh_config!r}", key)
 
 
 @dataclass(frozen=True)

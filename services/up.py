@@ -133,7 +133,13 @@ def router(net: NetworkConfig) -> int:
     """``tfd router``: a Zenoh session in router mode until SIGTERM or Ctrl-C."""
     endpoint = net.listen or "tcp/127.0.0.1:7447"
     conf = session_config(
-        NetworkConfig(mode="router", listen=endpoint, multicast_scouting=net.multicast_scouting)
+        NetworkConfig(
+            mode="router",
+            connect="",
+            listen=endpoint,
+            multicast_scouting=net.multicast_scouting,
+            zenoh_config=net.zenoh_config,
+        )
     )
     stop = False
 
