@@ -70,6 +70,8 @@ def plot_eval(curves: list[EvalCurve], path: Path) -> Path:
     for curve in curves:
         episodes = np.arange(1, len(curve.cumulative) + 1)
         ax.plot(episodes, curve.cumulative, drawstyle="steps-post", label=curve.label)
+    top = max((max(c.cumulative) for c in curves), default=0)
+    ax.set_ylim(0, max(top, 1) * 1.05)  # a count: never below zero, even when all are 0
     ax.set_xlabel("test episode")
     ax.set_ylabel("cumulative successes")
     ax.set_title("Testing (epsilon 0.01, random start poses)")

@@ -41,8 +41,7 @@ class RunLog:
 
     @property
     def label(self) -> str:
-        robots = "?" if self.robots is None else str(self.robots)
-        return f"{self.variant}, {robots} robots ({self.name})"
+        return f"{self.variant}, {_robots(self.robots)} ({self.name})"
 
 
 @dataclass(frozen=True)
@@ -56,8 +55,11 @@ class EvalCurve:
 
     @property
     def label(self) -> str:
-        robots = "?" if self.robots is None else str(self.robots)
-        return f"{self.variant}, {robots} robots ({Path(self.path).stem})"
+        return f"{self.variant}, {_robots(self.robots)} ({Path(self.path).stem})"
+
+
+def _robots(n: int | None) -> str:
+    return "? robots" if n is None else f"{n} robot{'s' * (n != 1)}"
 
 
 def _is_int(value: Any) -> bool:
