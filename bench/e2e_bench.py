@@ -2,7 +2,8 @@
 
 - Actors: env steps/s of 1 and then 2 ``tfd actor`` processes stepping through a real
   ``tfd replay`` (acknowledged inserts, rate limiter off), each against the bare simulator loop
-  (``MultiRobotEnv.step`` with random actions, no policy, no network) measured in this process.
+  (``MultiRobotEnv.step`` with random actions, no policy, no network) measured in this process;
+  and where one actor's step goes (simulator, policy forward, the rest), from its counters.
 - Learner: updates/s on batches prefetched from the replay service against updates on resident
   tensors, alternating one update at a time.
 - Weights: a full-size network published on ``tfd/<run>/weights`` until every actor's status
@@ -42,6 +43,8 @@ class E2EBench:
     bare_steps_per_s: float
     actor_steps_per_s: dict[str, list[float]]  # "1" / "2" actors -> each actor's rate
     actor_ratio: dict[str, float]  # the slowest actor / bare
+    actor_step_ms: dict[str, float]  # one actor alone: env / policy / other ms per step
+    actor_ratio_bound: float  # env / (env + policy): the best ratio a CPU forward allows
     learner_fed_updates_per_s: float
     learner_resident_updates_per_s: float
     learner_ratio: float
@@ -99,7 +102,8 @@ def _wait_alive(s: zenoh.Session, key: str, timeout: float = 60) -> None:
 
 def actors_rates(
     config_args: list[str], root: str, port: int, actors: int, steps: int
-) -> list[float]:
+) -> list[dict[str, float]]:
+    """Each actor's final counters (``tfd actor`` prints them as JSON at exit)."""
     procs = [
         subprocess.Popen(
             _cli(
@@ -110,12 +114,11 @@ def actors_rates(
         )
         for k in range(actors)
     ]
-    rates = []
+    every = []
     for p in procs:
         out, _ = p.communicate(timeout=600)
-        counters = json.loads(out.decode().strip().splitlines()[-1])
-        rates.append(counters["env_steps"] / counters["stepping_s"])
-    return rates
+        every.append(json.loads(out.decode().strip().splitlines()[-1]))
+    return every
 
 
 def say(msg: str) -> None:
@@ -143,7 +146,16 @@ def run(config: Config, config_args: list[str], steps: int = 300, updates: int =
             rates: dict[str, list[float]] = {}
             for n in (1, 2):
                 say(f"{n} actor(s) through the replay, {steps} steps each")
-                rates[str(n)] = actors_rates(config_args, root, port, n, steps)
+                counters = actors_rates(config_args, root, port, n, steps)
+                rates[str(n)] = [c["env_steps"] / c["stepping_s"] for c in counters]
+                if n == 1:
+                    alone = counters[0]
+                    per = 1e3 / alone["env_steps"]
+                    env_ms, policy_ms = alone["env_s"] * per, alone["policy_s"] * per
+                    step_ms = {
+                        "env": env_ms, "policy": policy_ms,
+                        "other": alone["stepping_s"] * per - env_ms - policy_ms,
+                    }  # fmt: skip
             say("learner: batches from the replay vs resident tensors")
             client = ReplayClient(s, keys, timeout_s=30)
             frames = render_frames(config, 2000)
@@ -178,7 +190,8 @@ def run(config: Config, config_args: list[str], steps: int = 300, updates: int =
         replay.send_signal(signal.SIGTERM)
         replay.wait(timeout=60)
     return E2EBench(
-        bare, rates, {k: min(v) / bare for k, v in rates.items()},
+        bare, rates, {k: min(v) / bare for k, v in rates.items()}, step_ms,
+        step_ms["env"] / (step_ms["env"] + step_ms["policy"]),
         updates / fed_s, updates / bare_s, bare_s / fed_s, weights_ms, size,
     )  # fmt: skip
 
@@ -234,6 +247,12 @@ def format_report(r: E2EBench) -> str:
             f"{n} actor(s): {each} env steps/s; slowest / bare {r.actor_ratio[n]:.3f} "
             "(target >= 0.85)"
         )
+    step = r.actor_step_ms
+    lines.append(
+        f"one actor, per env step: {step['env']:.2f} ms simulator, {step['policy']:.2f} ms "
+        f"policy forward, {step['other']:.2f} ms the rest; best ratio a CPU forward allows "
+        f"{r.actor_ratio_bound:.3f}"
+    )
     lines.append(
         f"learner: {r.learner_fed_updates_per_s:.2f} updates/s fed by the replay vs "
         f"{r.learner_resident_updates_per_s:.2f} on resident tensors: "

@@ -108,3 +108,14 @@ def test_bench_learner_json_shape() -> None:
     assert data["ratio"] == pytest.approx(
         data["full_step_per_s"] / data["bare_update_per_s"], rel=1e-2
     )
+
+
+def test_bench_e2e_json_shape() -> None:
+    args = ["--preset", "smoke", "--steps", "30", "--updates", "3", "--json"]
+    out = tfd("bench", "e2e", *args, timeout=400)
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    assert len(data["actor_steps_per_s"]["2"]) == 2 and data["actor_ratio"]["1"] > 0
+    step = data["actor_step_ms"]
+    assert step["env"] > 0 and step["policy"] > 0 and 0 < data["actor_ratio_bound"] < 1
+    assert data["learner_ratio"] > 0 and len(data["weights_ms"]) >= 1

@@ -61,6 +61,8 @@ class ActorCounters:
     resends: int = 0
     waited_full_s: float = 0.0
     stepping_s: float = 0.0
+    policy_s: float = 0.0  # in the network's forward pass (where an actor's time goes)
+    env_s: float = 0.0  # in the simulator's step (physics and rendering)
 
 
 class ActorNode:
@@ -191,12 +193,16 @@ class ActorNode:
         cfg = self.config
         eps = epsilon(cfg.exploration, self.global_step, self.id, cfg.actor.actors)
         agents = self.env.possible_agents
+        start = time.perf_counter()
         with torch.no_grad():
             q = self.net(*(self.net.prepare(torch.from_numpy(x)) for x in self.stacks.batch()))
+        stepped = time.perf_counter()
         actions = epsilon_greedy(q.numpy(), eps, self.rng)
         obs, rewards, terms, truncs, infos = self.env.step(
             {a: int(actions[i]) for i, a in enumerate(agents)}
         )
+        self.counters.policy_s += stepped - start
+        self.counters.env_s += time.perf_counter() - stepped
         self.stacks.push(obs)
         self.counters.env_steps += 1
         codec = cfg.replay.codec
@@ -232,6 +238,8 @@ class ActorNode:
             "weights_version": c.weights_version, "steps_per_s": c.env_steps / elapsed,
             "chunks_sent": c.chunks_sent, "buffered": len(self.outbox), "resends": c.resends,
             "waited_full_s": c.waited_full_s,
+            "policy_ms_per_step": 1e3 * c.policy_s / max(c.env_steps, 1),
+            "env_ms_per_step": 1e3 * c.env_s / max(c.env_steps, 1),
         }  # fmt: skip
         return Stats("actor", {k: float(v) for k, v in values.items()})
 
