@@ -54,12 +54,12 @@ def session_config(net: NetworkConfig) -> zenoh.Config:
     conf.insert_json5("mode", json.dumps(net.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(net.multicast_scouting))
     conf.insert_json5("transport/shared_memory/enabled", "false")
-    if net.connect:
-        endpoints = [e.strip() for e in net.connect.split(",") if e.strip()]
-        conf.insert_json5("connect/endpoints", json.dumps(endpoints))
-    if net.listen:
-        endpoints = [e.strip() for e in net.listen.split(",") if e.strip()]
-        conf.insert_json5("listen/endpoints", json.dumps(endpoints))
+    # With a file, the endpoints are always written over it (empty when unset): a router's file
+    # read by the services next to it must not make them listen on the router's endpoint.
+    for key, value in (("connect", net.connect), ("listen", net.listen)):
+        endpoints = [e.strip() for e in value.split(",") if e.strip()]
+        if endpoints or net.zenoh_config:
+            conf.insert_json5(f"{key}/endpoints", json.dumps(endpoints))
     return conf
 
 

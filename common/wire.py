@@ -19,6 +19,7 @@ a chunk is self-contained; the replay stores a context frame only if it does not
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -28,11 +29,14 @@ import numpy as np
 import numpy.typing as npt
 
 from common.batch import Sample
+from common.config import MAX_ROBOTS
 
 SCHEMA_VERSION = 2  # 2: poses carry movers and targets; frames for the viewer
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_FRAME_BYTES = 64 * 1024
 MAX_SAMPLE_ROWS = 4096
+MAX_MOVERS = 64  # telemetry bounds: what a viewer accepts from one message
+MAX_IMAGE_PX = 512
 DEPTH = 4
 REASONS = ("oversized", "malformed", "version", "kind", "field", "dtype", "shape")
 NAMESPACE = "tfd"
@@ -302,8 +306,10 @@ class _Reader:
 
     def integer(self, name: str, minimum: int = 0) -> int:
         value = self._get(name)
-        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-            raise WireError("field", f"{self.kind}.{name}: expected an integer >= {minimum}")
+        if isinstance(value, bool) or not isinstance(value, int) or not minimum <= value < 2**63:
+            raise WireError(
+                "field", f"{self.kind}.{name}: expected an integer >= {minimum} (int64)"
+            )
         return value
 
     def boolean(self, name: str) -> bool:
@@ -365,7 +371,7 @@ class _Reader:
         ):
             raise WireError("shape", f"{where}: shape {got!r}, expected {list(shape)}")
         data = obj["data"]
-        count = int(np.prod(got)) if got else 1
+        count = math.prod(got)  # Python ints: a crafted shape cannot wrap around
         if not isinstance(data, bytes) or len(data) != count * np.dtype(dtype).itemsize:
             raise WireError(
                 "shape",
@@ -436,12 +442,19 @@ def _sample_request(r: _Reader) -> SampleRequest:
     return SampleRequest(batch, r.integer("timeout_ms"))
 
 
+def _count(kind: str, name: str, n: int, low: int, high: int) -> None:
+    if not low <= n <= high:
+        raise WireError("shape", f"{kind}.{name}: {n} rows, expected {low} to {high}")
+
+
 def _poses(r: _Reader) -> Poses:
     poses = r.array("poses", "<f4", (None, 3))
+    _count("poses", "poses", len(poses), 1, MAX_ROBOTS)
     msg = Poses(
         r.integer("actor"), r.integer("episode"), r.integer("step"), poses,
         r.array("movers", "<f4", (None, 3)), r.array("targets", "<f4", (len(poses), 2)),
     )  # fmt: skip
+    _count("poses", "movers", len(msg.movers), 0, MAX_MOVERS)
     if not all(np.isfinite(a).all() for a in (msg.poses, msg.movers, msg.targets)):
         raise WireError("field", "poses: not finite")
     return msg
@@ -449,6 +462,11 @@ def _poses(r: _Reader) -> Poses:
 
 def _frames(r: _Reader) -> Frames:
     top = r.array("top", "u1", (None, None, None))
+    _count("frames", "top", len(top), 1, MAX_ROBOTS)
+    if not 1 <= min(top.shape[1:]) <= max(top.shape[1:]) <= MAX_IMAGE_PX:
+        raise WireError(
+            "shape", f"frames.top: images of {top.shape[1:]} px, at most {MAX_IMAGE_PX}"
+        )
     return Frames(
         r.integer("actor"), r.integer("episode"), r.integer("step"), top,
         r.array("fpv", "u1", top.shape),

@@ -95,3 +95,12 @@ def test_the_shipped_zenoh_configs_are_valid(name: str) -> None:
     path = Path(__file__).parent.parent / "deploy" / "zenoh" / name
     conf = session_config(NetworkConfig(zenoh_config=str(path), connect="tls/127.0.0.1:7447"))
     assert "usrpwd" in conf.get_json("transport/auth")
+
+
+def test_a_file_never_makes_a_service_listen_where_the_router_does(tmp_path: Path) -> None:
+    router_file = write(tmp_path / "r.json5", '{ listen: { endpoints: ["tcp/127.0.0.1:7447"] } }')
+    service = session_config(NetworkConfig(zenoh_config=router_file))
+    assert json.loads(service.get_json("listen/endpoints")) == []
+    assert json.loads(service.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    router = session_config(NetworkConfig(zenoh_config=router_file, listen="tcp/0.0.0.0:7500"))
+    assert json.loads(router.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7500"]

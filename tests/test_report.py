@@ -165,6 +165,30 @@ def test_malformed_lines_are_reported_with_file_and_line_and_skipped(tmp_path: P
     assert "'score'" in reported[4] and "'episode'" in reported[5]
 
 
+def test_hostile_lines_are_skipped_not_fatal(tmp_path: Path) -> None:
+    good = json.dumps({"episode": 1, "success": True, "score": 2.5})
+    lines = [
+        good,  # 1
+        "[" * 100_000 + "]" * 100_000,  # 2: nested past the parser's recursion limit
+        '{"episode": 2, "success": true, "score": 1' + "0" * 400 + "}",  # 3: beyond a float
+        json.dumps({"episode": 2**64, "success": True, "score": 1.0}),  # 4: beyond int64
+    ]
+    path = tmp_path / "episodes.jsonl"
+    path.write_text("\n".join(lines) + "\n")
+    err = io.StringIO()
+    log = read_run(str(tmp_path), err)
+    assert log.episode.tolist() == [1]
+    reported = err.getvalue().splitlines()
+    assert [line.split(": ", 1)[0] for line in reported] == [f"{path}:{n}" for n in (2, 3, 4)]
+    assert "'score'" in reported[1] and "'episode'" in reported[2]
+
+
+def test_figure_names_never_collide() -> None:
+    from services.report.command import _stems
+
+    assert _stems(["run", "run", "run-2", "a b"]) == ["run", "run-2", "run-2-2", "a_b"]
+
+
 def test_a_run_still_being_written(tmp_path: Path) -> None:
     path = tmp_path / "episodes.jsonl"
     done = json.dumps({"episode": 1, "success": True, "score": 1.0})

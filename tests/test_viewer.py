@@ -143,6 +143,49 @@ def test_a_taken_port_is_a_clear_error() -> None:
     assert refused.returncode == 2 and "--no-serve needs --save" in refused.stderr
 
 
+def test_bad_messages_are_counted_and_the_viewer_keeps_drawing(tmp_path: Path) -> None:
+    from common.wire import encode
+    from services.viewer.node import Inbox, ViewerNode
+
+    config = cfgmod.load("smoke", None, ["world.num_robots=2"])
+    node = ViewerNode(config, save=tmp_path / "bad.rrd", serve=False)
+    node.rec.set_sinks(rr.FileSink(str(tmp_path / "bad.rrd")))
+    node.recorder = RunRecorder(node.rec, config.world, max_actors=2)
+    f32 = np.float32
+
+    def poses(actor: int, episode: int, step: int, robots: int = 2) -> bytes:
+        pose = np.full((robots, 3), 0.1 * step, f32)
+        t = np.zeros((robots, 2), f32)
+        return encode(Poses(actor, episode, step, pose, np.zeros((0, 3), f32), t))
+
+    node.draw("poses", b"\xc1 not msgpack")
+    node.draw("stats", encode(Stats("actor", {"id": float("nan"), "steps_per_s": 3.0})))
+    for step in range(3):
+        node.draw("poses", poses(0, 0, step))
+    node.draw("poses", poses(0, 0, 3, robots=3))  # another robot count: a new trajectory
+    for step in range(3):
+        node.draw("poses", poses(1, 0, step))
+    node.draw("poses", poses(2, 0, 0))  # a third actor, past max_actors=2
+    for step in range(2):  # actor 1 restarts: its step count goes back, same episode number
+        node.draw("poses", poses(1, 0, step))
+    node.draw("episode", encode(EpisodeEnd(1, 0, 2, 1.0, True, 0, 1, 1)))
+    assert node.rejected == 2 and node.drawn == 11  # the NaN id is ignored, not an error
+    node.recorder.close()
+    rows = read_recording(tmp_path / "bad.rrd")
+    first = rows["/world/actor_0/last_episode/robot_0"]
+    assert [len(r["Points3D:positions"]) for r in first] == [3]  # closed by the 3-robot pose
+    restarted = rows["/world/actor_1/last_episode/robot_0"]
+    assert [len(r["Points3D:positions"]) for r in restarted] == [3, 2]
+    assert "/world/actor_2/robots" not in rows
+
+    inbox = Inbox(poses_max=2)
+    for k in range(4):
+        inbox.put("poses", bytes([k]))
+    inbox.put("episode", b"e")
+    assert inbox.dropped == 2 and inbox.get(0.0) == ("episode", b"e")
+    assert inbox.get(0.0) == ("poses", b"\x00") and len(inbox) == 1
+
+
 def test_eval_record_writes_every_test_episode(tmp_path: Path) -> None:
     from services.learner import checkpoint
     from services.learner.update import Learner

@@ -88,6 +88,23 @@ def test_telemetry_round_trips_and_rejections() -> None:
         decode(encode(Frames(0, 1, 9, top, top[:1].copy())), Frames)
 
 
+def test_telemetry_bounds() -> None:
+    f32 = np.float32
+    none = Poses(0, 0, 0, np.zeros((0, 3), f32), np.zeros((0, 3), f32), np.zeros((0, 2), f32))
+    with pytest.raises(WireError, match="poses.poses: 0 rows"):
+        decode(encode(none), Poses)
+    one = Poses(0, 0, 0, np.zeros((1, 3), f32), np.zeros((0, 3), f32), np.zeros((1, 2), f32))
+    with pytest.raises(WireError, match="int64"):
+        decode(tamper(encode(one), step=2**63), Poses)
+    # a shape whose element count wraps around in int64 arithmetic, with 8 bytes of data
+    wrap = {"dtype": "<f4", "shape": [6148914691236517206, 3], "data": bytes(8)}
+    with pytest.raises(WireError, match="shape"):
+        decode(tamper(encode(one), poses=wrap), Poses)
+    big = np.zeros((1, 600, 600), np.uint8)
+    with pytest.raises(WireError, match="at most 512"):
+        decode(encode(Frames(0, 0, 0, big, big)), Frames)
+
+
 def tamper(msg: bytes, **changes: Any) -> bytes:
     body = msgpack.unpackb(msg, raw=False)
     for key, value in changes.items():

@@ -21,12 +21,16 @@ TABLE_FILE = "table1.md"
 
 def _stems(names: Sequence[str]) -> list[str]:
     """File-name-safe, unique stems for the per-run figures."""
-    seen: dict[str, int] = {}
+    taken: set[str] = set()
     stems = []
     for name in names:
-        stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", name) or "run"
-        seen[stem] = seen.get(stem, 0) + 1
-        stems.append(stem if seen[stem] == 1 else f"{stem}-{seen[stem]}")
+        base = re.sub(r"[^A-Za-z0-9_.-]+", "_", name) or "run"
+        stem, k = base, 1
+        while stem in taken:  # "run", "run-2", ... never one already given out
+            k += 1
+            stem = f"{base}-{k}"
+        taken.add(stem)
+        stems.append(stem)
     return stems
 
 

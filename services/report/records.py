@@ -66,16 +66,23 @@ def _is_int(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
+def _finite(x: float) -> bool:
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:  # an integer too large for a float
+        return False
+
+
 def _problem(row: Any) -> str | None:
     """Why a decoded line is not a usable episode, or None."""
     if not isinstance(row, dict):
         return f"not a JSON object ({type(row).__name__})"
-    if not _is_int(row.get("episode")):
-        return "'episode' missing or not an integer"
+    if not _is_int(row.get("episode")) or not 0 <= row["episode"] < 2**63:
+        return "'episode' missing or not an integer from 0 to 2**63 - 1"
     if not isinstance(row.get("success"), bool):
         return "'success' missing or not true/false"
     score = row.get("score")
-    if isinstance(score, bool) or not isinstance(score, int | float) or not math.isfinite(score):
+    if isinstance(score, bool) or not isinstance(score, int | float) or not _finite(score):
         return "'score' missing or not a finite number"
     return None
 
@@ -98,8 +105,8 @@ def read_episodes(path: Path, warn: TextIO) -> list[dict[str, Any]]:
         try:
             row = json.loads(line)
             reason = _problem(row)
-        except ValueError as exc:
-            reason = f"not valid JSON ({exc})"
+        except (ValueError, RecursionError, OverflowError) as exc:
+            reason = f"not valid JSON ({type(exc).__name__}: {exc})"
         if reason is None:
             rows.append(row)
             continue

@@ -12,9 +12,9 @@ everything to a file.
 
 from __future__ import annotations
 
+import collections
 import functools
 import logging
-import queue
 import signal
 import socket
 import sys
@@ -29,10 +29,12 @@ import zenoh
 
 from common.bus import session_config
 from common.config import Config
-from common.wire import EpisodeEnd, Frames, Keys, Poses, Stats, WireError, decode, encode
+from common.wire import EpisodeEnd, Frames, Keys, Poses, Stats, decode, encode
 from services.viewer.recorder import RunRecorder
 
 log = logging.getLogger("tfd.viewer")
+DRAIN_S = 5.0  # on stop, how long the queued messages are still drawn
+LOGGED_REJECTIONS = 20  # then one line per thousand
 KINDS: dict[str, type[Any]] = {
     "poses": Poses,
     "frames": Frames,
@@ -55,23 +57,65 @@ def port_in_use(host: str, port: int, key: str) -> str | None:
     return None
 
 
+class Inbox:
+    """What the Zenoh callbacks hand to the drawing loop, never blocking them.
+
+    Three bounded queues, taken in order: episode ends and stats first (few, and the plots need
+    every one), then frames, then poses. Beyond a bound new messages are dropped and counted:
+    under overload the view loses poses and images, not episode results.
+    """
+
+    FRAMES_MAX = 64  # frames are the big messages (a few tens of KB each)
+
+    def __init__(self, poses_max: int) -> None:
+        self.limits = {"events": 100 * poses_max, "frames": self.FRAMES_MAX, "poses": poses_max}
+        self.queues: dict[str, collections.deque[tuple[str, bytes]]] = {
+            name: collections.deque() for name in self.limits
+        }
+        self.cond = threading.Condition()
+        self.dropped = 0
+
+    def put(self, kind: str, payload: bytes) -> None:
+        lane = "poses" if kind == "poses" else "frames" if kind == "frames" else "events"
+        with self.cond:
+            if len(self.queues[lane]) >= self.limits[lane]:
+                self.dropped += 1
+                return
+            self.queues[lane].append((kind, payload))
+            self.cond.notify()
+
+    def get(self, timeout_s: float) -> tuple[str, bytes] | None:
+        with self.cond:
+            if not any(self.queues.values()):
+                self.cond.wait(timeout_s)
+            for lane in self.queues.values():
+                if lane:
+                    return lane.popleft()
+        return None
+
+    def __len__(self) -> int:
+        with self.cond:
+            return sum(len(q) for q in self.queues.values())
+
+
 class ViewerNode:
-    """Zenoh subscriptions feeding a :class:`RunRecorder` through a bounded queue."""
+    """Zenoh subscriptions feeding a :class:`RunRecorder` through an :class:`Inbox`."""
 
     def __init__(self, config: Config, save: Path | None = None, serve: bool = True) -> None:
         self.config, self.save, self.serve_web = config, save, serve
         self.keys = Keys(config.run.name)
-        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(config.viewer.queue_messages)
+        self.inbox = Inbox(config.viewer.queue_messages)
         self.stop = threading.Event()
-        self.drawn = self.dropped = self.rejected = 0
+        self.drawn = self.rejected = self.unsaid = 0
         self.rec = rr.RecordingStream("tfdueling", recording_id=config.run.name)
         self.recorder: RunRecorder | None = None  # made once the sinks are set
 
     def _put(self, kind: str, sample: zenoh.Sample) -> None:
-        try:
-            self.inbox.put_nowait((kind, sample.payload.to_bytes()))
-        except queue.Full:
-            self.dropped += 1
+        self.inbox.put(kind, sample.payload.to_bytes())
+
+    @property
+    def dropped(self) -> int:
+        return self.inbox.dropped + self.unsaid
 
     def _sinks(self) -> list[Any]:
         vc = self.config.viewer
@@ -104,21 +148,23 @@ class ViewerNode:
                     self._put("stats", reply.ok)
 
     def draw(self, kind: str, payload: bytes) -> None:
+        """Decode and draw one message; a bad one is counted and logged, never fatal."""
         assert self.recorder is not None, "draw() before serve()"
         try:
             msg = decode(payload, KINDS[kind])
-        except WireError as exc:
+            if isinstance(msg, Poses):
+                self.recorder.on_poses(msg)
+            elif isinstance(msg, Frames):
+                self.recorder.on_frames(msg)
+            elif isinstance(msg, EpisodeEnd):
+                self.recorder.on_episode(msg)
+            elif isinstance(msg, Stats):
+                self.recorder.on_stats(msg)
+        except Exception as exc:  # a malformed or hostile message must not stop the view
             self.rejected += 1
-            log.warning("ignored a %s message: %s", kind, exc)
+            if self.rejected <= LOGGED_REJECTIONS or self.rejected % 1000 == 0:
+                log.warning("ignored a %s message (%d so far): %s", kind, self.rejected, exc)
             return
-        if isinstance(msg, Poses):
-            self.recorder.on_poses(msg)
-        elif isinstance(msg, Frames):
-            self.recorder.on_frames(msg)
-        elif isinstance(msg, EpisodeEnd):
-            self.recorder.on_episode(msg)
-        elif isinstance(msg, Stats):
-            self.recorder.on_stats(msg)
         self.drawn += 1
 
     def _on_status(self, query: zenoh.Query) -> None:
@@ -165,14 +211,17 @@ class ViewerNode:
             while not self.stop.is_set():
                 if deadline is not None and time.monotonic() >= deadline:
                     break
-                try:
-                    kind, payload = self.inbox.get(timeout=0.2)
-                except queue.Empty:
-                    continue
-                self.draw(kind, payload)
+                item = self.inbox.get(timeout_s=0.2)
+                if item is not None:
+                    self.draw(*item)
             self.stop.set()
+            del subs  # nothing new comes in; what is queued is still drawn, for a while
+            until = time.monotonic() + DRAIN_S
+            while time.monotonic() < until and (item := self.inbox.get(timeout_s=0.0)):
+                self.draw(*item)
+            self.unsaid = len(self.inbox)
             poller.join(timeout=self.config.viewer.poll_s + 1)
-            del token, status_q, subs
+            del token, status_q
         self.recorder.close()
         self.recorder = None
         log.info("viewer stopped: %d drawn, %d dropped", self.drawn, self.dropped)

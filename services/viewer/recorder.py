@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -48,6 +49,7 @@ MOVER_COLOUR = (217, 115, 26)
 ARENA_GAP_M = 2.0
 POINT_Z_M = 0.03
 SUCCESS_WINDOW = 100
+MAX_ACTORS = 64  # arenas drawn side by side; more actors are not drawn (counted as rejected)
 
 
 def robot_colour(i: int) -> tuple[int, int, int]:
@@ -76,6 +78,7 @@ class _Track:
     drawn_at: float = -np.inf
     closed: bool = False  # the episode's whole trajectory is logged
     expected: int = -1  # its number of poses, once its EpisodeEnd said how many steps it had
+    traced: int = 0  # poses in the trajectory as last logged
 
 
 class RunRecorder:
@@ -88,11 +91,15 @@ class RunRecorder:
         pose_hz: float = 10.0,
         actors: int = 1,
         clock: Callable[[], float] = time.time,
+        trajectory_every: int = 10,
+        max_actors: int = MAX_ACTORS,
     ) -> None:
         self.rec, self.world, self.clock = rec, world, clock
-        self.actors_shown = actors
-        rec.send_blueprint(blueprint(actors))
+        self.shown = list(range(actors))  # actor ids the layout has views for
+        rec.send_blueprint(blueprint(self.shown))
         self.pose_period_s = 1.0 / pose_hz
+        self.trajectory_every = trajectory_every  # poses between re-logs of a trajectory
+        self.max_actors = max_actors
         self.tracks: dict[int, _Track] = {}
         self.episodes = 0
         self.recent: collections.deque[bool] = collections.deque(maxlen=SUCCESS_WINDOW)
@@ -108,12 +115,14 @@ class RunRecorder:
     def _track(self, actor: int) -> _Track:
         track = self.tracks.get(actor)
         if track is None:
+            if len(self.tracks) >= self.max_actors:
+                raise ValueError(f"actor {actor}: already drawing {self.max_actors} actors")
             w = self.world
-            offset = actor * (w.arena_side_m + 2 * w.wall_thickness_m + ARENA_GAP_M)
+            offset = len(self.tracks) * (w.arena_side_m + 2 * w.wall_thickness_m + ARENA_GAP_M)
             track = self.tracks[actor] = _Track(offset)
-            if actor >= self.actors_shown:  # e.g. actors added on another machine
-                self.actors_shown = actor + 1
-                self.rec.send_blueprint(blueprint(self.actors_shown))
+            if actor not in self.shown:  # e.g. actors added on another machine
+                self.shown = sorted({*self.shown, actor})
+                self.rec.send_blueprint(blueprint(self.shown))
             base = f"world/actor_{actor}"
             self.rec.log(base, rr.Transform3D(translation=(offset, 0.0, 0.0)), static=True)
             for path, archetype in self._arena.items():
@@ -126,7 +135,7 @@ class RunRecorder:
         path.parent.mkdir(parents=True, exist_ok=True)
         rec = rr.RecordingStream("tfdueling", recording_id=recording_id)
         rec.set_sinks(rr.FileSink(str(path)))
-        return cls(rec, world, pose_hz=1e9)
+        return cls(rec, world, pose_hz=1e9, trajectory_every=25)
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Flush what is logged and end the recording (a file is complete after this)."""
@@ -141,11 +150,16 @@ class RunRecorder:
         track = self._track(msg.actor)
         base = f"world/actor_{msg.actor}"
         self._now(msg.step)
-        new_episode = msg.episode != track.episode
+        # A new episode number, a step count that went back or more poses after the end of the
+        # episode (the actor restarted), or another number of robots: the trajectory starts anew.
+        new_episode = (
+            msg.episode != track.episode or msg.step < track.step or track.closed
+            or len(msg.poses) != len(track.points)
+        )  # fmt: skip
         if new_episode:
             self._close_episode(msg.actor, track)
             track.episode, track.closed, track.expected = msg.episode, False, -1
-            track.points = [[] for _ in range(len(msg.poses))]
+            track.points, track.traced = [[] for _ in range(len(msg.poses))], 0
         track.step = msg.step
         for i, (x, y, _) in enumerate(msg.poses):
             track.points[i].append((float(x), float(y), POINT_Z_M))
@@ -159,11 +173,14 @@ class RunRecorder:
             return
         track.drawn_at = now
         self._log_robots(base, msg)
-        for i, points in enumerate(track.points):
-            self.rec.log(
-                f"{base}/trajectory/robot_{i}",
-                rr.Points3D(points, colors=robot_colour(i), radii=0.04),
-            )
+        if len(track.points[0]) - track.traced >= self.trajectory_every or new_episode:
+            # re-logged whole, so not every step: that would cost O(n^2) over an episode
+            track.traced = len(track.points[0])
+            for i, points in enumerate(track.points):
+                self.rec.log(
+                    f"{base}/trajectory/robot_{i}",
+                    rr.Points3D(points, colors=robot_colour(i), radii=0.04),
+                )
 
     def _log_targets(self, base: str, targets: np.ndarray) -> None:
         side, height = self.world.target_side_m / 2, self.world.target_height_m / 2
@@ -253,7 +270,7 @@ class RunRecorder:
 
     def on_stats(self, stats: Stats) -> None:
         """Figures of the replay, the learner or an actor (their status replies)."""
-        v = stats.values
+        v = {k: x for k, x in stats.values.items() if math.isfinite(x)}
         self._now()
         names: dict[str, float] = {}
         if stats.service == "replay":
@@ -264,12 +281,14 @@ class RunRecorder:
             names = {k: v[k] for k in ("loss", "mean_q", "updates_per_s") if k in v}
             if "weights_version" in v:
                 self.learner_version = int(v["weights_version"])
-        elif stats.service == "actor" and "id" in v:
+        elif stats.service == "actor" and "id" in v and 0 <= v["id"] < 2**31:
             base = f"plots/actors/actor_{int(v['id'])}"
             if "steps_per_s" in v:
                 names["steps_per_s"] = v["steps_per_s"]
             if self.learner_version is not None and "weights_version" in v:
-                names["weights_lag"] = float(self.learner_version - int(v["weights_version"]))
+                # the learner's version may be from the previous poll: never below zero
+                lag = self.learner_version - int(v["weights_version"])
+                names["weights_lag"] = float(max(lag, 0))
         for name, value in names.items():
             self.rec.log(f"{base}/{name}", rr.Scalars(value))
 
@@ -278,10 +297,11 @@ def _series(name: str, *paths: str) -> rrb.TimeSeriesView:
     return rrb.TimeSeriesView(origin="/plots", contents=list(paths), name=name)
 
 
-def blueprint(actors: int, image_actors: int = 4) -> rrb.Blueprint:
-    """The layout a person sees first: the arenas, the plots and each actor's images."""
+def blueprint(actors: list[int], image_actors: int = 4) -> rrb.Blueprint:
+    """The layout a person sees first: the arenas, the plots and the images of the first
+    ``image_actors`` of ``actors`` (ids)."""
     e, ln, rp = "/plots/episodes", "/plots/learner", "/plots/replay"
-    ids = range(actors)
+    ids = actors
     plots = [
         _series("episode score", f"{e}/score"),
         _series("successes in the last 100 episodes", f"{e}/successes_last_100"),
@@ -297,7 +317,7 @@ def blueprint(actors: int, image_actors: int = 4) -> rrb.Blueprint:
     ]
     images = [
         rrb.Spatial2DView(origin=f"/images/actor_{a}", name=f"actor {a}: top / first-person")
-        for a in range(min(actors, image_actors))
+        for a in actors[:image_actors]
     ]
     left = rrb.Vertical(
         rrb.Spatial3DView(origin="/world", name="arena"),
