@@ -176,7 +176,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     if not args.local:
         print(
-            "tfd train: only --local exists so far (the distributed system comes with `tfd up`)",
+            "tfd train: give --local (one process); the distributed system is `tfd up`",
             file=sys.stderr,
         )
         return 2
