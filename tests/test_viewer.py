@@ -163,20 +163,23 @@ def test_bad_messages_are_counted_and_the_viewer_keeps_drawing(tmp_path: Path) -
     for step in range(3):
         node.draw("poses", poses(0, 0, step))
     node.draw("poses", poses(0, 0, 3, robots=3))  # another robot count: a new trajectory
+    node.draw("poses", poses(0, 1, 4))  # back to 2 robots: robot 2's entities are cleared
     for step in range(3):
         node.draw("poses", poses(1, 0, step))
     node.draw("poses", poses(2, 0, 0))  # a third actor, past max_actors=2
     for step in range(2):  # actor 1 restarts: its step count goes back, same episode number
         node.draw("poses", poses(1, 0, step))
     node.draw("episode", encode(EpisodeEnd(1, 0, 2, 1.0, True, 0, 1, 1)))
-    assert node.rejected == 2 and node.drawn == 11  # the NaN id is ignored, not an error
+    assert node.rejected == 2 and node.drawn == 12  # the NaN id is ignored, not an error
     node.recorder.close()
     rows = read_recording(tmp_path / "bad.rrd")
     first = rows["/world/actor_0/last_episode/robot_0"]
-    assert [len(r["Points3D:positions"]) for r in first] == [3]  # closed by the 3-robot pose
+    assert [len(r["Points3D:positions"]) for r in first] == [3, 1]  # then the 3-robot episode
     restarted = rows["/world/actor_1/last_episode/robot_0"]
     assert [len(r["Points3D:positions"]) for r in restarted] == [3, 2]
     assert "/world/actor_2/robots" not in rows
+    gone = rows["/world/actor_0/trajectory/robot_2"]
+    assert len(gone) == 2 and any(k.startswith("Clear:") for k in gone[-1])
 
     inbox = Inbox(poses_max=2)
     for k in range(4):

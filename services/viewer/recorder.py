@@ -158,6 +158,9 @@ class RunRecorder:
         )  # fmt: skip
         if new_episode:
             self._close_episode(msg.actor, track)
+            for i in range(len(msg.poses), len(track.points)):  # robots this actor no longer has
+                for kind in ("trajectory", "last_episode"):
+                    self.rec.log(f"{base}/{kind}/robot_{i}", rr.Clear(recursive=False))
             track.episode, track.closed, track.expected = msg.episode, False, -1
             track.points, track.traced = [[] for _ in range(len(msg.poses))], 0
         track.step = msg.step
