@@ -193,6 +193,16 @@ class ViewerNode:
         if self.save is not None:
             print(f"tfd viewer: recording to {self.save}", flush=True)
         deadline = None if max_seconds is None else time.monotonic() + max_seconds
+        try:
+            self._run(deadline)
+        finally:  # the recording is flushed and the file completed, however the loop ended
+            assert self.recorder is not None
+            self.recorder.close()
+            self.recorder = None
+        log.info("viewer stopped: %d drawn, %d dropped", self.drawn, self.dropped)
+        return 0
+
+    def _run(self, deadline: float | None) -> None:
         with zenoh.open(session_config(self.config.network)) as session:
             subs = [
                 session.declare_subscriber(key, functools.partial(self._put, kind))
@@ -222,10 +232,6 @@ class ViewerNode:
             self.unsaid = len(self.inbox)
             poller.join(timeout=self.config.viewer.poll_s + 1)
             del token, status_q
-        self.recorder.close()
-        self.recorder = None
-        log.info("viewer stopped: %d drawn, %d dropped", self.drawn, self.dropped)
-        return 0
 
     def request_stop(self, signum: int = 0, frame: FrameType | None = None) -> None:
         self.stop.set()
