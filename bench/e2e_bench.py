@@ -3,7 +3,8 @@
 - Actors: env steps/s of 1 and then 2 ``tfd actor`` processes stepping through a real
   ``tfd replay`` (acknowledged inserts, rate limiter off), each against the bare simulator loop
   (``MultiRobotEnv.step`` with random actions, no policy, no network) measured in this process;
-  and where one actor's step goes (simulator, policy forward, the rest), from its counters.
+  and where one actor's step goes (simulator, policy forward, the rest), from its counters,
+  with the forward alone timed by batch size and precision.
 - Learner: updates/s on batches prefetched from the replay service against updates on resident
   tensors, alternating one update at a time.
 - Weights: a full-size network published on ``tfd/<run>/weights`` until every actor's status
@@ -50,12 +51,14 @@ class E2EBench:
     learner_ratio: float
     weights_ms: list[float]  # publish -> applied by every actor, per trial
     weights_bytes: int
+    # the actor's forward alone, one thread, per robot: setting -> {batch: ms per sample}
+    policy_ms_per_sample: dict[str, dict[str, float]]
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
-def _port() -> int:
+def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
@@ -85,8 +88,9 @@ def bare_rate(config: Config, steps: int) -> float:
         env.close()
 
 
-def _status(s: zenoh.Session, key: str) -> Stats | None:
-    for reply in s.get(key, timeout=2):
+def query_status(s: zenoh.Session, key: str, timeout_s: float = 2.0) -> Stats | None:
+    """A service's status reply, or None when it does not answer in time."""
+    for reply in s.get(key, timeout=timeout_s):
         if reply.ok is not None:
             return decode(reply.ok.payload.to_bytes(), Stats)
     return None
@@ -121,13 +125,44 @@ def actors_rates(
     return every
 
 
+def policy_ms_per_sample(
+    variant: str, batches: tuple[int, ...] = (1, 2, 4, 8), reps: int = 30
+) -> dict[str, dict[str, float]]:
+    """What a forward pass costs an actor (one torch thread), per robot, in three settings:
+    whether batching more robots, channels_last or bf16 could close the gap to the simulator."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    out: dict[str, dict[str, float]] = {}
+    try:
+        for name, channels_last, bf16 in (
+            ("contiguous_fp32", False, False),
+            ("channels_last_fp32", True, False),
+            ("channels_last_bf16", True, True),
+        ):
+            net = build(variant, "cpu", channels_last=channels_last).eval()
+            out[name] = {}
+            for b in batches:
+                frames = torch.randint(0, 256, (b, 4, 64, 64), dtype=torch.uint8)
+                with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=bf16):
+                    net(net.prepare(frames), net.prepare(frames))  # warm-up
+                    start = time.perf_counter()
+                    for _ in range(reps):
+                        net(net.prepare(frames), net.prepare(frames))
+                    out[name][str(b)] = (time.perf_counter() - start) / reps / b * 1e3
+    finally:
+        torch.set_num_threads(threads)
+    return out
+
+
 def say(msg: str) -> None:
     print(f"bench e2e: {msg}", file=sys.stderr, flush=True)
 
 
 def run(config: Config, config_args: list[str], steps: int = 300, updates: int = 30) -> E2EBench:
     root = tempfile.mkdtemp(prefix="tfd-bench-e2e-")
-    port = _port()
+    port = free_port()
     say(f"bare simulator loop, {steps} steps")
     bare = bare_rate(config, steps)
     replay_args = [
@@ -156,6 +191,8 @@ def run(config: Config, config_args: list[str], steps: int = 300, updates: int =
                         "env": env_ms, "policy": policy_ms,
                         "other": alone["stepping_s"] * per - env_ms - policy_ms,
                     }  # fmt: skip
+            say("the policy forward alone, per robot, by batch size and precision")
+            forward = policy_ms_per_sample(config.learner.variant)
             say("learner: batches from the replay vs resident tensors")
             client = ReplayClient(s, keys, timeout_s=30)
             frames = render_frames(config, 2000)
@@ -192,7 +229,7 @@ def run(config: Config, config_args: list[str], steps: int = 300, updates: int =
     return E2EBench(
         bare, rates, {k: min(v) / bare for k, v in rates.items()}, step_ms,
         step_ms["env"] / (step_ms["env"] + step_ms["policy"]),
-        updates / fed_s, updates / bare_s, bare_s / fed_s, weights_ms, size,
+        updates / fed_s, updates / bare_s, bare_s / fed_s, weights_ms, size, forward,
     )  # fmt: skip
 
 
@@ -226,7 +263,7 @@ def _weights_latency(
             pending = {10, 11}
             while pending and time.perf_counter() - start < 30:
                 for k in list(pending):
-                    st = _status(s, keys.status("actor", k))
+                    st = query_status(s, keys.status("actor", k))
                     if st is not None and st.values["weights_version"] >= 1000 + version:
                         pending.discard(k)
             out.append(1000 * (time.perf_counter() - start))
@@ -253,6 +290,9 @@ def format_report(r: E2EBench) -> str:
         f"policy forward, {step['other']:.2f} ms the rest; best ratio a CPU forward allows "
         f"{r.actor_ratio_bound:.3f}"
     )
+    for name, by_batch in r.policy_ms_per_sample.items():
+        each = ", ".join(f"batch {b}: {ms:.2f}" for b, ms in by_batch.items())
+        lines.append(f"policy forward, ms per robot, {name}: {each}")
     lines.append(
         f"learner: {r.learner_fed_updates_per_s:.2f} updates/s fed by the replay vs "
         f"{r.learner_resident_updates_per_s:.2f} on resident tensors: "

@@ -24,10 +24,10 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from bench.e2e_bench import _port
+from bench.e2e_bench import free_port, query_status
 from common.bus import session_config
 from common.config import Config, NetworkConfig
-from common.wire import Frames, Keys, Poses, Stats, decode, encode
+from common.wire import Frames, Keys, Poses, encode
 
 RUN = "bench-viewer"
 
@@ -123,14 +123,12 @@ def _rss_mb(pid: int) -> float:
 
 
 def _viewer_status(session: zenoh.Session) -> dict[str, float]:
-    for reply in session.get(Keys(RUN).status("viewer"), timeout=5.0):
-        if reply.ok is not None:
-            return decode(reply.ok.payload.to_bytes(), Stats).values
-    return {}
+    stats = query_status(session, Keys(RUN).status("viewer"), timeout_s=5.0)
+    return {} if stats is None else stats.values
 
 
 def run(config: Config, actors: int, rate_hz: float, seconds: float) -> ViewerBench:
-    port = _port()
+    port = free_port()
     root = tempfile.mkdtemp(prefix="tfd-bench-viewer-")
     common = ["--set", f"run.name={RUN}", "--set", f"run.root_dir={root}"]
     cli = [sys.executable, "-m", "services.cli"]
@@ -149,7 +147,8 @@ def run(config: Config, actors: int, rate_hz: float, seconds: float) -> ViewerBe
             vc = config.viewer
             viewer = subprocess.Popen(
                 [*cli, "viewer", *common, "--set", f"network.connect=tcp/127.0.0.1:{port}",
-                 "--set", f"viewer.web_port={_port()}", "--set", f"viewer.grpc_port={_port()}",
+                 "--set", f"viewer.web_port={free_port()}",
+                 "--set", f"viewer.grpc_port={free_port()}",
                  "--set", f"viewer.memory_limit={vc.memory_limit}",
                  "--set", f"world.num_robots={config.world.num_robots}"],
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,

@@ -21,6 +21,7 @@ from common.framestack import RobotStacks
 from common.model import QNetwork, build
 from common.wire import EpisodeEnd, Frames, Poses
 from services.actor.env import MultiRobotEnv
+from services.actor.telemetry import Observations, frames_of, poses_of
 from services.learner.checkpoint import load_network, read_info
 from services.learner.update import q_values
 
@@ -36,19 +37,10 @@ class Recorder(Protocol):
     def on_episode(self, msg: EpisodeEnd) -> None: ...
 
 
-def _record_step(
-    recorder: Recorder, env: MultiRobotEnv, obs: dict[str, dict[str, np.ndarray]], k: int, t: int
-) -> None:
-    f32 = np.float32
-    recorder.on_poses(
-        Poses(0, k, t, env.robot_poses.astype(f32), env.moving_obstacle_poses.astype(f32),
-              env.target_positions.astype(f32))
-    )  # fmt: skip
+def _record_step(recorder: Recorder, env: MultiRobotEnv, obs: Observations, k: int, t: int) -> None:
+    recorder.on_poses(poses_of(env, 0, k, t))
     if t % FRAMES_EVERY_STEPS == 0:
-        agents = env.possible_agents
-        top = np.stack([obs[a]["top"] for a in agents])
-        fpv = np.stack([obs[a]["fpv"] for a in agents])
-        recorder.on_frames(Frames(0, k, t, top, fpv))
+        recorder.on_frames(frames_of(obs, env.possible_agents, 0, k, t))
 
 
 @dataclass

@@ -26,8 +26,9 @@ from websockets.sync.client import connect
 from common import config as cfgmod
 from common.bus import session_config
 from common.config import NetworkConfig
-from common.wire import EpisodeEnd, Frames, Poses, Stats
+from common.wire import EpisodeEnd, Poses, Stats
 from services.actor.env import MultiRobotEnv
+from services.actor.telemetry import frames_of, poses_of
 from services.viewer.recorder import RunRecorder, mosaic
 from tests.conftest import tfd
 from tests.test_replay_service import RUN, Service, free_port, wait_alive
@@ -56,14 +57,6 @@ def test_mosaic_puts_top_crops_above_first_person_views() -> None:
     assert (out[4:6] == 128).all() and (out[:, 4:6] == 128).all()
 
 
-def poses_of(env: MultiRobotEnv, actor: int, episode: int, step: int) -> Poses:
-    f32 = np.float32
-    return Poses(
-        actor, episode, step, env.robot_poses.astype(f32),
-        env.moving_obstacle_poses.astype(f32), env.target_positions.astype(f32),
-    )  # fmt: skip
-
-
 def test_recorder_keeps_every_point_of_each_episode_however_slowly_it_draws(
     tmp_path: Path,
 ) -> None:
@@ -86,10 +79,7 @@ def test_recorder_keeps_every_point_of_each_episode_however_slowly_it_draws(
                 length += 1
                 recorder.on_poses(poses_of(env, 0, episode, step))
             lengths.append(length)
-            agents = env.possible_agents
-            top = np.stack([obs[a]["top"] for a in agents])
-            fpv = np.stack([obs[a]["fpv"] for a in agents])
-            recorder.on_frames(Frames(0, episode, step, top, fpv))
+            recorder.on_frames(frames_of(obs, env.possible_agents, 0, episode, step))
             recorder.on_episode(EpisodeEnd(0, episode, 2, 0.5, episode == 1, 0, lengths[-1], step))
         env.reset(seed=99)
         recorder.on_poses(poses_of(env, 0, 3, step))  # already closed by its EpisodeEnd

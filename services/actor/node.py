@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from types import FrameType
 
 import numpy as np
-import numpy.typing as npt
 import torch
 import zenoh
 
@@ -35,9 +34,7 @@ from common.model import build, load_weights
 from common.wire import (
     Chunk,
     EpisodeEnd,
-    Frames,
     Keys,
-    Poses,
     Stats,
     Weights,
     WireError,
@@ -46,6 +43,7 @@ from common.wire import (
 )
 from services.actor.chunker import ChunkBuilder, seq_base
 from services.actor.env import MultiRobotEnv
+from services.actor.telemetry import Observations, frames_of, poses_of
 
 log = logging.getLogger("tfd.actor")
 POLL_S = 0.1
@@ -169,25 +167,19 @@ class ActorNode:
             self.chunks.begin(i, self.counters.episodes, top, fpv)
         self._telemetry(obs)
 
-    def _telemetry(self, obs: dict[str, dict[str, npt.NDArray[np.uint8]]]) -> None:
+    def _telemetry(self, obs: Observations) -> None:
         """Poses every step and frames now and then, for the viewer; never waits for it."""
         if self._poses_pub is None:
             return
-        env, c = self.env, self.counters
-        f32 = np.float32
-        poses = Poses(
-            self.id, c.episodes, c.env_steps, env.robot_poses.astype(f32),
-            env.moving_obstacle_poses.astype(f32), env.target_positions.astype(f32),
-        )  # fmt: skip
-        self._poses_pub.put(encode(poses))
+        c = self.counters
+        self._poses_pub.put(encode(poses_of(self.env, self.id, c.episodes, c.env_steps)))
         period = self.config.actor.image_period_s
         now = time.monotonic()
         if self._frames_pub is not None and period > 0 and now - self._last_frames >= period:
             self._last_frames = now
-            agents = env.possible_agents
-            top = np.stack([obs[a]["top"] for a in agents])
-            fpv = np.stack([obs[a]["fpv"] for a in agents])
-            self._frames_pub.put(encode(Frames(self.id, c.episodes, c.env_steps, top, fpv)))
+            agents = self.env.possible_agents
+            frames = frames_of(obs, agents, self.id, c.episodes, c.env_steps)
+            self._frames_pub.put(encode(frames))
 
     def _step(self) -> None:
         cfg = self.config
