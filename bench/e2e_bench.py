@@ -13,9 +13,8 @@
 
 from __future__ import annotations
 
+import argparse
 import json
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -26,13 +25,13 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from bench import harness
 from bench.learner_bench import resident_batch
-from bench.replay_bench import _chunks, render_frames
-from common.bus import Prefetcher, ReplayClient, session_config
-from common.codec import compress
-from common.config import Config, NetworkConfig
-from common.model import build, weights_to_bytes
-from common.wire import Keys, Stats, Weights, decode, encode
+from common.bus import Prefetcher, ReplayClient
+from common.cliargs import add_config_args, config_flags, resolve
+from common.config import Config
+from common.model import build_network, weights_to_bytes
+from common.wire import ActorStatus, Keys, Weights, encode
 from services.actor.env import MultiRobotEnv
 from services.learner.update import Learner
 
@@ -58,19 +57,9 @@ class E2EBench:
         return asdict(self)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "services.cli", *args]
-
-
 def _common(root: str, port: int) -> list[str]:
     return ["--set", f"run.name={RUN}", "--set", f"run.root_dir={root}",
-            "--set", f"network.connect=tcp/127.0.0.1:{port}"]  # fmt: skip
+            "--set", f"network.connect={harness.loopback(port)}"]  # fmt: skip
 
 
 def bare_rate(config: Config, steps: int) -> float:
@@ -88,29 +77,13 @@ def bare_rate(config: Config, steps: int) -> float:
         env.close()
 
 
-def query_status(s: zenoh.Session, key: str, timeout_s: float = 2.0) -> Stats | None:
-    """A service's status reply, or None when it does not answer in time."""
-    for reply in s.get(key, timeout=timeout_s):
-        if reply.ok is not None:
-            return decode(reply.ok.payload.to_bytes(), Stats)
-    return None
-
-
-def _wait_alive(s: zenoh.Session, key: str, timeout: float = 60) -> None:
-    deadline = time.monotonic() + timeout
-    while not any(r.ok for r in s.liveliness().get(key, timeout=1)):
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"bench e2e: {key} never came up")
-        time.sleep(0.1)
-
-
 def actors_rates(
     config_args: list[str], root: str, port: int, actors: int, steps: int
 ) -> list[dict[str, float]]:
     """Each actor's final counters (``tfd actor`` prints them as JSON at exit)."""
     procs = [
         subprocess.Popen(
-            _cli(
+            harness.tfd_argv(
                 "actor", "--id", str(k), "--steps", str(steps), *config_args, *_common(root, port)
             ),
             stdout=subprocess.PIPE,
@@ -141,7 +114,7 @@ def policy_ms_per_sample(
             ("channels_last_fp32", True, False),
             ("channels_last_bf16", True, True),
         ):
-            net = build(variant, "cpu", channels_last=channels_last).eval()
+            net = build_network(variant, "cpu", channels_last=channels_last).eval()
             out[name] = {}
             for b in batches:
                 frames = torch.randint(0, 256, (b, 4, 64, 64), dtype=torch.uint8)
@@ -160,77 +133,86 @@ def say(msg: str) -> None:
     print(f"bench e2e: {msg}", file=sys.stderr, flush=True)
 
 
-def run(config: Config, config_args: list[str], steps: int = 300, updates: int = 30) -> E2EBench:
+def measure(config: Config, config_args: list[str], steps: int, updates: int) -> E2EBench:
     root = tempfile.mkdtemp(prefix="tfd-bench-e2e-")
-    port = free_port()
+    port = harness.free_port()
     say(f"bare simulator loop, {steps} steps")
     bare = bare_rate(config, steps)
     replay_args = [
         *config_args, "--set", f"run.name={RUN}", "--set", f"run.root_dir={root}",
-        "--set", f"network.listen=tcp/127.0.0.1:{port}", "--set", "replay.samples_per_insert=-1",
-        "--set", "replay.min_size_transitions=1000",
+        "--set", f"network.listen={harness.loopback(port)}",
+        "--set", "replay.samples_per_insert=-1", "--set", "replay.min_size_transitions=1000",
     ]  # fmt: skip
     replay = subprocess.Popen(
-        _cli("replay", *replay_args), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        harness.tfd_argv("replay", *replay_args),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     try:
-        conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))
-        with zenoh.open(conf) as s:
+        with harness.open_session(port) as s:
             keys = Keys(RUN)
-            _wait_alive(s, keys.alive("replay"))
-            rates: dict[str, list[float]] = {}
-            for n in (1, 2):
-                say(f"{n} actor(s) through the replay, {steps} steps each")
-                counters = actors_rates(config_args, root, port, n, steps)
-                rates[str(n)] = [c["env_steps"] / c["stepping_s"] for c in counters]
-                if n == 1:
-                    alone = counters[0]
-                    per = 1e3 / alone["env_steps"]
-                    env_ms, policy_ms = alone["env_s"] * per, alone["policy_s"] * per
-                    step_ms = {
-                        "env": env_ms, "policy": policy_ms,
-                        "other": alone["stepping_s"] * per - env_ms - policy_ms,
-                    }  # fmt: skip
+            harness.wait_alive(s, keys.alive("replay"))
+            rates, step_ms = _actor_figures(config_args, root, port, steps)
             say("the policy forward alone, per robot, by batch size and precision")
             forward = policy_ms_per_sample(config.learner.variant)
             say("learner: batches from the replay vs resident tensors")
-            client = ReplayClient(s, keys, timeout_s=30)
-            frames = render_frames(config, 2000)
-            blobs = [
-                (compress(t, config.replay.codec), compress(f, config.replay.codec))
-                for t, f in frames
-            ]
-            for chunk in _chunks(blobs, 100, actor=99):
-                client.insert(chunk)
-            lc = config.learner
-            learner = Learner(lc)
-            prefetch = Prefetcher(
-                client.sample, lc.batch_size, lc.gamma, config.world.image_px, config.replay.codec,
-                lc.prefetch_depth, lc.batches_per_request,
-            )  # fmt: skip
-            resident = resident_batch(lc.batch_size)
-            fed_s = bare_s = 0.0
-            try:
-                learner.update(prefetch.next(timeout_s=60))
-                for _ in range(updates):
-                    t0 = time.perf_counter()
-                    learner.update(prefetch.next(timeout_s=60))
-                    t1 = time.perf_counter()
-                    learner.update(resident)
-                    fed_s += t1 - t0
-                    bare_s += time.perf_counter() - t1
-            finally:
-                prefetch.close()
+            fed_s, bare_s = _learner_seconds(ReplayClient(s, keys, timeout_s=30), config, updates)
             say("weights: publish -> applied by every actor")
             weights_ms, size = _weights_latency(s, keys, config, config_args, root, port)
     finally:
-        replay.send_signal(signal.SIGTERM)
-        replay.wait(timeout=60)
+        harness.stop(replay)
     return E2EBench(
         bare, rates, {k: min(v) / bare for k, v in rates.items()}, step_ms,
         step_ms["env"] / (step_ms["env"] + step_ms["policy"]),
         updates / fed_s, updates / bare_s, bare_s / fed_s, weights_ms, size, forward,
     )  # fmt: skip
+
+
+def _actor_figures(
+    config_args: list[str], root: str, port: int, steps: int
+) -> tuple[dict[str, list[float]], dict[str, float]]:
+    """Each actor's steps/s with 1 and with 2 actors; where one actor alone spends a step (ms)."""
+    every: dict[int, list[dict[str, float]]] = {}
+    for n in (1, 2):
+        say(f"{n} actor(s) through the replay, {steps} steps each")
+        every[n] = actors_rates(config_args, root, port, n, steps)
+    rates = {str(n): [c["env_steps"] / c["stepping_s"] for c in cs] for n, cs in every.items()}
+    alone = every[1][0]
+    per = 1e3 / alone["env_steps"]
+    env_ms, policy_ms = alone["env_s"] * per, alone["policy_s"] * per
+    step_ms = {
+        "env": env_ms, "policy": policy_ms,
+        "other": alone["stepping_s"] * per - env_ms - policy_ms,
+    }  # fmt: skip
+    return rates, step_ms
+
+
+def _learner_seconds(client: ReplayClient, config: Config, updates: int) -> tuple[float, float]:
+    """Seconds of ``updates`` updates on prefetched replay batches and on resident tensors,
+    alternating one by one; the replay is first given real frames."""
+    blobs = harness.compress_pairs(harness.render_frames(config, 2000), config.replay.codec)
+    for chunk in harness.chunks(blobs, 100, actor=99):
+        client.insert(chunk)
+    lc = config.learner
+    learner = Learner(lc)
+    prefetch = Prefetcher(
+        client.sample, lc.batch_size, lc.gamma, config.world.image_px, config.replay.codec,
+        lc.prefetch_depth, lc.batches_per_request,
+    )  # fmt: skip
+    resident = resident_batch(lc.batch_size)
+    fed_s = bare_s = 0.0
+    try:
+        learner.update(prefetch.next(timeout_s=60))
+        for _ in range(updates):
+            t0 = time.perf_counter()
+            learner.update(prefetch.next(timeout_s=60))
+            t1 = time.perf_counter()
+            learner.update(resident)
+            fed_s += t1 - t0
+            bare_s += time.perf_counter() - t1
+    finally:
+        prefetch.close()
+    return fed_s, bare_s
 
 
 def _weights_latency(
@@ -244,7 +226,7 @@ def _weights_latency(
 ) -> tuple[list[float], int]:
     procs = [
         subprocess.Popen(
-            _cli("actor", "--id", str(10 + k), *config_args, *_common(root, port)),
+            harness.tfd_argv("actor", "--id", str(10 + k), *config_args, *_common(root, port)),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
@@ -252,9 +234,9 @@ def _weights_latency(
     ]
     try:
         for k in range(2):
-            _wait_alive(s, keys.alive("actor", 10 + k))
+            harness.wait_alive(s, keys.alive("actor", 10 + k))
         pub = s.declare_publisher(keys.weights, congestion_control=zenoh.CongestionControl.BLOCK)
-        tensors = weights_to_bytes(build(config.learner.variant))
+        tensors = weights_to_bytes(build_network(config.learner.variant))
         out = []
         for version in range(1, trials + 1):
             payload = encode(Weights(1000 + version, 0, config.learner.variant, tensors))
@@ -263,17 +245,14 @@ def _weights_latency(
             pending = {10, 11}
             while pending and time.perf_counter() - start < 30:
                 for k in list(pending):
-                    st = query_status(s, keys.status("actor", k))
-                    if st is not None and st.values["weights_version"] >= 1000 + version:
+                    st = harness.query_status(s, keys.status("actor", k), ActorStatus)
+                    if st is not None and st.weights_version >= 1000 + version:
                         pending.discard(k)
             out.append(1000 * (time.perf_counter() - start))
             time.sleep(0.5)
         return out, len(payload)
     finally:
-        for p in procs:
-            p.send_signal(signal.SIGTERM)
-        for p in procs:
-            p.wait(timeout=60)
+        harness.stop(*procs)
 
 
 def format_report(r: E2EBench) -> str:
@@ -304,3 +283,16 @@ def format_report(r: E2EBench) -> str:
         "(target <= 100)"
     )
     return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--steps", type=int, default=300, help="env steps per actor (300)")
+    parser.add_argument("--updates", type=int, default=30, help="learner updates of each kind (30)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    add_config_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    result = measure(resolve(args), config_flags(args), args.steps, args.updates)
+    print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
+    return 0

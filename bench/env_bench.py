@@ -1,14 +1,18 @@
 """``tfd bench env``: environment steps/s against the bare PyBullet calls they cannot avoid.
 
-For each robot count, one world is built and two loops alternate on it, block by block, so both
-see the same machine load: the environment (random actions, episodes reset as they end) and the
-floor, the same number of bare PyBullet calls per step (one top render, N first-person renders at
-fixed poses, one ``stepSimulation``). The figure that matters is the ratio env / bare.
+For each robot count (2, 3 and 4 unless --robots says otherwise), one world is built and two loops
+alternate on it, block by block, so both see the same machine load: the environment (random
+actions, episodes reset as they end) and the floor, the same number of bare PyBullet calls per
+step (one top render, N first-person renders at fixed poses, one ``stepSimulation``). It prints
+both rates, their ratio env / bare, the figure that matters (target >= 0.85), and the mean time of
+a reset.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import json
 import sys
 import time
 from dataclasses import dataclass, field
@@ -17,7 +21,8 @@ import numpy as np
 import numpy.typing as npt
 import pybullet as p
 
-from common.config import RewardConfig, WorldConfig
+from common.cliargs import add_config_args, resolve
+from common.config import MAX_ROBOTS, ConfigError, RewardConfig, WorldConfig
 from services.actor.camera import render_rgba
 from services.actor.env import MultiRobotEnv
 from services.actor.scene import yaw_quaternion
@@ -117,12 +122,12 @@ def run_one(cfg: WorldConfig, reward: RewardConfig, steps: int, rounds: int) -> 
         env.close()
 
 
-def run(
+def measure(
     cfg: WorldConfig,
     reward: RewardConfig,
-    robots: tuple[int, ...] = DEFAULT_ROBOTS,
-    steps: int = 200,
-    rounds: int = 5,
+    robots: tuple[int, ...],
+    steps: int,
+    rounds: int,
     progress: bool = True,
 ) -> list[EnvBenchResult]:
     """One result per robot count; progress lines go to stderr."""
@@ -142,3 +147,32 @@ def format_table(results: list[EnvBenchResult]) -> str:
             f"{r.ratio:>22.3f}  {r.reset_ms:>8.1f}"
         )
     return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    default = " ".join(map(str, DEFAULT_ROBOTS))
+    parser.add_argument(
+        "--robots", type=int, nargs="+", metavar="N", help=f"robot counts to measure ({default})"
+    )
+    parser.add_argument("--steps", type=int, default=200, help="steps per timed block (200)")
+    parser.add_argument("--rounds", type=int, default=5, help="alternating blocks per loop (5)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    add_config_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    config = resolve(args)
+    robots = tuple(args.robots) if args.robots else DEFAULT_ROBOTS
+    for n in robots:
+        if not 1 <= n <= MAX_ROBOTS:
+            raise ConfigError(f"--robots {n}: must be between 1 and {MAX_ROBOTS}")
+    results = measure(config.world, config.reward, robots, args.steps, args.rounds)
+    if args.json:
+        out = {
+            "robots": {str(r.robots): r.as_dict() for r in results},
+            "settings": {"steps": args.steps, "rounds": args.rounds},
+        }
+        print(json.dumps(out, indent=2))
+    else:
+        print(format_table(results))
+    return 0

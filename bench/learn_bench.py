@@ -1,17 +1,21 @@
-"""``tfd bench learn``: evidence that the system learns. Train a preset (default ``smoke``) on
-this machine for a fixed wall-clock budget with the local trainer, then run the test protocol
-(epsilon 0.01, 100 episodes) for the trained network and for the uniform-random policy on the same
-start poses. Target: greedy successes >= 3x random's and >= 20 %.
+"""``tfd bench learn``: evidence that the system learns. Train a preset (``smoke`` unless
+--preset/--config say otherwise) on this machine for a fixed wall-clock budget with the local
+trainer, then run the test protocol (--episodes, at exploration.eval_epsilon unless --epsilon) for
+the trained network and for the uniform-random policy on the same start poses. Target: greedy
+successes >= 3x random's and >= 20 %.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from common import config as cfgmod
+from common.cliargs import add_config_args
 from common.config import Config
 from services.evaluate import EvalResult, evaluate
 from services.local import Trainer
@@ -54,7 +58,7 @@ def learning_curve(episodes_file: Path, points: int = 30) -> list[tuple[float, i
     return curve
 
 
-def run(config: Config, seconds: float, episodes: int, eps: float) -> LearnBench:
+def measure(config: Config, seconds: float, episodes: int, eps: float) -> LearnBench:
     trainer = Trainer(config, fresh=True)
     counters = trainer.run(max_seconds=seconds)
     print(f"bench learn: trained {counters.elapsed_s:.0f}s; evaluating", file=sys.stderr)
@@ -63,7 +67,7 @@ def run(config: Config, seconds: float, episodes: int, eps: float) -> LearnBench
     random = evaluate(None, config.world, config.reward, episodes, 1.0)
     return LearnBench(
         counters.elapsed_s, counters.global_step, trainer.learner.updates, counters.episodes,
-        greedy, random, learning_curve(trainer.record.dir / "episodes.jsonl"),
+        greedy, random, learning_curve(trainer.record.paths.episodes),
     )  # fmt: skip
 
 
@@ -80,3 +84,23 @@ def format_report(result: LearnBench) -> str:
         f"random {result.random.successes}; ratio {d['ratio']:.2f} (target >= 3 and >= 20 %)"
     )
     return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seconds", type=float, default=1500.0, help="training budget (1500)")
+    parser.add_argument("--episodes", type=int, default=100, help="test episodes (default 100)")
+    parser.add_argument(
+        "--epsilon", type=float,
+        help="exploration of the test episodes (default: the config's exploration.eval_epsilon)",
+    )  # fmt: skip
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    add_config_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    preset = args.preset or (None if args.config else "smoke")
+    config = cfgmod.load(preset, args.config, ["run.name=bench-learn", *args.overrides])
+    eps = config.exploration.eval_epsilon if args.epsilon is None else args.epsilon
+    result = measure(config, args.seconds, args.episodes, eps)
+    print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
+    return 0

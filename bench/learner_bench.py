@@ -1,11 +1,14 @@
 """``tfd bench learner``: learner updates/s (batch 32) per variant on resident tensors, and the
 ratio of a full local training step (sample from the frame-once store, decompress, build tensors,
-update) to a bare update, timed alternately one update at a time in the same run.
+update) to a bare update (target >= 0.9), timed alternately one update at a time in the same run.
+--set learner.device=cuda measures a GPU.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import json
 import sys
 import time
 from dataclasses import dataclass
@@ -14,10 +17,12 @@ from typing import Literal
 import numpy as np
 import torch
 
-from common.batch import Batch, decode
+from common.batch import Batch, to_batch
+from common.cliargs import add_config_args, resolve
 from common.codec import compress
 from common.config import Config
 from common.model import VARIANTS
+from common.transition import RobotStep
 from services.actor.env import MultiRobotEnv
 from services.learner.update import Learner
 from services.replay.storage import FrameStore
@@ -30,11 +35,11 @@ SETTINGS: tuple[tuple[str, bool, Literal["fp32", "bf16"]], ...] = (  # name, lay
 )
 
 
-def resident_batch(batch: int, px: int = 64, depth: int = 4, seed: int = 0) -> Batch:
+def resident_batch(batch: int, px: int = 64, frame_stack: int = 4, seed: int = 0) -> Batch:
     g = torch.Generator().manual_seed(seed)
 
     def frames() -> torch.Tensor:
-        return torch.randint(0, 256, (batch, depth, px, px), dtype=torch.uint8, generator=g)
+        return torch.randint(0, 256, (batch, frame_stack, px, px), dtype=torch.uint8, generator=g)
 
     return Batch(
         frames(), frames(), frames(), frames(),
@@ -63,11 +68,9 @@ def fill_store(config: Config, transitions: int, seed: int = 0) -> FrameStore:
                 actions = {a: int(rng.integers(3)) for a in env.agents}
                 obs, rewards, terms, truncs, _ = env.step(actions)
                 for i, a in enumerate(env.possible_agents):
-                    store.append(
-                        i, compress(obs[a]["top"], codec), compress(obs[a]["fpv"], codec),
-                        actions[a], rewards[a],
-                        terminal=terms[a], truncated=truncs[a],
-                    )  # fmt: skip
+                    top, fpv = compress(obs[a]["top"], codec), compress(obs[a]["fpv"], codec)
+                    step = RobotStep(i, top, fpv, actions[a], rewards[a], terms[a], truncs[a])
+                    store.append(i, step)
     finally:
         env.close()
     return store
@@ -92,12 +95,8 @@ def _time(fn: object, count: int) -> float:
     return time.perf_counter() - start
 
 
-def run(
-    config: Config,
-    updates: int = 20,
-    rounds: int = 5,
-    fill: int = FILL_TRANSITIONS,
-    progress: bool = True,
+def measure(
+    config: Config, updates: int, rounds: int, fill: int, progress: bool = True
 ) -> LearnerBench:
     cfg = config.learner
     batch = resident_batch(cfg.batch_size, config.world.image_px, config.world.frame_stack)
@@ -129,8 +128,8 @@ def run(
     learner = Learner(cfg)
 
     def full() -> None:
-        sample = store.sample(rng, cfg.batch_size)
-        learner.update(decode(sample, cfg.gamma, config.world.image_px, config.replay.codec))
+        sample = store.gather(rng.integers(store.size, size=cfg.batch_size))
+        learner.update(to_batch(sample, cfg.gamma, config.world.image_px, config.replay.codec))
 
     _time(full, 3)
     full_s = bare_s = 0.0
@@ -152,3 +151,32 @@ def format_report(result: LearnerBench, device: str) -> str:
         f"ratio {result.ratio:.3f} (target >= 0.9)"
     )
     return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--updates", type=int, default=20, help="updates per timed block (20)")
+    parser.add_argument("--rounds", type=int, default=5, help="rounds of --updates (default 5)")
+    parser.add_argument(
+        "--fill", type=int, default=FILL_TRANSITIONS,
+        help=f"real transitions in the sampled store ({FILL_TRANSITIONS})",
+    )  # fmt: skip
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    add_config_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    config = resolve(args)
+    result = measure(config, args.updates, args.rounds, args.fill)
+    if args.json:
+        out = {
+            "device": config.learner.device,
+            "updates_per_s": {k: round(v, 3) for k, v in result.updates_per_s.items()},
+            "tfdueling_settings_per_s": {k: round(v, 3) for k, v in result.settings_per_s.items()},
+            "full_step_per_s": round(result.full_step_per_s, 3),
+            "bare_update_per_s": round(result.bare_update_per_s, 3),
+            "ratio": round(result.ratio, 4),
+        }
+        print(json.dumps(out, indent=2))
+    else:
+        print(format_report(result, config.learner.device))
+    return 0

@@ -1,13 +1,16 @@
-"""``tfd bench replay``: memory per stored transition, insert and sample rates through Zenoh on
-loopback, snapshot times, all on frames rendered by the real simulator, each against a baseline
-measured in the same run: an in-process store of stacked uint8 arrays (what a plain replay keeps).
+"""``tfd bench replay``: on frames rendered by the real simulator, each figure against a baseline
+measured in the same run, an in-process store of stacked uint8 arrays (what a plain replay keeps):
+the bytes held per stored transition (the store's own count and its RSS growth); inserted and
+sampled transitions/s through a real ``tfd replay`` on loopback (batches of 32) against
+in-process sampling of the stacked arrays; snapshot write and restore times. It also reports each
+codec's bytes per frame pair and (de)compression time.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -19,17 +22,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import zenoh
 
-from common.bus import ReplayClient, session_config
-from common.codec import CODECS, Codec, compress, decompress
-from common.config import Config, NetworkConfig
-from common.wire import Chunk, Keys
-from services.actor.env import MultiRobotEnv
+from bench import harness
+from bench.harness import CHUNK_STEPS, FramePair, compress_pairs
+from common.bus import ReplayClient
+from common.cliargs import add_config_args, resolve
+from common.codec import CODECS, Codec, decompress
+from common.config import Config
+from common.transition import RobotStep
+from common.wire import Keys
 from services.replay import snapshot
 from services.replay.storage import FrameStore
 
-CHUNK_STEPS = 32
 ACTORS = 2
 PAGE = os.sysconf("SC_PAGE_SIZE")
 
@@ -64,30 +68,13 @@ class ReplayBench:
         return {k: round(v, 3) if isinstance(v, float) else v for k, v in asdict(self).items()}
 
 
-def render_frames(config: Config, count: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``count`` (top, fpv) frame pairs from random play in the real simulator."""
-    env = MultiRobotEnv(config.world, config.reward)
-    rng = np.random.default_rng(seed)
-    frames: list[tuple[np.ndarray, np.ndarray]] = []
-    try:
-        env.reset(seed=seed)
-        while len(frames) < count:
-            if not env.agents:
-                env.reset()
-            obs, *_ = env.step({a: int(rng.integers(3)) for a in env.agents})
-            frames += [(o["top"], o["fpv"]) for o in obs.values()]
-    finally:
-        env.close()
-    return frames[:count]
-
-
-def _codec_figures(frames: list[tuple[np.ndarray, np.ndarray]]) -> tuple[dict[str, float], ...]:
+def _codec_figures(frames: list[FramePair]) -> tuple[dict[str, float], ...]:
     sizes: dict[str, float] = {}
     comp: dict[str, float] = {}
     decomp: dict[str, float] = {}
     for codec in CODECS:
         t0 = time.perf_counter()
-        blobs = [(compress(t, codec), compress(f, codec)) for t, f in frames]
+        blobs = compress_pairs(frames, codec)
         t1 = time.perf_counter()
         for t, f in blobs:
             decompress(t, codec=codec)
@@ -110,7 +97,8 @@ def fill(store: FrameStore, blobs: list[tuple[bytes, bytes]], transitions: int) 
         top, fpv = blobs[k % len(blobs)]
         k += 1
         step = (step + 1) % 200
-        store.append(0, bytes(bytearray(top)), bytes(bytearray(fpv)), k % 3, 0.03, False, step == 0)
+        copied = bytes(bytearray(top)), bytes(bytearray(fpv))
+        store.append(0, RobotStep(0, *copied, k % 3, 0.03, False, step == 0))
 
 
 def store_bytes(store: FrameStore) -> int:
@@ -121,9 +109,7 @@ def store_bytes(store: FrameStore) -> int:
     return store.frame_bytes + 2 * store.frames_held * per_object + 8 * len(store._count) + arrays
 
 
-def baseline_sampling(
-    frames: list[tuple[np.ndarray, np.ndarray]], capacity: int, seconds: float
-) -> tuple[float, int]:
+def baseline_sampling(frames: list[FramePair], capacity: int, seconds: float) -> tuple[float, int]:
     """A plain replay: stacked ``s`` and ``s'`` of both views as uint8; returns (rate, bytes)."""
     px = frames[0][0].shape[0]
     shape = (capacity, 4, px, px)
@@ -144,23 +130,6 @@ def baseline_sampling(
     return count / (time.perf_counter() - start), held
 
 
-def _chunks(blobs: list[tuple[bytes, bytes]], count: int, actor: int) -> list[Chunk]:
-    out = []
-    for seq in range(count):
-        first = seq * CHUNK_STEPS
-        context = min(first, 3) + 1
-        idx = [(first + j) % len(blobs) for j in range(-context + 1, CHUNK_STEPS + 1)]
-        fields: dict[str, Any] = {
-            "actor": actor, "seq": seq, "robot": 0, "episode": 0, "first_step": first,
-            "top": [blobs[i][0] for i in idx], "fpv": [blobs[i][1] for i in idx],
-            "actions": np.zeros(CHUNK_STEPS, np.uint8),
-            "rewards": np.zeros(CHUNK_STEPS, np.float32),
-            "terminal": np.zeros(CHUNK_STEPS, bool),
-        }  # fmt: skip
-        out.append(Chunk(**fields))
-    return out
-
-
 def _parallel(work: list[Callable[[], int]]) -> float:
     """Run each callable on its own thread; returns items done per second in all."""
     done = [0] * len(work)
@@ -178,13 +147,13 @@ def _parallel(work: list[Callable[[], int]]) -> float:
 
 
 def _start_replay(root: str, port: int, capacity: int, codec: Codec) -> subprocess.Popen[bytes]:
-    args = [
-        sys.executable, "-m", "services.cli", "replay", "--set", "run.name=bench",
-        "--set", f"run.root_dir={root}", "--set", f"network.listen=tcp/127.0.0.1:{port}",
+    args = harness.tfd_argv(
+        "replay", "--set", "run.name=bench",
+        "--set", f"run.root_dir={root}", "--set", f"network.listen={harness.loopback(port)}",
         "--set", f"replay.capacity_transitions={capacity}",
         "--set", "replay.min_size_transitions=1000", "--set", "replay.samples_per_insert=-1",
         "--set", f"replay.codec={codec}",
-    ]  # fmt: skip
+    )  # fmt: skip
     return subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
@@ -194,26 +163,19 @@ def zenoh_rates(
     """Insert (ACTORS clients in parallel, chunks of 32), then sample the way the learner does
     (``prefetch_depth`` queries in flight of ``batches_per_request`` x 32), through a real
     `tfd replay` process on loopback."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = int(s.getsockname()[1])
+    port = harness.free_port()
     root = tempfile.mkdtemp(prefix="tfd-bench-replay-")
     proc = _start_replay(root, port, transitions, config.replay.codec)
     lc = config.learner
     try:
-        conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))
-        with zenoh.open(conf) as session:
+        with harness.open_session(port) as session:
             keys = Keys("bench")
-            deadline = time.monotonic() + 60
-            while not any(r.ok for r in session.liveliness().get(keys.alive("replay"), timeout=1)):
-                if time.monotonic() > deadline:
-                    raise RuntimeError("bench replay: the replay service did not start")
-                time.sleep(0.1)
+            harness.wait_alive(session, keys.alive("replay"))
             client = ReplayClient(session, keys, timeout_s=30)
             per_actor = transitions // CHUNK_STEPS // ACTORS
 
             def insert_all(actor: int) -> Callable[[], int]:
-                chunks = _chunks(blobs, per_actor, actor)
+                chunks = harness.chunks(blobs, per_actor, actor)
                 return lambda: sum(client.insert(c).stored for c in chunks)
 
             insert_rate = _parallel([insert_all(a) for a in range(ACTORS)])
@@ -228,21 +190,20 @@ def zenoh_rates(
             limit = time.perf_counter() + seconds
             sample_rate = _parallel([lambda: sample_for(limit)] * lc.prefetch_depth)
     finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=60)
+        harness.stop(proc)
     return insert_rate, sample_rate
 
 
-def run(config: Config, transitions: int = 400_000, progress: bool = True) -> ReplayBench:
+def measure(config: Config, transitions: int, progress: bool = True) -> ReplayBench:
     def say(msg: str) -> None:
         if progress:
             print(f"bench replay: {msg}", file=sys.stderr, flush=True)
 
     codec = config.replay.codec
     say("rendering 4000 frame pairs with the simulator")
-    frames = render_frames(config, 4000)
+    frames = harness.render_frames(config, 4000)
     sizes, comp, decomp = _codec_figures(frames)
-    blobs = [(compress(t, codec), compress(f, codec)) for t, f in frames]
+    blobs = compress_pairs(frames, codec)
     say(f"filling a store with {transitions} transitions ({codec})")
     before = rss_bytes()
     store = FrameStore(transitions)
@@ -291,3 +252,18 @@ def format_report(r: ReplayBench) -> str:
         f"snapshot of {r.snapshot_transitions}: write {r.snapshot_s:.2f} s, restore "
         f"{r.restore_s:.2f} s, {r.snapshot_bytes / 1e6:.0f} MB (target <= 15 s each)",
     ])  # fmt: skip
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--transitions", type=int, default=400_000,
+        help="store size for memory and snapshots (400000)",
+    )  # fmt: skip
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    add_config_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    result = measure(resolve(args), args.transitions)
+    print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
+    return 0

@@ -6,11 +6,14 @@ Simulated actors (no simulator: random-walk poses of the configured world, a new
 to that viewer frozen by SIGSTOP. It reports what an actor pays per publication in each case
 (fire-and-forget: a stuck viewer must not make publishing slower), what the viewer drew and
 dropped, and its resident memory once a second (it must level off near
-``viewer.memory_limit`` plus the process's own size, not keep growing).
+``viewer.memory_limit`` plus the process's own size, not keep growing;
+--set viewer.memory_limit=64MiB shows it sooner).
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
 import signal
 import subprocess
@@ -24,10 +27,10 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from bench.e2e_bench import free_port, query_status
-from common.bus import session_config
-from common.config import Config, NetworkConfig
-from common.wire import Frames, Keys, Poses, encode
+from bench import harness
+from common.cliargs import add_config_args, resolve
+from common.config import Config
+from common.wire import Frames, Keys, Poses, ViewerStatus, encode
 
 RUN = "bench-viewer"
 
@@ -123,64 +126,85 @@ def _rss_mb(pid: int) -> float:
 
 
 def _viewer_status(session: zenoh.Session) -> dict[str, float]:
-    stats = query_status(session, Keys(RUN).status("viewer"), timeout_s=5.0)
-    return {} if stats is None else stats.values
+    key = Keys(RUN).status("viewer")
+    status = harness.query_status(session, key, ViewerStatus, timeout_s=5.0)
+    return {} if status is None else {k: float(v) for k, v in asdict(status).items()}
 
 
-def run(config: Config, actors: int, rate_hz: float, seconds: float) -> ViewerBench:
-    port = free_port()
-    root = tempfile.mkdtemp(prefix="tfd-bench-viewer-")
-    common = ["--set", f"run.name={RUN}", "--set", f"run.root_dir={root}"]
-    cli = [sys.executable, "-m", "services.cli"]
-    router = subprocess.Popen(
-        [*cli, "router", "--set", f"network.listen=tcp/127.0.0.1:{port}"],
+def _start_viewer(config: Config, root: str, port: int) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        harness.tfd_argv(
+            "viewer", "--set", f"run.name={RUN}", "--set", f"run.root_dir={root}",
+            "--set", f"network.connect={harness.loopback(port)}",
+            "--set", f"viewer.web_port={harness.free_port()}",
+            "--set", f"viewer.grpc_port={harness.free_port()}",
+            "--set", f"viewer.memory_limit={config.viewer.memory_limit}",
+            "--set", f"world.num_robots={config.world.num_robots}",
+        ),
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
-    viewer: subprocess.Popen[bytes] | None = None
-    conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))
+
+
+def _publish_watching(
+    session: zenoh.Session,
+    config: Config,
+    viewer: subprocess.Popen[bytes],
+    actors: int,
+    rate_hz: float,
+    seconds: float,
+    tally: _Tally,
+) -> tuple[list[float], int]:
+    """Publish in one-second slices, reading the viewer's RSS in between; returns the RSS
+    readings (MB) and the next step."""
+    rss: list[float] = []
+    stop, step = time.monotonic() + seconds, 0
+    while time.monotonic() < stop:
+        slice_s = min(1.0, stop - time.monotonic())
+        step = _publish(session, config, actors, rate_hz, slice_s, tally, step)
+        rss.append(round(_rss_mb(viewer.pid), 1))
+    return rss, step
+
+
+def measure(config: Config, actors: int, rate_hz: float, seconds: float) -> ViewerBench:
+    port = harness.free_port()
+    root = tempfile.mkdtemp(prefix="tfd-bench-viewer-")
+    procs = [
+        subprocess.Popen(
+            harness.tfd_argv("router", "--set", f"network.listen={harness.loopback(port)}"),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+    ]
+    without, with_viewer, frozen = _Tally(), _Tally(), _Tally()
     try:
         time.sleep(2)
-        with zenoh.open(conf) as session:
+        with harness.open_session(port) as session:
             print("bench viewer: publishing with no viewer", file=sys.stderr, flush=True)
-            without, with_viewer = _Tally(), _Tally()
             _publish(session, config, actors, rate_hz, seconds, without)
-            vc = config.viewer
-            viewer = subprocess.Popen(
-                [*cli, "viewer", *common, "--set", f"network.connect=tcp/127.0.0.1:{port}",
-                 "--set", f"viewer.web_port={free_port()}",
-                 "--set", f"viewer.grpc_port={free_port()}",
-                 "--set", f"viewer.memory_limit={vc.memory_limit}",
-                 "--set", f"world.num_robots={config.world.num_robots}"],
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            )  # fmt: skip
+            viewer = _start_viewer(config, root, port)
+            procs.append(viewer)
             deadline = time.monotonic() + 60
             while not _viewer_status(session) and time.monotonic() < deadline:
                 time.sleep(0.5)
             print("bench viewer: publishing to the viewer", file=sys.stderr, flush=True)
-            rss: list[float] = []
-            stop, step = time.monotonic() + seconds, 0
-            while time.monotonic() < stop:  # one-second slices, reading RSS in between
-                slice_s = min(1.0, stop - time.monotonic())
-                step = _publish(session, config, actors, rate_hz, slice_s, with_viewer, step)
-                rss.append(round(_rss_mb(viewer.pid), 1))
+            rss, step = _publish_watching(
+                session, config, viewer, actors, rate_hz, seconds, with_viewer
+            )
             time.sleep(2)  # let the viewer drain its queue
             status = _viewer_status(session)
             print("bench viewer: publishing to a stopped viewer", file=sys.stderr, flush=True)
-            frozen = _Tally()
             os.kill(viewer.pid, signal.SIGSTOP)
             try:
                 _publish(session, config, actors, rate_hz, min(seconds, 20.0), frozen, step)
             finally:
                 os.kill(viewer.pid, signal.SIGCONT)
     finally:
-        for proc in (viewer, router):
-            if proc is not None:
-                proc.terminate()
-                proc.wait(timeout=30)
+        harness.stop(*reversed(procs), timeout_s=30)
     half = rss[len(rss) // 2 :]
     growth = (half[-1] - half[0]) / max(len(half) - 1, 1) * 60 if len(half) > 1 else 0.0
     return ViewerBench(
-        actors=actors, steps_per_s_each=rate_hz, seconds=seconds, memory_limit=vc.memory_limit,
+        actors=actors, steps_per_s_each=rate_hz, seconds=seconds,
+        memory_limit=config.viewer.memory_limit,
         published_per_s_without=round(without.per_s), published_per_s_with=round(with_viewer.per_s),
         put_us_without=without.put_us, put_us_with=with_viewer.put_us,
         put_ratio=with_viewer.put_us / max(without.put_us, 1e-9), put_us_frozen=frozen.put_us,
@@ -203,3 +227,17 @@ def format_report(r: ViewerBench) -> str:
         f"peak {max(r.rss_mb):.0f} MB, end {r.rss_mb[-1]:.0f} MB, growth over the last half "
         f"{r.rss_growth_mb_per_min_last_half:.1f} MB/min",
     ])  # fmt: skip
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--actors", type=int, default=8, help="simulated actors (8)")
+    parser.add_argument("--rate", type=float, default=100.0, help="steps/s of each (100)")
+    parser.add_argument("--seconds", type=float, default=60.0, help="seconds each way (60)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    add_config_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    result = measure(resolve(args), args.actors, args.rate, args.seconds)
+    print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
+    return 0

@@ -1,1 +1,1 @@
-"""What more than one service needs: config, frame stacks (later: wire, model, codecs)."""
+"""Code more than one service needs; the services import this package, never each other."""

@@ -1,6 +1,7 @@
-"""Mini-batches: a sample as the replay holds it (compressed frames, index arrays) and the tensors
-the learner trains on. Decoding is the only place frames are decompressed; each unique frame is
-decoded once and the stacks of ``s`` and ``s'`` are gathered from the decoded frames.
+"""Mini-batches: the tensors the learner trains on, decoded from a :class:`common.wire.Sample` (a
+sample as the replay holds it: compressed frames, index arrays). Decoding is the only place
+frames are decompressed; each unique frame is decoded once and the stacks of ``s`` and ``s'``
+are gathered from the decoded frames.
 """
 
 from __future__ import annotations
@@ -12,30 +13,10 @@ import numpy as np
 import numpy.typing as npt
 
 from common.codec import Codec, decompress_into
+from common.wire import Sample
 
-if TYPE_CHECKING:  # torch is imported where tensors are made: the wire, the replay service and
-    import torch  # the viewer use Sample alone and stay ~300 MB smaller without it
-
-
-@dataclass(frozen=True)
-class Sample:
-    """A mini-batch as stored: unique frame blobs and, per row, indices into them."""
-
-    ids: npt.NDArray[np.int64]  # [B] transition ids (insert order, never reused)
-    actions: npt.NDArray[np.int64]  # [B]
-    rewards: npt.NDArray[np.float32]  # [B]
-    terminal: npt.NDArray[np.bool_]  # [B] no bootstrap
-    index: npt.NDArray[np.int64]  # [B, depth + 1] into the blob lists: s = [:, :-1], s' = [:, 1:]
-    top: list[bytes]  # [U] unique frames
-    fpv: list[bytes]  # [U]
-    weights: npt.NDArray[np.float32] | None = None  # [B] importance weights (prioritised replay)
-    next_index: npt.NDArray[np.int64] | None = None  # [B, depth] s' of an n-step sample
-    discounts: npt.NDArray[np.float32] | None = None  # [B] gamma**m or 0, for n-step samples
-
-    def state_index(self) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
-        """Frame indices of ``s`` and ``s'``, ``[B, depth]`` each."""
-        s = self.index[:, :-1]
-        return s, self.index[:, 1:] if self.next_index is None else self.next_index
+if TYPE_CHECKING:  # torch is imported where tensors are made: the bus, the replay service and
+    import torch  # the viewer pass samples along and stay ~300 MB smaller without it
 
 
 @dataclass(frozen=True)
@@ -65,13 +46,13 @@ def decode_frames(blobs: list[bytes], px: int, codec: Codec) -> npt.NDArray[np.u
     return frames
 
 
-def decode(sample: Sample, gamma: float, px: int = 64, codec: Codec = "lz4") -> Batch:
+def to_batch(sample: Sample, gamma: float, px: int, codec: Codec) -> Batch:
     """Decompress each unique frame once and gather the stacks of ``s`` and ``s'``."""
     import torch
 
     top = decode_frames(sample.top, px, codec)  # [U, px, px]
     fpv = decode_frames(sample.fpv, px, codec)
-    s, s_next = sample.state_index()  # [B, depth] each
+    s, s_next = sample.state_index()  # [B, frame_stack] each
     rows = len(sample.ids)
     weights = sample.weights if sample.weights is not None else np.ones(rows, np.float32)
     if sample.discounts is not None:

@@ -20,7 +20,7 @@ import numpy as np
 import numpy.typing as npt
 import zenoh
 
-from common.batch import Batch, Sample, decode, split
+from common.batch import Batch, split, to_batch
 from common.codec import Codec
 from common.config import ConfigError, NetworkConfig
 from common.wire import (
@@ -30,8 +30,9 @@ from common.wire import (
     Keys,
     M,
     Priorities,
+    ReplayStatus,
+    Sample,
     SampleRequest,
-    Stats,
     WireError,
     encode,
 )
@@ -40,8 +41,9 @@ from common.wire import decode as decode_message
 
 def session_config(net: NetworkConfig) -> zenoh.Config:
     """A Zenoh configuration from the ``[network]`` section (multicast scouting off by default;
-    shared memory off: PITFALLS notes a race that drops replies under load), starting from
-    ``network.zenoh_config`` when one is given (TLS, authentication, access control)."""
+    shared memory off: Zenoh's same-host shared-memory transport has a race that drops replies
+    under CPU load), starting from ``network.zenoh_config`` when one is given (TLS,
+    authentication, access control)."""
     conf = zenoh.Config()
     if net.zenoh_config:
         try:
@@ -110,17 +112,13 @@ class ReplayClient:
     def insert(self, chunk: Chunk, timeout_s: float | None = None) -> Ack:
         return self._request(self.keys.insert, encode(chunk), Ack, timeout_s)
 
-    def insert_raw(self, payload: bytes, timeout_s: float | None = None) -> Ack:
-        """Send bytes as they are (tests use it for bad input)."""
-        return self._request(self.keys.insert, payload, Ack, timeout_s)
-
     def sample(self, batch: int, timeout_s: float | None = None) -> Sample:
         timeout_ms = int(1000 * (timeout_s or self.timeout_s))
         request = encode(SampleRequest(batch, timeout_ms))
         return self._request(self.keys.sample, request, Sample, timeout_s)
 
-    def status(self, timeout_s: float | None = None) -> Stats:
-        return self._request(self.keys.status("replay"), b"", Stats, timeout_s)
+    def status(self, timeout_s: float | None = None) -> ReplayStatus:
+        return self._request(self.keys.status("replay"), b"", ReplayStatus, timeout_s)
 
     def update_priorities(
         self, ids: npt.NDArray[np.int64], td_error: npt.NDArray[np.float32]
@@ -163,7 +161,9 @@ class Prefetcher:
             items: list[Batch | BaseException]
             try:
                 sample = self._fetch(self._batch * self._per_request)
-                items = list(split(decode(sample, self._gamma, self._px, self._codec), self._batch))
+                items = list(
+                    split(to_batch(sample, self._gamma, self._px, self._codec), self._batch)
+                )
             except ReplayError as exc:
                 if exc.timed_out:  # the replay holds samples back (too small, or rate limit)
                     continue

@@ -1,8 +1,10 @@
 """Frame codecs: every frame is compressed once, by whoever rendered it, and decompressed only by
 the learner side. Frames are grayscale uint8 ``[64, 64]`` (4,096 bytes raw).
 
-``lz4`` (the default) is the fast one; ``zstd`` is smaller and slower (``tfd bench replay`` will
-measure both on real frames).
+``zstd`` is the smaller, ``lz4`` the faster (``tfd bench replay`` measures both on real frames:
+a top + first-person pair of the default world is ~1,005 B with zstd, ~1,400 B with lz4), and only
+zstd keeps a stored transition under 1,500 B, so ``replay.codec`` defaults to zstd. Every call
+names its codec, the run's ``replay.codec``: a blob does not say which one made it.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ class CodecError(ValueError):
     """A blob that does not decode to a frame of the expected size."""
 
 
-def compress(frame: npt.NDArray[np.uint8], codec: Codec = "lz4") -> bytes:
+def compress(frame: npt.NDArray[np.uint8], codec: Codec) -> bytes:
     raw = np.ascontiguousarray(frame, dtype=np.uint8).tobytes()
     if codec == "lz4":
         return bytes(lz4.block.compress(raw, store_size=False))
@@ -48,7 +50,7 @@ def compress(frame: npt.NDArray[np.uint8], codec: Codec = "lz4") -> bytes:
     raise CodecError(f"unknown codec {codec!r}; choose one of {', '.join(CODECS)}")
 
 
-def decompress_into(blob: bytes, out: npt.NDArray[np.uint8], codec: Codec = "lz4") -> None:
+def decompress_into(blob: bytes, out: npt.NDArray[np.uint8], codec: Codec) -> None:
     """Decode ``blob`` into the preallocated frame ``out`` (its size is the expected size)."""
     size = out.nbytes
     try:
@@ -66,7 +68,7 @@ def decompress_into(blob: bytes, out: npt.NDArray[np.uint8], codec: Codec = "lz4
 
 
 def decompress(
-    blob: bytes, shape: tuple[int, int] = (64, 64), codec: Codec = "lz4"
+    blob: bytes, shape: tuple[int, int] = (64, 64), *, codec: Codec
 ) -> npt.NDArray[np.uint8]:
     out = np.empty(shape, dtype=np.uint8)
     decompress_into(blob, out, codec)

@@ -6,7 +6,8 @@ out of range is a :class:`ConfigError` that names the key and where it came from
 carries its documentation (``help``) so that ``tfd config show`` prints a commented file.
 
 Units live in field names (``_m`` metres, ``_deg`` degrees, ``_steps``, ``_transitions``).
-Defaults are the paper's numbers, or our choice where SPEC marks the point as open.
+Defaults are the paper's numbers, or our choice where the paper gives none: docs/paper.md lists
+which is which, section by section.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Literal, TypeVar, cast, get_args, get_origin, get_type_hints
 from urllib.parse import quote
+
+from common.framestack import FRAME_STACK
 
 T = TypeVar("T")
 
@@ -106,13 +109,13 @@ class RunConfig(Section):
 
 @dataclass(frozen=True)
 class WorldConfig(Section):
-    """The simulated arena of SPEC §1 and the observation of SPEC §3."""
+    """The simulated arena, episode end and observation of docs/paper.md §1-3."""
 
     section_name = "world"
     num_robots: int = knob(2, "Robots in the arena, and as many targets (1-8).")
     seed: int = knob(0, "Seed of the episode stream: start poses and moving obstacles.")
     scene_seed: int = knob(0, "Seed that places rock heaps, plants, stains and targets.")
-    arena_side_m: float = knob(10.0, "Side of the square floor inside the walls (SPEC open).")
+    arena_side_m: float = knob(10.0, "Side of the square floor inside the walls.")
     wall_height_m: float = knob(0.5, "Height of the rock walls around the floor.")
     wall_thickness_m: float = knob(0.25, "Thickness of the rock walls.")
     num_rock_heaps: int = knob(6, "Static rock heaps of assorted shapes.")
@@ -142,7 +145,9 @@ class WorldConfig(Section):
     fpv_fov_deg: float = knob(60.0, "Vertical field of view of the first-person camera.")
     fpv_height_m: float = knob(0.3, "Height of the first-person camera above the floor.")
     fpv_far_m: float = knob(16.0, "Far clipping distance of the first-person camera.")
-    frame_stack: int = knob(4, "Frames per stacked state (the env itself returns single frames).")
+    frame_stack: int = knob(
+        FRAME_STACK, "Frames per stacked state (the env itself returns single frames)."
+    )
 
     def validate(self) -> None:
         self._require(
@@ -164,7 +169,11 @@ class WorldConfig(Section):
         self._require(
             self.robot_width_m <= self.robot_length_m, "robot_width_m", "<= robot_length_m"
         )
-        self._require(self.frame_stack == 4, "frame_stack", "4 (the paper's, and the wire's)")
+        self._require(
+            self.frame_stack == FRAME_STACK,
+            "frame_stack",
+            f"{FRAME_STACK} (the paper's, and the wire's)",
+        )
 
     @property
     def target_radius_m(self) -> float:
@@ -179,7 +188,7 @@ class WorldConfig(Section):
 
 @dataclass(frozen=True)
 class RewardConfig(Section):
-    """Reward rules of SPEC §2 (paper §3 and §4.2)."""
+    """Reward rules of docs/paper.md §2 (paper §3 and §4.2)."""
 
     section_name = "reward"
     free_step: float = knob(0.03, "r_h of a step without collision, not at a target.")
@@ -197,7 +206,7 @@ class RewardConfig(Section):
 
 @dataclass(frozen=True)
 class ReplayConfig(Section):
-    """Experience replay D (SPEC §5) and the replay service."""
+    """Experience replay D (docs/paper.md §5; prioritised sampling §7) and the replay service."""
 
     section_name = "replay"
     capacity_transitions: int = knob(400_000, "Transitions kept; the oldest are evicted first.")
@@ -236,11 +245,11 @@ class ReplayConfig(Section):
 
 @dataclass(frozen=True)
 class LearnerConfig(Section):
-    """The update of SPEC §4-5."""
+    """The update of docs/paper.md §4-5."""
 
     section_name = "learner"
     variant: Literal["tfdueling", "tfddqn", "tfdqn", "tdueling", "fdueling"] = knob(
-        "tfdueling", "Network and target of SPEC §4."
+        "tfdueling", "Network and target: the five variants of docs/paper.md §4."
     )
     batch_size: int = knob(32, "Mini-batch size, sampled uniformly.")
     gamma: float = knob(0.99, "Discount factor.")
@@ -286,7 +295,7 @@ class LearnerConfig(Section):
 
 @dataclass(frozen=True)
 class ExplorationConfig(Section):
-    """epsilon-greedy exploration (SPEC §5, §7)."""
+    """epsilon-greedy exploration (docs/paper.md §5, §7)."""
 
     section_name = "exploration"
     schedule: Literal["linear", "apex"] = knob(
@@ -492,7 +501,7 @@ def _merge(
     return values, sources
 
 
-def build(layers: Sequence[tuple[str, Mapping[str, Any]]]) -> Config:
+def from_layers(layers: Sequence[tuple[str, Mapping[str, Any]]]) -> Config:
     """A :class:`Config` from (source, table) layers, later layers winning."""
     values, sources = _merge(layers)
     built: dict[str, Section] = {}
@@ -536,7 +545,7 @@ def load(
     for item in overrides:
         section, key, value = parse_override(item)
         layers.append((f"--set {item}", {section: {key: value}}))
-    return build(layers)
+    return from_layers(layers)
 
 
 def _toml_value(value: Any) -> str:

@@ -1,4 +1,4 @@
-"""epsilon-greedy exploration (SPEC §5 and §7), shared by the actors and the local trainer.
+"""epsilon-greedy exploration (docs/paper.md §5, §7), shared by the actors and the local trainer.
 
 - the paper: epsilon falls linearly from 1.0 to 0.1 over the first 800,000 global environment
   steps (all actors together), then stays at 0.1;

@@ -1,4 +1,4 @@
-"""The networks of SPEC §4 (paper §5.1, Fig. 5, eq. 4).
+"""The networks of docs/paper.md §4 (paper §5.1, Fig. 5, eq. 4).
 
 Inputs are uint8 stacks ``[B, 4, 64, 64]`` scaled to [0, 1]; every convolution is unpadded with a
 ReLU after it. The top stream ends in 128 features, the first-person stream in 576, the dueling
@@ -7,7 +7,7 @@ other input.
 
 Example::
 
-    net = build("tfdueling")
+    net = build_network("tfdueling")
     q = net(top, fpv)          # [B, 3] float32
     net.spec.double_q          # True: train it with the double-DQN target (eq. 5)
 
@@ -23,6 +23,8 @@ from typing import Literal
 import safetensors.torch
 import torch
 from torch import nn
+
+from common.framestack import FRAME_STACK
 
 Variant = Literal["tfdueling", "tfddqn", "tfdqn", "tdueling", "fdueling"]
 NUM_ACTIONS = 3
@@ -50,10 +52,10 @@ VARIANTS: dict[str, VariantSpec] = {
 }
 
 
-def top_stream(frames: int = 4) -> nn.Sequential:
+def top_stream(frame_stack: int = FRAME_STACK) -> nn.Sequential:
     """64 -> 30 -> 15 -> 7 -> 3 -> 1: 128 features."""
     return nn.Sequential(
-        nn.Conv2d(frames, 64, 5, stride=2), nn.ReLU(), nn.MaxPool2d(2),
+        nn.Conv2d(frame_stack, 64, 5, stride=2), nn.ReLU(), nn.MaxPool2d(2),
         nn.Conv2d(64, 128, 3, stride=2), nn.ReLU(),
         nn.Conv2d(128, 256, 3, stride=2), nn.ReLU(),
         nn.Conv2d(256, 128, 3, stride=2), nn.ReLU(),
@@ -61,10 +63,10 @@ def top_stream(frames: int = 4) -> nn.Sequential:
     )  # fmt: skip
 
 
-def fpv_stream(frames: int = 4) -> nn.Sequential:
+def fpv_stream(frame_stack: int = FRAME_STACK) -> nn.Sequential:
     """64 -> 30 -> 15 -> 7 -> 3, 64 channels: 576 features."""
     return nn.Sequential(
-        nn.Conv2d(frames, 64, 5, stride=2), nn.ReLU(), nn.MaxPool2d(2),
+        nn.Conv2d(frame_stack, 64, 5, stride=2), nn.ReLU(), nn.MaxPool2d(2),
         nn.Conv2d(64, 128, 3, stride=2), nn.ReLU(),
         nn.Conv2d(128, 64, 3, stride=2), nn.ReLU(),
         nn.Flatten(),
@@ -107,14 +109,14 @@ class SingleHead(nn.Module):
 class QNetwork(nn.Module):
     """One of the five variants; ``forward(top, fpv)`` -> Q values ``[B, 3]``."""
 
-    def __init__(self, variant: str, frames: int = 4) -> None:
+    def __init__(self, variant: str, frame_stack: int = FRAME_STACK) -> None:
         super().__init__()
         if variant not in VARIANTS:
             raise ValueError(f"unknown variant {variant!r}; choose one of {', '.join(VARIANTS)}")
         self.variant = variant
         self.spec = VARIANTS[variant]
-        self.top = top_stream(frames) if self.spec.top else None
-        self.fpv = fpv_stream(frames) if self.spec.fpv else None
+        self.top = top_stream(frame_stack) if self.spec.top else None
+        self.fpv = fpv_stream(frame_stack) if self.spec.fpv else None
         features = TOP_FEATURES * self.spec.top + FPV_FEATURES * self.spec.fpv
         self.head: nn.Module = DuelingHead(features) if self.spec.dueling else SingleHead(features)
         self.input_format = torch.contiguous_format
@@ -164,7 +166,7 @@ def load_weights(net: QNetwork, data: bytes) -> None:
     net.load_state_dict(given)
 
 
-def build(
+def build_network(
     variant: str, device: str | torch.device = "cpu", channels_last: bool | None = None
 ) -> QNetwork:
     """A freshly initialised network of ``variant`` on ``device``.

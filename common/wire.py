@@ -13,8 +13,9 @@ limit) ends the episode but still bootstraps from ``obs[t + 1]``.
 
 A :class:`Chunk` carries the transitions ``first_step .. first_step + K - 1`` of one robot's
 episode and the frames ``obs[first_step - context + 1] .. obs[first_step + K]``, where
-``context = min(first_step, depth - 1) + 1``: the frames needed to rebuild its first stacks, so
-a chunk is self-contained; the replay stores a context frame only if it does not hold it yet.
+``context = min(first_step, frame_stack - 1) + 1``: the frames needed to rebuild its first
+stacks, so a chunk is self-contained; the replay stores a context frame only if it does not hold
+it yet.
 """
 
 from __future__ import annotations
@@ -22,22 +23,22 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import msgpack
 import numpy as np
 import numpy.typing as npt
 
-from common.batch import Sample
 from common.config import MAX_ROBOTS
+from common.framestack import FRAME_STACK
 
-SCHEMA_VERSION = 2  # 2: poses carry movers and targets; frames for the viewer
+SCHEMA_VERSION = 3  # 2: poses carry movers and targets; frames for the viewer
+# 3: typed status messages per service (ReplayStatus, ...) instead of Stats
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_FRAME_BYTES = 64 * 1024
 MAX_SAMPLE_ROWS = 4096
 MAX_MOVERS = 64  # telemetry bounds: what a viewer accepts from one message
 MAX_IMAGE_PX = 512
-DEPTH = 4
 REASONS = ("oversized", "malformed", "version", "kind", "field", "dtype", "shape")
 NAMESPACE = "tfd"
 
@@ -52,6 +53,16 @@ class WireError(ValueError):
 
 
 # ----------------------------------------------------------------- key expressions
+class _Key:
+    """A key expression below the run's prefix, read as an attribute of :class:`Keys`."""
+
+    def __init__(self, suffix: str) -> None:
+        self.suffix = suffix
+
+    def __get__(self, keys: Keys, owner: type[Keys]) -> str:
+        return f"{keys.prefix}/{self.suffix}"
+
+
 @dataclass(frozen=True)
 class Keys:
     """Key expressions of one run: two runs on one Zenoh network never see each other."""
@@ -66,41 +77,15 @@ class Keys:
     def prefix(self) -> str:
         return f"{NAMESPACE}/{self.run}"
 
-    @property
-    def insert(self) -> str:
-        return f"{self.prefix}/replay/insert"
-
-    @property
-    def sample(self) -> str:
-        return f"{self.prefix}/replay/sample"
-
-    @property
-    def priorities(self) -> str:
-        return f"{self.prefix}/replay/priorities"
-
-    @property
-    def stats(self) -> str:
-        return f"{self.prefix}/replay/stats"
-
-    @property
-    def weights(self) -> str:
-        return f"{self.prefix}/weights"
-
-    @property
-    def weights_latest(self) -> str:
-        return f"{self.prefix}/weights/latest"
-
-    @property
-    def telemetry_poses(self) -> str:
-        return f"{self.prefix}/telemetry/poses"
-
-    @property
-    def telemetry_episodes(self) -> str:
-        return f"{self.prefix}/telemetry/episodes"
-
-    @property
-    def telemetry_frames(self) -> str:
-        return f"{self.prefix}/telemetry/frames"
+    insert = _Key("replay/insert")
+    sample = _Key("replay/sample")
+    priorities = _Key("replay/priorities")
+    stats = _Key("replay/stats")
+    weights = _Key("weights")
+    weights_latest = _Key("weights/latest")
+    telemetry_poses = _Key("telemetry/poses")
+    telemetry_episodes = _Key("telemetry/episodes")
+    telemetry_frames = _Key("telemetry/frames")
 
     def status(self, service: str, ident: int | str = 0) -> str:
         return f"{self.prefix}/status/{service}/{ident}"
@@ -128,7 +113,7 @@ class Chunk:
 
     @property
     def context(self) -> int:
-        return min(self.first_step, DEPTH - 1) + 1
+        return min(self.first_step, FRAME_STACK - 1) + 1
 
     @property
     def steps(self) -> int:
@@ -154,16 +139,100 @@ class SampleRequest:
 
 
 @dataclass(frozen=True)
+class Sample:
+    """A mini-batch as stored: unique frame blobs and, per row, indices into them (decoded into
+    tensors by :func:`common.batch.to_batch`)."""
+
+    ids: npt.NDArray[np.int64]  # [B] transition ids (insert order, never reused)
+    actions: npt.NDArray[np.int64]  # [B]
+    rewards: npt.NDArray[np.float32]  # [B]
+    terminal: npt.NDArray[np.bool_]  # [B] no bootstrap
+    index: npt.NDArray[
+        np.int64
+    ]  # [B, frame_stack + 1] into the blob lists: s = [:, :-1], s' = [:, 1:]
+    top: list[bytes]  # [U] unique frames
+    fpv: list[bytes]  # [U]
+    weights: npt.NDArray[np.float32] | None = None  # [B] importance weights (prioritised replay)
+    next_index: npt.NDArray[np.int64] | None = None  # [B, frame_stack] s' of an n-step sample
+    discounts: npt.NDArray[np.float32] | None = None  # [B] gamma**m or 0, for n-step samples
+
+    def state_index(self) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+        """Frame indices of ``s`` and ``s'``, ``[B, frame_stack]`` each."""
+        s = self.index[:, :-1]
+        return s, self.index[:, 1:] if self.next_index is None else self.next_index
+
+
+@dataclass(frozen=True)
 class Priorities:
     ids: npt.NDArray[np.int64]
     priorities: npt.NDArray[np.float32]
 
 
+# ----------------------------------------------------------------- status figures
 @dataclass(frozen=True)
-class Stats:
-    service: str
-    values: dict[str, float] = field(default_factory=dict)
-    counts: dict[str, int] = field(default_factory=dict)  # e.g. rejections by reason
+class ReplayStatus:
+    """The replay's figures: its status reply, also published on ``replay/stats`` every
+    ``replay.stats_interval_s`` (the actors read ``inserted`` for their exploration schedule).
+    Rates are since the previous status the replay gave."""
+
+    service: ClassVar[str] = "replay"
+    size: int  # transitions stored now
+    inserted: int  # transitions ever stored (ids are never reused)
+    sampled: int  # rows ever sampled (the rate limiter's count)
+    insert_per_s: float
+    sample_per_s: float
+    frame_bytes: int  # compressed frames held
+    frames_held: int
+    duplicates: int  # resent chunks acknowledged without storing
+    insert_blocked_s: float  # time inserts waited for the rate limiter, in total
+    sample_blocked_s: float
+    capacity: int
+    rejections: dict[str, int] = field(default_factory=dict)  # bad messages by reason (REASONS)
+
+
+@dataclass(frozen=True)
+class LearnerStatus:
+    """The learner's figures; ``loss`` and ``mean_q`` are those of the latest update."""
+
+    service: ClassVar[str] = "learner"
+    updates: int
+    weights_version: int
+    updates_per_s: float  # since this process started
+    episodes: int  # finished episodes recorded in the run
+    loss: float
+    mean_q: float
+
+
+@dataclass(frozen=True)
+class ActorStatus:
+    """One actor's figures since it started; ``weights_version`` is -1 until it has applied
+    weights (the viewer plots how far it lags behind the learner's)."""
+
+    service: ClassVar[str] = "actor"
+    actor: int
+    env_steps: int
+    episodes: int
+    weights_version: int
+    steps_per_s: float  # since stepping began
+    chunks_sent: int  # acknowledged by the replay
+    buffered: int  # chunks in the outbox, not yet acknowledged
+    resends: int
+    waited_full_s: float  # time stepping waited for a full outbox, in total
+    policy_ms_per_step: float
+    env_ms_per_step: float
+
+
+@dataclass(frozen=True)
+class ViewerStatus:
+    """The viewer's message counts."""
+
+    service: ClassVar[str] = "viewer"
+    drawn: int
+    dropped: int  # never drawn: the inbox was full, or still held it at the stop
+    rejected: int  # failed to decode or to draw
+
+
+Status = ReplayStatus | LearnerStatus | ActorStatus | ViewerStatus
 
 
 @dataclass(frozen=True)
@@ -228,20 +297,26 @@ Message = (
     | SampleRequest
     | Sample
     | Priorities
-    | Stats
+    | ReplayStatus
+    | LearnerStatus
+    | ActorStatus
+    | ViewerStatus
     | Weights
     | Poses
     | Frames
     | EpisodeEnd
     | ErrorReply
 )
-KINDS: dict[type[Any], str] = {
+KIND_OF: dict[type[Any], str] = {
     Chunk: "chunk",
     Ack: "ack",
     SampleRequest: "sample_request",
     Sample: "sample",
     Priorities: "priorities",
-    Stats: "stats",
+    ReplayStatus: "replay_status",
+    LearnerStatus: "learner_status",
+    ActorStatus: "actor_status",
+    ViewerStatus: "viewer_status",
     Weights: "weights",
     Poses: "poses",
     Frames: "frames",
@@ -249,6 +324,7 @@ KINDS: dict[type[Any], str] = {
     ErrorReply: "error",
 }
 M = TypeVar("M")
+T = TypeVar("T")
 
 
 def _array(a: npt.NDArray[Any]) -> dict[str, Any]:
@@ -258,7 +334,7 @@ def _array(a: npt.NDArray[Any]) -> dict[str, Any]:
 
 def encode(msg: Message) -> bytes:
     """The msgpack bytes of ``msg``."""
-    body: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": KINDS[type(msg)]}
+    body: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": KIND_OF[type(msg)]}
     if isinstance(msg, Chunk):
         body |= {
             "actor": msg.actor, "seq": msg.seq, "robot": msg.robot, "episode": msg.episode,
@@ -312,23 +388,20 @@ class _Reader:
             )
         return value
 
-    def boolean(self, name: str) -> bool:
+    def _typed(self, name: str, kind: type[T], what: str) -> T:
         value = self._get(name)
-        if not isinstance(value, bool):
-            raise WireError("field", f"{self.kind}.{name}: expected a boolean")
+        if not isinstance(value, kind):
+            raise WireError("field", f"{self.kind}.{name}: expected {what}")
         return value
+
+    def boolean(self, name: str) -> bool:
+        return self._typed(name, bool, "a boolean")
 
     def text(self, name: str) -> str:
-        value = self._get(name)
-        if not isinstance(value, str):
-            raise WireError("field", f"{self.kind}.{name}: expected a string")
-        return value
+        return self._typed(name, str, "a string")
 
     def data(self, name: str) -> bytes:
-        value = self._get(name)
-        if not isinstance(value, bytes):
-            raise WireError("field", f"{self.kind}.{name}: expected bytes")
-        return value
+        return self._typed(name, bytes, "bytes")
 
     def blobs(self, name: str) -> list[bytes]:
         value = self._get(name)
@@ -344,13 +417,16 @@ class _Reader:
             raise WireError("field", f"{self.kind}.{name}: expected a number")
         return float(value)
 
-    def numbers(self, name: str) -> dict[str, Any]:
+    def counts(self, name: str, names: tuple[str, ...]) -> dict[str, int]:
+        """A map from some of ``names`` to counts (integers >= 0)."""
         value = self._get(name)
         if not isinstance(value, dict) or not all(
-            isinstance(k, str) and isinstance(v, int | float) and not isinstance(v, bool)
+            k in names and isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2**63
             for k, v in value.items()
         ):
-            raise WireError("field", f"{self.kind}.{name}: expected a map of names to numbers")
+            raise WireError(
+                "field", f"{self.kind}.{name}: expected a map from {', '.join(names)} to counts"
+            )
         return value
 
     def array(self, name: str, dtype: str, shape: tuple[int | None, ...]) -> npt.NDArray[Any]:
@@ -410,11 +486,11 @@ def _chunk(r: _Reader) -> Chunk:
 def _sample(r: _Reader) -> Sample:
     ids = r.array("ids", "<i8", (None,))
     rows = len(ids)
-    index = r.array("index", "<i4", (rows, DEPTH + 1)).astype(np.int64)
+    index = r.array("index", "<i4", (rows, FRAME_STACK + 1)).astype(np.int64)
     top, fpv = r.blobs("top"), r.blobs("fpv")
     next_index = discounts = None
     if "next_index" in r.body:
-        next_index = r.array("next_index", "<i4", (rows, DEPTH)).astype(np.int64)
+        next_index = r.array("next_index", "<i4", (rows, FRAME_STACK)).astype(np.int64)
         discounts = r.array("discounts", "<f4", (rows,))
     every = index if next_index is None else np.concatenate([index, next_index], axis=1)
     if len(top) != len(fpv) or (rows and (every.min() < 0 or every.max() >= len(top))):
@@ -473,6 +549,37 @@ def _frames(r: _Reader) -> Frames:
     )  # fmt: skip
 
 
+def _replay_status(r: _Reader) -> ReplayStatus:
+    return ReplayStatus(
+        size=r.integer("size"), inserted=r.integer("inserted"), sampled=r.integer("sampled"),
+        insert_per_s=r.number("insert_per_s"), sample_per_s=r.number("sample_per_s"),
+        frame_bytes=r.integer("frame_bytes"), frames_held=r.integer("frames_held"),
+        duplicates=r.integer("duplicates"), insert_blocked_s=r.number("insert_blocked_s"),
+        sample_blocked_s=r.number("sample_blocked_s"), capacity=r.integer("capacity"),
+        rejections=r.counts("rejections", REASONS),
+    )  # fmt: skip
+
+
+def _learner_status(r: _Reader) -> LearnerStatus:
+    return LearnerStatus(
+        updates=r.integer("updates"), weights_version=r.integer("weights_version"),
+        updates_per_s=r.number("updates_per_s"), episodes=r.integer("episodes"),
+        loss=r.number("loss"), mean_q=r.number("mean_q"),
+    )  # fmt: skip
+
+
+def _actor_status(r: _Reader) -> ActorStatus:
+    return ActorStatus(
+        actor=r.integer("actor"), env_steps=r.integer("env_steps"),
+        episodes=r.integer("episodes"), weights_version=r.integer("weights_version", minimum=-1),
+        steps_per_s=r.number("steps_per_s"), chunks_sent=r.integer("chunks_sent"),
+        buffered=r.integer("buffered"), resends=r.integer("resends"),
+        waited_full_s=r.number("waited_full_s"),
+        policy_ms_per_step=r.number("policy_ms_per_step"),
+        env_ms_per_step=r.number("env_ms_per_step"),
+    )  # fmt: skip
+
+
 _PARSERS: dict[str, Callable[[_Reader], Message]] = {
     "chunk": _chunk,
     "sample": _sample,
@@ -481,7 +588,12 @@ _PARSERS: dict[str, Callable[[_Reader], Message]] = {
         r.integer("actor"), r.integer("seq"), r.integer("stored"), r.boolean("duplicate")
     ),
     "sample_request": _sample_request,
-    "stats": lambda r: Stats(r.text("service"), r.numbers("values"), r.numbers("counts")),
+    "replay_status": _replay_status,
+    "learner_status": _learner_status,
+    "actor_status": _actor_status,
+    "viewer_status": lambda r: ViewerStatus(
+        r.integer("drawn"), r.integer("dropped"), r.integer("rejected")
+    ),
     "error": lambda r: ErrorReply(r.text("reason"), r.text("message")),
     "weights": lambda r: Weights(
         r.integer("version"), r.integer("update"), r.text("variant"), r.data("tensors")
@@ -501,8 +613,8 @@ _PARSERS: dict[str, Callable[[_Reader], Message]] = {
 }
 
 
-def decode(data: bytes, expected: type[M]) -> M:
-    """Validate ``data`` as a message of type ``expected``; raise :class:`WireError` if not."""
+def _unpack(data: bytes) -> dict[str, Any]:
+    """The map of a message of this schema version, not yet validated field by field."""
     if len(data) > MAX_MESSAGE_BYTES:
         raise WireError("oversized", f"{len(data)} bytes > limit {MAX_MESSAGE_BYTES}")
     try:
@@ -515,10 +627,38 @@ def decode(data: bytes, expected: type[M]) -> M:
         raise WireError(
             "version", f"schema version {body.get('v')!r}, this build speaks {SCHEMA_VERSION}"
         )
+    return body
+
+
+def decode(data: bytes, expected: type[M]) -> M:
+    """Validate ``data`` as a message of type ``expected``; raise :class:`WireError` if not."""
+    body = _unpack(data)
     kind = body.get("kind")
-    want = KINDS[expected]
+    want = KIND_OF[expected]
     if kind != want:
         raise WireError("kind", f"kind {kind!r}, expected {want!r}")
     msg = _PARSERS[want](_Reader(body, want))
     assert isinstance(msg, expected)
+    return msg
+
+
+STATUS_TYPES = {KIND_OF[t]: t for t in (ReplayStatus, LearnerStatus, ActorStatus, ViewerStatus)}
+
+
+def decode_status(data: bytes) -> Status:
+    """Validate ``data`` as the status of any service (a reply on ``status/**``); raise
+    :class:`WireError` if it is not one.
+
+    Example::
+
+        msg = decode_status(reply.ok.payload.to_bytes())
+        if isinstance(msg, ActorStatus):
+            print(msg.actor, msg.env_steps)
+    """
+    body = _unpack(data)
+    kind = body.get("kind")
+    if not isinstance(kind, str) or kind not in STATUS_TYPES:
+        raise WireError("kind", f"kind {kind!r}, expected one of {', '.join(STATUS_TYPES)}")
+    msg = _PARSERS[kind](_Reader(body, kind))
+    assert isinstance(msg, ReplayStatus | LearnerStatus | ActorStatus | ViewerStatus)
     return msg

@@ -2,11 +2,10 @@
 
 ``tfd up`` resolves the configuration once into ``runs/<run>/config.toml``, writes
 ``runs/<run>/supervisord.conf`` with one program per service (router, replay, learner, N actors,
-each ``tfd <service> --config runs/<run>/config.toml`` plus its network flags) and runs
+viewer, each ``tfd <service> --config runs/<run>/config.toml`` plus its network flags) and runs
 supervisord in the foreground in its place: Ctrl-C or SIGTERM stops every service with SIGTERM
 (the replay writes its snapshot, the learner its checkpoint), and a service that dies is
-restarted. ``--role actors --connect tcp/HOST:7447`` runs only actors, for a second machine.
-"""
+restarted. ``--role actors --connect tcp/HOST:7447`` runs only actors, for a second machine."""
 
 from __future__ import annotations
 
@@ -16,7 +15,7 @@ import shlex
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -24,10 +23,13 @@ from typing import Any
 import zenoh
 
 from common.bus import session_config
-from common.config import Config, NetworkConfig, to_toml
-from common.wire import Keys, Stats, WireError, decode
+from common.config import Config, NetworkConfig
+from common.run_record import RunPaths, write_config
+from common.wire import ActorStatus, Keys, Status, WireError, decode_status
 
 STOP_WAIT_S = 60
+# Where the router listens unless network.listen says otherwise: where every service looks for it.
+ROUTER_ENDPOINT = NetworkConfig().connect
 
 PROGRAM = """
 [program:{name}]
@@ -94,11 +96,10 @@ def write_supervisor_config(
     config: Config, role: str, actors: int, first_actor: int, router: str
 ) -> Path:
     """Write ``config.toml`` and ``supervisord.conf`` into the run folder; returns the latter."""
-    run_dir = (Path(config.run.root_dir) / config.run.name).resolve()
-    (run_dir / "logs").mkdir(parents=True, exist_ok=True)
-    config_file = run_dir / "config.toml"
-    config_file.write_text(to_toml(config))
-    parts = [HEADER.format(dir=run_dir)]
+    paths = RunPaths(RunPaths.of(config.run).dir.resolve())
+    paths.logs.mkdir(parents=True, exist_ok=True)
+    config_file = write_config(paths, config)
+    parts = [HEADER.format(dir=paths.dir)]
     for svc in services(role, actors, first_actor, router, config.viewer.enabled):
         argv = [sys.executable, "-m", "services.cli", *svc.args, "--config", str(config_file)]
         parts.append(
@@ -107,12 +108,11 @@ def write_supervisor_config(
                 command=shlex.join(argv),
                 priority=svc.priority,
                 stop_wait=STOP_WAIT_S,
-                log=run_dir / "logs" / f"{svc.name}.log",
+                log=paths.logs / f"{svc.name}.log",
             )
         )
-    path = run_dir / "supervisord.conf"
-    path.write_text("".join(parts))
-    return path
+    paths.supervisord_conf.write_text("".join(parts))
+    return paths.supervisord_conf
 
 
 def up(config: Config, role: str, actors: int, first_actor: int, router: str) -> int:
@@ -131,7 +131,7 @@ def up(config: Config, role: str, actors: int, first_actor: int, router: str) ->
 
 def router(net: NetworkConfig) -> int:
     """``tfd router``: a Zenoh session in router mode until SIGTERM or Ctrl-C."""
-    endpoint = net.listen or "tcp/127.0.0.1:7447"
+    endpoint = net.listen or ROUTER_ENDPOINT
     conf = session_config(
         NetworkConfig(
             mode="router",
@@ -183,18 +183,26 @@ def status(config: Config, timeout_s: float = 3.0) -> dict[str, Any]:
             if reply.ok is None:
                 continue
             try:
-                stats = decode(reply.ok.payload.to_bytes(), Stats)
+                msg = decode_status(reply.ok.payload.to_bytes())
             except WireError:
                 continue
-            values = {k: int(v) if float(v).is_integer() else v for k, v in stats.values.items()}
-            if stats.service == "actor":
-                out["actors"].append(values)
+            if isinstance(msg, ActorStatus):
+                out["actors"].append(figures(msg))
             else:
-                out[stats.service] = values
+                out[msg.service] = figures(msg)
         read_alive()  # again, now that the session has seen every token
         out["alive"] = sorted(alive)
     out["actors"].sort(key=lambda a: a.get("id", 0))
     return out
+
+
+def figures(msg: Status) -> dict[str, Any]:
+    """A service's status as ``tfd status`` shows it: whole numbers as integers, an actor's id
+    as ``id``; the replay's rejection counts are left out."""
+    fields = asdict(msg)
+    fields.pop("rejections", None)
+    named = {"id" if k == "actor" else k: v for k, v in fields.items()}
+    return {k: int(v) if float(v).is_integer() else v for k, v in named.items()}
 
 
 def format_status(s: dict[str, Any]) -> str:

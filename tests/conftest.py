@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import subprocess
-import sys
 from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
 
+from bench.harness import tfd_argv
 from services.actor.env import MultiRobotEnv
 
 EnvFactory = Callable[..., MultiRobotEnv]
@@ -20,7 +20,7 @@ EMPTY = {"num_rock_heaps": 0, "num_plants": 0, "num_moving_obstacles": 0, "num_s
 def tfd(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
     """Run the `tfd` command as a user would, in a subprocess."""
     return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args],
+        tfd_argv(*args),
         capture_output=True,
         text=True,
         timeout=timeout,

@@ -11,11 +11,12 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from bench.harness import free_port
 from common.bus import ReplayClient, session_config
 from common.config import NetworkConfig
-from common.model import build, weights_to_bytes
-from common.wire import Keys, Stats, Weights, decode, encode
-from tests.test_replay_service import RUN, Service, free_port, wait_alive
+from common.model import build_network, weights_to_bytes
+from common.wire import ActorStatus, Keys, Weights, decode, encode
+from tests.test_replay_service import RUN, Service, wait_alive
 
 
 def actor_args(port: int, root: Path, steps: int, *extra: str) -> list[str]:
@@ -47,8 +48,8 @@ def test_an_actor_buffers_while_the_replay_is_down_then_delivers_all(tmp_path: P
             wait_alive(s)
             status = ReplayClient(s, Keys(RUN)).status()
         # every transition the actor had acknowledged is stored, and none twice
-        assert status.values["inserted"] == counters["transitions_sent"] > 0
-        assert status.values["size"] == counters["transitions_sent"]
+        assert status.inserted == counters["transitions_sent"] > 0
+        assert status.size == counters["transitions_sent"]
     finally:
         if actor.poll() is None:
             actor.kill()
@@ -70,29 +71,29 @@ def test_an_actor_applies_weights_and_refuses_another_variant(tmp_path: Path) ->
             keys = Keys(RUN)
             pub = s.declare_publisher(keys.weights)
 
-            def actor_status() -> Stats | None:
+            def actor_status() -> ActorStatus | None:
                 for r in s.get(keys.status("actor", 3), timeout=2):
                     if r.ok is not None:
-                        return decode(r.ok.payload.to_bytes(), Stats)
+                        return decode(r.ok.payload.to_bytes(), ActorStatus)
                 return None
 
             deadline = time.monotonic() + 60
             while actor_status() is None and time.monotonic() < deadline:
                 time.sleep(0.2)
-            right = Weights(7, 70, "tfdueling", weights_to_bytes(build("tfdueling")))
-            wrong = Weights(9, 90, "tdueling", weights_to_bytes(build("tdueling")))
+            right = Weights(7, 70, "tfdueling", weights_to_bytes(build_network("tfdueling")))
+            wrong = Weights(9, 90, "tdueling", weights_to_bytes(build_network("tdueling")))
             version = -1.0
             while time.monotonic() < deadline and version != 7:
                 pub.put(encode(right))
                 time.sleep(0.5)
                 status = actor_status()
-                version = status.values["weights_version"] if status else -1.0
+                version = status.weights_version if status else -1
             assert version == 7
             pub.put(encode(wrong))  # newer, but of another variant: refused, v7 stays
             time.sleep(2)
             status = actor_status()
-            assert status is not None and status.values["weights_version"] == 7
-            assert status.values["env_steps"] > 0
+            assert status is not None and status.weights_version == 7
+            assert status.env_steps > 0
         actor.terminate()
         _, err = actor.communicate(timeout=60)
         assert actor.returncode == 0

@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 
 from common.codec import compress, decompress
+from common.transition import RobotStep
 from common.wire import Chunk, decode, encode
 from services.actor.chunker import ChunkBuilder, seq_base
 from services.replay.storage import FrameStore
 
 
 def blob(i: int) -> bytes:
-    return compress(np.full((64, 64), i, dtype=np.uint8))
+    return compress(np.full((64, 64), i, dtype=np.uint8), "lz4")
 
 
 def play(builder: ChunkBuilder, steps: int, base: int = 0, end: str = "terminal") -> list[Chunk]:
@@ -21,8 +22,10 @@ def play(builder: ChunkBuilder, steps: int, base: int = 0, end: str = "terminal"
     for t in range(1, steps + 1):
         last = t == steps
         c = builder.step(
-            0, blob(base + t), blob(base + t), t % 3, float(t),
-            terminal=last and end == "terminal", truncated=last and end == "truncated",
+            RobotStep(
+                0, blob(base + t), blob(base + t), t % 3, float(t),
+                terminal=last and end == "terminal", truncated=last and end == "truncated",
+            )
         )  # fmt: skip
         if c is not None:
             out.append(decode(encode(c), Chunk))  # also valid on the wire
@@ -34,8 +37,17 @@ def test_chunk_sizes_context_and_sequence() -> None:
     assert [c.steps for c in chunks] == [4, 4, 2]
     assert [c.first_step for c in chunks] == [0, 4, 8]
     assert [c.seq for c in chunks] == [100, 101, 102]
-    assert [int(decompress(t)[0, 0]) for t in chunks[1].top] == [1, 2, 3, 4, 5, 6, 7, 8]
-    assert [int(decompress(t)[0, 0]) for t in chunks[0].top] == [0, 1, 2, 3, 4]
+    assert [int(decompress(t, codec="lz4")[0, 0]) for t in chunks[1].top] == [
+        1,
+        2,
+        3,
+        4,
+        5,
+        6,
+        7,
+        8,
+    ]
+    assert [int(decompress(t, codec="lz4")[0, 0]) for t in chunks[0].top] == [0, 1, 2, 3, 4]
     assert chunks[-1].terminal.tolist() == [False, True] and not chunks[-1].truncated
 
 
@@ -54,13 +66,16 @@ def test_the_store_rebuilds_the_same_stacks_with_or_without_the_earlier_chunks()
     expected = [[max(t + k, 0) for k in range(-3, 1)] for t in range(10, 12)]
     for store, ids in ((whole, [10, 11]), (late, [0, 1])):
         sample = store.gather(np.array([store.position(i) for i in ids]))
-        got = [[int(decompress(sample.top[j])[0, 0]) for j in row[:-1]] for row in sample.index]
+        got = [
+            [int(decompress(sample.top[j], codec="lz4")[0, 0]) for j in row[:-1]]
+            for row in sample.index
+        ]
         assert got == expected
 
 
 def test_seq_base_grows_with_time_and_errors() -> None:
     assert seq_base(1000.0) < seq_base(1000.001)
     with pytest.raises(RuntimeError, match="before begin"):
-        ChunkBuilder(0, 2, 4).step(1, b"x", b"x", 0, 0.0, False)
+        ChunkBuilder(0, 2, 4).step(RobotStep(1, b"x", b"x", 0, 0.0))
     with pytest.raises(ValueError):
         ChunkBuilder(0, 1, 0)

@@ -2,36 +2,57 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from services.cli import build_parser
 from tests.conftest import tfd
 
 
-@pytest.mark.parametrize(
-    "args",
-    [
-        (),
-        ("preview",),
-        ("config",),
-        ("config", "show"),
-        ("train",),
-        ("eval",),
-        ("bench",),
-        ("bench", "env"),
-        ("bench", "learner"),
-        ("bench", "learn"),
-        ("report",),
-    ],
-)
-def test_help_of_every_command(args: tuple[str, ...]) -> None:
-    out = tfd(*args, "--help")
+def command_parsers(
+    parser: argparse.ArgumentParser, path: tuple[str, ...] = ()
+) -> Iterator[tuple[tuple[str, ...], argparse.ArgumentParser]]:
+    """Every command and sub-command under ``parser`` (itself first), each with its parser."""
+    parser.format_help()  # a command's module adds its options when its parser is first used
+    yield path, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from command_parsers(sub, (*path, name))
+
+
+PARSERS = dict(command_parsers(build_parser()))
+
+
+def test_the_walk_reaches_every_command_and_sub_command() -> None:
+    names = {" ".join(path) for path in PARSERS}
+    assert {"preview", "up", "router", "status", "replay", "actor", "learner", "viewer"} <= names
+    assert {"train", "eval", "report", "config show", "config presets"} <= names
+    benches = {"bench env", "bench learner", "bench replay", "bench e2e", "bench viewer"}
+    assert benches | {"bench learn"} <= names
+    assert len(names) == 1 + 13 + 2 + 6  # tfd itself, its commands, config's and bench's
+
+
+@pytest.mark.parametrize("path", list(PARSERS), ids=lambda path: " ".join(path) or "tfd")
+def test_help_of_every_command(path: tuple[str, ...]) -> None:
+    out = tfd(*path, "--help")
     assert out.returncode == 0, out.stderr
     assert "usage: tfd" in out.stdout and len(out.stdout) > 200
+    assert out.stdout.startswith(" ".join(("usage: tfd", *path)))
+    options = [option for action in PARSERS[path]._actions for option in action.option_strings]
+    assert options and [o for o in options if o not in out.stdout] == []
+
+
+def test_train_needs_local_and_takes_a_run_name() -> None:
+    out = tfd("train", "--run", "named")
+    assert out.returncode == 2 and "give --local" in out.stderr
+    assert "Traceback" not in out.stderr
 
 
 def test_preview_writes_a_labelled_sheet(tmp_path: Path) -> None:
@@ -84,6 +105,25 @@ def test_eval_json_names_variant_robots_and_checkpoint(tmp_path: Path) -> None:
     assert (data["variant"], data["robots"], data["checkpoint"]) == ("tfddqn", 2, str(path))
     assert data["episodes"] == 2 and len(data["cumulative"]) == 2
     assert data["successes"] == data["cumulative"][-1]
+
+
+def test_eval_epsilon_defaults_to_the_config(tmp_path: Path) -> None:
+    from common import config as cfgmod
+    from services.learner import checkpoint
+    from services.learner.update import Learner
+
+    short = ["world.max_steps=5"]
+    saved = cfgmod.load(preset="smoke", overrides=[*short, "exploration.eval_epsilon=0.5"])
+    path = tmp_path / "untrained.safetensors"
+    checkpoint.save(path, Learner(saved.learner), {"global_step": 0}, cfgmod.to_toml(saved))
+    run = ("eval", "--checkpoint", str(path), "--episodes", "1")
+    out = tfd(*run)  # the checkpoint's saved config
+    assert out.returncode == 0, out.stderr
+    assert "(epsilon 0.5)" in out.stdout
+    out = tfd(*run, "--set", short[0], "--set", "exploration.eval_epsilon=0.25")
+    assert "(epsilon 0.25)" in out.stdout, out.stderr
+    out = tfd(*run, "--epsilon", "0.125")
+    assert "(epsilon 0.125)" in out.stdout, out.stderr
 
 
 def test_bench_env_json_shape() -> None:

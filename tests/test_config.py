@@ -1,4 +1,4 @@
-"""Config: SPEC defaults, presets, precedence, and errors that name the key."""
+"""Config: the defaults of docs/paper.md, presets, precedence, and errors that name the key."""
 
 from __future__ import annotations
 
@@ -51,7 +51,8 @@ def test_paper_presets_change_nothing_but_the_robot_count() -> None:
         )  # fmt: skip
 
 
-# SPEC §6: Table 1 and Fig. 6 (2, 3, 4 robots x three networks), Fig. 7 (3 robots, one stream)
+# docs/paper.md §6: Table 1 and Fig. 6 (2, 3, 4 robots x three networks), Fig. 7 (3 robots,
+# one stream)
 TABLE1 = [(n, v) for n in (2, 3, 4) for v in ("tfdqn", "tfddqn", "tfdueling")]
 EXPERIMENTS = [*TABLE1, (3, "tdueling"), (3, "fdueling")]
 

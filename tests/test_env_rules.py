@@ -1,4 +1,4 @@
-"""Every case of SPEC §2 on a scene placed by hand in the real simulator."""
+"""Every case of docs/paper.md §2 on a scene placed by hand in the real simulator."""
 
 from __future__ import annotations
 

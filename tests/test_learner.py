@@ -11,6 +11,7 @@ import torch
 
 from bench.learner_bench import resident_batch
 from common.config import LearnerConfig
+from services.actor.rollout import Policy
 from services.learner import checkpoint
 from services.learner.checkpoint import CheckpointError
 from services.learner.update import Learner
@@ -87,5 +88,5 @@ def test_unreadable_and_mismatched_checkpoints(tmp_path: Path) -> None:
 def test_q_values_for_acting() -> None:
     learner = Learner(CFG)
     stacks = np.zeros((3, 4, 64, 64), dtype=np.uint8)
-    q = learner.q_values(stacks, stacks)
+    q = Policy(learner.online, np.random.default_rng(0), CFG.precision).q_values(stacks, stacks)
     assert q.shape == (3, 3) and q.dtype == np.float32

@@ -11,11 +11,12 @@ from pathlib import Path
 
 import zenoh
 
+from bench.harness import free_port
 from common.bus import session_config
 from common.config import NetworkConfig
-from common.wire import Keys, Stats, decode
+from common.wire import ActorStatus, Keys, LearnerStatus, M, decode
 from tests.test_actor_service import actor_args
-from tests.test_replay_service import RUN, Service, free_port, wait_alive
+from tests.test_replay_service import RUN, Service, wait_alive
 
 FAST = [
     "--set", "learner.batch_size=8", "--set", "learner.batches_per_request=2",
@@ -31,10 +32,10 @@ def learner_args(port: int, root: Path) -> list[str]:
     ]  # fmt: skip
 
 
-def status_of(s: zenoh.Session, key: str) -> Stats | None:
+def status_of(s: zenoh.Session, key: str, expected: type[M]) -> M | None:
     for reply in s.get(key, timeout=2):
         if reply.ok is not None:
-            return decode(reply.ok.payload.to_bytes(), Stats)
+            return decode(reply.ok.payload.to_bytes(), expected)
     return None
 
 
@@ -67,16 +68,16 @@ def test_training_flows_and_a_restarted_learner_resumes(tmp_path: Path) -> None:
             wait_alive(s)
 
             def learned() -> bool:
-                st = status_of(s, keys.status("learner"))
-                return st is not None and st.values["weights_version"] >= 2
+                st = status_of(s, keys.status("learner"), LearnerStatus)
+                return st is not None and st.weights_version >= 2
 
             wait_for(learned, 180, "the learner never published weights twice")
-            first = status_of(s, keys.status("learner"))
-            assert first is not None and first.values["updates"] >= 10
+            first = status_of(s, keys.status("learner"), LearnerStatus)
+            assert first is not None and first.updates >= 10
 
             def actor_caught_up() -> bool:
-                a = status_of(s, keys.status("actor", 3))
-                return a is not None and a.values["weights_version"] >= 2
+                a = status_of(s, keys.status("actor", 3), ActorStatus)
+                return a is not None and a.weights_version >= 2
 
             wait_for(actor_caught_up, 60, "the actor never applied the learner's weights")
             learner.send_signal(signal.SIGTERM)
@@ -87,8 +88,8 @@ def test_training_flows_and_a_restarted_learner_resumes(tmp_path: Path) -> None:
             procs.append(again)
 
             def resumed() -> bool:
-                st = status_of(s, keys.status("learner"))
-                return st is not None and st.values["updates"] > first.values["updates"]
+                st = status_of(s, keys.status("learner"), LearnerStatus)
+                return st is not None and st.updates > first.updates
 
             wait_for(resumed, 120, "the restarted learner did not continue its update count")
         assert "resumed" in logs.read_text()

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.run_record import RunPaths
 from services.learner import checkpoint
 from services.replay.sampler import PrioritizedSampler
 from tests.conftest import tfd
@@ -31,7 +32,7 @@ def test_train_writes_the_run_record_and_resumes(tmp_path: Path) -> None:
     keys = {"episode", "robots", "score", "success", "collisions", "steps", "global_step", "time"}
     assert keys <= set(episodes[0]) and isinstance(episodes[0]["success"], bool)
     assert [e["episode"] for e in episodes] == list(range(1, len(episodes) + 1))
-    info = checkpoint.read_info(run / checkpoint.FILENAME)
+    info = checkpoint.read_info(RunPaths(run).checkpoint)
     assert info.variant == "tfdueling" and info.counters["global_step"] == 100
     first_updates = info.counters["updates"]
     assert first_updates > 0  # 60 steps past the minimum at 0.5 updates per step
@@ -42,20 +43,20 @@ def test_train_writes_the_run_record_and_resumes(tmp_path: Path) -> None:
     again = tfd("train", "--local", "--run", "t", "--steps", "50", *TINY, *root)
     assert again.returncode == 0, again.stderr
     assert "resumed" in again.stderr
-    info = checkpoint.read_info(run / checkpoint.FILENAME)
+    info = checkpoint.read_info(RunPaths(run).checkpoint)
     assert info.counters["global_step"] == 150 and info.counters["updates"] > first_updates
     more = [json.loads(line) for line in (run / "episodes.jsonl").read_text().splitlines()]
     assert all(e["score"] != -12345 for e in more)
     numbers = [e["episode"] for e in more]
     assert numbers == list(range(1, len(numbers) + 1))  # numbering continues, no repeats
 
-    ev = tfd("eval", "--checkpoint", str(run / checkpoint.FILENAME), "--episodes", "3", "--json")
+    ev = tfd("eval", "--checkpoint", str(RunPaths(run).checkpoint), "--episodes", "3", "--json")
     assert ev.returncode == 0, ev.stderr
     result = json.loads(ev.stdout)
     assert result["episodes"] == 3 and len(result["cumulative"]) == 3
     assert result["successes"] == result["cumulative"][-1]
     assert (result["variant"], result["robots"]) == ("tfdueling", 1)
-    assert result["checkpoint"] == str(run / checkpoint.FILENAME)
+    assert result["checkpoint"] == str(RunPaths(run).checkpoint)
 
 
 def test_eval_of_a_bad_checkpoint_is_a_clear_error(tmp_path: Path) -> None:

@@ -1,20 +1,19 @@
-"""Targets and losses against plain per-row loops on hand-made numbers."""
+"""Targets and losses against plain per-row loops on hand-made numbers.
+
+``n_step_returns`` is the reference the replay's n-step samples are checked against
+(``tests/test_replay_core.py``); it is itself checked against a plain loop here.
+"""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 import torch
 
-from services.learner.losses import (
-    double_dqn_target,
-    dqn_target,
-    n_step_returns,
-    q_taken,
-    td_loss,
-)
+from services.learner.losses import double_dqn_target, dqn_target, q_taken, td_loss
 
 R = torch.tensor([1.0, -3.0, 0.5])
 DISCOUNT = torch.tensor([0.99, 0.0, 0.99])  # row 1 ends in a terminal state
@@ -64,6 +63,36 @@ def test_squared_and_huber_losses_with_weights() -> None:
     assert q.grad is not None
     with pytest.raises(ValueError, match="unknown loss"):
         td_loss(q, y, "l1")  # type: ignore[arg-type]
+
+
+def n_step_returns(
+    rewards: npt.NDArray[np.floating],
+    terminated: npt.NDArray[np.bool_],
+    gamma: float,
+    n: int,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+    """n-step returns over one episode's steps ``0..T-1``.
+
+    Row ``t``: ``G_t = sum_k gamma**k r[t+k]`` over ``k < m``, where the window of ``m <= n`` steps
+    stops early at a terminal step or at the episode's last step; the bootstrap ``discount`` is
+    ``gamma**m``, or 0 if the window ends on a terminal step; ``next_index`` is ``t + m``, the
+    observation to bootstrap from. A truncated episode simply ends without a terminal flag, so its
+    last rows still bootstrap from the final observation.
+    """
+    steps = len(rewards)
+    t = np.arange(steps)
+    returns = np.zeros(steps)
+    length = np.zeros(steps, dtype=np.int64)  # m, the window of each row
+    open_ = np.ones(steps, dtype=bool)  # the window of row t still takes steps
+    for k in range(n):  # vectorised over rows; n is small
+        idx = t + k
+        take = open_ & (idx < steps)
+        returns[take] += gamma**k * rewards[idx[take]]
+        length[take] += 1
+        open_ = take & ~terminated[np.minimum(idx, steps - 1)]
+    last = t + length - 1
+    discounts = np.where(terminated[last], 0.0, np.power(gamma, length.astype(np.float64)))
+    return returns, discounts, t + length
 
 
 def plain_n_step(rewards: list[float], terminated: list[bool], gamma: float, n: int):  # type: ignore[no-untyped-def]

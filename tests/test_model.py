@@ -1,11 +1,11 @@
-"""The five networks of SPEC §4: shapes layer by layer, the dueling join, parameter count."""
+"""The five networks of docs/paper.md §4: shapes layer by layer, the dueling join, parameters."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from common.model import VARIANTS, QNetwork, build, dueling_combine, fpv_stream, top_stream
+from common.model import VARIANTS, QNetwork, build_network, dueling_combine, fpv_stream, top_stream
 
 
 def frames(batch: int = 2, value: int | None = None, seed: int = 0) -> torch.Tensor:
@@ -39,7 +39,7 @@ def test_first_person_stream_shapes() -> None:
     [("tfdueling", 704), ("tfddqn", 704), ("tfdqn", 704), ("tdueling", 128), ("fdueling", 576)],
 )
 def test_joined_features_and_q_shape(variant: str, features: int) -> None:
-    net = build(variant)
+    net = build_network(variant)
     assert net.features(frames(), frames(seed=1)).shape == (2, features)
     q = net(frames(), frames(seed=1))
     assert q.shape == (2, 3) and q.dtype == torch.float32
@@ -57,7 +57,7 @@ def test_variant_table_is_the_paper() -> None:
 
 def test_one_stream_variants_ignore_the_other_input() -> None:
     top, fpv, other = frames(), frames(seed=1), frames(seed=2)
-    t, f, tf = build("tdueling"), build("fdueling"), build("tfdueling")
+    t, f, tf = build_network("tdueling"), build_network("fdueling"), build_network("tfdueling")
     with torch.no_grad():
         assert torch.equal(t(top, fpv), t(top, other))
         assert torch.equal(f(top, fpv), f(other, fpv))
@@ -77,7 +77,7 @@ def test_parameter_count_of_tfdueling() -> None:
 
 
 def test_inputs_are_scaled_to_unit_range() -> None:
-    net = build("tdueling")
+    net = build_network("tdueling")
     assert net.top is not None
     with torch.no_grad():
         expected = net.top(torch.ones(1, 4, 64, 64))
@@ -86,4 +86,4 @@ def test_inputs_are_scaled_to_unit_range() -> None:
 
 def test_unknown_variant() -> None:
     with pytest.raises(ValueError, match="unknown variant 'dueling'"):
-        build("dueling")
+        build_network("dueling")

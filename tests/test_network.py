@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from bench.harness import free_port
 from common.bus import session_config
 from common.config import ConfigError, NetworkConfig
 from tests.conftest import tfd
-from tests.test_replay_service import free_port
 
 
 def write(path: Path, text: str) -> str:

@@ -9,19 +9,28 @@ import numpy as np
 import pytest
 
 from common.codec import compress, decompress
+from common.config import ReplayConfig
 from common.wire import Chunk
 from services.replay import snapshot
-from services.replay.sampler import PrioritizedSampler, SumTree, UniformSampler, importance_weights
+from services.replay.sampler import (
+    PrioritizedSampler,
+    SamplerState,
+    SumTree,
+    UniformSampler,
+    draw,
+    importance_weights,
+    make_sampler,
+)
 from services.replay.snapshot import SnapshotError
 from services.replay.storage import FrameStore
 
 
 def blob(i: int) -> bytes:
-    return compress(np.full((64, 64), i % 256, dtype=np.uint8))
+    return compress(np.full((64, 64), i % 256, dtype=np.uint8), "lz4")
 
 
 def value(b: bytes) -> int:
-    return int(decompress(b)[0, 0])
+    return int(decompress(b, codec="lz4")[0, 0])
 
 
 def chunk(
@@ -142,14 +151,21 @@ def test_snapshot_round_trip(tmp_path: Path) -> None:
     store.insert_chunk(chunk(0, 0, 4))
     store.insert_chunk(chunk(1, 4, 4))  # wraps: 8 inserted, 6 kept, the episode still open
     path = tmp_path / "replay.snap"
-    priorities = np.arange(8, dtype=np.float64)
-    snapshot.write(path, store, {"tree": priorities})
-    back, extra = snapshot.read(path, capacity=6)
+    sampler = PrioritizedSampler(capacity=6, alpha=1.0, eps=0.0)
+    for pos in range(6):
+        sampler.insert(pos)
+    sampler.update(np.arange(6), np.arange(6, dtype=np.float32) + 1)
+    priorities = sampler.state().tree
+    assert priorities is not None
+    snapshot.write(path, store, sampler, {"sampled": np.array([7])})
+    back, saved, extra = snapshot.read(path, capacity=6)
     assert stacks_by_id(back) == stacks_by_id(store)
     assert (back.size, back.inserted, back.frames_held, back.frame_bytes) == (
         store.size, store.inserted, store.frames_held, store.frame_bytes
     )  # fmt: skip
-    assert extra["tree"].tolist() == priorities.tolist()
+    assert saved.tree is not None and saved.tree.tolist() == priorities.tolist()
+    assert saved.max_priority == 6.0
+    assert list(extra) == ["sampled"] and extra["sampled"].tolist() == [7]
     assert back.insert_chunk(chunk(1, 4, 4)) is None  # the duplicate filter came back too
     assert back.insert_chunk(chunk(2, 8, 1)) == [8]  # and the open stream continues
     assert stacks_by_id(back)[8] == ([5, 6, 7, 8], [6, 7, 8, 9])
@@ -179,8 +195,8 @@ def test_bad_snapshots_are_clear_errors_and_kept(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("n", [1, 2, 3, 5])
 def test_n_step_samples_match_the_pure_returns(n: int) -> None:
-    from common.batch import decode
-    from services.learner.losses import n_step_returns
+    from common.batch import to_batch
+    from tests.test_losses import n_step_returns
 
     store = FrameStore(100)
     store.insert_chunk(chunk(0, 0, 4))
@@ -188,7 +204,7 @@ def test_n_step_samples_match_the_pure_returns(n: int) -> None:
     store.insert_chunk(chunk(0, 0, 6, actor=1, base=50, truncated=True))  # truncated: bootstraps
     gamma = 0.9
     sample = store.gather_n_step(np.arange(14), n, gamma)
-    batch = decode(sample, gamma, codec="lz4")
+    batch = to_batch(sample, gamma, 64, "lz4")
     for steps, ids, terminal_end, base in ((8, range(8), True, 0), (6, range(8, 14), False, 50)):
         rewards = store.rewards[list(ids)]
         terminated = np.zeros(steps, dtype=bool)
@@ -205,7 +221,8 @@ def test_n_step_samples_match_the_pure_returns(n: int) -> None:
 def test_snapshot_of_an_empty_store(tmp_path: Path) -> None:
     path = tmp_path / "empty.snap"
     snapshot.write(path, FrameStore(8))
-    back, _ = snapshot.read(path, capacity=8, depth=4)
+    back, sampler, _ = snapshot.read(path, capacity=8, frame_stack=4)
+    assert sampler == SamplerState()  # written without a sampler
     assert back.size == 0 and back.frames_held == 0
     assert back.insert_chunk(chunk(0, 0, 2)) == [0, 1]
 
@@ -221,7 +238,7 @@ def test_a_tampered_header_fails_the_checksum(tmp_path: Path) -> None:
     with pytest.raises(SnapshotError, match="checksum mismatch"):
         snapshot.read(bad)
     with pytest.raises(SnapshotError, match="frame stack 4 != configured 6"):
-        snapshot.read(path, depth=6)
+        snapshot.read(path, frame_stack=6)
 
 
 def test_non_finite_td_errors_do_not_poison_the_tree() -> None:
@@ -234,7 +251,73 @@ def test_non_finite_td_errors_do_not_poison_the_tree() -> None:
     assert np.isfinite(weights).all()
 
 
-def test_a_stream_opens_from_at_most_depth_frames() -> None:
+def test_a_stream_opens_from_at_most_frame_stack_frames() -> None:
     store = FrameStore(10)
     with pytest.raises(ValueError, match="1 to 4 frames"):
         store._begin_from("k", [blob(0)] * 5, [blob(0)] * 5)
+
+
+def test_a_prioritized_sampler_restores_its_tree_and_maximum() -> None:
+    sampler = PrioritizedSampler(capacity=4, alpha=1.0, eps=0.0)
+    for pos in range(3):
+        sampler.insert(pos)
+    sampler.update(np.arange(3), np.array([1.0, 5.0, 2.0], np.float32))
+    state = sampler.state()
+    sampler.update(np.arange(3), np.zeros(3, np.float32))  # the state is a copy
+    back = PrioritizedSampler(capacity=4, alpha=1.0, eps=0.0)
+    back.restore(state, size=3)
+    assert back.tree.get(np.arange(4)).tolist() == [1.0, 5.0, 2.0, 0.0]
+    assert back.max_priority == 5.0 and back.tree.total == 8.0
+    back.insert(3)  # a new transition gets the restored maximum
+    assert back.tree.get(np.array([3])).tolist() == [5.0]
+
+
+def test_a_uniform_snapshot_restored_into_a_prioritized_sampler_is_uniform() -> None:
+    assert UniformSampler().state() == SamplerState()
+    sampler = PrioritizedSampler(capacity=8, alpha=0.6)
+    sampler.restore(UniformSampler().state(), size=5)  # 5 stored transitions
+    assert sampler.tree.get(np.arange(8)).tolist() == [1.0] * 5 + [0.0] * 3
+    assert sampler.max_priority == 1.0 and sampler.tree.total == 5.0
+    other = PrioritizedSampler(capacity=16)  # a tree of another size: also equal priorities
+    sampler.restore(other.state(), size=2)
+    assert sampler.tree.get(np.arange(8)).tolist() == [1.0] * 2 + [0.0] * 6
+    UniformSampler().restore(sampler.state(), size=2)  # a uniform replay ignores priorities
+
+
+def test_make_sampler_builds_the_configured_one() -> None:
+    assert isinstance(make_sampler(ReplayConfig()), UniformSampler)
+    prioritized = make_sampler(
+        ReplayConfig(
+            sampler="prioritized",
+            capacity_transitions=10,
+            min_size_transitions=5,
+            priority_alpha=0.5,
+        )
+    )
+    assert isinstance(prioritized, PrioritizedSampler)
+    assert prioritized.tree.capacity == 10 and prioritized.alpha == 0.5
+
+
+def test_draw_puts_the_weights_in_the_sample_and_gathers_n_steps() -> None:
+    store = FrameStore(100)
+    store.insert_chunk(chunk(0, 0, 8, end=True))
+    sampler = PrioritizedSampler(capacity=100, alpha=1.0, beta=1.0, eps=0.0)
+    for pos in range(8):
+        sampler.insert(pos)
+    sampler.update(np.arange(8), np.arange(8, dtype=np.float32) + 1)
+    one, positions = draw(store, sampler, np.random.default_rng(0), 16, n_step=1, gamma=0.9)
+    _, weights = sampler.sample(np.random.default_rng(0), 16, size=8)
+    assert one.weights is not None and one.weights.tolist() == weights.tolist()
+    assert one.ids.tolist() == positions.tolist() and one.next_index is None
+    three, positions = draw(store, sampler, np.random.default_rng(0), 16, n_step=3, gamma=0.9)
+    expected = store.gather_n_step(positions, 3, 0.9)
+    assert three.rewards.tolist() == expected.rewards.tolist()
+    assert three.discounts is not None and expected.discounts is not None
+    assert three.discounts.tolist() == expected.discounts.tolist()
+    assert three.weights is not None and three.weights.tolist() == weights.tolist()
+
+
+def test_snapshot_extra_names_cannot_shadow_the_samplers(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="sampler's names"):
+        snapshot.write(tmp_path / "s.snap", FrameStore(4), extra={"tree": np.zeros(2)})
+    assert not (tmp_path / "s.snap").exists()

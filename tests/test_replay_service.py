@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import signal
-import socket
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -15,20 +13,15 @@ import numpy as np
 import pytest
 import zenoh
 
-from common.batch import Sample
+from bench import harness
+from bench.harness import free_port
 from common.bus import Prefetcher, ReplayClient, ReplayError, session_config
 from common.codec import compress
 from common.config import NetworkConfig
-from common.wire import Chunk, Keys, encode
+from common.wire import Chunk, ErrorReply, Keys, Sample, decode, encode
 from services.replay.node import RateLimiter
 
 RUN = "svc-test"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Service:
@@ -77,13 +70,7 @@ def session(service: Service) -> Iterator[zenoh.Session]:
 
 def wait_alive(s: zenoh.Session, timeout: float = 30) -> None:
     """Until the replay's liveliness token is seen (no sleeps standing in for readiness)."""
-    deadline = time.monotonic() + timeout
-    key = Keys(RUN).alive("replay")
-    while time.monotonic() < deadline:
-        if any(r.ok is not None for r in s.liveliness().get(key, timeout=1)):
-            return
-        time.sleep(0.1)
-    raise TimeoutError("replay never became alive")
+    harness.wait_alive(s, Keys(RUN).alive("replay"), timeout)
 
 
 def chunk(actor: int, seq: int, first_step: int, steps: int, base: int) -> Chunk:
@@ -109,39 +96,45 @@ def test_inserts_duplicates_sampling_and_restart(service: Service, session: zeno
         assert again.duplicate and again.stored == 0
         assert a.insert(chunk(0, 1, 16, 8, base=0)).stored == 8
     status = a.status()
-    assert status.values["size"] == 40 and status.values["duplicates"] == 1
+    assert status.size == 40 and status.duplicates == 1
     sample = a.sample(32)
     assert len(sample.ids) == 32 and set(sample.ids.tolist()) <= set(range(40))
     assert {float(r) for r in sample.rewards} <= {0.0, 1.0}
 
     before = a.status()
-    assert before.values["sampled"] == 32
+    assert before.sampled == 32
     assert service.stop() == 0  # SIGTERM: snapshot, clean exit
     assert (service.root / RUN / "replay.snap").exists()
     service.start()
     wait_alive(session)
     restored = a.status(timeout_s=20)
     for key in ("size", "inserted", "sampled", "frames_held", "frame_bytes"):
-        assert restored.values[key] == before.values[key], key
+        assert getattr(restored, key) == getattr(before, key), key
     assert a.insert(chunk(1, 0, 0, 16, base=100)).duplicate  # the filter survived the restart
     assert a.insert(chunk(0, 2, 24, 4, base=0)).stored == 4  # the open stream continues
 
 
+def insert_bytes(session: zenoh.Session, payload: bytes) -> ErrorReply:
+    """Send ``payload`` as it is to the insert key (bytes no client sends); the error reply."""
+    for reply in session.get(Keys(RUN).insert, payload=payload, timeout=10):
+        assert reply.err is not None, "the replay accepted bad input"
+        return decode(reply.err.payload.to_bytes(), ErrorReply)
+    raise TimeoutError("the replay did not answer")
+
+
 def test_bad_input_is_rejected_and_counted(session: zenoh.Session) -> None:
     client = ReplayClient(session, Keys(RUN), timeout_s=10)
-    with pytest.raises(ReplayError, match="rejected \\(malformed"):
-        client.insert_raw(b"\xc1 not msgpack")
+    assert insert_bytes(session, b"\xc1 not msgpack").reason == "malformed"
     good = chunk(0, 0, 0, 4, base=0)
     bad_shape = Chunk(**{**good.__dict__, "top": good.top[:-1]})
     with pytest.raises(ReplayError, match="rejected \\(shape"):
         client.insert(bad_shape)
     old_version = msgpack.packb({**msgpack.unpackb(encode(good)), "v": 0}, use_bin_type=True)
-    with pytest.raises(ReplayError, match="rejected \\(version"):
-        client.insert_raw(old_version)
+    assert insert_bytes(session, old_version).reason == "version"
     assert client.insert(good).stored == 4  # still serving, nothing of the bad ones stored
     status = client.status()
-    assert status.values["size"] == 4
-    assert status.counts == {"rejected_malformed": 1, "rejected_shape": 1, "rejected_version": 1}
+    assert status.size == 4
+    assert status.rejections == {"malformed": 1, "shape": 1, "version": 1}
 
 
 def test_corrupt_snapshot_stops_the_start_unless_told(tmp_path: Path) -> None:
@@ -158,7 +151,7 @@ def test_corrupt_snapshot_stops_the_start_unless_told(tmp_path: Path) -> None:
         conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{svc.port}"))
         with zenoh.open(conf) as s:
             wait_alive(s)
-            assert ReplayClient(s, Keys(RUN)).status().values["size"] == 0
+            assert ReplayClient(s, Keys(RUN)).status().size == 0
         assert svc.stop() == 0
     finally:
         if svc.proc.poll() is None:
@@ -172,7 +165,7 @@ def test_samples_wait_for_the_minimum_size_and_prefetch(session: zenoh.Session) 
         client.sample(4, timeout_s=1.0)  # 10 < min size 20: the reply is held back
     assert err.value.timed_out
     client.insert(chunk(0, 1, 10, 10, base=0))  # now 20: the given-up request is not served
-    assert client.status().values["sampled"] == 0
+    assert client.status().sampled == 0
 
     def fetch(rows: int) -> Sample:
         return client.sample(rows, timeout_s=2.0)

@@ -1,4 +1,4 @@
-"""The rules of SPEC §2 as a pure function, on hand-made numbers."""
+"""The rules of docs/paper.md §2 as a pure function, on hand-made numbers."""
 
 from __future__ import annotations
 

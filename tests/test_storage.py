@@ -5,17 +5,26 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.batch import decode
+from common.batch import to_batch
 from common.codec import compress, decompress
+from common.transition import RobotStep
+from services.replay.sampler import UniformSampler, draw
 from services.replay.storage import FrameStore
 
 
 def blob(i: int) -> bytes:
-    return compress(np.full((64, 64), i % 256, dtype=np.uint8))
+    return compress(np.full((64, 64), i % 256, dtype=np.uint8), "lz4")
 
 
 def value(b: bytes) -> int:
-    return int(decompress(b)[0, 0])
+    return int(decompress(b, codec="lz4")[0, 0])
+
+
+def step(
+    i: int, action: int = 0, reward: float = 0.0, terminal: bool = False, truncated: bool = False
+) -> RobotStep:
+    """A step to frames of values i (top) and i + 100 (first-person)."""
+    return RobotStep(0, blob(i), blob(i + 100), action, reward, terminal, truncated)
 
 
 def stacks(store: FrameStore, pos: int) -> tuple[list[int], list[int]]:
@@ -33,9 +42,7 @@ def play(
     store.begin_episode(key, blob(first), blob(first + 100))
     for k in range(1, steps + 1):
         end = terminal_at_end and k == steps
-        store.append(
-            key, blob(first + k), blob(first + k + 100), k % 3, float(first + k), terminal=end
-        )
+        store.append(key, step(first + k, k % 3, float(first + k), terminal=end))
 
 
 def test_stacks_repeat_the_first_frame_and_share_frames() -> None:
@@ -57,8 +64,8 @@ def test_episode_boundaries_and_interleaved_streams() -> None:
     store.begin_episode(0, blob(0), blob(100))
     store.begin_episode(1, blob(50), blob(150))
     for k in range(1, 4):
-        store.append(0, blob(k), blob(100 + k), 0, 0.0, terminal=False)
-        store.append(1, blob(50 + k), blob(150 + k), 0, 0.0, terminal=k == 3)
+        store.append(0, step(k))
+        store.append(1, step(50 + k, terminal=k == 3))
     play(store, 1, 60, 2)  # robot 1's next episode starts clean
     # appends alternate robot 0, robot 1: position 3 is robot 1's second step, 4 robot 0's third
     assert stacks(store, 3) == ([50, 50, 50, 51], [50, 50, 51, 52])
@@ -72,10 +79,10 @@ def test_episode_boundaries_and_interleaved_streams() -> None:
 def test_truncation_ends_the_episode_but_bootstraps() -> None:
     store = FrameStore(capacity=10)
     store.begin_episode("a", blob(1), blob(2))
-    store.append("a", blob(3), blob(4), 0, 1.0, terminal=False, truncated=True)
+    store.append("a", RobotStep(0, blob(3), blob(4), 0, 1.0, truncated=True))
     assert not store.terminal[0]
     with pytest.raises(KeyError, match="no open episode"):
-        store.append("a", blob(5), blob(6), 0, 1.0, terminal=False)
+        store.append("a", RobotStep(0, blob(5), blob(6), 0, 1.0))
 
 
 def test_wrap_around_evicts_oldest_and_frees_frames() -> None:
@@ -98,7 +105,7 @@ def test_eviction_in_the_middle_of_an_open_episode_keeps_its_window() -> None:
     store = FrameStore(capacity=3)
     store.begin_episode("r", blob(0), blob(100))
     for k in range(1, 8):
-        store.append("r", blob(k), blob(100 + k), 0, 0.0, terminal=False)
+        store.append("r", step(k))
     positions = {int(store.ids[p]): p for p in range(3)}
     assert stacks(store, positions[6]) == ([3, 4, 5, 6], [4, 5, 6, 7])
     assert stacks(store, positions[4]) == ([1, 2, 3, 4], [2, 3, 4, 5])
@@ -110,9 +117,9 @@ def test_sample_and_decode_build_the_right_tensors() -> None:
     play(store, "a", 0, 10)
     play(store, "b", 30, 10)
     rng = np.random.default_rng(0)
-    sample = store.sample(rng, 64)
+    sample, _ = draw(store, UniformSampler(), rng, 64, n_step=1, gamma=0.9)
     assert len(sample.top) == len(set(sample.top)) <= 22  # each frame once in a sample
-    batch = decode(sample, gamma=0.9)
+    batch = to_batch(sample, 0.9, 64, "lz4")
     assert batch.top.shape == batch.next_fpv.shape == (64, 4, 64, 64)
     for row in range(64):
         tid = int(batch.ids[row])
@@ -128,6 +135,27 @@ def test_sample_and_decode_build_the_right_tensors() -> None:
 
 def test_bad_use() -> None:
     with pytest.raises(ValueError, match="empty"):
-        FrameStore(4).sample(np.random.default_rng(0), 2)
+        draw(FrameStore(4), UniformSampler(), np.random.default_rng(0), 2, n_step=1, gamma=0.9)
     with pytest.raises(ValueError):
         FrameStore(0)
+
+
+def test_state_and_restore_carry_everything_and_copy() -> None:
+    store = FrameStore(capacity=5)
+    play(store, "a", 0, 3)
+    play(store, ("b", 1), 20, 4, terminal_at_end=False)  # 7 inserted, 5 kept, "b" still open
+    state = store.state()
+    held = (store.size, store.inserted, store.frames_held, store.frame_bytes)
+    assert held[:3] == (5, 7, 9)  # ids 2..6: episode "a"'s last step keeps its 4 frames
+    store.append(("b", 1), step(25))  # changes the store, not the state
+    back = FrameStore(capacity=5)
+    back.restore(state)
+    assert (back.size, back.inserted, back.frames_held, back.frame_bytes) == held
+    assert [stacks(back, p) for p in (3, 4)] == [
+        ([20, 20, 20, 20], [20, 20, 20, 21]),
+        ([20, 20, 20, 21], [20, 20, 21, 22]),
+    ]
+    assert back.append(("b", 1), step(25)) == 7  # the open episode continues
+    assert stacks(back, 2) == ([21, 22, 23, 24], [22, 23, 24, 25])
+    with pytest.raises(ValueError, match="capacity 5, frame_stack 4"):
+        FrameStore(capacity=6).restore(state)

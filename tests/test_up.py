@@ -10,9 +10,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench.harness import free_port
 from common import config as cfgmod
 from services.up import status
-from tests.test_replay_service import free_port
 
 RUN = "up-test"
 

@@ -23,15 +23,16 @@ import zenoh
 from rerun.chunk import RrdReader
 from websockets.sync.client import connect
 
+from bench.harness import free_port
 from common import config as cfgmod
 from common.bus import session_config
 from common.config import NetworkConfig
-from common.wire import EpisodeEnd, Poses, Stats
+from common.wire import ActorStatus, EpisodeEnd, LearnerStatus, Poses
 from services.actor.env import MultiRobotEnv
 from services.actor.telemetry import frames_of, poses_of
 from services.viewer.recorder import RunRecorder, mosaic
 from tests.conftest import tfd
-from tests.test_replay_service import RUN, Service, free_port, wait_alive
+from tests.test_replay_service import RUN, Service, wait_alive
 
 Rows = dict[str, list[dict[str, Any]]]
 
@@ -83,8 +84,8 @@ def test_recorder_keeps_every_point_of_each_episode_however_slowly_it_draws(
             recorder.on_episode(EpisodeEnd(0, episode, 2, 0.5, episode == 1, 0, lengths[-1], step))
         env.reset(seed=99)
         recorder.on_poses(poses_of(env, 0, 3, step))  # already closed by its EpisodeEnd
-        recorder.on_stats(Stats("learner", {"weights_version": 7.0, "loss": 0.25}))
-        recorder.on_stats(Stats("actor", {"id": 0.0, "steps_per_s": 50.0, "weights_version": 5.0}))
+        recorder.on_status(LearnerStatus(70, 7, 2.0, 3, loss=0.25, mean_q=1.0))
+        recorder.on_status(ActorStatus(0, 500, 3, 5, 50.0, 10, 0, 0, 0.0, 1.0, 4.0))  # v5: lag 2
     finally:
         env.close()
     rec.flush(timeout_sec=10)
@@ -149,7 +150,8 @@ def test_bad_messages_are_counted_and_the_viewer_keeps_drawing(tmp_path: Path) -
         return encode(Poses(actor, episode, step, pose, np.zeros((0, 3), f32), t))
 
     node.draw("poses", b"\xc1 not msgpack")
-    node.draw("stats", encode(Stats("actor", {"id": float("nan"), "steps_per_s": 3.0})))
+    nan_rate = ActorStatus(0, 5, 0, -1, float("nan"), 0, 0, 0, 0.0, 1.0, 4.0)
+    node.draw("status", encode(nan_rate))
     for step in range(3):
         node.draw("poses", poses(0, 0, step))
     node.draw("poses", poses(0, 0, 3, robots=3))  # another robot count: a new trajectory
@@ -160,7 +162,7 @@ def test_bad_messages_are_counted_and_the_viewer_keeps_drawing(tmp_path: Path) -
     for step in range(2):  # actor 1 restarts: its step count goes back, same episode number
         node.draw("poses", poses(1, 0, step))
     node.draw("episode", encode(EpisodeEnd(1, 0, 2, 1.0, True, 0, 1, 1)))
-    assert node.rejected == 2 and node.drawn == 12  # the NaN id is ignored, not an error
+    assert node.rejected == 2 and node.drawn == 12  # the NaN rate is ignored, not an error
     node.recorder.close()
     rows = read_recording(tmp_path / "bad.rrd")
     first = rows["/world/actor_0/last_episode/robot_0"]

@@ -8,20 +8,24 @@ import msgpack
 import numpy as np
 import pytest
 
-from common.batch import Sample
 from common.wire import (
     MAX_MESSAGE_BYTES,
     Ack,
+    ActorStatus,
     Chunk,
     ErrorReply,
     Frames,
     Keys,
+    LearnerStatus,
     Poses,
     Priorities,
+    ReplayStatus,
+    Sample,
     SampleRequest,
-    Stats,
+    ViewerStatus,
     WireError,
     decode,
+    decode_status,
     encode,
 )
 
@@ -53,8 +57,8 @@ def test_other_round_trips() -> None:
     assert decode(encode(SampleRequest(32)), SampleRequest).batch == 32
     p = decode(encode(Priorities(np.array([4, 9]), np.array([0.5, 2.0], np.float32))), Priorities)
     assert p.ids.tolist() == [4, 9] and p.priorities.tolist() == [0.5, 2.0]
-    s = Stats("replay", {"insert_per_s": 10.5}, {"rejected_shape": 2})
-    assert decode(encode(s), Stats) == s
+    s = ReplayStatus(40, 40, 32, 10.5, 8.0, 4096, 44, 1, 0.5, 0.0, 100, {"shape": 2})
+    assert decode(encode(s), ReplayStatus) == s
     assert decode(encode(ErrorReply("shape", "x")), ErrorReply) == ErrorReply("shape", "x")
     sample = Sample(
         ids=np.array([3, 8]), actions=np.array([0, 2]), rewards=np.array([1.0, -3.0], np.float32),
@@ -64,6 +68,30 @@ def test_other_round_trips() -> None:
     back = decode(encode(sample), Sample)
     assert back.index.tolist() == sample.index.tolist() and back.top == [b"a", b"b"]
     assert back.weights is not None and back.weights.tolist() == [1.0, 0.5]
+
+
+def test_status_messages_round_trip_and_every_field_is_checked() -> None:
+    replay = ReplayStatus(40, 40, 32, 10.5, 8.0, 4096, 44, 1, 0.5, 0.0, 100, {"shape": 2})
+    learner = LearnerStatus(12, 2, 3.5, 4, loss=0.25, mean_q=1.5)
+    actor = ActorStatus(3, 100, 2, -1, 50.0, 6, 1, 0, 0.0, 1.5, 4.0)  # no weights applied yet
+    viewer = ViewerStatus(drawn=10, dropped=1, rejected=0)
+    for msg in (replay, learner, actor, viewer):
+        assert decode(encode(msg), type(msg)) == msg and decode_status(encode(msg)) == msg
+    assert (replay.service, learner.service, actor.service) == ("replay", "learner", "actor")
+    with pytest.raises(WireError, match="expected one of replay_status") as err:
+        decode_status(encode(Ack(1, 2, 3)))
+    assert err.value.reason == "kind"
+    for data, where in [
+        (tamper(encode(replay), rejections={"timeout": 1}), "replay_status.rejections"),
+        (tamper(encode(replay), rejections={"shape": -1}), "replay_status.rejections"),
+        (tamper(encode(replay), size=1.5), "replay_status.size"),
+        (tamper(encode(learner), loss="low"), "learner_status.loss"),
+        (tamper(encode(actor), weights_version=-2), "actor_status.weights_version"),
+        (tamper(encode(viewer), drawn=None), "viewer_status: missing field 'drawn'"),
+    ]:
+        with pytest.raises(WireError, match=where) as err:
+            decode_status(data)
+        assert err.value.reason == "field"
 
 
 def test_telemetry_round_trips_and_rejections() -> None:

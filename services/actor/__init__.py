@@ -1,1 +1,1 @@
-"""Simulator, policy and actor node (SPEC §1-3)."""
+"""Simulator, policy and actor node (docs/paper.md §1-3)."""

@@ -1,4 +1,4 @@
-"""The two observations of SPEC §3: robot-centred top-view crops and first-person frames.
+"""The two observations of docs/paper.md §3: robot-centred top-view crops and first-person frames.
 
 Top view ``T``: rendered once per step from high above the arena centre with a very narrow field
 of view (PyBullet's TinyRenderer does not draw orthographic projections; at 100 m a 0.5 m wall

@@ -1,25 +1,35 @@
 """Cutting each robot's episode into self-contained :class:`~common.wire.Chunk` messages.
 
-Pure: no sockets, no clocks. Frames arrive compressed, once each. A chunk holds up to
-``chunk_steps`` consecutive steps of one robot's episode, is cut early when the episode ends,
-and carries the ``min(first_step, depth - 1) + 1`` frames that end at its first observation, so
-the replay can rebuild its first stacks whatever it holds.
+Pure: no sockets, and no clock but :func:`seq_base`'s default. Frames arrive compressed, once
+each. A chunk holds up to ``chunk_steps`` consecutive steps of one robot's episode, is cut early
+when the episode ends, and carries the ``min(first_step, frame_stack - 1) + 1`` frames that end
+at its first observation, so the replay can rebuild its first stacks whatever it holds.
 
 Example::
 
     chunks = ChunkBuilder(actor=3, robots=2, chunk_steps=32, first_seq=seq_base())
     chunks.begin(robot, episode, top0, fpv0)
-    chunk = chunks.step(robot, top, fpv, action, reward, terminal, truncated)  # None or a Chunk
+    chunk = chunks.step(RobotStep(robot, top, fpv, action, reward, terminal))  # None or a Chunk
+
+:class:`ChunkSink` feeds a builder from a rollout (:mod:`services.actor.rollout`) and hands each
+complete chunk to ``send``.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from common.wire import DEPTH, Chunk
+from common.framestack import FRAME_STACK
+from common.transition import RobotStep
+from common.wire import Chunk, EpisodeEnd
+
+if TYPE_CHECKING:
+    from services.actor.rollout import Start, Step
 
 SEQ_COUNTER_BITS = 20
 
@@ -55,34 +65,25 @@ class ChunkBuilder:
         """A robot's new episode with its first observation (a running one is dropped)."""
         self._open[robot] = _Episode(episode, frames=[(top, fpv)])
 
-    def step(
-        self,
-        robot: int,
-        top: bytes,
-        fpv: bytes,
-        action: int,
-        reward: float,
-        terminal: bool,
-        truncated: bool = False,
-    ) -> Chunk | None:
-        """Record one step of ``robot``; returns a chunk when one is complete."""
+    def step(self, step: RobotStep) -> Chunk | None:
+        """Record one step of ``step.robot``; returns a chunk when one is complete."""
+        robot = step.robot
         ep = self._open[robot]
         if ep is None:
             raise RuntimeError(f"robot {robot}: step before begin")
-        ep.frames.append((top, fpv))
-        ep.actions.append(action)
-        ep.rewards.append(reward)
-        ends = terminal or truncated
-        if len(ep.actions) < self.chunk_steps and not ends:
+        ep.frames.append((step.top, step.fpv))
+        ep.actions.append(step.action)
+        ep.rewards.append(step.reward)
+        if len(ep.actions) < self.chunk_steps and not step.ends_episode:
             return None
-        chunk = self._cut(robot, ep, terminal, truncated)
-        if ends:
+        chunk = self._cut(robot, ep, step.terminal, step.truncated)
+        if step.ends_episode:
             self._open[robot] = None
         return chunk
 
     def _cut(self, robot: int, ep: _Episode, terminal: bool, truncated: bool) -> Chunk:
         steps = len(ep.actions)
-        context = min(ep.first_step, DEPTH - 1) + 1
+        context = min(ep.first_step, FRAME_STACK - 1) + 1
         frames = ep.frames[-(context + steps) :]
         done = np.zeros(steps, dtype=bool)
         done[-1] = terminal
@@ -94,6 +95,27 @@ class ChunkBuilder:
         )  # fmt: skip
         self.next_seq += 1
         ep.first_step += steps
-        ep.frames = ep.frames[-DEPTH:]  # context of the next chunk
+        ep.frames = ep.frames[-FRAME_STACK:]  # context of the next chunk
         ep.actions, ep.rewards = [], []
         return chunk
+
+
+class ChunkSink:
+    """A rollout sink: every robot's steps into ``builder``, each complete chunk to ``send``."""
+
+    def __init__(self, builder: ChunkBuilder, send: Callable[[Chunk], None]) -> None:
+        self.builder = builder
+        self.send = send
+
+    def begin(self, start: Start) -> None:
+        for robot, (top, fpv) in enumerate(start.frames):
+            self.builder.begin(robot, start.episode, top, fpv)
+
+    def step(self, step: Step) -> None:
+        for robot_step in step.robots:
+            chunk = self.builder.step(robot_step)
+            if chunk is not None:
+                self.send(chunk)
+
+    def end(self, episode: EpisodeEnd) -> None:
+        """Chunks end with their episode's last step: nothing is left to send."""

@@ -46,8 +46,20 @@ from services.actor.world import ACTION_NAMES, World
 Obs = dict[str, Image]
 
 
+class _WorldCopy:
+    """A read-only attribute of the env: a copy of one of its world's arrays."""
+
+    def __init__(self, name: str, doc: str) -> None:
+        self.name = name
+        self.__doc__ = doc + " A copy."
+
+    def __get__(self, env: MultiRobotEnv, owner: type[MultiRobotEnv]) -> npt.NDArray[np.float64]:
+        array: npt.NDArray[np.float64] = getattr(env.world, self.name)
+        return array.copy()
+
+
 class MultiRobotEnv(ParallelEnv[str, Obs, int]):
-    """N robots share out N targets from images alone (SPEC §1-3)."""
+    """N robots share out N targets from images alone (docs/paper.md §1-3)."""
 
     metadata: ClassVar[dict[str, Any]] = {
         "name": "tfdueling_multirobot_v0",
@@ -250,7 +262,7 @@ class MultiRobotEnv(ParallelEnv[str, Obs, int]):
         """Put moving obstacle ``k`` at (x, y), travelling along ``direction`` radians."""
         self._check_index("moving obstacle", k, self.cfg.num_moving_obstacles)
         self._check_xy(x, y)
-        self.world.place_mover(k, x, y, direction)
+        self.world.place_moving_obstacle(k, x, y, direction)
 
     def place_static_obstacle(self, k: int, x: float, y: float) -> None:
         """Move static obstacle ``k`` (rock heaps first, then plants) to centre (x, y)."""
@@ -258,22 +270,11 @@ class MultiRobotEnv(ParallelEnv[str, Obs, int]):
         self._check_xy(x, y)
         self.world.place_obstacle(k, x, y)
 
-    @property
-    def robot_poses(self) -> npt.NDArray[np.float64]:
-        """``[N, 3]``: x, y (m) and heading (rad) of every robot (a copy)."""
-        return self.world.robot_poses.copy()
-
-    @property
-    def target_positions(self) -> npt.NDArray[np.float64]:
-        """``[N, 2]``: target centres (a copy)."""
-        return self.world.targets.copy()
-
-    @property
-    def moving_obstacle_poses(self) -> npt.NDArray[np.float64]:
-        """``[M, 3]``: x, y and direction of travel of every moving obstacle (a copy)."""
-        return self.world.mover_poses.copy()
-
-    @property
-    def static_obstacle_positions(self) -> npt.NDArray[np.float64]:
-        """``[K, 2]``: centres of the rock heaps, then the plants (a copy)."""
-        return self.world.obstacle_xy.copy()
+    robot_poses = _WorldCopy("robot_poses", "``[N, 3]``: x, y (m) and heading (rad) of each robot.")
+    target_positions = _WorldCopy("targets", "``[N, 2]``: target centres.")
+    moving_obstacle_poses = _WorldCopy(
+        "mover_poses", "``[M, 3]``: x, y and direction of travel of each moving obstacle."
+    )
+    static_obstacle_positions = _WorldCopy(
+        "obstacle_xy", "``[K, 2]``: centres of the rock heaps, then the plants."
+    )

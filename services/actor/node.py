@@ -15,35 +15,36 @@ import collections
 import json
 import logging
 import math
-import signal
 import threading
 import time
-from dataclasses import dataclass
-from types import FrameType
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 import zenoh
 
-from common.bus import ReplayClient, ReplayError, session_config
-from common.codec import compress
+from common.bus import ReplayClient, ReplayError
 from common.config import Config
-from common.exploration import epsilon, epsilon_greedy
-from common.framestack import RobotStacks
-from common.model import build, load_weights
+from common.exploration import epsilon
+from common.model import build_network, load_weights
+from common.service import ServiceNode
 from common.wire import (
+    ActorStatus,
     Chunk,
     EpisodeEnd,
+    Frames,
     Keys,
-    Stats,
+    Poses,
+    ReplayStatus,
     Weights,
     WireError,
     decode,
     encode,
 )
-from services.actor.chunker import ChunkBuilder, seq_base
+from services.actor.chunker import ChunkBuilder, ChunkSink, seq_base
 from services.actor.env import MultiRobotEnv
-from services.actor.telemetry import Observations, frames_of, poses_of
+from services.actor.rollout import Policy, Rollout
+from services.actor.telemetry import TelemetrySink
 
 log = logging.getLogger("tfd.actor")
 POLL_S = 0.1
@@ -51,45 +52,76 @@ POLL_S = 0.1
 
 @dataclass
 class ActorCounters:
-    env_steps: int = 0
-    episodes: int = 0
+    """What the actor did besides stepping (the rollout counts steps, episodes and where the
+    stepping time goes)."""
+
     weights_version: int = -1
     chunks_sent: int = 0
     transitions_sent: int = 0
     resends: int = 0
     waited_full_s: float = 0.0
     stepping_s: float = 0.0
-    policy_s: float = 0.0  # in the network's forward pass (where an actor's time goes)
-    env_s: float = 0.0  # in the simulator's step (physics and rendering)
 
 
-class ActorNode:
-    """One actor: simulator, policy copy, outbox and its sender."""
+class _Publishers:
+    """The actor's telemetry as a :class:`~services.actor.telemetry.Recorder` over Zenoh: poses
+    and frames may be dropped under congestion, episode ends never are."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        drop, block = zenoh.CongestionControl.DROP, zenoh.CongestionControl.BLOCK
+        self.poses = session.declare_publisher(keys.telemetry_poses, congestion_control=drop)
+        self.frames = session.declare_publisher(keys.telemetry_frames, congestion_control=drop)
+        self.episodes = session.declare_publisher(keys.telemetry_episodes, congestion_control=block)
+
+    def on_poses(self, msg: Poses) -> None:
+        self.poses.put(encode(msg))
+
+    def on_frames(self, msg: Frames) -> None:
+        self.frames.put(encode(msg))
+
+    def on_episode(self, msg: EpisodeEnd) -> None:
+        self.episodes.put(encode(msg))
+
+
+class _Every:
+    """True at most once per ``period_s`` of the monotonic clock (never when it is <= 0)."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
+        self._last = -math.inf
+
+    def __call__(self, env_steps: int) -> bool:
+        now = time.monotonic()
+        if self.period_s <= 0 or now - self._last < self.period_s:
+            return False
+        self._last = now
+        return True
+
+
+class ActorNode(ServiceNode):
+    """One actor: simulator, policy copy, outbox and its sender; :attr:`stop` ends the step
+    loop."""
 
     def __init__(self, config: Config, actor_id: int) -> None:
-        self.config = config
-        self.id = actor_id
-        self.keys = Keys(config.run.name)
+        super().__init__(config, "actor", actor_id)
         self.env = MultiRobotEnv(config.world, config.reward)
         torch.set_num_threads(config.actor.torch_threads)
-        self.net = build(config.learner.variant, "cpu").eval()
-        self.stacks = RobotStacks(self.env.possible_agents, config.world.frame_stack)
+        self.net = build_network(config.learner.variant, "cpu").eval()
         self.chunks = ChunkBuilder(
             actor_id, config.world.num_robots, config.actor.chunk_steps, seq_base()
         )
         self.outbox: collections.deque[Chunk] = collections.deque()
         self.cond = threading.Condition()
-        self.stop = threading.Event()  # ends the step loop
         self._halt = threading.Event()  # ends the sender, after the outbox is drained
         self.counters = ActorCounters()
         self.global_step = 0  # from the replay's stats
-        self.rng = np.random.default_rng(config.world.seed + 7919 * actor_id)
+        rng = np.random.default_rng(config.world.seed + 7919 * actor_id)
+        sinks = [ChunkSink(self.chunks, self._enqueue)]
+        self.rollout = Rollout(
+            self.env, Policy(self.net, rng), sinks, config.replay.codec, actor=actor_id,
+            global_step=lambda: self.global_step,
+        )  # fmt: skip
         self._started = time.monotonic()
-        self._score, self._steps = 0.0, 0
-        self._episodes_pub: zenoh.Publisher | None = None
-        self._poses_pub: zenoh.Publisher | None = None
-        self._frames_pub: zenoh.Publisher | None = None
-        self._last_frames = -math.inf
 
     # ----------------------------------------------------------------- weights
     def on_weights(self, msg: Weights) -> None:
@@ -158,130 +190,65 @@ class ActorNode:
             self.cond.notify_all()
 
     # ----------------------------------------------------------------- the loop
-    def _begin_episodes(self) -> None:
-        obs, _ = self.env.reset()
-        self.stacks.reset(obs)
-        codec = self.config.replay.codec
-        for i, a in enumerate(self.env.possible_agents):
-            top, fpv = compress(obs[a]["top"], codec), compress(obs[a]["fpv"], codec)
-            self.chunks.begin(i, self.counters.episodes, top, fpv)
-        self._telemetry(obs)
-
-    def _telemetry(self, obs: Observations) -> None:
-        """Poses every step and frames now and then, for the viewer; never waits for it."""
-        if self._poses_pub is None:
-            return
-        c = self.counters
-        self._poses_pub.put(encode(poses_of(self.env, self.id, c.episodes, c.env_steps)))
-        period = self.config.actor.image_period_s
-        now = time.monotonic()
-        if self._frames_pub is not None and period > 0 and now - self._last_frames >= period:
-            self._last_frames = now
-            agents = self.env.possible_agents
-            frames = frames_of(obs, agents, self.id, c.episodes, c.env_steps)
-            self._frames_pub.put(encode(frames))
-
     def _step(self) -> None:
         cfg = self.config
-        eps = epsilon(cfg.exploration, self.global_step, self.id, cfg.actor.actors)
-        agents = self.env.possible_agents
-        start = time.perf_counter()
-        with torch.no_grad():
-            q = self.net(*(self.net.prepare(torch.from_numpy(x)) for x in self.stacks.batch()))
-        stepped = time.perf_counter()
-        actions = epsilon_greedy(q.numpy(), eps, self.rng)
-        obs, rewards, terms, truncs, infos = self.env.step(
-            {a: int(actions[i]) for i, a in enumerate(agents)}
-        )
-        self.counters.policy_s += stepped - start
-        self.counters.env_s += time.perf_counter() - stepped
-        self.stacks.push(obs)
-        self.counters.env_steps += 1
-        codec = cfg.replay.codec
-        for i, a in enumerate(agents):
-            top, fpv = compress(obs[a]["top"], codec), compress(obs[a]["fpv"], codec)
-            chunk = self.chunks.step(i, top, fpv, int(actions[i]), rewards[a], terms[a], truncs[a])
-            if chunk is not None:
-                self._enqueue(chunk)
-        self._telemetry(obs)
-        self._score += sum(rewards.values())
-        self._steps += 1
-        if not self.env.agents:
-            info = infos[agents[0]]
-            end = EpisodeEnd(
-                self.id, self.counters.episodes, len(agents), self._score, bool(info["success"]),
-                int(info["collisions"]), self._steps, self.global_step,
-            )  # fmt: skip
-            if self._episodes_pub is not None:
-                self._episodes_pub.put(encode(end))
-            self._score, self._steps = 0.0, 0
-            self.counters.episodes += 1
-            self._begin_episodes()
+        eps = epsilon(cfg.exploration, self.global_step, self.ident, cfg.actor.actors)
+        self.rollout.step(eps)
 
-    def _on_status(self, query: zenoh.Query) -> None:
-        with query:
-            query.reply(query.key_expr, encode(self.status()))
-
-    def status(self) -> Stats:
-        c = self.counters
+    def status(self) -> ActorStatus:
+        c, r = self.counters, self.rollout.counters
         elapsed = max(time.monotonic() - self._started, 1e-9)
-        values = {
-            "id": self.id, "env_steps": c.env_steps, "episodes": c.episodes,
-            "weights_version": c.weights_version, "steps_per_s": c.env_steps / elapsed,
-            "chunks_sent": c.chunks_sent, "buffered": len(self.outbox), "resends": c.resends,
-            "waited_full_s": c.waited_full_s,
-            "policy_ms_per_step": 1e3 * c.policy_s / max(c.env_steps, 1),
-            "env_ms_per_step": 1e3 * c.env_s / max(c.env_steps, 1),
-        }  # fmt: skip
-        return Stats("actor", {k: float(v) for k, v in values.items()})
+        return ActorStatus(
+            actor=self.ident, env_steps=r.env_steps, episodes=r.episodes,
+            weights_version=c.weights_version, steps_per_s=r.env_steps / elapsed,
+            chunks_sent=c.chunks_sent, buffered=len(self.outbox), resends=c.resends,
+            waited_full_s=c.waited_full_s,
+            policy_ms_per_step=1e3 * r.policy_s / max(r.env_steps, 1),
+            env_ms_per_step=1e3 * r.env_s / max(r.env_steps, 1),
+        )  # fmt: skip
 
-    def serve(self, max_env_steps: int | None = None) -> ActorCounters:
-        """Step until ``max_env_steps``, SIGTERM or Ctrl-C; then deliver what is buffered."""
-        with zenoh.open(session_config(self.config.network)) as session:
-            token = session.liveliness().declare_token(self.keys.alive("actor", self.id))
+    def serve(self, max_env_steps: int | None = None) -> dict[str, float]:
+        """Step until ``max_env_steps``, SIGTERM or Ctrl-C; then deliver what is buffered.
+        Returns the final counters (the rollout's and the actor's)."""
+        with self.open_session() as session:
             replay = ReplayClient(session, self.keys, self.config.network.timeout_s)
             weights_sub = session.declare_subscriber(
                 self.keys.weights, zenoh.handlers.RingChannel(1)
             )
             stats_sub = session.declare_subscriber(self.keys.stats, zenoh.handlers.RingChannel(1))
-            status_q = session.declare_queryable(
-                self.keys.status("actor", self.id), self._on_status
-            )
-            drop = zenoh.CongestionControl.DROP
-            self._poses_pub = session.declare_publisher(
-                self.keys.telemetry_poses, congestion_control=drop
-            )
-            self._frames_pub = session.declare_publisher(
-                self.keys.telemetry_frames, congestion_control=drop
-            )
-            self._episodes_pub = session.declare_publisher(
-                self.keys.telemetry_episodes, congestion_control=zenoh.CongestionControl.BLOCK
-            )
+            publishers = _Publishers(session, self.keys)
+            frames_due = _Every(self.config.actor.image_period_s)
+            telemetry = TelemetrySink(self.env, self.ident, publishers, frames_due)
+            self.rollout.sinks.append(telemetry)
+            self.announce(session)
             for reply in session.get(self.keys.weights_latest, timeout=2.0):
                 if reply.ok is not None:
                     self.on_weights(decode(reply.ok.payload.to_bytes(), Weights))
             sender = threading.Thread(target=self._sender, args=(replay,), daemon=True)
             sender.start()
-            self._begin_episodes()
-            log.info("actor %d of run %r stepping", self.id, self.config.run.name)
+            self.rollout.begin()
+            log.info("actor %d of run %r stepping", self.ident, self.config.run.name)
             self._started = time.monotonic()  # steps/s counts the stepping only
             while not self.stop.is_set():
-                if max_env_steps is not None and self.counters.env_steps >= max_env_steps:
+                if max_env_steps is not None and self.rollout.counters.env_steps >= max_env_steps:
                     break
                 self._poll_weights(weights_sub)
-                stats = stats_sub.try_recv()
-                if stats is not None:
-                    inserted = decode(stats.payload.to_bytes(), Stats).values.get("inserted", 0.0)
-                    self.global_step = int(inserted) // self.config.world.num_robots
+                self._poll_stats(stats_sub)
                 self._step()
             self.counters.stepping_s = time.monotonic() - self._started
             self._drain(self.config.actor.drain_s)
             self._halt.set()
             sender.join(timeout=5)
-            self._poses_pub = self._frames_pub = self._episodes_pub = None
-            del token, weights_sub, stats_sub, status_q
+            self.rollout.sinks.remove(telemetry)
+            del weights_sub, stats_sub, telemetry
         self.env.close()
-        return self.counters
+        return {**asdict(self.rollout.counters), **asdict(self.counters)}
+
+    def _poll_stats(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
+        sample = sub.try_recv()
+        if sample is not None:
+            inserted = decode(sample.payload.to_bytes(), ReplayStatus).inserted
+            self.global_step = inserted // self.config.world.num_robots
 
     def _drain(self, timeout_s: float) -> None:
         """Give the sender a bounded time to deliver the outbox before exiting."""
@@ -292,15 +259,11 @@ class ActorNode:
         if self.outbox:
             log.warning("exiting with %d chunks unacknowledged", len(self.outbox))
 
-    def request_stop(self, signum: int = 0, frame: FrameType | None = None) -> None:
-        self.stop.set()
-
 
 def main(config: Config, actor_id: int, max_env_steps: int | None = None) -> int:
     """``tfd actor``: step until SIGTERM or Ctrl-C; prints its final counters as JSON."""
     node = ActorNode(config, actor_id)
-    signal.signal(signal.SIGTERM, node.request_stop)
-    signal.signal(signal.SIGINT, node.request_stop)
+    node.handle_signals()
     counters = node.serve(max_env_steps)
-    print(json.dumps(counters.__dict__), flush=True)
+    print(json.dumps(counters), flush=True)
     return 0

@@ -1,4 +1,4 @@
-"""The reward and success rules of SPEC §2, as a pure function of one step's outcome.
+"""The reward and success rules of docs/paper.md §2, as a pure function of one step's outcome.
 
 Per robot, ``r_h`` is, in order of precedence: ``robot_collision`` (-5) if it collided with a robot;
 ``obstacle_collision`` (-3) if with a wall or obstacle; ``1 - h / (r_p + r_v)`` if it is at a target

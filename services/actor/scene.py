@@ -1,4 +1,4 @@
-"""Building the arena of SPEC §1 in a PyBullet client.
+"""Building the arena of docs/paper.md §1 in a PyBullet client.
 
 The layout (where each rock heap, plant, stain and target goes, and what shape it has) is drawn
 from ``scene_seed`` by :func:`draw_layout`, which is pure numpy; :func:`build_scene` turns it into

@@ -1,4 +1,4 @@
-"""Kinematic moves with collision detection (SPEC §1): the state of robots and obstacles.
+"""Kinematic moves with collision detection (docs/paper.md §1): the state of robots and obstacles.
 
 A step moves the moving obstacles first, then the robots in index order (deterministic). A move
 that would make a body overlap a wall, an obstacle or a robot is not applied: the body stays. For
@@ -77,7 +77,7 @@ class World:
         self._set_robot(i, x, y, heading)
         self.robot_poses[i] = (x, y, wrap_angle(heading))
 
-    def place_mover(self, k: int, x: float, y: float, direction: float) -> None:
+    def place_moving_obstacle(self, k: int, x: float, y: float, direction: float) -> None:
         self._set_mover(k, x, y)
         self.mover_poses[k] = (x, y, wrap_angle(direction))
 
@@ -201,7 +201,7 @@ class World:
         for i in range(self.cfg.num_robots):
             self.place_robot(i, far - 3 * i, far, 0.0)
         for k in range(len(self.mover_poses)):
-            self.place_mover(k, -far + 3 * k, -far, 0.0)
+            self.place_moving_obstacle(k, -far + 3 * k, -far, 0.0)
         for k in range(len(self.mover_poses)):
             self._draw_mover(k, rng)
         for i in range(self.cfg.num_robots):
@@ -216,7 +216,7 @@ class World:
         for _ in range(PLACEMENT_TRIES):
             x, y = self._random_xy(rng, self._mover_reach)
             direction = float(rng.uniform(-math.pi, math.pi))
-            self.place_mover(k, x, y, direction)
+            self.place_moving_obstacle(k, x, y, direction)
             body = self.scene.movers[k]
             others = self._static_near(x, y, self._mover_reach) + self._movers_near(
                 x, y, self._mover_reach, k

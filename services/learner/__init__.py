@@ -1,1 +1,1 @@
-"""The learner service (its issue builds it; see docs/architecture.md)."""
+"""The learner service (``tfd learner``): the update, its losses and checkpoints."""

@@ -20,7 +20,6 @@ from services.learner.update import Learner
 
 FORMAT = "tfdueling-checkpoint"
 VERSION = 1
-FILENAME = "checkpoint.safetensors"
 
 
 class CheckpointError(ValueError):

@@ -1,4 +1,4 @@
-"""Targets and losses of SPEC §5 as small pure functions, named like the maths.
+"""Targets (docs/paper.md §4) and losses (§5) as small pure functions, named like the maths.
 
 ``discount`` is the bootstrap factor of each row: ``gamma ** n`` when the n-step window ends in a
 state to bootstrap from (a truncation included), ``0`` when it ends in a terminal state.
@@ -12,8 +12,6 @@ from __future__ import annotations
 
 from typing import Literal
 
-import numpy as np
-import numpy.typing as npt
 import torch
 import torch.nn.functional as F  # noqa: N812 - the usual torch alias
 
@@ -60,33 +58,3 @@ def td_loss(
     if weights is not None:
         per_row = per_row * weights
     return per_row.mean(), td_error.detach()
-
-
-def n_step_returns(
-    rewards: npt.NDArray[np.floating],
-    terminated: npt.NDArray[np.bool_],
-    gamma: float,
-    n: int,
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.int64]]:
-    """n-step returns over one episode's steps ``0..T-1``.
-
-    Row ``t``: ``G_t = sum_k gamma**k r[t+k]`` over ``k < m``, where the window of ``m <= n`` steps
-    stops early at a terminal step or at the episode's last step; the bootstrap ``discount`` is
-    ``gamma**m``, or 0 if the window ends on a terminal step; ``next_index`` is ``t + m``, the
-    observation to bootstrap from. A truncated episode simply ends without a terminal flag, so its
-    last rows still bootstrap from the final observation.
-    """
-    steps = len(rewards)
-    t = np.arange(steps)
-    returns = np.zeros(steps)
-    length = np.zeros(steps, dtype=np.int64)  # m, the window of each row
-    open_ = np.ones(steps, dtype=bool)  # the window of row t still takes steps
-    for k in range(n):  # vectorised over rows; n is small
-        idx = t + k
-        take = open_ & (idx < steps)
-        returns[take] += gamma**k * rewards[idx[take]]
-        length[take] += 1
-        open_ = take & ~terminated[np.minimum(idx, steps - 1)]
-    last = t + length - 1
-    discounts = np.where(terminated[last], 0.0, np.power(gamma, length.astype(np.float64)))
-    return returns, discounts, t + length

@@ -13,31 +13,29 @@ from __future__ import annotations
 
 import logging
 import queue
-import signal
 import time
-from types import FrameType
 
 import numpy as np
 import zenoh
 
-from common.bus import Prefetcher, ReplayClient, session_config
+from common.bus import Prefetcher, ReplayClient
 from common.config import Config, to_toml
 from common.model import weights_to_bytes
-from common.wire import EpisodeEnd, Keys, Stats, Weights, WireError, decode, encode
+from common.run_record import EpisodeRow, LearnerRow, RunRecord
+from common.service import ServiceNode
+from common.wire import EpisodeEnd, LearnerStatus, Weights, WireError, decode, encode
 from services.learner import checkpoint
-from services.learner.record import RunRecord
 from services.learner.update import Learner
 
 log = logging.getLogger("tfd.learner")
 LOG_EVERY = 100
 
 
-class LearnerNode:
+class LearnerNode(ServiceNode):
     """One learner: networks, optimiser, prefetcher, publications, checkpoints."""
 
     def __init__(self, config: Config) -> None:
-        self.config = config
-        self.keys = Keys(config.run.name)
+        super().__init__(config, "learner")
         self.learner = Learner(config.learner, seed=config.learner.seed)
         self.record = RunRecord(config, fresh=False)
         self.episodes = 0
@@ -49,7 +47,6 @@ class LearnerNode:
             log.info("resumed %s at update %d", self.record.checkpoint, self.learner.updates)
         self.version = self.learner.updates // config.learner.publish_every_updates
         self.latest = self._weights()
-        self.stop = False
         self._episode_queue: queue.Queue[bytes] = queue.Queue()
         self._started = time.monotonic()
         self._start_updates = self.learner.updates
@@ -65,18 +62,13 @@ class LearnerNode:
         counters = {"episodes": self.episodes}
         checkpoint.save(self.record.checkpoint, self.learner, counters, to_toml(self.config))
 
-    def status(self) -> Stats:
+    def status(self) -> LearnerStatus:
         elapsed = max(time.monotonic() - self._started, 1e-9)
-        values = {
-            "updates": self.learner.updates, "weights_version": self.version,
-            "updates_per_s": (self.learner.updates - self._start_updates) / elapsed,
-            "episodes": self.episodes, "loss": self.recent[0], "mean_q": self.recent[1],
-        }  # fmt: skip
-        return Stats("learner", {k: float(v) for k, v in values.items()})
-
-    def _on_status(self, query: zenoh.Query) -> None:
-        with query:
-            query.reply(query.key_expr, encode(self.status()))
+        return LearnerStatus(
+            updates=self.learner.updates, weights_version=self.version,
+            updates_per_s=(self.learner.updates - self._start_updates) / elapsed,
+            episodes=self.episodes, loss=self.recent[0], mean_q=self.recent[1],
+        )  # fmt: skip
 
     def _on_latest(self, query: zenoh.Query) -> None:
         with query:
@@ -94,25 +86,19 @@ class LearnerNode:
                 log.warning("dropped an episode message: %s", exc)
                 continue
             self.episodes += 1
-            self.record.episode({
-                "episode": self.episodes, "actor": ep.actor, "actor_episode": ep.episode,
-                "robots": ep.robots, "score": round(ep.score, 4), "success": ep.success,
-                "collisions": ep.collisions, "steps": ep.steps, "global_step": ep.global_step,
-                "time": round(time.monotonic() - self._started, 2),
-            })  # fmt: skip
+            elapsed = time.monotonic() - self._started
+            self.record.episode(EpisodeRow(self.episodes, ep, elapsed))
 
     def serve(self, max_updates: int | None = None) -> int:
         """Train until ``max_updates`` more updates, SIGTERM or Ctrl-C; returns updates done."""
         cfg, lc = self.config, self.config.learner
         prioritized = cfg.replay.sampler == "prioritized"
-        with zenoh.open(session_config(cfg.network)) as session:
-            token = session.liveliness().declare_token(self.keys.alive("learner"))
+        with self.open_session() as session:
             replay = ReplayClient(session, self.keys, cfg.network.timeout_s)
             weights_pub = session.declare_publisher(
                 self.keys.weights, congestion_control=zenoh.CongestionControl.BLOCK
             )
             latest_q = session.declare_queryable(self.keys.weights_latest, self._on_latest)
-            status_q = session.declare_queryable(self.keys.status("learner"), self._on_status)
             episodes_sub = session.declare_subscriber(
                 self.keys.telemetry_episodes,
                 lambda s: self._episode_queue.put(s.payload.to_bytes()),
@@ -121,13 +107,14 @@ class LearnerNode:
                 replay.sample, lc.batch_size, lc.gamma, cfg.world.image_px, cfg.replay.codec,
                 lc.prefetch_depth, lc.batches_per_request,
             )  # fmt: skip
+            self.announce(session)
             weights_pub.put(self.latest)
             log.info("learner of run %r at update %d", cfg.run.name, self.learner.updates)
             last_checkpoint = time.monotonic()
             losses: list[float] = []
             done = 0
             try:
-                while not self.stop and (max_updates is None or done < max_updates):
+                while not self.stop.is_set() and (max_updates is None or done < max_updates):
                     self._drain_episodes()
                     if time.monotonic() - last_checkpoint >= lc.checkpoint_interval_s:
                         self.save()
@@ -147,30 +134,29 @@ class LearnerNode:
                         self.latest = self._weights()
                         weights_pub.put(self.latest)
                     if len(losses) >= LOG_EVERY:
-                        status = self.status().values
-                        self.record.learner({
-                            "update": self.learner.updates, "loss": float(np.mean(losses)),
-                            "updates_per_s": round(status["updates_per_s"], 3),
-                            "weights_version": self.version,
-                        })  # fmt: skip
+                        self._record_losses(losses)
                         losses.clear()
             finally:
                 prefetch.close()
                 self._drain_episodes()
                 self.save()
                 log.info("stopped at update %d; checkpoint written", self.learner.updates)
-            del token, latest_q, status_q, episodes_sub, weights_pub
+            del latest_q, episodes_sub, weights_pub
         self.record.close()
         return done
 
-    def request_stop(self, signum: int = 0, frame: FrameType | None = None) -> None:
-        self.stop = True
+    def _record_losses(self, losses: list[float]) -> None:
+        """A line of ``learner.jsonl``: the mean loss of the updates since the last one."""
+        row = LearnerRow(
+            update=self.learner.updates, loss=float(np.mean(losses)),
+            updates_per_s=round(self.status().updates_per_s, 3), weights_version=self.version,
+        )  # fmt: skip
+        self.record.learner(row)
 
 
 def main(config: Config, max_updates: int | None = None) -> int:
     """``tfd learner``: train until SIGTERM or Ctrl-C, then checkpoint."""
     node = LearnerNode(config)
-    signal.signal(signal.SIGTERM, node.request_stop)
-    signal.signal(signal.SIGINT, node.request_stop)
+    node.handle_signals()
     node.serve(max_updates)
     return 0

@@ -1,10 +1,9 @@
-"""The learner's state and its update (SPEC §5): online and target networks, Adam, target sync.
+"""The learner's state and its update (docs/paper.md §4-5): online and target nets, Adam, sync.
 
 Example::
 
     learner = Learner(config.learner)
     result = learner.update(batch)       # one gradient step on a decoded mini-batch
-    q = learner.q_values(top, fpv)       # [R, 3] for acting, no gradient
 """
 
 from __future__ import annotations
@@ -17,7 +16,7 @@ import torch
 
 from common.batch import Batch
 from common.config import LearnerConfig
-from common.model import QNetwork, build
+from common.model import QNetwork, build_network
 from services.learner.losses import double_dqn_target, dqn_target, q_taken, td_loss
 
 
@@ -40,10 +39,10 @@ class Learner:
         self.cfg = cfg
         self.device = torch.device(cfg.device)
         torch.manual_seed(seed)
-        self.online = build(
+        self.online = build_network(
             cfg.variant, self.device, cfg.channels_last and self.device.type == "cpu"
         )
-        self.target = build(
+        self.target = build_network(
             cfg.variant, self.device, cfg.channels_last and self.device.type == "cpu"
         )
         sync_target(self.online, self.target)
@@ -86,22 +85,3 @@ class Learner:
     def _autocast(self) -> torch.autocast:
         enabled = self.cfg.precision == "bf16"
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=enabled)
-
-    @torch.no_grad()
-    def q_values(
-        self, top: npt.NDArray[np.uint8], fpv: npt.NDArray[np.uint8]
-    ) -> npt.NDArray[np.float32]:
-        """Q values ``[R, 3]`` of stacks ``[R, 4, 64, 64]``, for acting."""
-        with self._autocast():
-            return q_values(self.online, top, fpv)
-
-
-@torch.no_grad()
-def q_values(
-    net: QNetwork, top: npt.NDArray[np.uint8], fpv: npt.NDArray[np.uint8]
-) -> npt.NDArray[np.float32]:
-    """Greedy-policy helper shared by the trainer and evaluation: ``[R, 3]`` float32."""
-    t = net.prepare(torch.from_numpy(np.ascontiguousarray(top)))
-    f = net.prepare(torch.from_numpy(np.ascontiguousarray(fpv)))
-    out: npt.NDArray[np.float32] = net(t, f).float().cpu().numpy()
-    return out

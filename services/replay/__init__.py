@@ -1,1 +1,1 @@
-"""The replay service (its issue builds it; see docs/architecture.md)."""
+"""The replay service (``tfd replay``): the experience store, samplers and snapshots."""

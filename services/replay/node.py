@@ -13,34 +13,32 @@ from __future__ import annotations
 import collections
 import logging
 import queue
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import numpy as np
 import zenoh
 
-from common.batch import Sample
-from common.bus import session_config
 from common.config import Config
+from common.run_record import RunPaths
+from common.service import ServiceNode
 from common.wire import (
     Ack,
     Chunk,
     ErrorReply,
-    Keys,
+    M,
     Priorities,
+    ReplayStatus,
     SampleRequest,
-    Stats,
     WireError,
     decode,
     encode,
 )
 from services.replay import snapshot
-from services.replay.sampler import PrioritizedSampler, UniformSampler
+from services.replay.sampler import Sampler, draw, make_sampler
 from services.replay.storage import FrameStore
 
 log = logging.getLogger("tfd.replay")
@@ -72,7 +70,10 @@ class RateLimiter:
 
 
 @dataclass
-class Counters:
+class ReplayCounters:
+    """What the replay counts for its stats; ``sampled`` also drives the rate limiter and is
+    kept in the snapshot."""
+
     sampled: int = 0
     duplicates: int = 0
     insert_blocked_s: float = 0.0
@@ -80,20 +81,18 @@ class Counters:
     rejections: collections.Counter[str] = field(default_factory=collections.Counter)
 
 
-class ReplayNode:
+class ReplayNode(ServiceNode):
     """One replay service: store, sampler, limiter, and their Zenoh endpoints."""
 
     def __init__(self, config: Config, snapshot_path: Path, start_empty: bool = False) -> None:
-        self.config = config
+        super().__init__(config, "replay")
         cfg = config.replay
-        self.keys = Keys(config.run.name)
         self.snapshot_path = snapshot_path
         self.rng = np.random.default_rng(config.learner.seed)
         spi = cfg.samples_per_insert or config.learner.batch_size / config.world.num_robots
         self.limiter = RateLimiter(spi, cfg.min_size_transitions, cfg.rate_error_buffer)
-        self.counters = Counters()
+        self.counters = ReplayCounters()
         self.lock = threading.Condition()
-        self.stop = threading.Event()
         self.store, self.sampler = self._restore(start_empty)
         self._inserts: queue.Queue[zenoh.Query] = queue.Queue()
         self._samples: queue.Queue[tuple[float, zenoh.Query]] = queue.Queue()
@@ -102,20 +101,12 @@ class ReplayNode:
         self._logged: set[str] = set()
         self._rates = (time.monotonic(), self.store.inserted, 0)
 
-    def _new_sampler(self) -> UniformSampler | PrioritizedSampler:
+    def _restore(self, start_empty: bool) -> tuple[FrameStore, Sampler]:
         cfg = self.config.replay
-        if cfg.sampler == "prioritized":
-            return PrioritizedSampler(
-                cfg.capacity_transitions, cfg.priority_alpha, cfg.priority_beta, cfg.priority_eps
-            )
-        return UniformSampler()
-
-    def _restore(self, start_empty: bool) -> tuple[FrameStore, UniformSampler | PrioritizedSampler]:
-        cfg = self.config.replay
-        sampler = self._new_sampler()
+        sampler = make_sampler(cfg)
         if self.snapshot_path.exists():
             try:
-                store, extra = snapshot.read(
+                saved = snapshot.read(
                     self.snapshot_path, cfg.capacity_transitions, self.config.world.frame_stack
                 )
             except snapshot.SnapshotError:
@@ -125,17 +116,11 @@ class ReplayNode:
                     "snapshot %s unusable; starting empty as asked (file kept)", self.snapshot_path
                 )
             else:
-                if isinstance(sampler, PrioritizedSampler):
-                    if "tree" in extra and len(extra["tree"]) == len(sampler.tree.tree):
-                        sampler.tree.tree[:] = extra["tree"]
-                        sampler.max_priority = float(extra["max_priority"][0])
-                    else:  # saved by a uniform replay: every stored transition equally likely
-                        for pos in range(store.size):
-                            sampler.insert(pos)
-                if "sampled" in extra:  # the rate limiter continues where it stopped
-                    self.counters.sampled = int(extra["sampled"][0])
-                log.info("restored %d transitions from %s", store.size, self.snapshot_path)
-                return store, sampler
+                sampler.restore(saved.sampler, saved.store.size)
+                if "sampled" in saved.extra:  # the rate limiter continues where it stopped
+                    self.counters.sampled = int(saved.extra["sampled"][0])
+                log.info("restored %d transitions from %s", saved.store.size, self.snapshot_path)
+                return saved.store, sampler
         return FrameStore(cfg.capacity_transitions, self.config.world.frame_stack), sampler
 
     # ----------------------------------------------------------------- handlers
@@ -147,15 +132,19 @@ class ReplayNode:
             log.warning("rejected a message (%s); further ones are only counted", exc)
         query.reply_err(encode(ErrorReply(exc.reason, exc.detail)))
 
-    def _payload(self, query: zenoh.Query) -> bytes:
-        return query.payload.to_bytes() if query.payload is not None else b""
+    def _decode(self, query: zenoh.Query, expected: type[M]) -> M | None:
+        """The query's message, or ``None`` after an error reply and a counted rejection."""
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            return decode(payload, expected)
+        except WireError as exc:
+            self._reject(query, exc)
+            return None
 
     def on_insert(self, query: zenoh.Query) -> None:
         with query:
-            try:
-                chunk = decode(self._payload(query), Chunk)
-            except WireError as exc:
-                self._reject(query, exc)
+            chunk = self._decode(query, Chunk)
+            if chunk is None:
                 return
             with self.lock:
                 waited = self._wait(
@@ -179,10 +168,8 @@ class ReplayNode:
     def on_sample(self, job: tuple[float, zenoh.Query]) -> None:
         arrived, query = job
         with query:
-            try:
-                request = decode(self._payload(query), SampleRequest)
-            except WireError as exc:
-                self._reject(query, exc)
+            request = self._decode(query, SampleRequest)
+            if request is None:
                 return
             deadline = arrived + request.timeout_ms / 1000
             with self.lock:
@@ -203,17 +190,13 @@ class ReplayNode:
                 if time.monotonic() >= deadline:  # the asker has given up: sample nothing
                     query.reply_err(encode(ErrorReply("timeout", "no sample before the deadline")))
                     return
-                positions, weights = self.sampler.sample(self.rng, request.batch, self.store.size)
-                n, gamma = self.config.learner.n_step, self.config.learner.gamma
-                sample = (
-                    self.store.gather(positions)
-                    if n == 1
-                    else self.store.gather_n_step(positions, n, gamma)
+                learner = self.config.learner
+                sample, _ = draw(
+                    self.store, self.sampler, self.rng, request.batch, learner.n_step, learner.gamma
                 )
                 self.counters.sampled += request.batch
                 self.lock.notify_all()
-            reply = Sample(**{**sample.__dict__, "weights": weights})
-            query.reply(query.key_expr, encode(reply))
+            query.reply(query.key_expr, encode(sample))
 
     def on_priorities(self, payload: bytes) -> None:
         try:
@@ -240,35 +223,30 @@ class ReplayNode:
         return time.monotonic() - start
 
     # ----------------------------------------------------------------- stats, snapshots
-    def stats(self) -> Stats:
+    def status(self) -> ReplayStatus:
+        """The replay's figures; the rates are since the previous call."""
         with self.lock:
             now = time.monotonic()
             then, inserted, sampled = self._rates
             dt = max(now - then, 1e-9)
             store, c = self.store, self.counters
-            values = {
-                "size": store.size, "inserted": store.inserted, "sampled": c.sampled,
-                "insert_per_s": (store.inserted - inserted) / dt,
-                "sample_per_s": (c.sampled - sampled) / dt,
-                "frame_bytes": store.frame_bytes, "frames_held": store.frames_held,
-                "duplicates": c.duplicates, "insert_blocked_s": c.insert_blocked_s,
-                "sample_blocked_s": c.sample_blocked_s, "capacity": store.capacity,
-            }  # fmt: skip
             self._rates = (now, store.inserted, c.sampled)
-            counts = {f"rejected_{k}": v for k, v in c.rejections.items()}
-        return Stats("replay", {k: float(v) for k, v in values.items()}, counts)
+            return ReplayStatus(
+                size=int(store.size), inserted=int(store.inserted), sampled=c.sampled,
+                insert_per_s=(store.inserted - inserted) / dt,
+                sample_per_s=(c.sampled - sampled) / dt,
+                frame_bytes=int(store.frame_bytes), frames_held=int(store.frames_held),
+                duplicates=c.duplicates, insert_blocked_s=c.insert_blocked_s,
+                sample_blocked_s=c.sample_blocked_s, capacity=int(store.capacity),
+                rejections=dict(c.rejections),
+            )  # fmt: skip
 
     def write_snapshot(self) -> float:
         """Write the snapshot under the lock; returns the seconds it took."""
         start = time.monotonic()
         with self.lock:
-            extra: dict[str, np.ndarray] = {
-                "sampled": np.array([self.counters.sampled], dtype=np.int64)
-            }
-            if isinstance(self.sampler, PrioritizedSampler):
-                extra["tree"] = self.sampler.tree.tree
-                extra["max_priority"] = np.array([self.sampler.max_priority])
-            snapshot.write(self.snapshot_path, self.store, extra)
+            sampled = np.array([self.counters.sampled], dtype=np.int64)
+            snapshot.write(self.snapshot_path, self.store, self.sampler, {"sampled": sampled})
         return time.monotonic() - start
 
     # ----------------------------------------------------------------- the service
@@ -293,31 +271,22 @@ class ReplayNode:
     def serve(self, ready: threading.Event | None = None) -> None:
         """Run until :attr:`stop` is set (SIGTERM/SIGINT when run by :func:`main`)."""
         cfg = self.config.replay
-        with zenoh.open(session_config(self.config.network)) as session:
-            token = session.liveliness().declare_token(self.keys.alive("replay"))
+        with self.open_session(on_status=self._status.put) as session:
             insert_q = session.declare_queryable(self.keys.insert, self._inserts.put)
             sample_q = session.declare_queryable(
                 self.keys.sample, lambda q: self._samples.put((time.monotonic(), q))
             )
-            status_q = session.declare_queryable(self.keys.status("replay"), self._status.put)
             prio_sub = session.declare_subscriber(
                 self.keys.priorities, lambda s: self._priority_updates.put(s.payload.to_bytes())
             )
             stats_pub = session.declare_publisher(self.keys.stats)
-            threads = [
-                threading.Thread(
-                    target=self._worker, args=(self._inserts, self.on_insert), daemon=True
-                ),
-                threading.Thread(
-                    target=self._worker, args=(self._samples, self.on_sample), daemon=True
-                ),
-                threading.Thread(
-                    target=self._worker, args=(self._status, self._on_status), daemon=True
-                ),
-                threading.Thread(target=self._priority_worker, daemon=True),
-            ]
+            jobs = [(self._inserts, self.on_insert), (self._samples, self.on_sample)]
+            jobs.append((self._status, self.reply_status))
+            threads = [threading.Thread(target=self._worker, args=job, daemon=True) for job in jobs]
+            threads.append(threading.Thread(target=self._priority_worker, daemon=True))
             for t in threads:
                 t.start()
+            self.announce(session)
             log.info("replay of run %r serving (%d stored)", self.config.run.name, self.store.size)
             if ready is not None:
                 ready.set()
@@ -325,7 +294,7 @@ class ReplayNode:
             while not self.stop.wait(POLL_S):
                 now = time.monotonic()
                 if now - last_stats >= cfg.stats_interval_s:
-                    stats_pub.put(encode(self.stats()))
+                    stats_pub.put(encode(self.status()))
                     last_stats = now
                 if now - last_snapshot >= cfg.snapshot_interval_s:
                     try:
@@ -339,21 +308,12 @@ class ReplayNode:
                 t.join(timeout=5)
             seconds = self.write_snapshot()
             log.info("stopped: snapshot of %d transitions in %.2f s", self.store.size, seconds)
-            del insert_q, sample_q, status_q, prio_sub, stats_pub, token  # closed with the session
-
-    def _on_status(self, query: zenoh.Query) -> None:
-        with query:
-            query.reply(query.key_expr, encode(self.stats()))
-
-    def request_stop(self, signum: int = 0, frame: FrameType | None = None) -> None:
-        self.stop.set()
+            del insert_q, sample_q, prio_sub, stats_pub  # closed with the session
 
 
 def main(config: Config, start_empty: bool = False) -> int:
     """``tfd replay``: serve until SIGTERM or Ctrl-C, then snapshot and exit."""
-    run_dir = Path(config.run.root_dir) / config.run.name
-    node = ReplayNode(config, run_dir / "replay.snap", start_empty)
-    signal.signal(signal.SIGTERM, node.request_stop)
-    signal.signal(signal.SIGINT, node.request_stop)
+    node = ReplayNode(config, RunPaths.of(config.run).replay_snapshot, start_empty)
+    node.handle_signals()
     node.serve()
     return 0

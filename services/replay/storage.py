@@ -1,9 +1,9 @@
 """The experience store: transitions in a FIFO ring, each frame stored once, compressed.
 
-Invariant: the store writes compressed frames and builds stacked states at sample time. A
-transition is ``depth + 1`` references into a pool of frame slots (a top and a first-person blob
-per slot): ``s = refs[:depth]`` and ``s' = refs[1:]``, so ``s`` and ``s'`` share ``depth - 1``
-frames, and at an episode's start the first frame is referenced ``depth`` times (the rule of
+Invariant: the store writes compressed frames and builds stacked states at sample time. With
+``F = frame_stack``, a transition is ``F + 1`` references into a pool of frame slots (a top and a
+first-person blob per slot): ``s = refs[:F]`` and ``s' = refs[1:]``, so ``s`` and ``s'`` share
+``F - 1`` frames, and at an episode's start the first frame is referenced ``F`` times (the rule of
 :mod:`common.framestack`). Frames are reference-counted: a slot is freed when no stored transition
 and no open episode uses it, so every stored transition is valid and the occupied ring positions
 are the table of sampleable indices: nothing is checked per sample. Blobs are never decompressed
@@ -12,35 +12,70 @@ here.
 Usage, per stream (one robot's run of episodes; any hashable key)::
 
     store.begin_episode(key, top0, fpv0)              # compressed blobs of the first frames
-    store.append(key, top1, fpv1, action, reward, terminal=False, truncated=False)
-    sample = store.sample(rng, 32)                    # blobs once each + index arrays
+    store.append(key, RobotStep(robot, top1, fpv1, action, reward))  # returns the id
+    sample = store.gather(positions)                  # blobs once each + index arrays
 
-``terminal`` ends the episode with no bootstrap; ``truncated`` ends it but ``s'`` still
-bootstraps (SPEC §2: the step limit is a truncation).
+A step's ``terminal`` ends the episode with no bootstrap; ``truncated`` ends it but ``s'`` still
+bootstraps (docs/paper.md §2: the step limit is a truncation). The ring positions to gather come
+from a sampler (:mod:`services.replay.sampler`). :meth:`FrameStore.state` and
+:meth:`FrameStore.restore` carry everything the store holds across a restart.
 """
 
 from __future__ import annotations
 
 from collections.abc import Hashable
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
-from common.batch import Sample
-from common.wire import Chunk
+from common.framestack import FRAME_STACK
+from common.transition import RobotStep
+from common.wire import Chunk, Sample
 
 SEEN_WINDOW = 8192
+RING_ARRAYS = ("refs", "actions", "rewards", "terminal", "ids", "next_ids")
+
+
+@dataclass(frozen=True)
+class StoreState:
+    """Everything a :class:`FrameStore` holds: its ring arrays, frame slots and open streams.
+
+    A stream key is whatever the store was given (an ``(actor, robot)`` tuple for chunks).
+    """
+
+    capacity: int
+    frame_stack: int
+    size: int  # transitions stored
+    inserted: int  # transitions ever inserted
+    frame_bytes: int  # compressed bytes of the frames held
+    refs: npt.NDArray[np.int64]  # [capacity, frame_stack + 1] frame slots of s and s'
+    actions: npt.NDArray[np.uint8]  # [capacity]
+    rewards: npt.NDArray[np.float32]  # [capacity]
+    terminal: npt.NDArray[np.bool_]  # [capacity]
+    ids: npt.NDArray[np.int64]  # [capacity] transition id at each position, -1 if empty
+    next_ids: npt.NDArray[np.int64]  # [capacity] the stream's next transition, -1 if none
+    top: list[bytes]  # [slots] frame blobs, b"" in a free slot
+    fpv: list[bytes]  # [slots]
+    count: list[int]  # [slots] references to each slot
+    free: list[int]  # free slots
+    windows: dict[Hashable, list[int]]  # open episodes: their last `frame_stack` slots
+    last: dict[Hashable, int]  # open episodes: id of their latest transition
+    streams: dict[Hashable, tuple[int, int]]  # chunked streams: (episode, next step)
+    seen: dict[int, tuple[int, set[int]]]  # per actor: (floor, stored sequence numbers)
 
 
 class FrameStore:
     """Up to ``capacity`` transitions; the oldest is evicted first."""
 
-    def __init__(self, capacity: int, depth: int = 4) -> None:
-        if capacity < 1 or depth < 1:
-            raise ValueError(f"capacity and depth must be >= 1, got {capacity}, {depth}")
+    def __init__(self, capacity: int, frame_stack: int = FRAME_STACK) -> None:
+        if capacity < 1 or frame_stack < 1:
+            raise ValueError(
+                f"capacity and frame_stack must be >= 1, got {capacity}, {frame_stack}"
+            )
         self.capacity = capacity
-        self.depth = depth
-        self.refs = np.zeros((capacity, depth + 1), dtype=np.int64)
+        self.frame_stack = frame_stack
+        self.refs = np.zeros((capacity, frame_stack + 1), dtype=np.int64)
         self.actions = np.zeros(capacity, dtype=np.uint8)
         self.rewards = np.zeros(capacity, dtype=np.float32)
         self.terminal = np.zeros(capacity, dtype=np.bool_)
@@ -52,7 +87,9 @@ class FrameStore:
         self._fpv: list[bytes] = []
         self._count: list[int] = []  # references to each frame slot
         self._free: list[int] = []
-        self._windows: dict[Hashable, list[int]] = {}  # open episodes: their last `depth` slots
+        self._windows: dict[
+            Hashable, list[int]
+        ] = {}  # open episodes: their last `frame_stack` slots
         self._last: dict[Hashable, int] = {}  # open episodes: id of their latest transition
         self._streams: dict[Hashable, tuple[int, int]] = {}  # chunked stream: (episode, next step)
         self._seen: dict[int, tuple[int, set[int]]] = {}  # actor: (floor, stored sequence numbers)
@@ -93,13 +130,13 @@ class FrameStore:
         self._begin_from(key, [top], [fpv])
 
     def _begin_from(self, key: Hashable, tops: list[bytes], fpvs: list[bytes]) -> None:
-        """Open stream ``key`` from its last ``1..depth`` frames (oldest first); with fewer than
-        ``depth`` the first is the episode's start and is repeated, as the stack rule says."""
-        if not 1 <= len(tops) <= self.depth:
-            raise ValueError(f"a stream opens from 1 to {self.depth} frames, got {len(tops)}")
+        """Open stream ``key`` from its last ``1..F`` frames (oldest first); with fewer than ``F``
+        the first is the episode's start and is repeated, as the stack rule says."""
+        if not 1 <= len(tops) <= self.frame_stack:
+            raise ValueError(f"a stream opens from 1 to {self.frame_stack} frames, got {len(tops)}")
         self.end_episode(key)
         slots = [self._new_frame(t, f) for t, f in zip(tops, fpvs, strict=True)]
-        window = [slots[max(j, 0)] for j in range(len(slots) - self.depth, len(slots))]
+        window = [slots[max(j, 0)] for j in range(len(slots) - self.frame_stack, len(slots))]
         self._hold(window)
         self._windows[key] = window
 
@@ -110,21 +147,13 @@ class FrameStore:
         if window is not None:
             self._release(window)
 
-    def append(
-        self,
-        key: Hashable,
-        top: bytes,
-        fpv: bytes,
-        action: int,
-        reward: float,
-        terminal: bool,
-        truncated: bool = False,
-    ) -> int:
-        """Store the step from the stream's last frames to (top, fpv); returns its id."""
+    def append(self, key: Hashable, step: RobotStep) -> int:
+        """Store ``step`` of stream ``key``, from the stream's last frames to the step's frames;
+        returns its id. ``step.robot`` is not looked at: ``key`` names the stream."""
         window = self._windows.get(key)
         if window is None:
             raise KeyError(f"stream {key!r} has no open episode: call begin_episode first")
-        new = self._new_frame(top, fpv)
+        new = self._new_frame(step.top, step.fpv)
         pos = self.inserted % self.capacity
         if self.size == self.capacity:
             self._release(self.refs[pos])
@@ -133,9 +162,9 @@ class FrameStore:
         refs = [*window, new]
         self._hold(refs)
         self.refs[pos] = refs
-        self.actions[pos] = action
-        self.rewards[pos] = reward
-        self.terminal[pos] = terminal
+        self.actions[pos] = step.action
+        self.rewards[pos] = step.reward
+        self.terminal[pos] = step.terminal
         self.ids[pos] = self.inserted
         self.next_ids[pos] = -1
         previous = self.position(self._last.get(key, -1))
@@ -146,7 +175,7 @@ class FrameStore:
         self._hold([new])
         self._release([window[0]])
         self._windows[key] = [*window[1:], new]
-        if terminal or truncated:
+        if step.ends_episode:
             self.end_episode(key)
         return self.inserted - 1
 
@@ -164,13 +193,14 @@ class FrameStore:
         if self._streams.get(key) != (chunk.episode, chunk.first_step) or key not in self._windows:
             self._begin_from(key, chunk.top[:ctx], chunk.fpv[:ctx])
         last = chunk.steps - 1
-        ids = [
-            self.append(
-                key, chunk.top[ctx + k], chunk.fpv[ctx + k], int(chunk.actions[k]),
+        steps = (
+            RobotStep(
+                chunk.robot, chunk.top[ctx + k], chunk.fpv[ctx + k], int(chunk.actions[k]),
                 float(chunk.rewards[k]), bool(chunk.terminal[k]), k == last and chunk.truncated,
             )
             for k in range(chunk.steps)
-        ]  # fmt: skip
+        )  # fmt: skip
+        ids = [self.append(key, step) for step in steps]
         if chunk.ends_episode:
             self._streams.pop(key, None)
         else:
@@ -196,10 +226,54 @@ class FrameStore:
         pos = transition_id % self.capacity
         return pos if transition_id >= 0 and self.ids[pos] == transition_id else None
 
+    # ----------------------------------------------------------------- state
+    def state(self) -> StoreState:
+        """A copy of everything the store holds (the blobs themselves are shared: immutable)."""
+        return StoreState(
+            capacity=self.capacity, frame_stack=self.frame_stack, size=self.size,
+            inserted=self.inserted,
+            frame_bytes=self.frame_bytes, refs=self.refs.copy(), actions=self.actions.copy(),
+            rewards=self.rewards.copy(), terminal=self.terminal.copy(), ids=self.ids.copy(),
+            next_ids=self.next_ids.copy(), top=list(self._top), fpv=list(self._fpv),
+            count=list(self._count), free=list(self._free),
+            windows={k: list(v) for k, v in self._windows.items()}, last=dict(self._last),
+            streams=dict(self._streams),
+            seen={a: (floor, set(seen)) for a, (floor, seen) in self._seen.items()},
+        )  # fmt: skip
+
+    def restore(self, state: StoreState) -> None:
+        """Replace everything the store holds by (a copy of) ``state``.
+
+        Raises:
+            ValueError: ``state`` is of a store of another capacity or frame_stack, or its arrays or
+                frame slots do not fit together.
+        """
+        if (state.capacity, state.frame_stack) != (self.capacity, self.frame_stack):
+            raise ValueError(
+                f"state of a store of capacity {state.capacity}, frame_stack {state.frame_stack}; "
+                f"this one has {self.capacity}, {self.frame_stack}"
+            )
+        for name in RING_ARRAYS:
+            got, want = getattr(state, name), getattr(self, name)
+            if got.shape != want.shape or got.dtype != want.dtype:
+                raise ValueError(
+                    f"{name}: {got.dtype} {got.shape}, expected {want.dtype} {want.shape}"
+                )
+        if not len(state.top) == len(state.fpv) == len(state.count):
+            raise ValueError("top, fpv and count must hold one entry per frame slot")
+        for name in RING_ARRAYS:
+            setattr(self, name, getattr(state, name).copy())
+        self.size, self.inserted, self.frame_bytes = state.size, state.inserted, state.frame_bytes
+        self._top, self._fpv = list(state.top), list(state.fpv)
+        self._count, self._free = list(state.count), list(state.free)
+        self._windows = {k: list(v) for k, v in state.windows.items()}
+        self._last, self._streams = dict(state.last), dict(state.streams)
+        self._seen = {a: (floor, set(seen)) for a, (floor, seen) in state.seen.items()}
+
     # ----------------------------------------------------------------- sampling
     def gather(self, positions: npt.NDArray[np.int64]) -> Sample:
         """The transitions at ring ``positions``, each frame blob once."""
-        refs = self.refs[positions]  # [B, depth + 1]
+        refs = self.refs[positions]  # [B, frame_stack + 1]
         slots, inverse = np.unique(refs, return_inverse=True)
         return Sample(
             ids=self.ids[positions].copy(),
@@ -235,13 +309,7 @@ class FrameStore:
         index = inverse.reshape(refs.shape).astype(np.int64)
         return Sample(
             ids=first.ids, actions=first.actions, rewards=returns.astype(np.float32),
-            terminal=discounts == 0.0, index=index[:, : self.depth + 1],
+            terminal=discounts == 0.0, index=index[:, : self.frame_stack + 1],
             top=[self._top[s] for s in slots.tolist()], fpv=[self._fpv[s] for s in slots.tolist()],
-            next_index=index[:, self.depth :], discounts=discounts.astype(np.float32),
+            next_index=index[:, self.frame_stack :], discounts=discounts.astype(np.float32),
         )  # fmt: skip
-
-    def sample(self, rng: np.random.Generator, batch: int) -> Sample:
-        """``batch`` transitions drawn uniformly (with replacement) from those stored."""
-        if self.size == 0:
-            raise ValueError("cannot sample from an empty store")
-        return self.gather(rng.integers(self.size, size=batch))

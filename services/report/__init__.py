@@ -1,4 +1,4 @@
-"""``tfd report``: Table 1 and Fig. 6-8 of the paper recomputed from run records (SPEC §6, §7).
+"""``tfd report``: the paper's Table 1 and Fig. 6-8 from run records (docs/paper.md §6, §7).
 
 Definitions (the paper's, made exact; :mod:`services.report.stats` holds the maths):
 

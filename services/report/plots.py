@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
@@ -21,6 +22,20 @@ def _save(fig: Figure, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=DPI)
     return path
+
+
+def _figure(size: tuple[float, float]) -> tuple[Figure, Axes]:
+    fig = Figure(figsize=size, layout="constrained")
+    ax: Axes = fig.subplots()
+    return fig, ax
+
+
+def _success_axes(ax: Axes) -> None:
+    """Axes of a number-of-successes curve (Fig. 6 bottom, Fig. 7)."""
+    ax.set_ylim(0, SUCCESS_WINDOW * 1.05)
+    ax.set_xlabel("episode")
+    ax.set_ylabel(f"successes in the last {SUCCESS_WINDOW}")
+    ax.legend(loc="upper left")
 
 
 def plot_training(summary: Summary, path: Path) -> Path:
@@ -42,31 +57,23 @@ def plot_training(summary: Summary, path: Path) -> Path:
     bottom.axvspan(float(x[s.start]), float(x[s.stop - 1]), color="#dddddd", label="Avg/Var window")
     bottom.plot(x, counts, color=DARK, linewidth=1.0, label="number of successes")
     bottom.scatter([x[s.peak]], [s.max], color="#cb181d", zorder=3, label=f"Max {s.max}")
-    bottom.set_ylim(0, SUCCESS_WINDOW * 1.05)
-    bottom.set_xlabel("episode")
-    bottom.set_ylabel(f"successes in the last {SUCCESS_WINDOW}")
-    bottom.legend(loc="upper left")
+    _success_axes(bottom)
     return _save(fig, path)
 
 
 def plot_success_counts(logs: list[RunLog], path: Path) -> Path:
     """Fig. 7: the number of successes of several runs on one plot."""
-    fig = Figure(figsize=(10, 5), layout="constrained")
-    ax = fig.subplots()
+    fig, ax = _figure((10, 5))
     for log in logs:
         ax.plot(log.episode, success_counts(log.success), linewidth=1.0, label=log.label)
-    ax.set_ylim(0, SUCCESS_WINDOW * 1.05)
-    ax.set_xlabel("episode")
-    ax.set_ylabel(f"successes in the last {SUCCESS_WINDOW}")
     ax.set_title("Number of successes in training")
-    ax.legend(loc="upper left")
+    _success_axes(ax)
     return _save(fig, path)
 
 
 def plot_eval(curves: list[EvalCurve], path: Path) -> Path:
     """Fig. 8: cumulative successes over the test episodes, one curve per ``tfd eval`` file."""
-    fig = Figure(figsize=(8, 5), layout="constrained")
-    ax = fig.subplots()
+    fig, ax = _figure((8, 5))
     for curve in curves:
         episodes = np.arange(1, len(curve.cumulative) + 1)
         ax.plot(episodes, curve.cumulative, drawstyle="steps-post", label=curve.label)

@@ -18,8 +18,8 @@ from typing import Any, TextIO
 import numpy as np
 import numpy.typing as npt
 
-EPISODES = "episodes.jsonl"
-CONFIG = "config.toml"
+from common.run_record import RunPaths
+
 MAX_WARNINGS = 20  # per file; the rest are counted in one line
 
 
@@ -123,7 +123,7 @@ def read_episodes(path: Path, warn: TextIO) -> list[dict[str, Any]]:
 
 def _run_config(run_dir: Path, warn: TextIO) -> tuple[str | None, int | None]:
     """(variant, robots) from the run's resolved ``config.toml``; None where it does not say."""
-    path = run_dir / CONFIG
+    path = RunPaths(run_dir).config
     try:
         table = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -144,9 +144,9 @@ def read_run(run_dir: str, warn: TextIO) -> RunLog:
     """A run directory's episodes and what it ran: variant and robots from ``config.toml``,
     else robots from the episodes' ``robots`` field and variant ``"unknown"``."""
     folder = Path(run_dir)
-    rows = read_episodes(folder / EPISODES, warn)
+    rows = read_episodes(RunPaths(folder).episodes, warn)
     if not rows:
-        raise ReportError(f"{folder / EPISODES}: no episodes yet")
+        raise ReportError(f"{RunPaths(folder).episodes}: no episodes yet")
     variant, robots = _run_config(folder, warn)
     if robots is None:
         robots = next((r["robots"] for r in rows if _is_int(r.get("robots"))), None)

@@ -1,4 +1,4 @@
-"""Table 1 side by side with the paper's figures (SPEC §6), as Markdown and as JSON."""
+"""Table 1 side by side with the paper's figures (docs/paper.md §6), as Markdown and as JSON."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Any
 from services.report.records import RunLog
 from services.report.stats import Table1Stats, success_counts, table1_stats
 
-# (variant, robots) -> (Max, Avg, Var): Table 1 of the paper, copied from SPEC §6.
+# (variant, robots) -> (Max, Avg, Var): Table 1 of the paper (docs/paper.md §6).
 PAPER_TABLE1: dict[tuple[str, int], tuple[int, float, float]] = {
     ("tfdqn", 2): (98, 89.60, 9.56),
     ("tfddqn", 2): (100, 92.67, 11.90),

@@ -1,1 +1,1 @@
-"""The viewer service (its issue builds it; see docs/architecture.md)."""
+"""The viewer service (``tfd viewer``): telemetry drawn in Rerun, the only Rerun code."""

@@ -1,4 +1,4 @@
-"""The static arena of SPEC §1 as Rerun archetypes, drawn from the same layout as the simulator.
+"""The static arena (docs/paper.md §1) as Rerun archetypes, from the simulator's own layout.
 
 The layout depends only on the world config (``scene_seed``), so the viewer rebuilds it with
 :func:`services.actor.scene.draw_layout` instead of receiving it over the wire: floor, rock walls,

@@ -15,31 +15,30 @@ from __future__ import annotations
 import collections
 import functools
 import logging
-import signal
 import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import rerun as rr
 import zenoh
 
-from common.bus import session_config
 from common.config import Config
-from common.wire import EpisodeEnd, Frames, Keys, Poses, Stats, decode, encode
+from common.service import ServiceNode
+from common.wire import EpisodeEnd, Frames, Poses, Status, ViewerStatus, decode, decode_status
 from services.viewer.recorder import RunRecorder
 
 log = logging.getLogger("tfd.viewer")
 DRAIN_S = 5.0  # on stop, how long the queued messages are still drawn
 LOGGED_REJECTIONS = 20  # then one line per thousand
-KINDS: dict[str, type[Any]] = {
-    "poses": Poses,
-    "frames": Frames,
-    "episode": EpisodeEnd,
-    "stats": Stats,
+DECODERS: dict[str, Callable[[bytes], Poses | Frames | EpisodeEnd | Status]] = {
+    "poses": functools.partial(decode, expected=Poses),
+    "frames": functools.partial(decode, expected=Frames),
+    "episode": functools.partial(decode, expected=EpisodeEnd),
+    "status": decode_status,  # any service's status, and the replay's stats
 }
 
 
@@ -98,14 +97,13 @@ class Inbox:
             return sum(len(q) for q in self.queues.values())
 
 
-class ViewerNode:
+class ViewerNode(ServiceNode):
     """Zenoh subscriptions feeding a :class:`RunRecorder` through an :class:`Inbox`."""
 
     def __init__(self, config: Config, save: Path | None = None, serve: bool = True) -> None:
-        self.config, self.save, self.serve_web = config, save, serve
-        self.keys = Keys(config.run.name)
+        super().__init__(config, "viewer")
+        self.save, self.serve_web = save, serve
         self.inbox = Inbox(config.viewer.queue_messages)
-        self.stop = threading.Event()
         self.drawn = self.rejected = self.unsaid = 0
         self.rec = rr.RecordingStream("tfdueling", recording_id=config.run.name)
         self.recorder: RunRecorder | None = None  # made once the sinks are set
@@ -145,21 +143,21 @@ class ViewerNode:
             )
             for reply in replies:
                 if reply.ok is not None:
-                    self._put("stats", reply.ok)
+                    self._put("status", reply.ok)
 
     def draw(self, kind: str, payload: bytes) -> None:
         """Decode and draw one message; a bad one is counted and logged, never fatal."""
         assert self.recorder is not None, "draw() before serve()"
         try:
-            msg = decode(payload, KINDS[kind])
+            msg = DECODERS[kind](payload)
             if isinstance(msg, Poses):
                 self.recorder.on_poses(msg)
             elif isinstance(msg, Frames):
                 self.recorder.on_frames(msg)
             elif isinstance(msg, EpisodeEnd):
                 self.recorder.on_episode(msg)
-            elif isinstance(msg, Stats):
-                self.recorder.on_stats(msg)
+            else:
+                self.recorder.on_status(msg)
         except Exception as exc:  # a malformed or hostile message must not stop the view
             self.rejected += 1
             if self.rejected <= LOGGED_REJECTIONS or self.rejected % 1000 == 0:
@@ -167,11 +165,8 @@ class ViewerNode:
             return
         self.drawn += 1
 
-    def _on_status(self, query: zenoh.Query) -> None:
-        values = {"drawn": self.drawn, "dropped": self.dropped, "rejected": self.rejected}
-        reply = encode(Stats("viewer", {k: float(v) for k, v in values.items()}))
-        with query:
-            query.reply(query.key_expr, reply)
+    def status(self) -> ViewerStatus:
+        return ViewerStatus(drawn=self.drawn, dropped=self.dropped, rejected=self.rejected)
 
     def serve(self, max_seconds: float | None = None) -> int:
         """Draw until SIGTERM, Ctrl-C or ``max_seconds``; then flush the recording."""
@@ -203,18 +198,17 @@ class ViewerNode:
         return 0
 
     def _run(self, deadline: float | None) -> None:
-        with zenoh.open(session_config(self.config.network)) as session:
+        with self.open_session() as session:
             subs = [
                 session.declare_subscriber(key, functools.partial(self._put, kind))
                 for key, kind in (
                     (self.keys.telemetry_poses, "poses"),
                     (self.keys.telemetry_frames, "frames"),
                     (self.keys.telemetry_episodes, "episode"),
-                    (self.keys.stats, "stats"),
+                    (self.keys.stats, "status"),
                 )
             ]
-            status_q = session.declare_queryable(self.keys.status("viewer"), self._on_status)
-            token = session.liveliness().declare_token(self.keys.alive("viewer"))  # subscribed
+            self.announce(session)  # alive: subscribed
             poller = threading.Thread(target=self._poll, args=(session,), daemon=True)
             poller.start()
             log.info("viewer of run %r drawing", self.config.run.name)
@@ -231,15 +225,10 @@ class ViewerNode:
                 self.draw(*item)
             self.unsaid = len(self.inbox)
             poller.join(timeout=self.config.viewer.poll_s + 1)
-            del token, status_q
-
-    def request_stop(self, signum: int = 0, frame: FrameType | None = None) -> None:
-        self.stop.set()
 
 
 def main(config: Config, save: Path | None, serve: bool, max_seconds: float | None) -> int:
     """``tfd viewer``: draw the run until SIGTERM or Ctrl-C."""
     node = ViewerNode(config, save, serve)
-    signal.signal(signal.SIGTERM, node.request_stop)
-    signal.signal(signal.SIGINT, node.request_stop)
+    node.handle_signals()
     return node.serve(max_seconds)

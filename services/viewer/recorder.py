@@ -35,7 +35,15 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from common.config import WorldConfig
-from common.wire import EpisodeEnd, Frames, Poses, Stats
+from common.wire import (
+    ActorStatus,
+    EpisodeEnd,
+    Frames,
+    LearnerStatus,
+    Poses,
+    ReplayStatus,
+    Status,
+)
 from services.actor.scene import ROBOT_HEIGHT_M, TARGET_RGBA
 from services.viewer.arena import arena, heading_arrows, rgba8
 
@@ -271,29 +279,28 @@ class RunRecorder:
             ),
         )
 
-    def on_stats(self, stats: Stats) -> None:
-        """Figures of the replay, the learner or an actor (their status replies)."""
-        v = {k: x for k, x in stats.values.items() if math.isfinite(x)}
+    def on_status(self, msg: Status) -> None:
+        """Figures of the replay, the learner or an actor (their status replies); a figure that
+        is not finite is not drawn."""
         self._now()
         names: dict[str, float] = {}
-        if stats.service == "replay":
+        if isinstance(msg, ReplayStatus):
             base = "plots/replay"
-            names = {k: v[k] for k in ("size", "insert_per_s", "sample_per_s") if k in v}
-        elif stats.service == "learner":
+            names = {"size": msg.size, "insert_per_s": msg.insert_per_s}
+            names["sample_per_s"] = msg.sample_per_s
+        elif isinstance(msg, LearnerStatus):
             base = "plots/learner"
-            names = {k: v[k] for k in ("loss", "mean_q", "updates_per_s") if k in v}
-            if "weights_version" in v:
-                self.learner_version = int(v["weights_version"])
-        elif stats.service == "actor" and "id" in v and 0 <= v["id"] < 2**31:
-            base = f"plots/actors/actor_{int(v['id'])}"
-            if "steps_per_s" in v:
-                names["steps_per_s"] = v["steps_per_s"]
-            if self.learner_version is not None and "weights_version" in v:
+            names = {"loss": msg.loss, "mean_q": msg.mean_q, "updates_per_s": msg.updates_per_s}
+            self.learner_version = msg.weights_version
+        elif isinstance(msg, ActorStatus):
+            base = f"plots/actors/actor_{msg.actor}"
+            names["steps_per_s"] = msg.steps_per_s
+            if self.learner_version is not None:
                 # the learner's version may be from the previous poll: never below zero
-                lag = self.learner_version - int(v["weights_version"])
-                names["weights_lag"] = float(max(lag, 0))
+                names["weights_lag"] = float(max(self.learner_version - msg.weights_version, 0))
         for name, value in names.items():
-            self.rec.log(f"{base}/{name}", rr.Scalars(value))
+            if math.isfinite(value):
+                self.rec.log(f"{base}/{name}", rr.Scalars(float(value)))
 
 
 def _series(name: str, *paths: str) -> rrb.TimeSeriesView:

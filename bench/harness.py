@@ -1,0 +1,119 @@
+"""Real ``tfd`` processes on loopback, for the benches and the tests that start services.
+
+Ports are free ones the OS hands out, services are started as ``tfd`` subprocesses and waited for
+by their liveliness tokens (never by sleeping), and stopped with SIGTERM so they write their
+snapshot or checkpoint. The experience fed to a replay is made of frames rendered by the real
+simulator, compressed once, in chunks shaped like an actor's.
+"""
+
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import zenoh
+
+from common.bus import session_config
+from common.codec import Codec, compress
+from common.config import Config, NetworkConfig
+from common.wire import Chunk, M, decode
+
+CHUNK_STEPS = 32
+FramePair = tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]  # (top, fpv)
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def loopback(port: int) -> str:
+    """The Zenoh endpoint of ``port`` on this machine."""
+    return f"tcp/127.0.0.1:{port}"
+
+
+def tfd_argv(*args: str) -> list[str]:
+    """The command line of ``tfd ARGS...`` with this interpreter."""
+    return [sys.executable, "-m", "services.cli", *args]
+
+
+def open_session(port: int) -> zenoh.Session:
+    """A peer session connected to the router or service listening on ``port``."""
+    return zenoh.open(session_config(NetworkConfig(connect=loopback(port))))
+
+
+def wait_alive(session: zenoh.Session, key: str, timeout_s: float = 60.0) -> None:
+    """Return once the liveliness token ``key`` is seen; ``TimeoutError`` after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while not any(r.ok is not None for r in session.liveliness().get(key, timeout=1)):
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{key} never became alive in {timeout_s:g} s")
+        time.sleep(0.1)
+
+
+def query_status(
+    session: zenoh.Session, key: str, expected: type[M], timeout_s: float = 2.0
+) -> M | None:
+    """A service's status reply (an ``expected`` message), or None when it does not answer in
+    time."""
+    for reply in session.get(key, timeout=timeout_s):
+        if reply.ok is not None:
+            return decode(reply.ok.payload.to_bytes(), expected)
+    return None
+
+
+def stop(*procs: subprocess.Popen[Any], timeout_s: float = 60.0) -> list[int]:
+    """SIGTERM to each (the clean stop of every service), then their exit codes."""
+    for proc in procs:
+        proc.send_signal(signal.SIGTERM)
+    return [proc.wait(timeout=timeout_s) for proc in procs]
+
+
+def render_frames(config: Config, count: int, seed: int = 0) -> list[FramePair]:
+    """``count`` (top, fpv) frame pairs from random play in the real simulator."""
+    from services.actor.env import MultiRobotEnv
+
+    env = MultiRobotEnv(config.world, config.reward)
+    rng = np.random.default_rng(seed)
+    frames: list[FramePair] = []
+    try:
+        env.reset(seed=seed)
+        while len(frames) < count:
+            if not env.agents:
+                env.reset()
+            obs, *_ = env.step({a: int(rng.integers(3)) for a in env.agents})
+            frames += [(o["top"], o["fpv"]) for o in obs.values()]
+    finally:
+        env.close()
+    return frames[:count]
+
+
+def compress_pairs(frames: list[FramePair], codec: Codec) -> list[tuple[bytes, bytes]]:
+    return [(compress(top, codec), compress(fpv, codec)) for top, fpv in frames]
+
+
+def chunks(blobs: list[tuple[bytes, bytes]], count: int, actor: int) -> list[Chunk]:
+    """``count`` consecutive chunks of one robot's episode, cycling through ``blobs``; each
+    carries the ``min(first_step, 3) + 1`` frames its first stacks need, as an actor's do."""
+    out = []
+    for seq in range(count):
+        first = seq * CHUNK_STEPS
+        context = min(first, 3) + 1
+        idx = [(first + j) % len(blobs) for j in range(-context + 1, CHUNK_STEPS + 1)]
+        fields: dict[str, Any] = {
+            "actor": actor, "seq": seq, "robot": 0, "episode": 0, "first_step": first,
+            "top": [blobs[i][0] for i in idx], "fpv": [blobs[i][1] for i in idx],
+            "actions": np.zeros(CHUNK_STEPS, np.uint8),
+            "rewards": np.zeros(CHUNK_STEPS, np.float32),
+            "terminal": np.zeros(CHUNK_STEPS, bool),
+        }  # fmt: skip
+        out.append(Chunk(**fields))
+    return out

@@ -1,0 +1,226 @@
+"""The one act / step / episode loop, shared by the actor service, the local trainer and the
+evaluator: they differ only in the sinks that take its records.
+
+- :class:`Policy`: the robots' stacks -> Q values (one batched forward for all robots) ->
+  epsilon-greedy actions; without a network (or at epsilon 1) uniform actions, no forward.
+- :class:`Rollout`: steps the env with a policy, keeps the frame stacks, compresses each frame
+  once (when a codec is given) and hands every :class:`Sink` the episode's start, each step (one
+  :class:`~common.transition.RobotStep` per robot) and the episode's summary, the
+  :class:`~common.wire.EpisodeEnd` message the actor publishes.
+
+Example::
+
+    rollout = Rollout(env, Policy(net, rng), [sink], codec="zstd", seed_of=lambda k: 100 + k)
+    while ...:
+        episode = rollout.step(eps)   # an EpisodeEnd when this step ended one, else None
+
+An episode begins at the first :meth:`Rollout.step` after the previous one ended (or at
+:meth:`Rollout.begin`), so nothing is reset after the last episode a caller wants.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from common.codec import Codec, compress
+from common.exploration import epsilon_greedy
+from common.framestack import RobotStacks
+from common.model import NUM_ACTIONS, QNetwork
+from common.transition import RobotStep
+from common.wire import EpisodeEnd
+from services.actor.env import MultiRobotEnv, Obs
+
+Observations = dict[str, Obs]
+Infos = dict[str, dict[str, Any]]
+
+
+class Policy:
+    """Epsilon-greedy on a network's Q values; ``net=None`` is the uniform-random policy.
+    ``precision="bf16"`` runs the forward under bf16 autocast (as the learner trains)."""
+
+    def __init__(
+        self, net: QNetwork | None, rng: np.random.Generator, precision: str = "fp32"
+    ) -> None:
+        self.net = net
+        self.rng = rng
+        self.precision = precision
+
+    @torch.no_grad()
+    def q_values(
+        self, top: npt.NDArray[np.uint8], fpv: npt.NDArray[np.uint8]
+    ) -> npt.NDArray[np.float32]:
+        """Q ``[R, 3]`` of stacks ``[R, 4, 64, 64]``: one forward for all rows (zeros without a
+        network)."""
+        net = self.net
+        if net is None:
+            return np.zeros((len(top), NUM_ACTIONS), dtype=np.float32)
+        t = net.prepare(torch.from_numpy(np.ascontiguousarray(top)))
+        f = net.prepare(torch.from_numpy(np.ascontiguousarray(fpv)))
+        device = t.device.type
+        with torch.autocast(device, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            q: npt.NDArray[np.float32] = net(t, f).float().cpu().numpy()
+        return q
+
+    def act(self, stacks: RobotStacks, eps: float) -> npt.NDArray[np.int64]:
+        """One action per robot; at ``eps >= 1`` the forward is skipped (it would not count),
+        and without a network every action is uniform whatever ``eps`` says."""
+        top, fpv = stacks.batch()
+        if self.net is None:
+            eps = 1.0
+        if eps >= 1.0:
+            q = np.zeros((len(top), NUM_ACTIONS), dtype=np.float32)
+        else:
+            q = self.q_values(top, fpv)
+        return epsilon_greedy(q, eps, self.rng)
+
+
+@dataclass(frozen=True)
+class Start:
+    """An episode's first observation; ``frames`` are its compressed (top, fpv) per robot."""
+
+    episode: int
+    env_steps: int  # env steps of this rollout before this episode
+    obs: Observations
+    frames: list[tuple[bytes, bytes]]
+
+
+@dataclass(frozen=True)
+class Step:
+    """One env step of every robot: the new observation, the robots' records (frames
+    compressed; empty without a codec) and the env's infos."""
+
+    episode: int
+    env_steps: int  # env steps of this rollout, this one included
+    obs: Observations
+    robots: list[RobotStep]
+    infos: Infos
+
+
+class Sink(Protocol):
+    """What takes a rollout's records: the actor's chunker, the local store, a recorder."""
+
+    def begin(self, start: Start) -> None: ...
+    def step(self, step: Step) -> None: ...
+    def end(self, episode: EpisodeEnd) -> None: ...
+
+
+@dataclass
+class RolloutCounters:
+    env_steps: int = 0
+    episodes: int = 0  # finished ones (from ``first_episode``)
+    policy_s: float = 0.0  # in the network's forward pass
+    env_s: float = 0.0  # in the simulator's step (physics and rendering)
+
+
+@dataclass
+class _Tally:
+    score: float = 0.0
+    steps: int = 0
+    infos: Infos = field(default_factory=dict)
+
+
+class Rollout:
+    """One env, one policy, any number of sinks.
+
+    ``seed_of(k)`` gives the reset seed of episode ``k`` (``None``: the env's own stream);
+    episodes are numbered from ``first_episode`` and env steps counted from ``first_env_step``
+    (a resumed run). Each finished episode is an :class:`~common.wire.EpisodeEnd` of ``actor``
+    whose ``global_step`` is ``global_step()`` (default: this rollout's env steps).
+    """
+
+    def __init__(
+        self,
+        env: MultiRobotEnv,
+        policy: Policy,
+        sinks: Sequence[Sink] = (),
+        codec: Codec | None = None,
+        seed_of: Callable[[int], int | None] = lambda k: None,
+        first_episode: int = 0,
+        first_env_step: int = 0,
+        actor: int = 0,
+        global_step: Callable[[], int] | None = None,
+    ) -> None:
+        self.env = env
+        self.policy = policy
+        self.sinks = list(sinks)
+        self.codec = codec
+        self.seed_of = seed_of
+        self.agents = env.possible_agents
+        self.stacks = RobotStacks(self.agents, env.cfg.frame_stack)
+        self.actor = actor
+        self.global_step = global_step
+        self.counters = RolloutCounters(env_steps=first_env_step, episodes=first_episode)
+        self._tally: _Tally | None = None
+
+    @property
+    def episode(self) -> int:
+        """The number of the episode running (or the next one)."""
+        return self.counters.episodes
+
+    def begin(self) -> Observations:
+        """Reset the env for a new episode (a running one is abandoned) and tell the sinks."""
+        obs, _ = self.env.reset(seed=self.seed_of(self.episode))
+        self.stacks.reset(obs)
+        frames = [self._compress(obs[a]) for a in self.agents] if self.codec else []
+        start = Start(self.episode, self.counters.env_steps, obs, frames)
+        for sink in self.sinks:
+            sink.begin(start)
+        self._tally = _Tally()
+        return obs
+
+    def step(self, eps: float) -> EpisodeEnd | None:
+        """One epsilon-greedy step of every robot; the episode's summary when it ended."""
+        if self._tally is None:
+            self.begin()
+        tally, c = self._tally, self.counters
+        assert tally is not None
+        start = time.perf_counter()
+        actions = self.policy.act(self.stacks, eps)
+        acted = time.perf_counter()
+        obs, rewards, terms, truncs, infos = self.env.step(
+            {a: int(actions[i]) for i, a in enumerate(self.agents)}
+        )
+        c.policy_s += acted - start
+        c.env_s += time.perf_counter() - acted
+        c.env_steps += 1
+        self.stacks.push(obs)
+        robots = []
+        if self.codec:
+            for i, a in enumerate(self.agents):
+                top, fpv = self._compress(obs[a])
+                robots.append(
+                    RobotStep(i, top, fpv, int(actions[i]), rewards[a], terms[a], truncs[a])
+                )
+        step = Step(self.episode, c.env_steps, obs, robots, infos)
+        for sink in self.sinks:
+            sink.step(step)
+        tally.score += sum(rewards.values())
+        tally.steps += 1
+        tally.infos = infos
+        return self._end() if not self.env.agents else None
+
+    def _end(self) -> EpisodeEnd:
+        tally = self._tally
+        assert tally is not None
+        first = tally.infos[self.agents[0]]
+        global_step = self.counters.env_steps if self.global_step is None else self.global_step()
+        episode = EpisodeEnd(
+            self.actor, self.episode, len(self.agents), tally.score, bool(first["success"]),
+            int(first["collisions"]), tally.steps, global_step,
+        )  # fmt: skip
+        for sink in self.sinks:
+            sink.end(episode)
+        self.counters.episodes += 1
+        self._tally = None
+        return episode
+
+    def _compress(self, obs: Obs) -> tuple[bytes, bytes]:
+        assert self.codec is not None
+        return compress(obs["top"], self.codec), compress(obs["fpv"], self.codec)

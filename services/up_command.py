@@ -1,0 +1,31 @@
+"""``tfd up``: write runs/<run>/supervisord.conf for the router, the replay, the learner, the
+viewer (when viewer.enabled) and N actors, and run supervisord in the foreground. Ctrl-C or
+SIGTERM stops every service with SIGTERM (replay snapshot and learner checkpoint written); a
+crashed service is restarted. --role actors runs only actors, e.g. on a second machine with
+--connect tcp/HOST:7447 (see docs/operations.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from common.cliargs import add_config_args, add_run_arg, resolve, run_override
+from services import up
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--actors", type=int, default=2, help="actors on this host (default 2)")
+    add_run_arg(parser)
+    parser.add_argument("--role", choices=["all", "actors"], default="all", help="what to run here")
+    parser.add_argument(
+        "--connect", default=up.ROUTER_ENDPOINT, metavar="ENDPOINT",
+        help=f"the router's endpoint (where --role all starts it); default {up.ROUTER_ENDPOINT}",
+    )  # fmt: skip
+    parser.add_argument("--first-actor", type=int, default=0, help="id of this host's first actor")
+    add_config_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    extra = [*run_override(args), f"actor.actors={args.first_actor + args.actors}"]
+    config = resolve(args, *extra)
+    return up.up(config, args.role, args.actors, args.first_actor, args.connect)

@@ -1,0 +1,115 @@
+"""The one rollout loop on the real simulator: what its sinks receive, the policy's two modes,
+and reproducible episodes from their seeds."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import torch
+
+from common.codec import decompress
+from common.config import WorldConfig
+from common.model import build_network
+from common.transition import RobotStep
+from common.wire import EpisodeEnd
+from services.actor.env import MultiRobotEnv
+from services.actor.rollout import Policy, Rollout, Start, Step
+
+WORLD = WorldConfig(num_robots=2, max_steps=12)
+
+
+class Log:
+    """A sink that keeps everything it is given."""
+
+    def __init__(self) -> None:
+        self.starts: list[Start] = []
+        self.steps: list[Step] = []
+        self.ends: list[EpisodeEnd] = []
+
+    def begin(self, start: Start) -> None:
+        self.starts.append(start)
+
+    def step(self, step: Step) -> None:
+        self.steps.append(step)
+
+    def end(self, episode: EpisodeEnd) -> None:
+        self.ends.append(episode)
+
+
+@pytest.fixture
+def env() -> Iterator[MultiRobotEnv]:
+    e = MultiRobotEnv(WORLD)
+    yield e
+    e.close()
+
+
+def test_sinks_see_each_episode_start_every_robot_step_and_the_summary(env: MultiRobotEnv) -> None:
+    log = Log()
+    rollout = Rollout(env, Policy(None, np.random.default_rng(0)), [log], codec="zstd")
+    episode = None
+    while episode is None:
+        episode = rollout.step(0.5)
+    assert len(log.starts) == 1 and log.ends == [episode]
+    assert episode.steps == len(log.steps) <= WORLD.max_steps and episode.robots == 2
+    assert [s.env_steps for s in log.steps] == list(range(1, episode.steps + 1))
+    for step in log.steps:
+        assert [r.robot for r in step.robots] == [0, 1]
+        for r, agent in zip(step.robots, env.possible_agents, strict=True):
+            assert isinstance(r, RobotStep) and 0 <= r.action < 3
+            assert np.array_equal(decompress(r.top, codec="zstd"), step.obs[agent]["top"])
+            assert np.array_equal(decompress(r.fpv, codec="zstd"), step.obs[agent]["fpv"])
+    rewards = [r.reward for s in log.steps for r in s.robots]
+    assert episode.score == pytest.approx(sum(rewards))
+    last = log.steps[-1].robots
+    assert all(r.ends_episode for r in last)
+    assert not any(r.ends_episode for s in log.steps[:-1] for r in s.robots)
+    _, fpv = log.starts[0].frames[1]
+    assert np.array_equal(decompress(fpv, codec="zstd"), log.starts[0].obs["robot_1"]["fpv"])
+    assert not env.agents, "nothing is reset after the episode ends"
+    rollout.step(0.5)
+    assert len(log.starts) == 2 and log.starts[1].episode == 1
+    assert log.starts[1].env_steps == episode.steps
+
+
+def test_without_a_codec_no_frames_are_compressed(env: MultiRobotEnv) -> None:
+    log = Log()
+    rollout = Rollout(env, Policy(None, np.random.default_rng(0)), [log])
+    rollout.step(1.0)
+    assert log.starts[0].frames == [] and log.steps[0].robots == []
+
+
+def test_the_same_seeds_give_the_same_episodes(env: MultiRobotEnv) -> None:
+    def play(seed: int) -> list[list[float]]:
+        log = Log()
+        rollout = Rollout(
+            env, Policy(None, np.random.default_rng(seed)), [log], "zstd",
+            seed_of=lambda k: 100 + k,
+        )  # fmt: skip
+        for _ in range(30):
+            rollout.step(1.0)
+        return [[r.action + 10 * r.reward for r in s.robots] for s in log.steps]
+
+    assert play(1) == play(1)
+    assert play(1) != play(2)
+
+
+def test_the_policy_is_greedy_at_zero_and_uniform_without_a_network() -> None:
+    rng = np.random.default_rng(0)
+    net = build_network("tfdueling").eval()
+    policy = Policy(net, rng)
+    stacks = np.random.default_rng(1).integers(0, 255, (5, 4, 64, 64), dtype=np.uint8)
+    q = policy.q_values(stacks, stacks)
+    with torch.no_grad():
+        direct = net(net.prepare(torch.from_numpy(stacks)), net.prepare(torch.from_numpy(stacks)))
+    assert q.shape == (5, 3) and np.allclose(q, direct.numpy(), atol=1e-6)
+
+    class Stacks:
+        def batch(self) -> tuple[np.ndarray, np.ndarray]:
+            return stacks, stacks
+
+    assert policy.act(Stacks(), 0.0).tolist() == np.argmax(q, axis=1).tolist()  # type: ignore[arg-type]
+    uniform = Policy(None, np.random.default_rng(0))
+    draws = np.concatenate([uniform.act(Stacks(), 0.0) for _ in range(200)])  # type: ignore[arg-type]
+    assert set(np.bincount(draws, minlength=3).tolist()) != {0} and len(set(draws.tolist())) == 3
