@@ -9,6 +9,10 @@
   tensors, alternating one update at a time.
 - Weights: a full-size network published on ``tfd/<run>/weights`` until every actor's status
   reports it applied (the status is polled every few milliseconds).
+- Fresh experience under back-pressure (--lag-seconds each; 0 skips it): a real replay with the
+  rate limiter on, a real learner and 1, then 2 actors, each for a fixed wall time: the
+  learner's policy lag, each actor's resends, duplicates, drops and time held back, the
+  replay's duplicates. Targets: p95 lag <= 3 versions and <= 10 s, no resends, no duplicates.
 """
 
 from __future__ import annotations
@@ -19,13 +23,13 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 import zenoh
 
-from bench import harness
+from bench import e2e_lag, harness
 from bench.learner_bench import resident_batch
 from common.bus import Prefetcher, ReplayClient
 from common.cliargs import add_config_args, config_flags, resolve
@@ -52,9 +56,12 @@ class E2EBench:
     weights_bytes: int
     # the actor's forward alone, one thread, per robot: setting -> {batch: ms per sample}
     policy_ms_per_sample: dict[str, dict[str, float]]
+    lag: dict[str, e2e_lag.LagRun] = field(default_factory=dict)  # "1" / "2" actors; {}: skipped
 
     def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        out = asdict(self)
+        out["lag"] = {n: r.as_dict() for n, r in self.lag.items()}
+        return out
 
 
 def _common(root: str, port: int) -> list[str]:
@@ -133,7 +140,9 @@ def say(msg: str) -> None:
     print(f"bench e2e: {msg}", file=sys.stderr, flush=True)
 
 
-def measure(config: Config, config_args: list[str], steps: int, updates: int) -> E2EBench:
+def measure(
+    config: Config, config_args: list[str], steps: int, updates: int, lag_seconds: float = 0.0
+) -> E2EBench:
     root = tempfile.mkdtemp(prefix="tfd-bench-e2e-")
     port = harness.free_port()
     say(f"bare simulator loop, {steps} steps")
@@ -161,10 +170,11 @@ def measure(config: Config, config_args: list[str], steps: int, updates: int) ->
             weights_ms, size = _weights_latency(s, keys, config, config_args, root, port)
     finally:
         harness.stop(replay)
+    lag = e2e_lag.measure(config_args, lag_seconds) if lag_seconds > 0 else {}
     return E2EBench(
         bare, rates, {k: min(v) / bare for k, v in rates.items()}, step_ms,
         step_ms["env"] / (step_ms["env"] + step_ms["policy"]),
-        updates / fed_s, updates / bare_s, bare_s / fed_s, weights_ms, size, forward,
+        updates / fed_s, updates / bare_s, bare_s / fed_s, weights_ms, size, forward, lag,
     )  # fmt: skip
 
 
@@ -282,17 +292,23 @@ def format_report(r: E2EBench) -> str:
         f"weights ({r.weights_bytes / 1e6:.1f} MB) publish -> applied by both actors: {ms} ms "
         "(target <= 100)"
     )
+    lines += e2e_lag.format_lines(r.lag)
     return "\n".join(lines)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=300, help="env steps per actor (300)")
     parser.add_argument("--updates", type=int, default=30, help="learner updates of each kind (30)")
+    parser.add_argument(
+        "--lag-seconds", type=float, default=60.0, metavar="S",
+        help="wall time of each fresh-experience configuration (1 and 2 actors under the rate "
+        "limiter); 0 skips that phase (default 60)",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_config_args(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    result = measure(resolve(args), config_flags(args), args.steps, args.updates)
+    result = measure(resolve(args), config_flags(args), args.steps, args.updates, args.lag_seconds)
     print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
     return 0

@@ -1,93 +1,250 @@
 """``tfd bench learn``: evidence that the system learns. Train a preset (``smoke`` unless
---preset/--config say otherwise) on this machine for a fixed wall-clock budget with the local
-trainer, then run the test protocol (--episodes, at exploration.eval_epsilon unless --epsilon) for
-the trained network and for the uniform-random policy on the same start poses. Target: greedy
-successes >= 3x random's and >= 20 %.
+--preset/--config say otherwise) with the local trainer for a budget of environment steps
+(--steps) or of wall-clock time (--seconds; with neither, 1500 s), then run the test protocol
+(--episodes, at exploration.eval_epsilon unless --epsilon) for the trained network and for the
+uniform-random policy on the same start poses. Target: greedy successes >= 3x random's and
+>= 20 %.
+
+With --services (which needs --steps) the same experiment also runs through the real services,
+``tfd up --actors 1`` without the viewer, for the same number of environment steps, and the two
+are reported side by side: test successes, updates and wall time, the training curves overlaid in
+one PNG (--out), the learner's policy lag and the delivery figures of the actor and the replay.
+Target: the services' greedy successes within 1.5x of the local trainer's (ratio >= 1 / 1.5),
+each >= 3x random's and >= 20 %. --no-local skips the local trainer.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bench import learn_services
+from bench.learn_curves import TrainingCurve, plot_curves
 from common import config as cfgmod
 from common.cliargs import add_config_args
 from common.config import Config
-from services.evaluate import EvalResult, evaluate
-from services.local import Trainer
+from common.model import QNetwork
+from common.run_record import RunPaths
+from services.evaluate import EvalResult, evaluate, load_policy
+
+DEFAULT_SECONDS = 1500.0  # the budget when neither --steps nor --seconds is given
+RANDOM_FACTOR = 3.0  # greedy successes >= 3x random's ...
+MIN_RATE = 0.2  # ... and >= 20 % of the test episodes
+SERVICES_WITHIN = 1.5  # the services' greedy successes within 1.5x of the local trainer's
+
+
+@dataclass(frozen=True)
+class TrainedRun:
+    """One way of training the network: what it spent, its test result, its curve."""
+
+    train_seconds: float
+    env_steps: int
+    updates: int
+    greedy: EvalResult
+    curve: TrainingCurve
+    figures: dict[str, Any] = field(default_factory=dict)  # the services': lag, delivery
+
+    @property
+    def updates_per_s(self) -> float:
+        return self.updates / max(self.train_seconds, 1e-9)
+
+    def meets(self, random: EvalResult) -> bool:
+        """Greedy successes >= 3x random's and >= 20 % of the test episodes."""
+        g = self.greedy.successes
+        return g >= RANDOM_FACTOR * random.successes and g >= MIN_RATE * self.greedy.episodes
+
+    def as_dict(self, random: EvalResult) -> dict[str, Any]:
+        return {
+            "train_seconds": round(self.train_seconds, 1), "env_steps": self.env_steps,
+            "updates": self.updates, "updates_per_s": round(self.updates_per_s, 3),
+            "episodes": self.curve.episodes, "greedy": self.greedy.as_dict(),
+            "ratio": ratio(self.greedy.successes, random.successes),
+            "meets_target": self.meets(random), "curve": self.curve.points(),
+            **{k: None if isinstance(v, float) and math.isnan(v) else v  # JSON: null, not NaN
+               for k, v in self.figures.items()},
+        }  # fmt: skip
 
 
 @dataclass(frozen=True)
 class LearnBench:
-    train_seconds: float
-    env_steps: int
-    updates: int
-    episodes: int
-    greedy: EvalResult
+    steps: int | None  # the env-step budget of each run
+    seconds: float | None  # the wall-clock cap of each run
     random: EvalResult
-    curve: list[tuple[float, int, int]]  # (time s, global step, successes in the last 100)
+    runs: dict[str, TrainedRun]  # "local", "services"
+    curves_png: str | None = None
+
+    def services_vs_local(self) -> float | None:
+        if "local" not in self.runs or "services" not in self.runs:
+            return None
+        return ratio(self.runs["services"].greedy.successes, self.runs["local"].greedy.successes)
 
     def as_dict(self) -> dict[str, Any]:
-        g, r = self.greedy.successes, self.random.successes
         return {
-            "train_seconds": round(self.train_seconds, 1),
-            "env_steps": self.env_steps,
-            "updates": self.updates,
-            "episodes": self.episodes,
-            "greedy": self.greedy.as_dict(),
-            "random": self.random.as_dict(),
-            "ratio": g / r if r else (float("inf") if g else 0.0),
-            "curve": self.curve,
-        }
+            "steps": self.steps, "seconds": self.seconds, "random": self.random.as_dict(),
+            "runs": {name: r.as_dict(self.random) for name, r in self.runs.items()},
+            "services_vs_local": self.services_vs_local(), "curves_png": self.curves_png,
+        }  # fmt: skip
 
 
-def learning_curve(episodes_file: Path, points: int = 30) -> list[tuple[float, int, int]]:
-    """Successes among the last 100 training episodes, at about ``points`` moments of the run."""
-    rows = [json.loads(line) for line in episodes_file.read_text().splitlines() if line.strip()]
-    if not rows:
-        return []
-    curve = []
-    every = max(1, len(rows) // points)
-    for k in range(every - 1, len(rows), every):
-        window = rows[max(0, k - 99) : k + 1]
-        curve.append((rows[k]["time"], rows[k]["global_step"], sum(r["success"] for r in window)))
-    return curve
+def ratio(a: float, b: float) -> float:
+    return a / b if b else (float("inf") if a else 0.0)
 
 
-def measure(config: Config, seconds: float, episodes: int, eps: float) -> LearnBench:
+def say(msg: str) -> None:
+    print(f"bench learn: {msg}", file=sys.stderr, flush=True)
+
+
+@dataclass(frozen=True)
+class Budget:
+    """What each training run may spend: env steps, wall-clock seconds (None: no limit)."""
+
+    steps: int | None
+    seconds: float | None
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """The test: ``episodes`` episodes from the fixed start poses at ``epsilon``."""
+
+    episodes: int
+    epsilon: float
+
+    def test(self, net: QNetwork | None, config: Config) -> EvalResult:
+        """``net=None``: the uniform-random policy (epsilon 1)."""
+        eps = self.epsilon if net is not None else 1.0
+        return evaluate(net, config.world, config.reward, self.episodes, eps)
+
+
+def train_local(config: Config, budget: Budget, protocol: Protocol) -> TrainedRun:
+    """The local trainer from scratch for the budget, then its online network tested."""
+    from services.local import Trainer
+
     trainer = Trainer(config, fresh=True)
-    counters = trainer.run(max_seconds=seconds)
-    print(f"bench learn: trained {counters.elapsed_s:.0f}s; evaluating", file=sys.stderr)
-    net = trainer.learner.online.eval()
-    greedy = evaluate(net, config.world, config.reward, episodes, eps)
-    random = evaluate(None, config.world, config.reward, episodes, 1.0)
-    return LearnBench(
-        counters.elapsed_s, counters.global_step, trainer.learner.updates, counters.episodes,
-        greedy, random, learning_curve(trainer.record.paths.episodes),
-    )  # fmt: skip
+    counters = trainer.run(max_env_steps=budget.steps, max_seconds=budget.seconds)
+    say(f"local: {counters.global_step} env steps in {counters.elapsed_s:.0f} s; testing")
+    greedy = protocol.test(trainer.learner.online.eval(), config)
+    curve = TrainingCurve.read(trainer.record.paths.episodes)
+    return TrainedRun(
+        counters.elapsed_s, counters.global_step, trainer.learner.updates, greedy, curve
+    )
+
+
+def train_services(flags: list[str], root: Path, budget: Budget, protocol: Protocol) -> TrainedRun:
+    """The same experiment through ``tfd up``, then its learner's checkpoint tested."""
+    run = learn_services.train(flags, root, budget.steps, budget.seconds)
+    say(f"services: {run.env_steps} env steps in {run.train_seconds:.0f} s; testing")
+    net, saved = load_policy(run.paths.checkpoint)
+    greedy = protocol.test(net, saved)
+    curve = TrainingCurve.read(run.paths.episodes)
+    return TrainedRun(run.train_seconds, run.env_steps, run.updates, greedy, curve, run.figures())
+
+
+def measure(
+    config: Config,
+    flags: list[str],
+    budget: Budget,
+    protocol: Protocol,
+    sides: tuple[str, ...] = ("local",),
+    png: Path | None = None,
+) -> LearnBench:
+    """Train and test each of ``sides`` ("local", "services"; ``flags`` are the configuration
+    flags the services start with), test the random policy, and overlay the curves in ``png``."""
+    runs: dict[str, TrainedRun] = {}
+    if "local" in sides:
+        runs["local"] = train_local(config, budget, protocol)
+    if "services" in sides:
+        runs["services"] = train_services(flags, Path(config.run.root_dir), budget, protocol)
+    say("testing the uniform-random policy")
+    random = protocol.test(None, config)
+    if png is not None:
+        curves = {LABELS[name]: r.curve for name, r in runs.items()}
+        plot_curves(curves, png, f"{config.run.name}: {_budget_text(budget)}")
+    return LearnBench(budget.steps, budget.seconds, random, runs, str(png) if png else None)
+
+
+LABELS = {"local": "local trainer", "services": "services (tfd up, 1 actor)"}
+
+
+def _budget_text(budget: Budget) -> str:
+    steps = f"{budget.steps} env steps" if budget.steps is not None else "no env-step limit"
+    cap = f"at most {budget.seconds:g} s" if budget.seconds is not None else "no time cap"
+    return f"{steps}, {cap}"
+
+
+def _num(x: float, digits: int = 1) -> str:
+    return "n/a" if math.isnan(x) else f"{x:.{digits}f}"  # NaN: not measured
+
+
+def _run_lines(name: str, r: TrainedRun, random: EvalResult) -> list[str]:
+    g = r.greedy
+    lines = [
+        f"{LABELS[name]}: {r.env_steps} env steps, {r.updates} updates in {r.train_seconds:.1f} s "
+        f"({r.updates_per_s:.2f} updates/s on this host), {r.curve.episodes} training episodes",
+        "  learning curve (time s, env step, successes in the last 100 training episodes):",
+        *(f"    {t:8.0f} {s:8d} {n:4d}" for t, s, n in r.curve.points()),
+        f"  test, {g.episodes} episodes: greedy {g.successes} successes "
+        f"({100 * g.successes / max(g.episodes, 1):.0f} %), ratio to random "
+        f"{ratio(g.successes, random.successes):.2f} (target >= {RANDOM_FACTOR:g} and "
+        f">= {100 * MIN_RATE:.0f} %: {'met' if r.meets(random) else 'missed'})",
+    ]
+    f = r.figures
+    if f:
+        lines.append(
+            f"  policy lag at the learner: p95 {_num(f['lag_versions_p95'])} versions, "
+            f"{_num(f['lag_s_p95'])} s (mean {_num(f['lag_versions_mean'])} versions, "
+            f"{_num(f['lag_s_mean'])} s)"
+        )
+        lines.append(
+            f"  delivery: actor resends {f['actor_resends']}, duplicates "
+            f"{f['actor_duplicates']}, dropped {f['actor_dropped']}; replay duplicates "
+            f"{f['replay_duplicates']}"
+        )
+    return lines
 
 
 def format_report(result: LearnBench) -> str:
-    d = result.as_dict()
-    lines = [
-        f"trained {d['train_seconds']}s: {d['env_steps']} env steps, {d['updates']} updates, "
-        f"{d['episodes']} episodes",
-        "learning curve (time s, env step, successes in the last 100 training episodes):",
-    ]
-    lines += [f"  {t:8.0f} {s:8d} {n:4d}" for t, s, n in result.curve]
-    lines.append(
-        f"test, {result.greedy.episodes} episodes: greedy {result.greedy.successes} successes, "
-        f"random {result.random.successes}; ratio {d['ratio']:.2f} (target >= 3 and >= 20 %)"
-    )
+    r = result.random
+    lines = [f"budget of each training run: {_budget_text(Budget(result.steps, result.seconds))}"]
+    for name, run in result.runs.items():
+        lines += _run_lines(name, run, r)
+    lines.append(f"uniform-random policy: {r.successes} successes in {r.episodes} test episodes")
+    versus = result.services_vs_local()
+    if versus is not None:
+        met = versus >= 1 / SERVICES_WITHIN
+        lines.append(
+            f"services / local greedy successes: {versus:.2f} (target >= {1 / SERVICES_WITHIN:.2f}"
+            f", within {SERVICES_WITHIN:g}x: {'met' if met else 'missed'})"
+        )
+    if result.curves_png:
+        lines.append(f"training curves: {result.curves_png}")
     return "\n".join(lines)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seconds", type=float, default=1500.0, help="training budget (1500)")
+    parser.add_argument("--steps", type=int, metavar="N", help="env steps of each training run")
+    parser.add_argument(
+        "--seconds", type=float, metavar="S",
+        help=f"wall-clock cap of each training run (default: none with --steps, otherwise "
+        f"{DEFAULT_SECONDS:g})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--services", action="store_true",
+        help="also train through the real services (tfd up, 1 actor, no viewer) for the same "
+        "--steps, and compare",
+    )  # fmt: skip
+    parser.add_argument(
+        "--no-local", action="store_true", help="with --services: skip the local trainer"
+    )
+    parser.add_argument(
+        "--out", type=Path, metavar="FILE.png",
+        help="the training curves overlaid (default with --services: "
+        "<run.root_dir>/bench-learn/curves.png)",
+    )  # fmt: skip
     parser.add_argument("--episodes", type=int, default=100, help="test episodes (default 100)")
     parser.add_argument(
         "--epsilon", type=float,
@@ -97,10 +254,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_args(parser)
 
 
+def config_flags(args: argparse.Namespace) -> list[str]:
+    """The configuration flags for the services: the same as the local trainer's."""
+    flags = ["--preset", args.preset] if args.preset else []
+    flags += ["--config", str(args.config)] if args.config else []
+    flags = flags or ["--preset", "smoke"]
+    for item in args.overrides:
+        flags += ["--set", item]
+    return flags
+
+
+def budget_of(args: argparse.Namespace) -> Budget:
+    """--steps, capped by --seconds; with neither, ``DEFAULT_SECONDS``."""
+    if args.steps is None and args.seconds is None:
+        return Budget(None, DEFAULT_SECONDS)
+    return Budget(args.steps, args.seconds)
+
+
 def run(args: argparse.Namespace) -> int:
+    if (args.services and args.steps is None) or (args.no_local and not args.services):
+        print("tfd bench learn: --services needs --steps N, --no-local needs --services",
+              file=sys.stderr)  # fmt: skip
+        return 2
     preset = args.preset or (None if args.config else "smoke")
     config = cfgmod.load(preset, args.config, ["run.name=bench-learn", *args.overrides])
     eps = config.exploration.eval_epsilon if args.epsilon is None else args.epsilon
-    result = measure(config, args.seconds, args.episodes, eps)
+    sides = (
+        ("services",) if args.no_local else ("local", "services") if args.services else ("local",)
+    )
+    png = args.out or (RunPaths.of(config.run).dir / "curves.png" if args.services else None)
+    result = measure(
+        config, config_flags(args), budget_of(args), Protocol(args.episodes, eps), sides, png
+    )
     print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
     return 0

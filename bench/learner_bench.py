@@ -48,6 +48,7 @@ def resident_batch(batch: int, px: int = 64, frame_stack: int = 4, seed: int = 0
         discounts=torch.full((batch,), 0.99),
         ids=torch.arange(batch),
         weights=torch.ones(batch),
+        versions=np.full(batch, -1, np.int32),
     )  # fmt: skip
 
 

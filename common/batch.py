@@ -21,7 +21,8 @@ if TYPE_CHECKING:  # torch is imported where tensors are made: the bus, the repl
 
 @dataclass(frozen=True)
 class Batch:
-    """Tensors of one update; frames stay uint8 until the network scales them."""
+    """Tensors of one update; frames stay uint8 until the network scales them. ``versions`` is
+    bookkeeping, not an input of the update: a numpy array that stays on the host."""
 
     top: torch.Tensor  # [B, 4, 64, 64] uint8, s
     fpv: torch.Tensor  # [B, 4, 64, 64] uint8, s
@@ -32,10 +33,13 @@ class Batch:
     discounts: torch.Tensor  # [B] float32: gamma ** n, or 0 after a terminal step
     ids: torch.Tensor  # [B] int64
     weights: torch.Tensor  # [B] float32, ones for uniform sampling
+    versions: npt.NDArray[np.int32]  # [B] weights version that acted in each row, -1 unknown
 
     def to(self, device: str | torch.device) -> Batch:
-        move = {k: v.to(device, non_blocking=True) for k, v in self.__dict__.items()}
-        return Batch(**move)
+        move = {
+            k: v.to(device, non_blocking=True) for k, v in self.__dict__.items() if k != "versions"
+        }
+        return Batch(**move, versions=self.versions)
 
 
 def decode_frames(blobs: list[bytes], px: int, codec: Codec) -> npt.NDArray[np.uint8]:
@@ -55,6 +59,7 @@ def to_batch(sample: Sample, gamma: float, px: int, codec: Codec) -> Batch:
     s, s_next = sample.state_index()  # [B, frame_stack] each
     rows = len(sample.ids)
     weights = sample.weights if sample.weights is not None else np.ones(rows, np.float32)
+    versions = sample.versions if sample.versions is not None else np.full(rows, -1, np.int32)
     if sample.discounts is not None:
         discounts = sample.discounts.astype(np.float32)
     else:
@@ -69,6 +74,7 @@ def to_batch(sample: Sample, gamma: float, px: int, codec: Codec) -> Batch:
         discounts=torch.from_numpy(discounts),
         ids=torch.from_numpy(sample.ids.astype(np.int64)),
         weights=torch.from_numpy(weights.astype(np.float32)),
+        versions=versions.astype(np.int32),
     )
 
 

@@ -33,6 +33,7 @@ from common.wire import (
     ReplayStatus,
     Sample,
     SampleRequest,
+    Throttled,
     WireError,
     encode,
 )
@@ -73,6 +74,15 @@ class ReplayError(RuntimeError):
         self.timed_out = timed_out
 
 
+class ThrottledError(ReplayError):
+    """The replay's rate limiter held an insert back (nothing stored): send it again after
+    ``retry_after_s``. Back-pressure, not an outage."""
+
+    def __init__(self, message: str, retry_after_s: float) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
+
+
 class ReplayClient:
     """Requests to the replay service of one run."""
 
@@ -99,6 +109,13 @@ class ReplayClient:
                     raise ReplayError(f"{key}: bad reply ({exc})") from exc
             if reply.err is not None:
                 raw = reply.err.payload.to_bytes()
+                try:
+                    held = decode_message(raw, Throttled)
+                except WireError:
+                    pass
+                else:
+                    wait = held.retry_after_ms / 1000
+                    raise ThrottledError(f"{key}: throttled, retry after {wait:g} s", wait)
                 try:
                     err = decode_message(raw, ErrorReply)
                 except WireError:  # not the replay's: Zenoh's own, a timeout

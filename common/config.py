@@ -222,17 +222,23 @@ class ReplayConfig(Section):
     priority_eps: float = knob(1e-3, "Prioritised replay: added to |TD error|.")
     samples_per_insert: float = knob(
         0.0,
-        "Rate limiter target of sampled per inserted transitions; 0 means batch_size / "
-        "num_robots (one update per environment step, Algorithm 1); negative turns it off.",
+        "Rate limiter target of sampled per inserted transitions; 0 means batch_size x "
+        "updates_per_env_step / num_robots (the local trainer's ratio; Algorithm 1 makes one "
+        "update per environment step); negative turns it off.",
     )
     rate_error_buffer: float = knob(
         3200.0, "Rate limiter tolerance, in sampled transitions either side of the target."
     )
     snapshot_interval_s: float = knob(300.0, "Seconds between snapshots (and one on SIGTERM).")
     stats_interval_s: float = knob(2.0, "Seconds between published stats.")
+    throttle_reply_s: float = knob(
+        0.25, "Longest an insert waits for the rate limiter before the replay answers "
+        "'throttled, retry after t' (never silence: the actor must not mistake it for an outage).",
+    )  # fmt: skip
 
     def validate(self) -> None:
         self._require(self.capacity_transitions > 0, "capacity_transitions", "> 0")
+        self._require(self.throttle_reply_s >= 0, "throttle_reply_s", ">= 0")
         self._require(self.rate_error_buffer > 0, "rate_error_buffer", "> 0")
         self._require(self.snapshot_interval_s > 0, "snapshot_interval_s", "> 0")
         self._require(self.stats_interval_s > 0, "stats_interval_s", "> 0")
@@ -319,8 +325,16 @@ class ActorConfig(Section):
     section_name = "actor"
     actors: int = knob(1, "Actors in the run (for the Ape-X epsilon ladder).")
     chunk_steps: int = knob(32, "Steps of one robot per experience chunk sent to the replay.")
-    resend_buffer_chunks: int = knob(
-        256, "Unacknowledged chunks kept for resending; when full the actor waits."
+    max_inflight_chunks: int = knob(
+        4, "Chunks an actor may run ahead of what the replay has accepted: under back-pressure "
+        "it waits for the rate limiter, so experience reaches the replay fresh.",
+    )  # fmt: skip
+    outage_buffer_chunks: int = knob(
+        256, "Chunks kept for resending while the replay does not answer; past this the oldest "
+        "unsent ones are dropped (counted).",
+    )  # fmt: skip
+    outage_buffer_s: float = knob(
+        120.0, "Age past which unsent chunks are dropped while the replay does not answer."
     )
     retry_s: float = knob(1.0, "Wait before resending after the replay did not answer.")
     torch_threads: int = knob(1, "Torch threads of the actor's policy (one core per actor).")
@@ -334,7 +348,9 @@ class ActorConfig(Section):
     def validate(self) -> None:
         self._require(self.actors >= 1, "actors", ">= 1")
         self._require(self.chunk_steps >= 1, "chunk_steps", ">= 1")
-        self._require(self.resend_buffer_chunks >= 1, "resend_buffer_chunks", ">= 1")
+        self._require(self.max_inflight_chunks >= 1, "max_inflight_chunks", ">= 1")
+        self._require(self.outage_buffer_chunks >= 1, "outage_buffer_chunks", ">= 1")
+        self._require(self.outage_buffer_s > 0, "outage_buffer_s", "> 0")
         self._require(self.retry_s > 0, "retry_s", "> 0")
         self._require(self.torch_threads >= 1, "torch_threads", ">= 1")
         self._require(self.drain_s >= 0, "drain_s", ">= 0")
@@ -518,6 +534,14 @@ def from_layers(layers: Sequence[tuple[str, Mapping[str, Any]]]) -> Config:
 
 def _check_across(config: Config, sources: dict[str, str]) -> None:
     """Rules that tie keys of different sections together."""
+    if config.replay.throttle_reply_s * 2 > config.network.timeout_s:
+        key = "replay.throttle_reply_s"
+        where = sources.get(key) or sources.get("network.timeout_s") or "config"
+        raise ConfigError(
+            f"{where}: {key} must be at most half of network.timeout_s "
+            f"({config.network.timeout_s:g} s), got {config.replay.throttle_reply_s:g}",
+            key,
+        )
     rows = config.learner.batch_size * config.learner.batches_per_request
     if config.replay.samples_per_insert >= 0 and config.replay.rate_error_buffer < 2 * rows:
         key = "replay.rate_error_buffer"

@@ -77,7 +77,12 @@ class EpisodeRow:
 
 @dataclass(frozen=True)
 class LearnerRow:
-    """The mean of the last updates' figures, every so many updates."""
+    """The mean of the last updates' figures, every so many updates.
+
+    The learner service also writes the policy lag of the rows it trained in those updates (only
+    rows whose acting weights version is known): ``lag_versions_*``, its version minus the
+    row's, and ``lag_s_*``, seconds from the publication of the row's version to its training
+    (rows of versions it published itself)."""
 
     update: int
     loss: float
@@ -86,6 +91,12 @@ class LearnerRow:
     global_step: int | None = None  # the local trainer's env steps
     weights_version: int | None = None  # the learner service's
     time: float | None = None
+    lag_versions_mean: float | None = None
+    lag_versions_p50: float | None = None
+    lag_versions_p95: float | None = None
+    lag_s_mean: float | None = None
+    lag_s_p50: float | None = None
+    lag_s_p95: float | None = None
 
 
 def _line(row: EpisodeRow | LearnerRow) -> str:

@@ -32,8 +32,10 @@ import numpy.typing as npt
 from common.config import MAX_ROBOTS
 from common.framestack import FRAME_STACK
 
-SCHEMA_VERSION = 3  # 2: poses carry movers and targets; frames for the viewer
+SCHEMA_VERSION = 4  # 2: poses carry movers and targets; frames for the viewer
 # 3: typed status messages per service (ReplayStatus, ...) instead of Stats
+# 4: chunks carry their acting weights version and a final flag; the Throttled reply
+#    also: samples carry each row's acting weights version; the learner status, its lag
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_FRAME_BYTES = 64 * 1024
 MAX_SAMPLE_ROWS = 4096
@@ -110,6 +112,8 @@ class Chunk:
     rewards: npt.NDArray[np.float32]  # [K]
     terminal: npt.NDArray[np.bool_]  # [K], only the last may be true
     truncated: bool = False  # the episode ends after the last step, bootstrapping
+    weights_version: int = -1  # the weights in force when the chunk was cut (-1: none yet)
+    final: bool = False  # sent while the actor stops: admitted past the rate limiter
 
     @property
     def context(self) -> int:
@@ -130,6 +134,16 @@ class Ack:
     seq: int
     stored: int  # transitions stored by this insert; 0 for a duplicate
     duplicate: bool = False
+
+
+@dataclass(frozen=True)
+class Throttled:
+    """The replay's answer to an insert the rate limiter holds back: nothing was stored; send the
+    same chunk again after ``retry_after_ms`` (back-pressure, not an outage)."""
+
+    actor: int
+    seq: int
+    retry_after_ms: int
 
 
 @dataclass(frozen=True)
@@ -155,6 +169,7 @@ class Sample:
     weights: npt.NDArray[np.float32] | None = None  # [B] importance weights (prioritised replay)
     next_index: npt.NDArray[np.int64] | None = None  # [B, frame_stack] s' of an n-step sample
     discounts: npt.NDArray[np.float32] | None = None  # [B] gamma**m or 0, for n-step samples
+    versions: npt.NDArray[np.int32] | None = None  # [B] weights version that acted, -1 unknown
 
     def state_index(self) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
         """Frame indices of ``s`` and ``s'``, ``[B, frame_stack]`` each."""
@@ -192,7 +207,12 @@ class ReplayStatus:
 
 @dataclass(frozen=True)
 class LearnerStatus:
-    """The learner's figures; ``loss`` and ``mean_q`` are those of the latest update."""
+    """The learner's figures; ``loss`` and ``mean_q`` are those of the latest update.
+
+    The policy lag is that of the rows trained in the latest logging window that had any with a
+    known acting version (NaN until then): in versions, the learner's version minus the row's;
+    in seconds, from the publication of the row's version to its training (only versions this
+    process published)."""
 
     service: ClassVar[str] = "learner"
     updates: int
@@ -201,6 +221,10 @@ class LearnerStatus:
     episodes: int  # finished episodes recorded in the run
     loss: float
     mean_q: float
+    lag_versions_mean: float = math.nan
+    lag_versions_p95: float = math.nan
+    lag_s_mean: float = math.nan
+    lag_s_p95: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -216,8 +240,13 @@ class ActorStatus:
     steps_per_s: float  # since stepping began
     chunks_sent: int  # acknowledged by the replay
     buffered: int  # chunks in the outbox, not yet acknowledged
-    resends: int
-    waited_full_s: float  # time stepping waited for a full outbox, in total
+    resends: int  # sends after the replay did not answer
+    state: str  # the sender's: "ok", "throttled" (back-pressure) or "outage" (no answer)
+    waited_s: float  # the step loop blocked on back-pressure, in total
+    throttled_s: float  # the sender held back by the replay's rate limiter, in total
+    outage_s: float  # the sender without answers from the replay, in total
+    dropped: int  # unsent chunks dropped from a full outage buffer
+    duplicates: int  # acknowledged as already stored (resends whose first ack was lost)
     policy_ms_per_step: float
     env_ms_per_step: float
 
@@ -294,6 +323,7 @@ class ErrorReply:
 Message = (
     Chunk
     | Ack
+    | Throttled
     | SampleRequest
     | Sample
     | Priorities
@@ -310,6 +340,7 @@ Message = (
 KIND_OF: dict[type[Any], str] = {
     Chunk: "chunk",
     Ack: "ack",
+    Throttled: "throttled",
     SampleRequest: "sample_request",
     Sample: "sample",
     Priorities: "priorities",
@@ -341,14 +372,16 @@ def encode(msg: Message) -> bytes:
             "first_step": msg.first_step, "top": msg.top, "fpv": msg.fpv,
             "actions": _array(msg.actions), "rewards": _array(msg.rewards),
             "terminal": _array(msg.terminal), "truncated": msg.truncated,
+            "weights_version": msg.weights_version, "final": msg.final,
         }  # fmt: skip
     elif isinstance(msg, Sample):
         weights = msg.weights if msg.weights is not None else np.ones(len(msg.ids), np.float32)
+        versions = msg.versions if msg.versions is not None else np.full(len(msg.ids), -1)
         body |= {
             "ids": _array(msg.ids), "actions": _array(msg.actions.astype(np.uint8)),
             "rewards": _array(msg.rewards), "terminal": _array(msg.terminal),
             "index": _array(msg.index.astype(np.int32)), "top": msg.top, "fpv": msg.fpv,
-            "weights": _array(weights),
+            "weights": _array(weights), "versions": _array(versions.astype(np.int32)),
         }  # fmt: skip
         if msg.next_index is not None and msg.discounts is not None:
             body["next_index"] = _array(msg.next_index.astype(np.int32))
@@ -467,7 +500,8 @@ def _chunk(r: _Reader) -> Chunk:
         episode=r.integer("episode"),
         first_step=first_step, top=r.blobs("top"), fpv=r.blobs("fpv"), actions=actions,
         rewards=r.array("rewards", "<f4", (steps,)), terminal=r.array("terminal", "|b1", (steps,)),
-        truncated=r.boolean("truncated"),
+        truncated=r.boolean("truncated"), weights_version=r.integer("weights_version", -1),
+        final=r.boolean("final"),
     )  # fmt: skip
     frames = chunk.context + steps
     if len(chunk.top) != frames or len(chunk.fpv) != frames:
@@ -495,11 +529,14 @@ def _sample(r: _Reader) -> Sample:
     every = index if next_index is None else np.concatenate([index, next_index], axis=1)
     if len(top) != len(fpv) or (rows and (every.min() < 0 or every.max() >= len(top))):
         raise WireError("shape", "sample: frame index out of range of the frames sent")
+    versions = r.array("versions", "<i4", (rows,))
+    if rows and versions.min() < -1:
+        raise WireError("field", "sample.versions: a weights version is >= -1 (-1: unknown)")
     return Sample(
         ids=ids, actions=r.array("actions", "u1", (rows,)).astype(np.int64),
         rewards=r.array("rewards", "<f4", (rows,)), terminal=r.array("terminal", "|b1", (rows,)),
         index=index, top=top, fpv=fpv, weights=r.array("weights", "<f4", (rows,)),
-        next_index=next_index, discounts=discounts,
+        next_index=next_index, discounts=discounts, versions=versions,
     )  # fmt: skip
 
 
@@ -565,7 +602,20 @@ def _learner_status(r: _Reader) -> LearnerStatus:
         updates=r.integer("updates"), weights_version=r.integer("weights_version"),
         updates_per_s=r.number("updates_per_s"), episodes=r.integer("episodes"),
         loss=r.number("loss"), mean_q=r.number("mean_q"),
+        lag_versions_mean=r.number("lag_versions_mean"),
+        lag_versions_p95=r.number("lag_versions_p95"),
+        lag_s_mean=r.number("lag_s_mean"), lag_s_p95=r.number("lag_s_p95"),
     )  # fmt: skip
+
+
+SENDER_STATES = ("ok", "throttled", "outage")
+
+
+def _sender_state(r: _Reader) -> str:
+    state = r.text("state")
+    if state not in SENDER_STATES:
+        raise WireError("field", f"actor_status.state: {state!r} is not one of {SENDER_STATES}")
+    return state
 
 
 def _actor_status(r: _Reader) -> ActorStatus:
@@ -573,8 +623,10 @@ def _actor_status(r: _Reader) -> ActorStatus:
         actor=r.integer("actor"), env_steps=r.integer("env_steps"),
         episodes=r.integer("episodes"), weights_version=r.integer("weights_version", minimum=-1),
         steps_per_s=r.number("steps_per_s"), chunks_sent=r.integer("chunks_sent"),
-        buffered=r.integer("buffered"), resends=r.integer("resends"),
-        waited_full_s=r.number("waited_full_s"),
+        buffered=r.integer("buffered"), resends=r.integer("resends"), state=_sender_state(r),
+        waited_s=r.number("waited_s"), throttled_s=r.number("throttled_s"),
+        outage_s=r.number("outage_s"), dropped=r.integer("dropped"),
+        duplicates=r.integer("duplicates"),
         policy_ms_per_step=r.number("policy_ms_per_step"),
         env_ms_per_step=r.number("env_ms_per_step"),
     )  # fmt: skip
@@ -586,6 +638,9 @@ _PARSERS: dict[str, Callable[[_Reader], Message]] = {
     "priorities": _priorities,
     "ack": lambda r: Ack(
         r.integer("actor"), r.integer("seq"), r.integer("stored"), r.boolean("duplicate")
+    ),
+    "throttled": lambda r: Throttled(
+        r.integer("actor"), r.integer("seq"), r.integer("retry_after_ms")
     ),
     "sample_request": _sample_request,
     "replay_status": _replay_status,

@@ -10,6 +10,7 @@ restarted. ``--role actors --connect tcp/HOST:7447`` runs only actors, for a sec
 from __future__ import annotations
 
 import json
+import math
 import os
 import shlex
 import signal
@@ -202,7 +203,20 @@ def figures(msg: Status) -> dict[str, Any]:
     fields = asdict(msg)
     fields.pop("rejections", None)
     named = {"id" if k == "actor" else k: v for k, v in fields.items()}
-    return {k: int(v) if float(v).is_integer() else v for k, v in named.items()}
+    return {
+        k: int(v) if isinstance(v, int | float) and float(v).is_integer() else v
+        for k, v in named.items()
+    }
+
+
+def policy_lag(learner: dict[str, Any]) -> str:
+    """The learner's p95 policy lag, in versions and seconds, as ``tfd status`` shows it."""
+    versions = float(learner.get("lag_versions_p95", math.nan))
+    seconds = float(learner.get("lag_s_p95", math.nan))
+    if not math.isfinite(versions):
+        return "policy lag not measured yet"
+    timed = f", {seconds:.1f} s" if math.isfinite(seconds) else ""
+    return f"policy lag p95 {versions:.1f} versions{timed}"
 
 
 def format_status(s: dict[str, Any]) -> str:
@@ -212,14 +226,18 @@ def format_status(s: dict[str, Any]) -> str:
         lines.append(f"replay: size {r['size']}, inserted {r['inserted']}, sampled {r['sampled']}")
     if "learner" in s:
         ln = s["learner"]
-        lines.append(f"learner: updates {ln['updates']}, weights v{ln['weights_version']}")
+        lines.append(
+            f"learner: updates {ln['updates']}, weights v{ln['weights_version']}, {policy_lag(ln)}"
+        )
     if "viewer" in s:
         v = s["viewer"]
         lines.append(f"viewer: {v['drawn']} messages drawn, {v['dropped']} dropped")
     for a in s["actors"]:
         lines.append(
             f"actor {a['id']}: {a['env_steps']} env steps ({a['steps_per_s']:.1f}/s), "
-            f"{a['episodes']} episodes, weights v{a['weights_version']}"
+            f"{a['episodes']} episodes, weights v{a['weights_version']}; sender {a['state']}, "
+            f"{a['buffered']} buffered, waited {a['throttled_s']:.0f} s on the limiter and "
+            f"{a['outage_s']:.0f} s on outages, {a['dropped']} dropped"
         )
     return "\n".join(lines)
 

@@ -9,12 +9,25 @@ from typing import Any
 import pytest
 
 from bench.harness import tfd_argv
+from common.wire import ActorStatus
 from services.actor.env import MultiRobotEnv
 
 EnvFactory = Callable[..., MultiRobotEnv]
 
 # An arena with nothing in it but walls and targets: scenes for the rule tests are placed by hand.
 EMPTY = {"num_rock_heaps": 0, "num_plants": 0, "num_moving_obstacles": 0, "num_stains": 0}
+
+
+def actor_status(
+    actor: int, env_steps: int, episodes: int, weights_version: int, steps_per_s: float
+) -> ActorStatus:
+    """An actor's status with the given figures and quiet defaults for the rest."""
+    return ActorStatus(
+        actor=actor, env_steps=env_steps, episodes=episodes, weights_version=weights_version,
+        steps_per_s=steps_per_s, chunks_sent=6, buffered=1, resends=0, state="ok", waited_s=0.0,
+        throttled_s=0.0, outage_s=0.0, dropped=0, duplicates=0, policy_ms_per_step=1.5,
+        env_ms_per_step=4.0,
+    )  # fmt: skip
 
 
 def tfd(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:

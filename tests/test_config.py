@@ -11,7 +11,7 @@ from common import config as cfgmod
 from common.config import Config, ConfigError, WorldConfig
 
 
-def test_defaults_are_the_spec_numbers() -> None:
+def test_defaults_are_the_paper_numbers() -> None:
     c = Config()
     assert (c.world.arena_side_m, c.world.target_side_m, c.world.robot_length_m) == (10.0, 0.6, 0.5)
     assert c.world.target_radius_m + c.world.robot_radius_m == pytest.approx(0.55)
@@ -194,3 +194,6 @@ def test_cross_section_rules() -> None:
     ):
         cfgmod.load(overrides=["replay.rate_error_buffer=100"])
     assert cfgmod.load(overrides=["replay.rate_error_buffer=100", "replay.samples_per_insert=-1"])
+    with pytest.raises(ConfigError, match=r"replay.throttle_reply_s must be at most half"):
+        cfgmod.load(overrides=["replay.throttle_reply_s=6"])
+    assert cfgmod.load(overrides=["replay.throttle_reply_s=6", "network.timeout_s=12"])

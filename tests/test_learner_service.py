@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 import signal
 import subprocess
 import sys
@@ -80,6 +82,7 @@ def test_training_flows_and_a_restarted_learner_resumes(tmp_path: Path) -> None:
                 return a is not None and a.weights_version >= 2
 
             wait_for(actor_caught_up, 60, "the actor never applied the learner's weights")
+            lagged = wait_for_lag(s, keys)
             learner.send_signal(signal.SIGTERM)
             assert learner.wait(timeout=60) == 0
             assert (tmp_path / RUN / "checkpoint.safetensors").exists()
@@ -107,3 +110,36 @@ def test_training_flows_and_a_restarted_learner_resumes(tmp_path: Path) -> None:
         print(replay.log.read_text(errors="replace"))
     episodes = (tmp_path / RUN / "episodes.jsonl").read_text().splitlines()
     assert episodes, "the learner records the actors' finished episodes"
+    rows = [
+        json.loads(line) for line in (tmp_path / RUN / "learner.jsonl").read_text().splitlines()
+    ]
+    measured = [r for r in rows if "lag_versions_mean" in r]
+    timed = [r for r in measured if "lag_s_mean" in r]  # a restarted learner may lack times
+    assert measured and timed, "learner.jsonl reports the policy lag of the rows trained"
+    for row in measured:
+        assert all(math.isfinite(row[f"lag_versions_{stat}"]) for stat in STATS), row
+        assert 0 <= row["lag_versions_p50"] <= row["weights_version"], row
+    for row in timed:
+        assert all(0 <= row[f"lag_s_{stat}"] < 600 for stat in STATS), row
+    assert lagged.updates >= measured[0]["update"]  # the status shows a window of the file
+
+
+STATS = ("mean", "p50", "p95")
+
+
+def wait_for_lag(s: zenoh.Session, keys: Keys) -> LearnerStatus:
+    """The learner's status once it reports the policy lag of rows acted by its weights."""
+
+    def measured() -> LearnerStatus | None:
+        st = status_of(s, keys.status("learner"), LearnerStatus)
+        return st if st is not None and math.isfinite(st.lag_s_p95) else None
+
+    wait_for(lambda: measured() is not None, 180, "the learner never measured the policy lag")
+    st = measured()
+    assert st is not None
+    # one learner since the actor started: its rows lag by 0 or more of its own versions, and by
+    # less time than the test has run
+    assert 0 <= st.lag_versions_mean <= st.weights_version
+    assert 0 <= st.lag_versions_p95 <= st.weights_version
+    assert 0 <= st.lag_s_mean < 600 and 0 <= st.lag_s_p95 < 600
+    return st

@@ -10,7 +10,7 @@ import pytest
 
 from common.codec import compress, decompress
 from common.config import ReplayConfig
-from common.wire import Chunk
+from common.wire import Chunk, Sample
 from services.replay import snapshot
 from services.replay.sampler import (
     PrioritizedSampler,
@@ -22,7 +22,7 @@ from services.replay.sampler import (
     make_sampler,
 )
 from services.replay.snapshot import SnapshotError
-from services.replay.storage import FrameStore
+from services.replay.storage import RING_ARRAYS, FrameStore
 
 
 def blob(i: int) -> bytes:
@@ -50,6 +50,11 @@ def chunk(
         "terminal": terminal,
     }  # fmt: skip
     return Chunk(**(fields | kw))
+
+
+def versions_of(sample: Sample) -> list[int]:
+    assert sample.versions is not None, "a sample from the store carries its rows' versions"
+    return [int(v) for v in sample.versions]
 
 
 def stacks_by_id(store: FrameStore) -> dict[int, tuple[list[int], list[int]]]:
@@ -146,10 +151,26 @@ def test_uniform_sampler_and_weights() -> None:
     assert w.tolist() == pytest.approx([0.5, 1.0, 1.0])  # (4 P) ** -1 over its maximum
 
 
+def test_each_transition_keeps_its_chunks_weights_version() -> None:
+    store = FrameStore(6)
+    store.insert_chunk(chunk(0, 0, 4, weights_version=3))
+    store.insert_chunk(chunk(1, 4, 4, weights_version=5))  # wraps: ids 0 and 1 evicted
+    version_of = {int(store.ids[p]): int(store.versions[p]) for p in range(6)}
+    assert version_of == {2: 3, 3: 3, 4: 5, 5: 5, 6: 5, 7: 5}
+    assert versions_of(store.gather(np.array([1, 2, 3]))) == [5, 3, 3]  # ids 7, 2, 3
+    # an n-step row (ids 3, 4, 5) carries the version of its first transition
+    assert versions_of(store.gather_n_step(np.array([3, 4]), 3, 0.9)) == [3, 5]
+    sample, positions = draw(store, UniformSampler(), np.random.default_rng(0), 32, 1, 0.9)
+    assert versions_of(sample) == store.versions[positions].tolist()
+    store.insert_chunk(chunk(2, 8, 4))  # no weights yet: -1; evicts ids 2..5 first in, first out
+    version_of = {int(store.ids[p]): int(store.versions[p]) for p in range(6)}
+    assert version_of == {6: 5, 7: 5, 8: -1, 9: -1, 10: -1, 11: -1}
+
+
 def test_snapshot_round_trip(tmp_path: Path) -> None:
     store = FrameStore(6)
-    store.insert_chunk(chunk(0, 0, 4))
-    store.insert_chunk(chunk(1, 4, 4))  # wraps: 8 inserted, 6 kept, the episode still open
+    store.insert_chunk(chunk(0, 0, 4, weights_version=1))
+    store.insert_chunk(chunk(1, 4, 4, weights_version=2))  # wraps: 8 in, 6 kept, episode open
     path = tmp_path / "replay.snap"
     sampler = PrioritizedSampler(capacity=6, alpha=1.0, eps=0.0)
     for pos in range(6):
@@ -163,12 +184,30 @@ def test_snapshot_round_trip(tmp_path: Path) -> None:
     assert (back.size, back.inserted, back.frames_held, back.frame_bytes) == (
         store.size, store.inserted, store.frames_held, store.frame_bytes
     )  # fmt: skip
+    assert back.versions.tolist() == store.versions.tolist() == [2, 2, 1, 1, 2, 2]
     assert saved.tree is not None and saved.tree.tolist() == priorities.tolist()
     assert saved.max_priority == 6.0
     assert list(extra) == ["sampled"] and extra["sampled"].tolist() == [7]
     assert back.insert_chunk(chunk(1, 4, 4)) is None  # the duplicate filter came back too
     assert back.insert_chunk(chunk(2, 8, 1)) == [8]  # and the open stream continues
     assert stacks_by_id(back)[8] == ([5, 6, 7, 8], [6, 7, 8, 9])
+
+
+def test_a_snapshot_without_versions_restores_them_as_unknown(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    store = FrameStore(6)
+    store.insert_chunk(chunk(0, 0, 4, weights_version=9))
+    path = tmp_path / "old.snap"
+    with monkeypatch.context() as m:  # written as before the store kept versions
+        m.setattr(snapshot, "RING_ARRAYS", tuple(a for a in RING_ARRAYS if a != "versions"))
+        snapshot.write(path, store)
+    assert b'"versions"' not in path.read_bytes()
+    back, _, _ = snapshot.read(path, capacity=6)
+    assert back.versions.tolist() == [-1] * 6
+    assert stacks_by_id(back) == stacks_by_id(store)
+    assert back.insert_chunk(chunk(1, 4, 1, weights_version=10)) == [4]
+    assert back.versions.tolist() == [-1, -1, -1, -1, 10, -1]
 
 
 def test_bad_snapshots_are_clear_errors_and_kept(tmp_path: Path) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.batch import to_batch
+from common.batch import split, to_batch
 from common.codec import compress, decompress
 from common.transition import RobotStep
 from services.replay.sampler import UniformSampler, draw
@@ -131,6 +131,18 @@ def test_sample_and_decode_build_the_right_tensors() -> None:
         assert batch.rewards[row].item() == first + k
         assert batch.discounts[row].item() == pytest.approx(0.0 if k == 10 else 0.9)
     assert set(batch.ids.tolist()) <= set(range(20))
+
+
+def test_appends_leave_versions_unknown_and_batches_carry_them_on_the_host() -> None:
+    store = FrameStore(capacity=10)
+    play(store, "a", 0, 4)  # the local trainer's path: its policy is the learner itself
+    assert store.versions.tolist() == [-1] * 10
+    store.begin_episode("b", blob(50), blob(150))
+    store.append("b", step(51), version=4)
+    batch = to_batch(store.gather(np.array([4, 0])), 0.9, 64, "lz4")
+    assert isinstance(batch.versions, np.ndarray) and batch.versions.tolist() == [4, -1]
+    assert [b.versions.tolist() for b in split(batch, 1)] == [[4], [-1]]
+    assert batch.to("cpu").versions is batch.versions  # not a tensor, never moved
 
 
 def test_bad_use() -> None:

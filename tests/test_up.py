@@ -12,7 +12,8 @@ from typing import Any
 
 from bench.harness import free_port
 from common import config as cfgmod
-from services.up import status
+from common.wire import LearnerStatus
+from services.up import figures, format_status, status
 
 RUN = "up-test"
 
@@ -25,6 +26,21 @@ def wait_for(read: Any, check: Any, timeout: float, what: str) -> Any:
             return value
         time.sleep(1)
     raise TimeoutError(f"{what}: last seen {value}")
+
+
+def test_the_learner_line_of_tfd_status_shows_the_policy_lag() -> None:
+    def learner_line(msg: LearnerStatus) -> str:
+        s = {"run": "r", "alive": ["learner/0"], "learner": figures(msg), "actors": []}
+        return format_status(s).splitlines()[1]
+
+    measured = LearnerStatus(120, 4, 2.0, 3, 0.5, 1.0, 1.5, 3.0, 8.25, 12.5)
+    assert learner_line(measured) == (
+        "learner: updates 120, weights v4, policy lag p95 3.0 versions, 12.5 s"
+    )
+    untimed = LearnerStatus(120, 4, 2.0, 3, 0.5, 1.0, 1.5, 3.0)  # versions it never published
+    assert learner_line(untimed).endswith("policy lag p95 3.0 versions")
+    fresh = LearnerStatus(0, 0, 0.0, 0, 0.0, 0.0)
+    assert learner_line(fresh) == "learner: updates 0, weights v0, policy lag not measured yet"
 
 
 def test_the_whole_stack_trains_restarts_a_killed_actor_and_stops_cleanly(tmp_path: Path) -> None:

@@ -27,11 +27,11 @@ from bench.harness import free_port
 from common import config as cfgmod
 from common.bus import session_config
 from common.config import NetworkConfig
-from common.wire import ActorStatus, EpisodeEnd, LearnerStatus, Poses
+from common.wire import EpisodeEnd, LearnerStatus, Poses
 from services.actor.env import MultiRobotEnv
 from services.actor.telemetry import frames_of, poses_of
 from services.viewer.recorder import RunRecorder, mosaic
-from tests.conftest import tfd
+from tests.conftest import actor_status, tfd
 from tests.test_replay_service import RUN, Service, wait_alive
 
 Rows = dict[str, list[dict[str, Any]]]
@@ -84,8 +84,9 @@ def test_recorder_keeps_every_point_of_each_episode_however_slowly_it_draws(
             recorder.on_episode(EpisodeEnd(0, episode, 2, 0.5, episode == 1, 0, lengths[-1], step))
         env.reset(seed=99)
         recorder.on_poses(poses_of(env, 0, 3, step))  # already closed by its EpisodeEnd
-        recorder.on_status(LearnerStatus(70, 7, 2.0, 3, loss=0.25, mean_q=1.0))
-        recorder.on_status(ActorStatus(0, 500, 3, 5, 50.0, 10, 0, 0, 0.0, 1.0, 4.0))  # v5: lag 2
+        lag = {"lag_versions_p95": 3.0, "lag_s_p95": 12.5}  # the means not measured: NaN
+        recorder.on_status(LearnerStatus(70, 7, 2.0, 3, loss=0.25, mean_q=1.0, **lag))
+        recorder.on_status(actor_status(0, 500, 3, 5, 50.0))  # v5: lag 2
     finally:
         env.close()
     rec.flush(timeout_sec=10)
@@ -101,6 +102,10 @@ def test_recorder_keeps_every_point_of_each_episode_however_slowly_it_draws(
     successes = [r["Scalars:scalars"][0] for r in rows["/plots/episodes/successes_last_100"]]
     assert successes == [0.0, 1.0, 1.0]
     assert [r["Scalars:scalars"][0] for r in rows["/plots/actors/actor_0/weights_lag"]] == [2.0]
+    assert rows["/plots/actors/actor_0/throttled_s"] and rows["/plots/actors/actor_0/outage_s"]
+    for name, value in lag.items():
+        assert [r["Scalars:scalars"][0] for r in rows[f"/plots/learner/{name}"]] == [value]
+    assert "/plots/learner/lag_s_mean" not in rows  # a figure that is not finite is not drawn
 
 
 def test_an_episode_without_its_end_message_is_closed_by_the_next_one(tmp_path: Path) -> None:
@@ -150,7 +155,7 @@ def test_bad_messages_are_counted_and_the_viewer_keeps_drawing(tmp_path: Path) -
         return encode(Poses(actor, episode, step, pose, np.zeros((0, 3), f32), t))
 
     node.draw("poses", b"\xc1 not msgpack")
-    nan_rate = ActorStatus(0, 5, 0, -1, float("nan"), 0, 0, 0, 0.0, 1.0, 4.0)
+    nan_rate = actor_status(0, 5, 0, -1, float("nan"))
     node.draw("status", encode(nan_rate))
     for step in range(3):
         node.draw("poses", poses(0, 0, step))

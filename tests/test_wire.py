@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from typing import Any
 
 import msgpack
@@ -11,7 +13,6 @@ import pytest
 from common.wire import (
     MAX_MESSAGE_BYTES,
     Ack,
-    ActorStatus,
     Chunk,
     ErrorReply,
     Frames,
@@ -28,6 +29,7 @@ from common.wire import (
     decode_status,
     encode,
 )
+from tests.conftest import actor_status
 
 
 def chunk(first_step: int = 0, steps: int = 3, **kw: Any) -> Chunk:
@@ -64,20 +66,42 @@ def test_other_round_trips() -> None:
         ids=np.array([3, 8]), actions=np.array([0, 2]), rewards=np.array([1.0, -3.0], np.float32),
         terminal=np.array([False, True]), index=np.array([[0, 0, 0, 0, 1], [0, 1, 1, 1, 1]]),
         top=[b"a", b"b"], fpv=[b"c", b"d"], weights=np.array([1.0, 0.5], np.float32),
+        versions=np.array([-1, 7], np.int32),
     )  # fmt: skip
     back = decode(encode(sample), Sample)
     assert back.index.tolist() == sample.index.tolist() and back.top == [b"a", b"b"]
     assert back.weights is not None and back.weights.tolist() == [1.0, 0.5]
+    assert back.versions is not None and back.versions.tolist() == [-1, 7]
+    unknown = decode(encode(dataclasses.replace(sample, versions=None)), Sample).versions
+    assert unknown is not None and unknown.tolist() == [-1, -1]  # no versions: all unknown
+
+
+def test_sample_versions_are_checked() -> None:
+    sample = Sample(
+        ids=np.array([1, 2]), actions=np.array([0, 1]), rewards=np.zeros(2, np.float32),
+        terminal=np.zeros(2, bool), index=np.zeros((2, 5), np.int64), top=[b"a"], fpv=[b"b"],
+        versions=np.array([3, 4], np.int32),
+    )  # fmt: skip
+    below = {"dtype": "<i4", "shape": [2], "data": np.array([3, -2], np.int32).tobytes()}
+    wide = {"dtype": "<i8", "shape": [2], "data": np.array([3, 4]).tobytes()}
+    short = {"dtype": "<i4", "shape": [1], "data": np.array([3], np.int32).tobytes()}
+    for changed, reason in ((below, "field"), (wide, "dtype"), (short, "shape"), (None, "field")):
+        with pytest.raises(WireError, match="sample(.|: missing field ')versions") as err:
+            decode(tamper(encode(sample), versions=changed), Sample)
+        assert err.value.reason == reason
 
 
 def test_status_messages_round_trip_and_every_field_is_checked() -> None:
     replay = ReplayStatus(40, 40, 32, 10.5, 8.0, 4096, 44, 1, 0.5, 0.0, 100, {"shape": 2})
-    learner = LearnerStatus(12, 2, 3.5, 4, loss=0.25, mean_q=1.5)
-    actor = ActorStatus(3, 100, 2, -1, 50.0, 6, 1, 0, 0.0, 1.5, 4.0)  # no weights applied yet
+    learner = LearnerStatus(12, 2, 3.5, 4, 0.25, 1.5, 1.5, 4.0, 0.75, 2.5)  # lag: versions, s
+    actor = actor_status(3, 100, 2, -1, 50.0)  # no weights applied yet
     viewer = ViewerStatus(drawn=10, dropped=1, rejected=0)
     for msg in (replay, learner, actor, viewer):
         assert decode(encode(msg), type(msg)) == msg and decode_status(encode(msg)) == msg
     assert (replay.service, learner.service, actor.service) == ("replay", "learner", "actor")
+    unmeasured = decode_status(encode(LearnerStatus(0, 0, 0.0, 0, 0.0, 0.0)))
+    assert isinstance(unmeasured, LearnerStatus)
+    assert all(math.isnan(x) for x in (unmeasured.lag_versions_mean, unmeasured.lag_s_p95))
     with pytest.raises(WireError, match="expected one of replay_status") as err:
         decode_status(encode(Ack(1, 2, 3)))
     assert err.value.reason == "kind"
@@ -86,6 +110,8 @@ def test_status_messages_round_trip_and_every_field_is_checked() -> None:
         (tamper(encode(replay), rejections={"shape": -1}), "replay_status.rejections"),
         (tamper(encode(replay), size=1.5), "replay_status.size"),
         (tamper(encode(learner), loss="low"), "learner_status.loss"),
+        (tamper(encode(learner), lag_s_p95="slow"), "learner_status.lag_s_p95"),
+        (tamper(encode(learner), lag_versions_mean=None), "missing field 'lag_versions_mean'"),
         (tamper(encode(actor), weights_version=-2), "actor_status.weights_version"),
         (tamper(encode(viewer), drawn=None), "viewer_status: missing field 'drawn'"),
     ]:

@@ -11,7 +11,7 @@ between steps; weights of another variant or shape are refused with a log line.
 
 from __future__ import annotations
 
-import collections
+import dataclasses
 import json
 import logging
 import math
@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import zenoh
 
-from common.bus import ReplayClient, ReplayError
+from common.bus import ReplayClient
 from common.config import Config
 from common.exploration import epsilon
 from common.model import build_network, load_weights
@@ -43,6 +43,7 @@ from common.wire import (
 )
 from services.actor.chunker import ChunkBuilder, ChunkSink, seq_base
 from services.actor.env import MultiRobotEnv
+from services.actor.outbox import Outbox, OutboxCounters
 from services.actor.rollout import Policy, Rollout
 from services.actor.telemetry import TelemetrySink
 
@@ -52,14 +53,9 @@ POLL_S = 0.1
 
 @dataclass
 class ActorCounters:
-    """What the actor did besides stepping (the rollout counts steps, episodes and where the
-    stepping time goes)."""
+    """What the actor counts besides stepping (the rollout) and sending (the outbox)."""
 
     weights_version: int = -1
-    chunks_sent: int = 0
-    transitions_sent: int = 0
-    resends: int = 0
-    waited_full_s: float = 0.0
     stepping_s: float = 0.0
 
 
@@ -110,11 +106,11 @@ class ActorNode(ServiceNode):
         self.chunks = ChunkBuilder(
             actor_id, config.world.num_robots, config.actor.chunk_steps, seq_base()
         )
-        self.outbox: collections.deque[Chunk] = collections.deque()
-        self.cond = threading.Condition()
+        self.outbox: Outbox | None = None  # made with the session's replay client
         self._halt = threading.Event()  # ends the sender, after the outbox is drained
         self.counters = ActorCounters()
-        self.global_step = 0  # from the replay's stats
+        self._replay_steps = 0  # the replay's count of env steps at its last stats...
+        self._steps_then = 0  # ... and this actor's env steps when they arrived
         rng = np.random.default_rng(config.world.seed + 7919 * actor_id)
         sinks = [ChunkSink(self.chunks, self._enqueue)]
         self.rollout = Rollout(
@@ -149,45 +145,17 @@ class ActorNode(ServiceNode):
                 log.error("refused a weights message: %s", exc)
 
     # ----------------------------------------------------------------- sending
-    def _sender(self, replay: ReplayClient) -> None:
-        outage = False
-        while not self._halt.is_set():
-            with self.cond:
-                if not self.outbox:
-                    self.cond.wait(POLL_S)
-                    continue
-                chunk = self.outbox[0]
-            try:
-                replay.insert(chunk)
-            except ReplayError as exc:
-                if not outage:
-                    log.warning(
-                        "replay not answering (%s); %d chunks buffered", exc, len(self.outbox)
-                    )
-                    outage = True
-                self.counters.resends += 1
-                self._halt.wait(self.config.actor.retry_s)
-                continue
-            if outage:
-                log.info("replay answering again")
-                outage = False
-            with self.cond:
-                self.outbox.popleft()
-                self.counters.chunks_sent += 1
-                self.counters.transitions_sent += chunk.steps
-                self.cond.notify_all()
-
     def _enqueue(self, chunk: Chunk) -> None:
-        limit = self.config.actor.resend_buffer_chunks
-        with self.cond:
-            if len(self.outbox) >= limit:
-                log.warning("outbox full (%d chunks): waiting for the replay", limit)
-                start = time.monotonic()
-                while len(self.outbox) >= limit and not self.stop.is_set():
-                    self.cond.wait(POLL_S)
-                self.counters.waited_full_s += time.monotonic() - start
-            self.outbox.append(chunk)
-            self.cond.notify_all()
+        assert self.outbox is not None, "chunks are made only while serving"
+        version = self.counters.weights_version
+        self.outbox.put(dataclasses.replace(chunk, weights_version=version), self.stop)
+
+    @property
+    def global_step(self) -> int:
+        """Env steps of the whole run as this actor sees them: the replay's count at its last
+        stats plus this actor's steps since (which the replay has not counted yet), so epsilon
+        never lags behind what the actor itself has done."""
+        return self._replay_steps + self.rollout.counters.env_steps - self._steps_then
 
     # ----------------------------------------------------------------- the loop
     def _step(self) -> None:
@@ -197,12 +165,15 @@ class ActorNode(ServiceNode):
 
     def status(self) -> ActorStatus:
         c, r = self.counters, self.rollout.counters
+        o = self.outbox.totals() if self.outbox is not None else OutboxCounters()
         elapsed = max(time.monotonic() - self._started, 1e-9)
         return ActorStatus(
             actor=self.ident, env_steps=r.env_steps, episodes=r.episodes,
             weights_version=c.weights_version, steps_per_s=r.env_steps / elapsed,
-            chunks_sent=c.chunks_sent, buffered=len(self.outbox), resends=c.resends,
-            waited_full_s=c.waited_full_s,
+            chunks_sent=o.chunks_sent, buffered=len(self.outbox or ()), resends=o.resends,
+            state=self.outbox.state if self.outbox is not None else "ok",
+            waited_s=o.waited_s, throttled_s=o.throttled_s, outage_s=o.outage_s,
+            dropped=o.dropped, duplicates=o.duplicates,
             policy_ms_per_step=1e3 * r.policy_s / max(r.env_steps, 1),
             env_ms_per_step=1e3 * r.env_s / max(r.env_steps, 1),
         )  # fmt: skip
@@ -212,6 +183,11 @@ class ActorNode(ServiceNode):
         Returns the final counters (the rollout's and the actor's)."""
         with self.open_session() as session:
             replay = ReplayClient(session, self.keys, self.config.network.timeout_s)
+            ac = self.config.actor
+            self.outbox = Outbox(
+                replay.insert, ac.max_inflight_chunks, ac.outage_buffer_chunks,
+                ac.outage_buffer_s, ac.retry_s,
+            )  # fmt: skip
             weights_sub = session.declare_subscriber(
                 self.keys.weights, zenoh.handlers.RingChannel(1)
             )
@@ -224,7 +200,7 @@ class ActorNode(ServiceNode):
             for reply in session.get(self.keys.weights_latest, timeout=2.0):
                 if reply.ok is not None:
                     self.on_weights(decode(reply.ok.payload.to_bytes(), Weights))
-            sender = threading.Thread(target=self._sender, args=(replay,), daemon=True)
+            sender = threading.Thread(target=self.outbox.run, args=(self._halt,), daemon=True)
             sender.start()
             self.rollout.begin()
             log.info("actor %d of run %r stepping", self.ident, self.config.run.name)
@@ -236,28 +212,26 @@ class ActorNode(ServiceNode):
                 self._poll_stats(stats_sub)
                 self._step()
             self.counters.stepping_s = time.monotonic() - self._started
-            self._drain(self.config.actor.drain_s)
+            left = self.outbox.drain(ac.drain_s)
+            if left:
+                log.warning("exiting with %d chunks unacknowledged", left)
             self._halt.set()
             sender.join(timeout=5)
             self.rollout.sinks.remove(telemetry)
             del weights_sub, stats_sub, telemetry
         self.env.close()
-        return {**asdict(self.rollout.counters), **asdict(self.counters)}
+        return {
+            **asdict(self.rollout.counters),
+            **asdict(self.outbox.counters),
+            **asdict(self.counters),
+        }
 
     def _poll_stats(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
         sample = sub.try_recv()
         if sample is not None:
             inserted = decode(sample.payload.to_bytes(), ReplayStatus).inserted
-            self.global_step = inserted // self.config.world.num_robots
-
-    def _drain(self, timeout_s: float) -> None:
-        """Give the sender a bounded time to deliver the outbox before exiting."""
-        deadline = time.monotonic() + timeout_s
-        with self.cond:
-            while self.outbox and time.monotonic() < deadline:
-                self.cond.wait(POLL_S)
-        if self.outbox:
-            log.warning("exiting with %d chunks unacknowledged", len(self.outbox))
+            self._replay_steps = inserted // self.config.world.num_robots
+            self._steps_then = self.rollout.counters.env_steps
 
 
 def main(config: Config, actor_id: int, max_env_steps: int | None = None) -> int:

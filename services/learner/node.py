@@ -6,7 +6,9 @@ prioritised; weights are published every ``publish_every_updates`` (safetensors 
 version) and answered on ``weights/latest`` for late joiners; the target syncs every
 ``target_sync_updates``; a checkpoint is written every ``checkpoint_interval_s`` and on SIGTERM
 and resumed at start. ``learner.jsonl`` and ``episodes.jsonl`` (from the actors' episode
-telemetry) are written to the run record.
+telemetry) are written to the run record. The time of every publication is kept, so the policy
+lag of the trained rows (:mod:`services.learner.lag`) is measured in versions and seconds; each
+window's figures go into ``learner.jsonl`` and the latest measured into the status.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from common.run_record import EpisodeRow, LearnerRow, RunRecord
 from common.service import ServiceNode
 from common.wire import EpisodeEnd, LearnerStatus, Weights, WireError, decode, encode
 from services.learner import checkpoint
+from services.learner.lag import LagFigures, PolicyLag
 from services.learner.update import Learner
 
 log = logging.getLogger("tfd.learner")
@@ -40,6 +43,8 @@ class LearnerNode(ServiceNode):
         self.record = RunRecord(config, fresh=False)
         self.episodes = 0
         self.recent = (0.0, 0.0)  # loss and mean Q of the last update, for the viewer
+        self.lag = PolicyLag()
+        self.lag_figures = LagFigures(rows=0, timed=0)  # the latest window that measured any
         if self.record.checkpoint.exists():
             counters = checkpoint.load(self.record.checkpoint, self.learner)
             self.episodes = int(counters.get("episodes", 0))
@@ -68,7 +73,15 @@ class LearnerNode(ServiceNode):
             updates=self.learner.updates, weights_version=self.version,
             updates_per_s=(self.learner.updates - self._start_updates) / elapsed,
             episodes=self.episodes, loss=self.recent[0], mean_q=self.recent[1],
+            lag_versions_mean=self.lag_figures.lag_versions_mean,
+            lag_versions_p95=self.lag_figures.lag_versions_p95,
+            lag_s_mean=self.lag_figures.lag_s_mean, lag_s_p95=self.lag_figures.lag_s_p95,
         )  # fmt: skip
+
+    def _publish(self, pub: zenoh.Publisher) -> None:
+        """Put the latest weights on ``weights``, remembering when (for the lag in seconds)."""
+        pub.put(self.latest)
+        self.lag.published(self.version, time.monotonic())
 
     def _on_latest(self, query: zenoh.Query) -> None:
         with query:
@@ -108,7 +121,7 @@ class LearnerNode(ServiceNode):
                 lc.prefetch_depth, lc.batches_per_request,
             )  # fmt: skip
             self.announce(session)
-            weights_pub.put(self.latest)
+            self._publish(weights_pub)
             log.info("learner of run %r at update %d", cfg.run.name, self.learner.updates)
             last_checkpoint = time.monotonic()
             losses: list[float] = []
@@ -123,6 +136,7 @@ class LearnerNode(ServiceNode):
                         batch = prefetch.next(timeout_s=0.5)
                     except queue.Empty:
                         continue
+                    self.lag.observe(batch.versions, self.version, time.monotonic())
                     result = self.learner.update(batch)
                     self.recent = (result.loss, result.mean_q)
                     done += 1
@@ -132,7 +146,7 @@ class LearnerNode(ServiceNode):
                     if self.learner.updates % lc.publish_every_updates == 0:
                         self.version += 1
                         self.latest = self._weights()
-                        weights_pub.put(self.latest)
+                        self._publish(weights_pub)
                     if len(losses) >= LOG_EVERY:
                         self._record_losses(losses)
                         losses.clear()
@@ -146,10 +160,19 @@ class LearnerNode(ServiceNode):
         return done
 
     def _record_losses(self, losses: list[float]) -> None:
-        """A line of ``learner.jsonl``: the mean loss of the updates since the last one."""
+        """A line of ``learner.jsonl``: the mean loss and the policy lag of the updates since the
+        last one."""
+        figures = self.lag.window()
+        if figures.rows:
+            self.lag_figures = figures
+        lag = figures.known()
         row = LearnerRow(
             update=self.learner.updates, loss=float(np.mean(losses)),
             updates_per_s=round(self.status().updates_per_s, 3), weights_version=self.version,
+            lag_versions_mean=lag.get("lag_versions_mean"),
+            lag_versions_p50=lag.get("lag_versions_p50"),
+            lag_versions_p95=lag.get("lag_versions_p95"), lag_s_mean=lag.get("lag_s_mean"),
+            lag_s_p50=lag.get("lag_s_p50"), lag_s_p95=lag.get("lag_s_p95"),
         )  # fmt: skip
         self.record.learner(row)
 

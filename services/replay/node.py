@@ -33,6 +33,7 @@ from common.wire import (
     Priorities,
     ReplayStatus,
     SampleRequest,
+    Throttled,
     WireError,
     decode,
     encode,
@@ -61,12 +62,31 @@ class RateLimiter:
             return True
         return self._excess(inserted, sampled) <= self.buffer
 
+    def samples_until_insert(self, inserted: int, sampled: int) -> float:
+        """How many more sampled transitions an insert waits for (0 when it fits now)."""
+        return max(self._excess(inserted, sampled) - self.buffer, 0.0)
+
     def can_sample(self, inserted: int, sampled: int, size: int, batch: int) -> bool:
         if size < self.min_size:
             return False
         if self.samples_per_insert <= 0:
             return True
         return self._excess(inserted, sampled) - batch >= -self.buffer
+
+
+class _Rate:
+    """Transitions sampled per second over the last ``window_s``."""
+
+    def __init__(self, window_s: float = 10.0) -> None:
+        self.window_s = window_s
+        self._points: collections.deque[tuple[float, int]] = collections.deque()
+
+    def per_s(self, now: float, count: int) -> float:
+        self._points.append((now, count))
+        while len(self._points) > 2 and now - self._points[0][0] > self.window_s:
+            self._points.popleft()
+        then, before = self._points[0]
+        return (count - before) / (now - then) if now > then else 0.0
 
 
 @dataclass
@@ -76,6 +96,7 @@ class ReplayCounters:
 
     sampled: int = 0
     duplicates: int = 0
+    throttled: int = 0  # inserts answered Throttled (not stored; the actor sends them again)
     insert_blocked_s: float = 0.0
     sample_blocked_s: float = 0.0
     rejections: collections.Counter[str] = field(default_factory=collections.Counter)
@@ -89,7 +110,10 @@ class ReplayNode(ServiceNode):
         cfg = config.replay
         self.snapshot_path = snapshot_path
         self.rng = np.random.default_rng(config.learner.seed)
-        spi = cfg.samples_per_insert or config.learner.batch_size / config.world.num_robots
+        lc = config.learner  # the default ratio is the local trainer's: Algorithm 1's
+        spi = cfg.samples_per_insert or (
+            lc.batch_size * lc.updates_per_env_step / config.world.num_robots
+        )
         self.limiter = RateLimiter(spi, cfg.min_size_transitions, cfg.rate_error_buffer)
         self.counters = ReplayCounters()
         self.lock = threading.Condition()
@@ -100,6 +124,7 @@ class ReplayNode(ServiceNode):
         self._priority_updates: queue.Queue[bytes] = queue.Queue()
         self._logged: set[str] = set()
         self._rates = (time.monotonic(), self.store.inserted, 0)
+        self._sample_rate = _Rate()
 
     def _restore(self, start_empty: bool) -> tuple[FrameStore, Sampler]:
         cfg = self.config.replay
@@ -147,12 +172,10 @@ class ReplayNode(ServiceNode):
             if chunk is None:
                 return
             with self.lock:
-                waited = self._wait(
-                    lambda: self.limiter.can_insert(
-                        self.store.inserted, self.counters.sampled, self.store.size
-                    )
-                )
-                self.counters.insert_blocked_s += waited
+                if not chunk.final:  # an actor's last chunks as it stops are always admitted
+                    held = self._throttle(query, chunk)
+                    if held:
+                        return
                 if self.stop.is_set():
                     return  # unacknowledged: the actor resends after a restart
                 ids = self.store.insert_chunk(chunk)
@@ -164,6 +187,31 @@ class ReplayNode(ServiceNode):
                 self.lock.notify_all()
             ack = Ack(chunk.actor, chunk.seq, len(ids or []), ids is None)
             query.reply(query.key_expr, encode(ack))
+
+    def _throttle(self, query: zenoh.Query, chunk: Chunk) -> bool:
+        """Under the lock: wait up to ``replay.throttle_reply_s`` for the rate limiter; if it
+        still holds inserts back, answer :class:`Throttled` (True) instead of keeping the actor
+        waiting past its timeout."""
+        deadline = time.monotonic() + self.config.replay.throttle_reply_s
+        waited = self._wait(
+            lambda: (
+                time.monotonic() >= deadline
+                or self.limiter.can_insert(
+                    self.store.inserted, self.counters.sampled, self.store.size
+                )
+            )
+        )
+        self.counters.insert_blocked_s += waited
+        if self.stop.is_set() or self.limiter.can_insert(
+            self.store.inserted, self.counters.sampled, self.store.size
+        ):
+            return False
+        self.counters.throttled += 1
+        needed = self.limiter.samples_until_insert(self.store.inserted, self.counters.sampled)
+        rate = self._sample_rate.per_s(time.monotonic(), self.counters.sampled)
+        retry_s = min(max(needed / rate, 0.05), 1.0) if rate > 0 else 1.0
+        query.reply_err(encode(Throttled(chunk.actor, chunk.seq, int(1000 * retry_s))))
+        return True
 
     def on_sample(self, job: tuple[float, zenoh.Query]) -> None:
         arrived, query = job
@@ -195,6 +243,7 @@ class ReplayNode(ServiceNode):
                     self.store, self.sampler, self.rng, request.batch, learner.n_step, learner.gamma
                 )
                 self.counters.sampled += request.batch
+                self._sample_rate.per_s(time.monotonic(), self.counters.sampled)
                 self.lock.notify_all()
             query.reply(query.key_expr, encode(sample))
 

@@ -7,7 +7,8 @@ of every array, and the store's scalars and stream maps), then the body: the raw
 another. Frame blobs are stored concatenated with their lengths; the sampler's tree and largest
 priority, and the caller's own arrays, as ``extra.NAME``. Written to ``PATH.tmp`` and renamed, so
 a crash leaves the previous snapshot. A file that fails any check raises :class:`SnapshotError`
-and is left where it is.
+and is left where it is. A file written before the store kept each transition's acting weights
+version (no ``versions`` array) restores with every version unknown (-1).
 """
 
 from __future__ import annotations
@@ -216,6 +217,7 @@ def _build(header: dict[str, Any], arrays: dict[str, npt.NDArray[Any]]) -> Snaps
         inserted=header["inserted"], frame_bytes=header["frame_bytes"],
         refs=arrays["refs"], actions=arrays["actions"], rewards=arrays["rewards"],
         terminal=arrays["terminal"], ids=arrays["ids"], next_ids=arrays["next_ids"],
+        versions=arrays.get("versions", np.full(header["capacity"], -1, np.int32)),
         top=_split(arrays["top"], arrays["top_len"]), fpv=_split(arrays["fpv"], arrays["fpv_len"]),
         count=arrays["count"].tolist(), free=arrays["free"].tolist(),
         windows={_key_from_json(k): list(v) for k, v in header["windows"]},

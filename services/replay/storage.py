@@ -34,7 +34,7 @@ from common.transition import RobotStep
 from common.wire import Chunk, Sample
 
 SEEN_WINDOW = 8192
-RING_ARRAYS = ("refs", "actions", "rewards", "terminal", "ids", "next_ids")
+RING_ARRAYS = ("refs", "actions", "rewards", "terminal", "ids", "next_ids", "versions")
 
 
 @dataclass(frozen=True)
@@ -55,6 +55,7 @@ class StoreState:
     terminal: npt.NDArray[np.bool_]  # [capacity]
     ids: npt.NDArray[np.int64]  # [capacity] transition id at each position, -1 if empty
     next_ids: npt.NDArray[np.int64]  # [capacity] the stream's next transition, -1 if none
+    versions: npt.NDArray[np.int32]  # [capacity] weights version that acted, -1 if unknown
     top: list[bytes]  # [slots] frame blobs, b"" in a free slot
     fpv: list[bytes]  # [slots]
     count: list[int]  # [slots] references to each slot
@@ -81,6 +82,7 @@ class FrameStore:
         self.terminal = np.zeros(capacity, dtype=np.bool_)
         self.ids = np.full(capacity, -1, dtype=np.int64)
         self.next_ids = np.full(capacity, -1, dtype=np.int64)  # the stream's next transition
+        self.versions = np.full(capacity, -1, dtype=np.int32)  # weights that acted; -1 unknown
         self.size = 0
         self.inserted = 0  # transitions ever inserted; the next id
         self._top: list[bytes] = []
@@ -147,9 +149,11 @@ class FrameStore:
         if window is not None:
             self._release(window)
 
-    def append(self, key: Hashable, step: RobotStep) -> int:
+    def append(self, key: Hashable, step: RobotStep, version: int = -1) -> int:
         """Store ``step`` of stream ``key``, from the stream's last frames to the step's frames;
-        returns its id. ``step.robot`` is not looked at: ``key`` names the stream."""
+        returns its id. ``step.robot`` is not looked at: ``key`` names the stream. ``version`` is
+        the weights version that chose the action (-1: unknown, as for the local trainer, whose
+        policy is the learner itself)."""
         window = self._windows.get(key)
         if window is None:
             raise KeyError(f"stream {key!r} has no open episode: call begin_episode first")
@@ -167,6 +171,7 @@ class FrameStore:
         self.terminal[pos] = step.terminal
         self.ids[pos] = self.inserted
         self.next_ids[pos] = -1
+        self.versions[pos] = version
         previous = self.position(self._last.get(key, -1))
         if previous is not None:
             self.next_ids[previous] = self.inserted
@@ -184,7 +189,8 @@ class FrameStore:
         """Store a chunk's transitions; ``None`` if this (actor, seq) was stored before.
 
         A chunk that continues the stream where the store left it reuses the frames it holds;
-        otherwise (first chunk, a gap, a restart) its context frames open the stream.
+        otherwise (first chunk, a gap, a restart) its context frames open the stream. Every
+        transition keeps the chunk's ``weights_version``.
         """
         if self._seen_before(chunk.actor, chunk.seq):
             return None
@@ -200,7 +206,7 @@ class FrameStore:
             )
             for k in range(chunk.steps)
         )  # fmt: skip
-        ids = [self.append(key, step) for step in steps]
+        ids = [self.append(key, step, chunk.weights_version) for step in steps]
         if chunk.ends_episode:
             self._streams.pop(key, None)
         else:
@@ -234,7 +240,8 @@ class FrameStore:
             inserted=self.inserted,
             frame_bytes=self.frame_bytes, refs=self.refs.copy(), actions=self.actions.copy(),
             rewards=self.rewards.copy(), terminal=self.terminal.copy(), ids=self.ids.copy(),
-            next_ids=self.next_ids.copy(), top=list(self._top), fpv=list(self._fpv),
+            next_ids=self.next_ids.copy(), versions=self.versions.copy(),
+            top=list(self._top), fpv=list(self._fpv),
             count=list(self._count), free=list(self._free),
             windows={k: list(v) for k, v in self._windows.items()}, last=dict(self._last),
             streams=dict(self._streams),
@@ -272,7 +279,8 @@ class FrameStore:
 
     # ----------------------------------------------------------------- sampling
     def gather(self, positions: npt.NDArray[np.int64]) -> Sample:
-        """The transitions at ring ``positions``, each frame blob once."""
+        """The transitions at ring ``positions``, each frame blob once, with the weights version
+        that acted in each."""
         refs = self.refs[positions]  # [B, frame_stack + 1]
         slots, inverse = np.unique(refs, return_inverse=True)
         return Sample(
@@ -281,6 +289,7 @@ class FrameStore:
             rewards=self.rewards[positions].copy(),
             terminal=self.terminal[positions].copy(),
             index=inverse.reshape(refs.shape).astype(np.int64),
+            versions=self.versions[positions].copy(),
             top=[self._top[s] for s in slots.tolist()],
             fpv=[self._fpv[s] for s in slots.tolist()],
         )
@@ -289,7 +298,7 @@ class FrameStore:
         """n-step transitions from ``positions``: rewards ``sum_k gamma**k r[t+k]`` along the
         stream's links, stopping at a terminal step, the episode's end or a gap (a shorter
         window); ``discounts`` is ``gamma**m`` (0 after a terminal step) and ``s'`` is the state
-        after the window's last step."""
+        after the window's last step. A row's version is that of its first transition."""
         last = positions.astype(np.int64).copy()
         returns = self.rewards[last].astype(np.float64)
         open_ = ~self.terminal[last]
@@ -312,4 +321,5 @@ class FrameStore:
             terminal=discounts == 0.0, index=index[:, : self.frame_stack + 1],
             top=[self._top[s] for s in slots.tolist()], fpv=[self._fpv[s] for s in slots.tolist()],
             next_index=index[:, self.frame_stack :], discounts=discounts.astype(np.float32),
+            versions=first.versions,
         )  # fmt: skip

@@ -11,8 +11,10 @@ Entity tree (each actor's arena is shifted along x so that several actors never 
     world/actor_<a>/last_episode/robot_<i>   every point of the episode that just ended (Fig. 9)
     images/actor_<a>                         top crops (upper row) and first-person views
     plots/episodes/{score,successes_last_100,length,collisions}
-    plots/learner/{loss,mean_q,updates_per_s}, plots/replay/{size,insert_per_s,sample_per_s}
-    plots/actors/actor_<a>/{steps_per_s,weights_lag}
+    plots/learner/{loss,mean_q,updates_per_s}
+    plots/learner/{lag_versions_mean,lag_versions_p95,lag_s_mean,lag_s_p95}   policy lag
+    plots/replay/{size,insert_per_s,sample_per_s}
+    plots/actors/actor_<a>/{steps_per_s,weights_lag,throttled_s,outage_s}
     log                                      a line per finished episode
 
 Timelines: ``time`` (wall clock, on everything), ``step`` (the actor's env steps, on world and
@@ -291,10 +293,15 @@ class RunRecorder:
         elif isinstance(msg, LearnerStatus):
             base = "plots/learner"
             names = {"loss": msg.loss, "mean_q": msg.mean_q, "updates_per_s": msg.updates_per_s}
+            names |= {
+                "lag_versions_mean": msg.lag_versions_mean, "lag_s_mean": msg.lag_s_mean,
+                "lag_versions_p95": msg.lag_versions_p95, "lag_s_p95": msg.lag_s_p95,
+            }  # fmt: skip
             self.learner_version = msg.weights_version
         elif isinstance(msg, ActorStatus):
             base = f"plots/actors/actor_{msg.actor}"
             names["steps_per_s"] = msg.steps_per_s
+            names |= {"throttled_s": msg.throttled_s, "outage_s": msg.outage_s}
             if self.learner_version is not None:
                 # the learner's version may be from the previous poll: never below zero
                 names["weights_lag"] = float(max(self.learner_version - msg.weights_version, 0))
@@ -318,11 +325,19 @@ def blueprint(actors: list[int], image_actors: int = 4) -> rrb.Blueprint:
         _series("episode length, collisions", f"{e}/length", f"{e}/collisions"),
         _series("learner loss, mean Q", f"{ln}/loss", f"{ln}/mean_q"),
         _series("learner updates/s", f"{ln}/updates_per_s"),
+        _series(
+            "policy lag (versions): mean, p95", f"{ln}/lag_versions_mean", f"{ln}/lag_versions_p95"
+        ),
+        _series("policy lag (s): mean, p95", f"{ln}/lag_s_mean", f"{ln}/lag_s_p95"),
         _series("replay size", f"{rp}/size"),
         _series("replay insert, sample rates", f"{rp}/insert_per_s", f"{rp}/sample_per_s"),
         _series("actor steps/s", *(f"/plots/actors/actor_{a}/steps_per_s" for a in ids)),
         _series(
             "actor weights lag (versions)", *(f"/plots/actors/actor_{a}/weights_lag" for a in ids)
+        ),
+        _series(
+            "actor waits: on the rate limiter, on outages (s)",
+            *(f"/plots/actors/actor_{a}/{w}" for a in ids for w in ("throttled_s", "outage_s")),
         ),
     ]
     images = [
