@@ -17,8 +17,8 @@ replay   bench.replay_bench   replay memory per transition, Zenoh insert/sample 
 e2e      bench.e2e_bench      actors, learner and weights through the real services vs their parts
 viewer   bench.viewer_bench   the live view under a flood of telemetry: actor publish cost, viewer
                               memory
-learn    bench.learn_bench    train the smoke preset for a time budget, then test it against
-                              random
+learn    bench.learn_bench    train the smoke preset for N env steps (with --services through
+                              tfd up too), then test it against random
 """)
 
 

@@ -1,14 +1,17 @@
-"""The fresh-experience phase of ``tfd bench e2e``: how old is the experience the learner trains
-on while the replay's rate limiter holds the actors back?
+"""The fresh-experience phase of ``tfd bench e2e``: how fresh is the experience that reaches the
+replay while its rate limiter holds the actors back, and how old is what the learner trains on?
 
 A real ``tfd replay`` with the rate limiter on (``replay.samples_per_insert`` as configured, by
 default one update per env step; ``min_size_transitions`` small, so learning starts within
 seconds), a real ``tfd learner`` and 1, then 2 ``tfd actor`` processes: each configuration from
 scratch (its own run folder and port) for a fixed wall time once its actors are alive. Reported
-per configuration, from the services' status at the end: the learner's policy lag in versions
-and seconds (its latest logging window; also the worst window's p95 from ``learner.jsonl``),
-each actor's resends, duplicates, dropped chunks, time throttled and waited, and steps/s, and the
-replay's duplicates. Targets: p95 lag <= 3 versions and <= 10 s; no resends, no duplicates.
+per configuration, from the services' status at the end: the lag of the arriving experience
+(the replay's: the learner's version minus each chunk's acting version, and seconds since that
+version), the age of the trained rows (the learner's: its latest logging window; also the worst
+window's p95 from ``learner.jsonl``; uniform sampling from a large replay makes it long by
+design), each actor's resends, duplicates, dropped chunks, time throttled and waited, and
+steps/s, and the replay's duplicates. Targets: arriving p95 lag <= 3 versions and <= 10 s; no
+resends, no duplicates.
 """
 
 from __future__ import annotations
@@ -50,14 +53,24 @@ class LagRun:
     lag_s_p95: float
     worst_lag_versions_p95: float  # the worst logging window of the run (learner.jsonl)
     worst_lag_s_p95: float
+    # freshness at the replay: the learner's version minus the acting version of each arriving
+    # chunk (what flow control bounds; the learner's figures above are the age of trained rows,
+    # which uniform sampling from a large replay makes long by design)
+    insert_lag_versions_mean: float
+    insert_lag_versions_p95: float
+    insert_lag_s_mean: float
+    insert_lag_s_p95: float
     replay_duplicates: int
     replay_insert_blocked_s: float
     actors: dict[str, dict[str, float]]  # actor id -> ACTOR_FIELDS
 
     def meets(self) -> bool:
-        """p95 lag within the targets, no resends and no duplicates anywhere."""
+        """p95 lag of the arriving experience within the targets, no resends and no duplicates
+        anywhere."""
         quiet = all(a["resends"] == 0 and a["duplicates"] == 0 for a in self.actors.values())
-        lag_ok = self.lag_versions_p95 <= MAX_LAG_VERSIONS and self.lag_s_p95 <= MAX_LAG_S
+        lag_ok = (
+            self.insert_lag_versions_p95 <= MAX_LAG_VERSIONS and self.insert_lag_s_p95 <= MAX_LAG_S
+        )
         return lag_ok and quiet and self.replay_duplicates == 0
 
     def as_dict(self) -> dict[str, Any]:
@@ -155,7 +168,9 @@ def _figures(s: zenoh.Session, keys: Keys, actors: int, seconds: float, root: Pa
     return LagRun(
         seconds, learner.updates, learner.weights_version,
         learner.lag_versions_mean, learner.lag_versions_p95, learner.lag_s_mean,
-        learner.lag_s_p95, worst_v, worst_s, replay.duplicates, replay.insert_blocked_s,
+        learner.lag_s_p95, worst_v, worst_s, replay.insert_lag_versions_mean,
+        replay.insert_lag_versions_p95, replay.insert_lag_s_mean, replay.insert_lag_s_p95,
+        replay.duplicates, replay.insert_blocked_s,
         {str(k): {f: float(getattr(a, f)) for f in ACTOR_FIELDS} for k, a in each.items()},
     )  # fmt: skip
 
@@ -192,11 +207,12 @@ def format_lines(runs: dict[str, LagRun]) -> list[str]:
     for n, r in runs.items():
         lines.append(
             f"fresh experience, {n} actor(s), {r.seconds:.0f} s under the rate limiter: "
-            f"{r.updates} updates, weights v{r.weights_version}; policy lag p95 "
-            f"{_num(r.lag_versions_p95)} versions and {_num(r.lag_s_p95)} s (mean "
-            f"{_num(r.lag_versions_mean)}, {_num(r.lag_s_mean)} s; worst window "
-            f"{_num(r.worst_lag_versions_p95)}, {_num(r.worst_lag_s_p95)} s); replay duplicates "
-            f"{r.replay_duplicates}, inserts blocked {r.replay_insert_blocked_s:.0f} s"
+            f"{r.updates} updates, weights v{r.weights_version}; arriving experience lag p95 "
+            f"{_num(r.insert_lag_versions_p95)} versions and {_num(r.insert_lag_s_p95)} s (mean "
+            f"{_num(r.insert_lag_versions_mean)}, {_num(r.insert_lag_s_mean)} s); trained rows' "
+            f"age p95 {_num(r.lag_versions_p95)} versions and {_num(r.lag_s_p95)} s (worst "
+            f"window {_num(r.worst_lag_versions_p95)}, {_num(r.worst_lag_s_p95)} s); replay "
+            f"duplicates {r.replay_duplicates}, inserts blocked {r.replay_insert_blocked_s:.0f} s"
         )
         for k, a in r.actors.items():
             lines.append(
@@ -205,7 +221,7 @@ def format_lines(runs: dict[str, LagRun]) -> list[str]:
                 f"{a['throttled_s']:.1f} s, waited {a['waited_s']:.1f} s"
             )
         lines.append(
-            f"  target: p95 lag <= {MAX_LAG_VERSIONS:g} versions and <= {MAX_LAG_S:g} s, zero "
-            f"resends and duplicates: {'met' if r.meets() else 'missed'}"
+            f"  target: arriving p95 lag <= {MAX_LAG_VERSIONS:g} versions and <= {MAX_LAG_S:g} "
+            f"s, zero resends and duplicates: {'met' if r.meets() else 'missed'}"
         )
     return lines

@@ -31,6 +31,7 @@ from common.config import Config
 from common.model import QNetwork
 from common.run_record import RunPaths
 from services.evaluate import EvalResult, evaluate, load_policy
+from services.local import Trainer
 
 DEFAULT_SECONDS = 1500.0  # the budget when neither --steps nor --seconds is given
 RANDOM_FACTOR = 3.0  # greedy successes >= 3x random's ...
@@ -122,8 +123,6 @@ class Protocol:
 
 def train_local(config: Config, budget: Budget, protocol: Protocol) -> TrainedRun:
     """The local trainer from scratch for the budget, then its online network tested."""
-    from services.local import Trainer
-
     trainer = Trainer(config, fresh=True)
     counters = trainer.run(max_env_steps=budget.steps, max_seconds=budget.seconds)
     say(f"local: {counters.global_step} env steps in {counters.elapsed_s:.0f} s; testing")

@@ -2,8 +2,10 @@
 measured in the same run, an in-process store of stacked uint8 arrays (what a plain replay keeps):
 the bytes held per stored transition (the store's own count and its RSS growth); inserted and
 sampled transitions/s through a real ``tfd replay`` on loopback (batches of 32) against
-in-process sampling of the stacked arrays; snapshot write and restore times. It also reports each
-codec's bytes per frame pair and (de)compression time.
+in-process sampling of the stacked arrays; snapshot write and restore times; and the durability
+figures of :mod:`bench.replay_durability` (the log's cost on inserts, its size and replay time,
+latency during snapshots, restore memory). It also reports each codec's bytes per frame pair and
+(de)compression time.
 """
 
 from __future__ import annotations
@@ -11,30 +13,25 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
-import threading
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from bench import harness
-from bench.harness import CHUNK_STEPS, FramePair, compress_pairs
-from common.bus import ReplayClient
+from bench import harness, replay_durability
+from bench.harness import FramePair, compress_pairs
+from bench.replay_durability import DurabilityBench, insert_parallel, parallel, served
 from common.cliargs import add_config_args, resolve
-from common.codec import CODECS, Codec, decompress
+from common.codec import CODECS, decompress
 from common.config import Config
 from common.transition import RobotStep
-from common.wire import Keys
 from services.replay import snapshot
 from services.replay.storage import FrameStore
 
-ACTORS = 2
 PAGE = os.sysconf("SC_PAGE_SIZE")
 
 
@@ -63,9 +60,17 @@ class ReplayBench:
     snapshot_s: float
     restore_s: float
     snapshot_bytes: int
+    durability: DurabilityBench
 
     def as_dict(self) -> dict[str, Any]:
-        return {k: round(v, 3) if isinstance(v, float) else v for k, v in asdict(self).items()}
+        rounded: dict[str, Any] = _rounded(asdict(self))
+        return rounded
+
+
+def _rounded(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    return round(value, 3) if isinstance(value, float) else value
 
 
 def _codec_figures(frames: list[FramePair]) -> tuple[dict[str, float], ...]:
@@ -130,67 +135,25 @@ def baseline_sampling(frames: list[FramePair], capacity: int, seconds: float) ->
     return count / (time.perf_counter() - start), held
 
 
-def _parallel(work: list[Callable[[], int]]) -> float:
-    """Run each callable on its own thread; returns items done per second in all."""
-    done = [0] * len(work)
-
-    def run_one(k: int) -> None:
-        done[k] = work[k]()
-
-    threads = [threading.Thread(target=run_one, args=(k,)) for k in range(len(work))]
-    start = time.perf_counter()
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    return sum(done) / (time.perf_counter() - start)
-
-
-def _start_replay(root: str, port: int, capacity: int, codec: Codec) -> subprocess.Popen[bytes]:
-    args = harness.tfd_argv(
-        "replay", "--set", "run.name=bench",
-        "--set", f"run.root_dir={root}", "--set", f"network.listen={harness.loopback(port)}",
-        "--set", f"replay.capacity_transitions={capacity}",
-        "--set", "replay.min_size_transitions=1000", "--set", "replay.samples_per_insert=-1",
-        "--set", f"replay.codec={codec}",
-    )  # fmt: skip
-    return subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-
-
 def zenoh_rates(
     config: Config, blobs: list[tuple[bytes, bytes]], transitions: int, seconds: float
 ) -> tuple[float, float]:
     """Insert (ACTORS clients in parallel, chunks of 32), then sample the way the learner does
     (``prefetch_depth`` queries in flight of ``batches_per_request`` x 32), through a real
     `tfd replay` process on loopback."""
-    port = harness.free_port()
-    root = tempfile.mkdtemp(prefix="tfd-bench-replay-")
-    proc = _start_replay(root, port, transitions, config.replay.codec)
     lc = config.learner
-    try:
-        with harness.open_session(port) as session:
-            keys = Keys("bench")
-            harness.wait_alive(session, keys.alive("replay"))
-            client = ReplayClient(session, keys, timeout_s=30)
-            per_actor = transitions // CHUNK_STEPS // ACTORS
+    with tempfile.TemporaryDirectory() as tmp, served(config, Path(tmp), transitions) as s:
+        insert_rate = insert_parallel(s.client, blobs, transitions)
+        rows = lc.batch_size * lc.batches_per_request
 
-            def insert_all(actor: int) -> Callable[[], int]:
-                chunks = harness.chunks(blobs, per_actor, actor)
-                return lambda: sum(client.insert(c).stored for c in chunks)
+        def sample_for(limit: float) -> int:
+            count = 0
+            while time.perf_counter() < limit:
+                count += len(s.client.sample(rows).ids)
+            return count
 
-            insert_rate = _parallel([insert_all(a) for a in range(ACTORS)])
-            rows = lc.batch_size * lc.batches_per_request
-
-            def sample_for(limit: float) -> int:
-                count = 0
-                while time.perf_counter() < limit:
-                    count += len(client.sample(rows).ids)
-                return count
-
-            limit = time.perf_counter() + seconds
-            sample_rate = _parallel([lambda: sample_for(limit)] * lc.prefetch_depth)
-    finally:
-        harness.stop(proc)
+        limit = time.perf_counter() + seconds
+        sample_rate = parallel([lambda: sample_for(limit)] * lc.prefetch_depth)
     return insert_rate, sample_rate
 
 
@@ -222,7 +185,8 @@ def measure(config: Config, transitions: int, progress: bool = True) -> ReplayBe
     say("baseline: stacked uint8 arrays, 10000 transitions")
     base_rate, base_bytes = baseline_sampling(frames, 10_000, seconds=3.0)
     say("inserting and sampling through Zenoh on loopback")
-    insert_rate, sample_rate = zenoh_rates(config, blobs, 64_000, seconds=5.0)
+    insert_rate, sample_rate = zenoh_rates(config, blobs, min(64_000, transitions), seconds=5.0)
+    durability = replay_durability.measure(config, blobs, transitions, say)
     return ReplayBench(
         frames_rendered=len(frames), codec=codec, frame_pair_bytes=sizes, compress_us=comp,
         decompress_us=decomp, transitions=transitions, bytes_per_transition=ours,
@@ -230,7 +194,7 @@ def measure(config: Config, transitions: int, progress: bool = True) -> ReplayBe
         memory_ratio=base_bytes / ours, insert_per_s=insert_rate,
         sample_transitions_per_s=sample_rate, baseline_sample_transitions_per_s=base_rate,
         sample_ratio=sample_rate / base_rate, snapshot_transitions=transitions,
-        snapshot_s=t1 - t0, restore_s=t2 - t1, snapshot_bytes=size,
+        snapshot_s=t1 - t0, restore_s=t2 - t1, snapshot_bytes=size, durability=durability,
     )  # fmt: skip
 
 
@@ -251,13 +215,14 @@ def format_report(r: ReplayBench) -> str:
         f"baseline {r.baseline_sample_transitions_per_s:.0f} sampled/s: ratio {r.sample_ratio:.2f}",
         f"snapshot of {r.snapshot_transitions}: write {r.snapshot_s:.2f} s, restore "
         f"{r.restore_s:.2f} s, {r.snapshot_bytes / 1e6:.0f} MB (target <= 15 s each)",
+        *replay_durability.format_report(r.durability),
     ])  # fmt: skip
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--transitions", type=int, default=400_000,
-        help="store size for memory and snapshots (400000)",
+        help="store size for memory, snapshots and the log's replay (400000)",
     )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_config_args(parser)

@@ -67,11 +67,13 @@ def session_config(net: NetworkConfig) -> zenoh.Config:
 
 
 class ReplayError(RuntimeError):
-    """The replay answered with an error, or (``timed_out``) did not answer in time."""
+    """The replay answered with an error (``reason``: its :class:`~common.wire.ErrorReply`'s), or
+    (``timed_out``) did not answer in time."""
 
-    def __init__(self, message: str, timed_out: bool = False) -> None:
+    def __init__(self, message: str, timed_out: bool = False, reason: str = "") -> None:
         super().__init__(message)
         self.timed_out = timed_out
+        self.reason = reason
 
 
 class ThrottledError(ReplayError):
@@ -123,15 +125,21 @@ class ReplayClient:
                     raise ReplayError(
                         f"{key}: no reply within {timeout_s or self.timeout_s:g} s ({text})", True
                     ) from None
-                raise ReplayError(f"{key}: rejected ({err.reason}: {err.message})")
+                raise ReplayError(
+                    f"{key}: rejected ({err.reason}: {err.message})", reason=err.reason
+                )
         raise ReplayError(f"{key}: no reply within {timeout_s or self.timeout_s:g} s", True)
 
     def insert(self, chunk: Chunk, timeout_s: float | None = None) -> Ack:
         return self._request(self.keys.insert, encode(chunk), Ack, timeout_s)
 
-    def sample(self, batch: int, timeout_s: float | None = None) -> Sample:
+    def sample(
+        self, batch: int, timeout_s: float | None = None, weights_version: int = -1
+    ) -> Sample:
+        """``batch`` rows; ``weights_version`` is the asking learner's (the replay measures how
+        fresh arriving experience is against it)."""
         timeout_ms = int(1000 * (timeout_s or self.timeout_s))
-        request = encode(SampleRequest(batch, timeout_ms))
+        request = encode(SampleRequest(batch, timeout_ms, weights_version))
         return self._request(self.keys.sample, request, Sample, timeout_s)
 
     def status(self, timeout_s: float | None = None) -> ReplayStatus:

@@ -230,6 +230,21 @@ class ReplayConfig(Section):
         3200.0, "Rate limiter tolerance, in sampled transitions either side of the target."
     )
     snapshot_interval_s: float = knob(300.0, "Seconds between snapshots (and one on SIGTERM).")
+    log_enabled: bool = knob(
+        True, "Append every accepted chunk to the log (runs/<run>/replay/) before acknowledging "
+        "it, so a crash loses nothing acknowledged; off, a crash loses what came after the last "
+        "snapshot.",
+    )  # fmt: skip
+    fsync: Literal["always", "interval", "never"] = knob(
+        "interval", "When the log is fsynced: 'always' before each acknowledgement, 'interval' "
+        "every fsync_interval_s (a power loss takes at most that much), 'never' (the OS decides). "
+        "A written record survives a crash of the replay in every mode.",
+    )  # fmt: skip
+    fsync_interval_s: float = knob(1.0, "Seconds between log fsyncs when fsync = 'interval'.")
+    snapshot_log_bytes: int = knob(
+        512 * 1024 * 1024, "A snapshot also starts once the log holds this many bytes since the "
+        "last one; bounds the log's disk use and its replay at start (0: by time only).",
+    )  # fmt: skip
     stats_interval_s: float = knob(2.0, "Seconds between published stats.")
     throttle_reply_s: float = knob(
         0.25, "Longest an insert waits for the rate limiter before the replay answers "
@@ -241,6 +256,8 @@ class ReplayConfig(Section):
         self._require(self.throttle_reply_s >= 0, "throttle_reply_s", ">= 0")
         self._require(self.rate_error_buffer > 0, "rate_error_buffer", "> 0")
         self._require(self.snapshot_interval_s > 0, "snapshot_interval_s", "> 0")
+        self._require(self.fsync_interval_s > 0, "fsync_interval_s", "> 0")
+        self._require(self.snapshot_log_bytes >= 0, "snapshot_log_bytes", ">= 0")
         self._require(self.stats_interval_s > 0, "stats_interval_s", "> 0")
         self._require(
             0 < self.min_size_transitions <= self.capacity_transitions,

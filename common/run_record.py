@@ -1,11 +1,21 @@
 """The run record: everything one run keeps under ``<root_dir>/<run>/``, owned here.
 
 - :class:`RunPaths`: every file's path (config, episode and learner logs, checkpoint, replay
-  snapshot, supervisord's config and the services' logs), so no other module spells a name;
+  snapshot and log, supervisord's config and the services' logs), so no other module spells a
+  name;
 - :class:`EpisodeRow` and :class:`LearnerRow`: the schema of a line of ``episodes.jsonl`` and of
   ``learner.jsonl``, the same for the local trainer and the learner service (a field a writer
   does not know is left out of its line);
 - :class:`RunRecord`: the writer, one JSON line per row, flushed at once.
+
+The two JSON-lines files are only ever appended to, by one writer at a time, also across
+restarts: nothing is rewritten or dropped. Every line carries the ``incarnation`` of the
+process that wrote it (:func:`new_incarnation`, drawn once per process), so the lines of a
+learner killed after its last checkpoint stay, told apart from those of the one that resumed
+(``learner.jsonl`` may then repeat an update count). Episode numbers continue from the last
+line on disk (:func:`last_row`), so they never repeat. A last line cut short by a kill is
+ended with a newline before anything is appended, so it stays one unreadable line, which
+readers skip, and never swallows the next row.
 
 Readers (``tfd report``) use :class:`RunPaths` and the row field names too.
 """
@@ -13,6 +23,8 @@ Readers (``tfd report``) use :class:`RunPaths` and the row field names too.
 from __future__ import annotations
 
 import json
+import os
+import secrets
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -45,9 +57,16 @@ class RunPaths:
     episodes = _File("episodes.jsonl")
     learner = _File("learner.jsonl")
     checkpoint = _File("checkpoint.safetensors")
+    checkpoint_prev = _File("checkpoint.prev.safetensors")  # the one before, should it be damaged
     replay_snapshot = _File("replay.snap")
+    replay_log = _File("replay")  # the replay's log segments (services/replay/log.py)
+    replay_damaged = _File("replay-damaged")  # set aside by `tfd replay --start-empty`
     supervisord_conf = _File("supervisord.conf")
     logs = _File("logs")  # one <service>.log per service started by `tfd up`
+
+    def actor_spool(self, actor: int) -> Path:
+        """Actor ``actor``'s chunks not yet acknowledged (:mod:`services.actor.spool`)."""
+        return self.dir / f"actor-{actor}.spool"
 
 
 @dataclass(frozen=True)
@@ -79,14 +98,17 @@ class EpisodeRow:
 class LearnerRow:
     """The mean of the last updates' figures, every so many updates.
 
-    The learner service also writes the policy lag of the rows it trained in those updates (only
-    rows whose acting weights version is known): ``lag_versions_*``, its version minus the
-    row's, and ``lag_s_*``, seconds from the publication of the row's version to its training
-    (rows of versions it published itself)."""
+    The learner service also writes a line as it starts, before its first publication: its
+    update count and first ``weights_version``, without ``loss`` and ``updates_per_s``, so even
+    a learner killed before its first window leaves its versions on record. It also writes the
+    policy lag of the rows it trained in those updates (only rows whose acting weights version
+    is known): ``lag_versions_*``, its version minus the row's, and ``lag_s_*``, seconds from
+    the publication of the row's version to its training (rows of versions it published
+    itself)."""
 
     update: int
-    loss: float
-    updates_per_s: float
+    loss: float | None = None  # None only in the learner service's starting line
+    updates_per_s: float | None = None
     mean_q: float | None = None
     global_step: int | None = None  # the local trainer's env steps
     weights_version: int | None = None  # the learner service's
@@ -99,47 +121,88 @@ class LearnerRow:
     lag_s_p95: float | None = None
 
 
-def _line(row: EpisodeRow | LearnerRow) -> str:
+def new_incarnation() -> int:
+    """A random 63-bit id for a writing process, drawn once at its start: its lines in the
+    record and, for the learner service, its weights messages carry it."""
+    return secrets.randbits(63)
+
+
+def _line(row: EpisodeRow | LearnerRow, incarnation: int) -> str:
     fields = row.as_dict() if isinstance(row, EpisodeRow) else asdict(row)
+    fields["incarnation"] = incarnation
     return json.dumps({k: v for k, v in fields.items() if v is not None}) + "\n"
 
 
-def _field(line: str, key: str) -> int:
-    """An integer field of a JSON line; a line that cannot be read counts as past the end."""
+def _row(line: bytes, key: str) -> dict[str, Any] | None:
     try:
-        return int(json.loads(line)[key])
-    except (ValueError, KeyError, TypeError):
-        return 1 << 62
+        row = json.loads(line)
+    except (ValueError, RecursionError):
+        return None
+    value = row.get(key) if isinstance(row, dict) else None
+    return row if isinstance(value, int) and not isinstance(value, bool) else None
+
+
+def last_row(path: Path, key: str) -> dict[str, Any] | None:
+    """The last line of a JSON-lines file that is an object with an integer ``key``, or None.
+    Lines that are not (a line cut short by a kill is not JSON) are passed over; only the
+    file's tail is read unless it holds no such line."""
+    try:
+        f = open(path, "rb")  # noqa: SIM115 - closed below
+    except FileNotFoundError:
+        return None
+    with f:
+        end = f.seek(0, os.SEEK_END)
+        block = 1 << 16
+        while True:
+            start = max(0, end - block)
+            f.seek(start)
+            lines = f.read(end - start).split(b"\n")
+            whole = lines[1:] if start > 0 else lines  # a first line cut here is read again
+            for line in reversed(whole):
+                row = _row(line, key)
+                if row is not None:
+                    return row
+            if start == 0:
+                return None
+            block *= 4
+
+
+def _append(path: Path) -> TextIO:
+    """``path`` opened for appending, a last line cut short first ended with a newline."""
+    handle = open(path, "a", encoding="utf-8")  # noqa: SIM115 - the record closes it
+    if handle.tell() > 0:
+        with open(path, "rb") as f:
+            f.seek(-1, os.SEEK_END)
+            if f.read(1) != b"\n":
+                handle.write("\n")
+                handle.flush()
+    return handle
 
 
 class RunRecord:
-    """The writer of one run's record: writes the resolved config, appends rows."""
+    """The writer of one run's record: writes the resolved config, appends rows, each with
+    ``incarnation``.
 
-    def __init__(self, config: Config, fresh: bool) -> None:
+    At opening it reads where the files ended: :attr:`last_episode`, the ``episode`` of the last
+    readable line of ``episodes.jsonl`` (0 when none), from which the writer numbers on, and
+    :attr:`last_learner`, the last readable line of ``learner.jsonl`` (None when none)."""
+
+    def __init__(self, config: Config, fresh: bool, incarnation: int) -> None:
         self.paths = RunPaths.of(config.run)
         self.dir = self.paths.dir
         self.dir.mkdir(parents=True, exist_ok=True)
         self.checkpoint = self.paths.checkpoint
+        self.incarnation = incarnation
         if fresh:
-            for path in (self.paths.episodes, self.paths.learner, self.paths.checkpoint):
+            p = self.paths
+            for path in (p.episodes, p.learner, p.checkpoint, p.checkpoint_prev):
                 path.unlink(missing_ok=True)
         write_config(self.paths, config)
-        self._episodes: TextIO = open(self.paths.episodes, "a", encoding="utf-8")  # noqa: SIM115
-        self._learner: TextIO = open(self.paths.learner, "a", encoding="utf-8")  # noqa: SIM115
-
-    def trim(self, episodes: int, updates: int) -> None:
-        """After a resume: drop lines written after the checkpoint, so numbering never repeats."""
-        for handle, path, key, last in (
-            (self._episodes, self.paths.episodes, "episode", episodes),
-            (self._learner, self.paths.learner, "update", updates),
-        ):
-            handle.flush()
-            kept = [
-                line
-                for line in path.read_text(encoding="utf-8").splitlines()
-                if line.strip() and _field(line, key) <= last
-            ]
-            path.write_text("".join(line + "\n" for line in kept), encoding="utf-8")
+        last = last_row(self.paths.episodes, "episode")
+        self.last_episode = int(last["episode"]) if last is not None else 0
+        self.last_learner = last_row(self.paths.learner, "update")
+        self._episodes = _append(self.paths.episodes)
+        self._learner = _append(self.paths.learner)
 
     def episode(self, row: EpisodeRow) -> None:
         self._write(self._episodes, row)
@@ -147,9 +210,8 @@ class RunRecord:
     def learner(self, row: LearnerRow) -> None:
         self._write(self._learner, row)
 
-    @staticmethod
-    def _write(handle: TextIO, row: Any) -> None:
-        handle.write(_line(row))
+    def _write(self, handle: TextIO, row: EpisodeRow | LearnerRow) -> None:
+        handle.write(_line(row, self.incarnation))
         handle.flush()
 
     def close(self) -> None:

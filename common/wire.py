@@ -15,7 +15,9 @@ A :class:`Chunk` carries the transitions ``first_step .. first_step + K - 1`` of
 episode and the frames ``obs[first_step - context + 1] .. obs[first_step + K]``, where
 ``context = min(first_step, frame_stack - 1) + 1``: the frames needed to rebuild its first
 stacks, so a chunk is self-contained; the replay stores a context frame only if it does not hold
-it yet.
+it yet. A chunk is named by ``(actor, incarnation, seq)``: the incarnation is a random id the
+actor process draws at start and ``seq`` counts its chunks from 0, so no clock is trusted and two
+processes never share a name.
 """
 
 from __future__ import annotations
@@ -36,12 +38,20 @@ SCHEMA_VERSION = 4  # 2: poses carry movers and targets; frames for the viewer
 # 3: typed status messages per service (ReplayStatus, ...) instead of Stats
 # 4: chunks carry their acting weights version and a final flag; the Throttled reply
 #    also: samples carry each row's acting weights version; the learner status, its lag
+#    also: weights carry the publishing learner's incarnation
+#    also: chunks carry their actor's incarnation and their sender (duplicates by (actor,
+#    incarnation, seq), no clocks); the refusals "stale" and "incarnation"
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_FRAME_BYTES = 64 * 1024
 MAX_SAMPLE_ROWS = 4096
 MAX_MOVERS = 64  # telemetry bounds: what a viewer accepts from one message
 MAX_IMAGE_PX = 512
-REASONS = ("oversized", "malformed", "version", "kind", "field", "dtype", "shape")
+# why a message was turned away: the first seven fail validation (WireError); the replay refuses
+# a valid chunk as "stale" (below its duplicate filter's window) or "incarnation" (another live
+# process holds its actor id)
+REASONS = (
+    "oversized", "malformed", "version", "kind", "field", "dtype", "shape", "stale", "incarnation"
+)  # fmt: skip
 NAMESPACE = "tfd"
 
 
@@ -102,9 +112,9 @@ class Chunk:
     """Consecutive transitions of one robot's episode, self-contained (see the module doc)."""
 
     actor: int
-    seq: int  # per actor, increasing, also across the actor's restarts; a resend keeps it
+    seq: int  # counts the incarnation's chunks from 0; a resend keeps it
     robot: int
-    episode: int  # per actor and robot
+    episode: int  # per actor incarnation and robot
     first_step: int
     top: list[bytes]  # [context + K] compressed frames
     fpv: list[bytes]
@@ -114,6 +124,9 @@ class Chunk:
     truncated: bool = False  # the episode ends after the last step, bootstrapping
     weights_version: int = -1  # the weights in force when the chunk was cut (-1: none yet)
     final: bool = False  # sent while the actor stops: admitted past the rate limiter
+    incarnation: int = 0  # the actor process that cut it: a random id drawn at its start
+    sender: int = 0  # the incarnation of the process sending it: the cutter, or a successor
+    # resending what the cutter left undelivered
 
     @property
     def context(self) -> int:
@@ -150,6 +163,7 @@ class Throttled:
 class SampleRequest:
     batch: int
     timeout_ms: int = 10_000  # the asker waits this long; later the replay drops the request
+    weights_version: int = -1  # the asking learner's current version (the replay's freshness)
 
 
 @dataclass(frozen=True)
@@ -203,6 +217,13 @@ class ReplayStatus:
     sample_blocked_s: float
     capacity: int
     rejections: dict[str, int] = field(default_factory=dict)  # bad messages by reason (REASONS)
+    # freshness of the experience arriving: the learner's version (from its sample requests)
+    # minus the chunk's acting version, and seconds since the replay first saw that version;
+    # over the last stats window with inserts (NaN until measured)
+    insert_lag_versions_mean: float = math.nan
+    insert_lag_versions_p95: float = math.nan
+    insert_lag_s_mean: float = math.nan
+    insert_lag_s_p95: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -247,6 +268,8 @@ class ActorStatus:
     outage_s: float  # the sender without answers from the replay, in total
     dropped: int  # unsent chunks dropped from a full outage buffer
     duplicates: int  # acknowledged as already stored (resends whose first ack was lost)
+    refused: int  # refused by the replay (malformed, or another live process holds the id)
+    stale: int  # refused as below the replay's duplicate window (dropped)
     policy_ms_per_step: float
     env_ms_per_step: float
 
@@ -266,12 +289,16 @@ Status = ReplayStatus | LearnerStatus | ActorStatus | ViewerStatus
 
 @dataclass(frozen=True)
 class Weights:
-    """Network weights as safetensors bytes; ``version`` increases with every publication."""
+    """Network weights as safetensors bytes; ``version`` increases with every publication, also
+    across learner restarts. ``incarnation`` is the publishing learner's random 63-bit id, drawn
+    at its start: an actor takes a version at or below the one it holds only from an
+    incarnation it has never seen, i.e. a new learner."""
 
     version: int
     update: int
     variant: str
     tensors: bytes
+    incarnation: int = 0  # 0: a publisher that does not say (benchmarks, tests)
 
 
 @dataclass(frozen=True)
@@ -373,6 +400,7 @@ def encode(msg: Message) -> bytes:
             "actions": _array(msg.actions), "rewards": _array(msg.rewards),
             "terminal": _array(msg.terminal), "truncated": msg.truncated,
             "weights_version": msg.weights_version, "final": msg.final,
+            "incarnation": msg.incarnation, "sender": msg.sender,
         }  # fmt: skip
     elif isinstance(msg, Sample):
         weights = msg.weights if msg.weights is not None else np.ones(len(msg.ids), np.float32)
@@ -501,7 +529,7 @@ def _chunk(r: _Reader) -> Chunk:
         first_step=first_step, top=r.blobs("top"), fpv=r.blobs("fpv"), actions=actions,
         rewards=r.array("rewards", "<f4", (steps,)), terminal=r.array("terminal", "|b1", (steps,)),
         truncated=r.boolean("truncated"), weights_version=r.integer("weights_version", -1),
-        final=r.boolean("final"),
+        final=r.boolean("final"), incarnation=r.integer("incarnation"), sender=r.integer("sender"),
     )  # fmt: skip
     frames = chunk.context + steps
     if len(chunk.top) != frames or len(chunk.fpv) != frames:
@@ -552,7 +580,7 @@ def _sample_request(r: _Reader) -> SampleRequest:
     batch = r.integer("batch", minimum=1)
     if batch > MAX_SAMPLE_ROWS:
         raise WireError("field", f"sample_request.batch: {batch} > limit {MAX_SAMPLE_ROWS}")
-    return SampleRequest(batch, r.integer("timeout_ms"))
+    return SampleRequest(batch, r.integer("timeout_ms"), r.integer("weights_version", -1))
 
 
 def _count(kind: str, name: str, n: int, low: int, high: int) -> None:
@@ -594,6 +622,10 @@ def _replay_status(r: _Reader) -> ReplayStatus:
         duplicates=r.integer("duplicates"), insert_blocked_s=r.number("insert_blocked_s"),
         sample_blocked_s=r.number("sample_blocked_s"), capacity=r.integer("capacity"),
         rejections=r.counts("rejections", REASONS),
+        insert_lag_versions_mean=r.number("insert_lag_versions_mean"),
+        insert_lag_versions_p95=r.number("insert_lag_versions_p95"),
+        insert_lag_s_mean=r.number("insert_lag_s_mean"),
+        insert_lag_s_p95=r.number("insert_lag_s_p95"),
     )  # fmt: skip
 
 
@@ -626,8 +658,8 @@ def _actor_status(r: _Reader) -> ActorStatus:
         buffered=r.integer("buffered"), resends=r.integer("resends"), state=_sender_state(r),
         waited_s=r.number("waited_s"), throttled_s=r.number("throttled_s"),
         outage_s=r.number("outage_s"), dropped=r.integer("dropped"),
-        duplicates=r.integer("duplicates"),
-        policy_ms_per_step=r.number("policy_ms_per_step"),
+        duplicates=r.integer("duplicates"), refused=r.integer("refused"),
+        stale=r.integer("stale"), policy_ms_per_step=r.number("policy_ms_per_step"),
         env_ms_per_step=r.number("env_ms_per_step"),
     )  # fmt: skip
 
@@ -651,7 +683,11 @@ _PARSERS: dict[str, Callable[[_Reader], Message]] = {
     ),
     "error": lambda r: ErrorReply(r.text("reason"), r.text("message")),
     "weights": lambda r: Weights(
-        r.integer("version"), r.integer("update"), r.text("variant"), r.data("tensors")
+        r.integer("version"),
+        r.integer("update"),
+        r.text("variant"),
+        r.data("tensors"),
+        r.integer("incarnation"),
     ),
     "episode": lambda r: EpisodeEnd(
         r.integer("actor"),

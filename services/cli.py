@@ -8,8 +8,10 @@ that runs, or prints its help, is imported (:mod:`common.cliargs`).
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from collections.abc import Sequence
+from types import FrameType
 
 from common.cliargs import add_commands, commands_table
 from common.config import ConfigError
@@ -48,8 +50,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _exit_on_sigterm(signum: int, frame: FrameType | None) -> None:
+    raise SystemExit(128 + signum)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    # SIGTERM unwinds like Ctrl-C (a command's clean-up runs: a bench stops the services it
+    # started); services install their own handler for their clean stop
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         return int(args.handler(args))
     except ConfigError as exc:

@@ -7,9 +7,10 @@ store holds ``min_size_transitions``. It is the reference the distributed system
 against, and the debugging mode.
 
 Run record in ``<root_dir>/<run>/``: ``config.toml`` (resolved), ``episodes.jsonl`` (one line per
-finished episode), ``learner.jsonl`` (loss, mean Q, updates/s), ``checkpoint.safetensors``. A run
-that finds a checkpoint in its folder resumes from it (counters and networks; the store is filled
-anew).
+finished episode), ``learner.jsonl`` (loss, mean Q, updates/s), ``checkpoint.safetensors`` and
+the one before it. A run that finds a checkpoint in its folder resumes from the newest that
+verifies (counters and networks; the store is filled anew); both logs are only appended to, and
+episodes are numbered on from the last line of ``episodes.jsonl``.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import numpy as np
 from common.batch import to_batch
 from common.config import Config, to_toml
 from common.exploration import epsilon
-from common.run_record import EpisodeRow, LearnerRow, RunRecord
+from common.run_record import EpisodeRow, LearnerRow, RunRecord, new_incarnation
 from common.wire import EpisodeEnd
 from services.actor.env import MultiRobotEnv
 from services.actor.rollout import Policy, Rollout, Start, Step
@@ -75,21 +76,12 @@ class Trainer:
         self.config = config
         self.out = out
         self.env = MultiRobotEnv(config.world, config.reward)
-        self.record = RunRecord(config, fresh)
+        self.record = RunRecord(config, fresh, new_incarnation())
         self.store = FrameStore(config.replay.capacity_transitions, config.world.frame_stack)
         self.sampler = make_sampler(config.replay)
         self.learner = Learner(config.learner, seed=config.learner.seed)
         self.rng = np.random.default_rng(config.learner.seed)
-        self.counters = TrainingCounters()
-        if self.record.checkpoint.exists():
-            saved = checkpoint.load(self.record.checkpoint, self.learner)
-            self.counters = TrainingCounters(
-                int(saved.get("global_step", 0)),
-                int(saved.get("episodes", 0)),
-                float(saved.get("elapsed_s", 0.0)),
-            )
-            self.record.trim(self.counters.episodes, self.learner.updates)
-            print(f"resumed {self.record.checkpoint} at update {self.learner.updates}", file=out)
+        self.counters = self._resume()
         policy = Policy(self.learner.online, self.rng, config.learner.precision)
         self.rollout = Rollout(
             self.env, policy, [StoreSink(self.store, self.sampler)], config.replay.codec,
@@ -102,6 +94,23 @@ class Trainer:
         self._losses: list[float] = []
         self._mean_qs: list[float] = []
         self._last_log = time.monotonic()
+
+    def _resume(self) -> TrainingCounters:
+        """Counters (and networks) from the newest checkpoint that verifies; episodes numbered
+        on from the record."""
+        paths = self.record.paths
+        resumed = checkpoint.resume([paths.checkpoint, paths.checkpoint_prev], self.learner)
+        if resumed is None:
+            return TrainingCounters(episodes=self.record.last_episode)
+        saved = resumed.counters
+        for reason in resumed.skipped:
+            print(f"checkpoint not used: {reason}", file=self.out)
+        print(f"resumed {resumed.path} at update {self.learner.updates}", file=self.out)
+        return TrainingCounters(
+            int(saved.get("global_step", 0)),
+            max(int(saved.get("episodes", 0)), self.record.last_episode),
+            float(saved.get("elapsed_s", 0.0)),
+        )
 
     def _request_stop(self, signum: int, frame: FrameType | None) -> None:
         self._stop = True
@@ -124,7 +133,10 @@ class Trainer:
     def save(self) -> None:
         c = self.counters
         counters = {"global_step": c.global_step, "episodes": c.episodes, "elapsed_s": c.elapsed_s}
-        checkpoint.save(self.record.checkpoint, self.learner, counters, to_toml(self.config))
+        paths = self.record.paths
+        checkpoint.save(
+            paths.checkpoint, self.learner, counters, to_toml(self.config), paths.checkpoint_prev
+        )
 
     def _loop(self, max_env_steps: int | None, max_seconds: float | None) -> TrainingCounters:
         cfg, c = self.config, self.counters

@@ -209,21 +209,29 @@ def figures(msg: Status) -> dict[str, Any]:
     }
 
 
-def policy_lag(learner: dict[str, Any]) -> str:
-    """The learner's p95 policy lag, in versions and seconds, as ``tfd status`` shows it."""
-    versions = float(learner.get("lag_versions_p95", math.nan))
-    seconds = float(learner.get("lag_s_p95", math.nan))
+def lag_text(figures: dict[str, Any], versions_key: str, seconds_key: str) -> str:
+    """A p95 policy lag, in versions and seconds, as ``tfd status`` shows it."""
+    versions = float(figures.get(versions_key, math.nan))
+    seconds = float(figures.get(seconds_key, math.nan))
     if not math.isfinite(versions):
         return "policy lag not measured yet"
     timed = f", {seconds:.1f} s" if math.isfinite(seconds) else ""
     return f"policy lag p95 {versions:.1f} versions{timed}"
 
 
+def policy_lag(learner: dict[str, Any]) -> str:
+    """The learner's: the age of the rows it trains on."""
+    return lag_text(learner, "lag_versions_p95", "lag_s_p95")
+
+
 def format_status(s: dict[str, Any]) -> str:
     lines = [f"run {s['run']}: alive {', '.join(s['alive']) or 'nobody'}"]
     if "replay" in s:
         r = s["replay"]
-        lines.append(f"replay: size {r['size']}, inserted {r['inserted']}, sampled {r['sampled']}")
+        lines.append(
+            f"replay: size {r['size']}, inserted {r['inserted']}, sampled {r['sampled']}; "
+            f"arriving experience {lag_text(r, 'insert_lag_versions_p95', 'insert_lag_s_p95')}"
+        )
     if "learner" in s:
         ln = s["learner"]
         lines.append(
@@ -237,7 +245,8 @@ def format_status(s: dict[str, Any]) -> str:
             f"actor {a['id']}: {a['env_steps']} env steps ({a['steps_per_s']:.1f}/s), "
             f"{a['episodes']} episodes, weights v{a['weights_version']}; sender {a['state']}, "
             f"{a['buffered']} buffered, waited {a['throttled_s']:.0f} s on the limiter and "
-            f"{a['outage_s']:.0f} s on outages, {a['dropped']} dropped"
+            f"{a['outage_s']:.0f} s on outages, {a['dropped']} dropped; replay answered "
+            f"{a['duplicates']} duplicates, refused {a['refused']} and {a['stale']} stale"
         )
     return "\n".join(lines)
 

@@ -7,17 +7,22 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
+from bench import harness
 from bench.harness import free_port, query_status
 from common.bus import ReplayClient, session_config
 from common.config import NetworkConfig
 from common.model import build_network, weights_to_bytes
 from common.wire import ActorStatus, Keys, Weights, decode, encode
+from services.actor.spool import recover
+from services.replay import snapshot
 from tests.test_replay_service import RUN, Service, wait_alive
+from tests.test_replay_service import chunk as made_chunk
 
 
 def actor_args(port: int, root: Path, steps: int, *extra: str) -> list[str]:
@@ -168,3 +173,137 @@ def test_under_back_pressure_an_actor_waits_for_the_limiter_and_a_clean_stop_los
             actor.kill()
         service.stop()
         print(service.log.read_text(errors="replace"))
+
+
+def test_a_killed_actor_sends_what_it_had_spooled_on_its_next_start(tmp_path: Path) -> None:
+    port = free_port()
+    service = Service(tmp_path, port)
+    # no learner: once 20 are stored the limiter admits 250 more and then holds the actor back
+    service.start(
+        "--set", "replay.samples_per_insert=8", "--set", "replay.rate_error_buffer=2000",
+        "--set", "replay.capacity_transitions=5000",
+    )  # fmt: skip
+    actor = subprocess.Popen(
+        actor_args(port, tmp_path, 100000), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
+    try:
+        conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))
+        with zenoh.open(conf) as s:
+            wait_alive(s)
+            key = Keys(RUN).status("actor", 3)
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline:
+                status = query_status(s, key, ActorStatus)
+                if status is not None and status.state == "throttled" and status.buffered > 0:
+                    break
+                time.sleep(0.5)
+            actor.kill()  # SIGKILL: no drain, no goodbye
+            actor.wait(timeout=30)
+            before = ReplayClient(s, Keys(RUN)).status().inserted
+        spool = tmp_path / RUN / "actor-3.spool"
+        pending = recover(spool)
+        assert pending, "the chunks in flight were spooled before they were sent"
+        service.stop()
+        # the learner caught up: the limiter lets everything in
+        service.start(
+            "--set", "replay.capacity_transitions=5000", "--set", "replay.samples_per_insert=-1"
+        )  # fmt: skip
+        again = subprocess.run(
+            actor_args(port, tmp_path, 1), capture_output=True, timeout=120, check=False
+        )
+        assert again.returncode == 0, again.stderr.decode()
+        assert f"{len(pending)} chunks an earlier run left undelivered".encode() in again.stderr
+        counters = json.loads(again.stdout.decode().strip().splitlines()[-1])
+        with zenoh.open(conf) as s:
+            wait_alive(s)
+            after = ReplayClient(s, Keys(RUN)).status()
+        assert counters["transitions_sent"] >= sum(c.steps for c in pending)
+        assert after.inserted == before + counters["transitions_sent"]
+        assert after.duplicates == 0 and recover(spool) == []
+    finally:
+        if actor.poll() is None:
+            actor.kill()
+        service.stop()
+        print(service.log.read_text(errors="replace"))
+
+
+def test_an_actor_run_twice_against_one_replay_has_every_chunk_of_both_stored(
+    tmp_path: Path,
+) -> None:
+    """Each run names its chunks by its own random incarnation, seqs from 0: no clock decides
+    what is a duplicate, so a restart (whatever its clock says) loses nothing."""
+    port = free_port()
+    service = Service(tmp_path, port)
+    service.start()
+    try:
+        runs = []
+        for _ in range(2):
+            done = subprocess.run(
+                actor_args(port, tmp_path, 40), capture_output=True, timeout=180, check=False
+            )
+            assert done.returncode == 0, done.stderr.decode()
+            runs.append(json.loads(done.stdout.decode().strip().splitlines()[-1]))
+        with zenoh.open(session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))) as s:
+            wait_alive(s)
+            status = ReplayClient(s, Keys(RUN)).status()
+        for run in runs:  # all but the chunk being cut at the end went, and none was turned away
+            assert run["transitions_sent"] > 40 - 16
+            assert (run["duplicates"], run["refused"], run["stale"], run["dropped"]) == (0, 0, 0, 0)
+        assert status.inserted == status.size == sum(run["transitions_sent"] for run in runs)
+        assert status.duplicates == 0 and status.rejections == {}
+        assert service.stop() == 0
+        seen = snapshot.read(tmp_path / RUN / "replay.snap").store.state().seen
+        # both runs counted their seqs from 0 (the same numbers), each under its own incarnation
+        assert [(actor, floor, high) for actor, _, floor, high, _ in seen] == [
+            (3, 0, run["chunks_sent"]) for run in runs
+        ]
+        assert len({incarnation for _, incarnation, *_ in seen}) == 2
+    finally:
+        if service.proc is not None and service.proc.poll() is None:
+            service.stop()
+        print(service.log.read_text(errors="replace"))
+
+
+def test_a_second_actor_under_a_live_id_exits_2_at_start_or_once_the_replay_refuses_it(
+    tmp_path: Path,
+) -> None:
+    port = free_port()
+    service = Service(tmp_path, port)
+    service.start()
+    first_log = tmp_path / "first-actor.log"
+    with open(first_log, "wb") as log:
+        first = subprocess.Popen(
+            actor_args(port, tmp_path, 100000), stdout=subprocess.DEVNULL, stderr=log
+        )
+    try:
+        with zenoh.open(session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))) as s:
+            harness.wait_alive(s, Keys(RUN).alive("actor", 3), timeout_s=120)
+            twin = subprocess.run(
+                actor_args(port, tmp_path, 10), capture_output=True, timeout=120, check=False
+            )
+            assert twin.returncode == 2, twin.stderr.decode()
+            said = twin.stderr.decode()
+            assert "actor id 3 is already alive in run 'svc-test'" in said
+            assert "give this actor another --id" in said and "stepping" not in said
+            assert first.poll() is None, "the first actor goes on"
+            status = query_status(s, Keys(RUN).status("actor", 3), ActorStatus)
+            assert status is not None and status.refused == status.stale == 0
+            first.terminate()
+            assert first.wait(timeout=60) == 0
+            while any(r.ok for r in s.liveliness().get(Keys(RUN).alive("actor", 3), timeout=1)):
+                time.sleep(0.05)  # until the replay (the router here) has seen its token go
+            # two started at once both pass the check: here the other one is a sender that holds
+            # id 3 at the replay (inserted just now) and whose token the replay sees with the
+            # new actor's, so that actor's chunks are refused and it stops
+            ReplayClient(s, Keys(RUN)).insert(replace(made_chunk(3, 0, 0, 4, 0), sender=0xA))
+            late = subprocess.run(
+                actor_args(port, tmp_path, 1000), capture_output=True, timeout=120, check=False
+            )
+            assert late.returncode == 2, late.stderr.decode()
+            assert "actor id 3 is taken" in late.stderr.decode()
+            assert "held by another live process (incarnation 0xa)" in late.stderr.decode()
+    finally:
+        if first.poll() is None:
+            first.kill()
+        service.stop()
+        print(first_log.read_text(errors="replace"), service.log.read_text(errors="replace"))

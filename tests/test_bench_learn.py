@@ -117,30 +117,50 @@ def test_lag_figures_their_targets_and_the_worst_window(tmp_path: Path) -> None:
     assert e2e_lag.worst_windows(log) == (2.0, 4.5)
     assert all(math.isnan(x) for x in e2e_lag.worst_windows(tmp_path / "none.jsonl"))
     actor = {f: 0.0 for f in e2e_lag.ACTOR_FIELDS} | {"steps_per_s": 41.5, "throttled_s": 3.0}
-    run = e2e_lag.LagRun(60.0, 500, 5, 1.0, 2.0, 2.5, 4.5, 2.0, 4.5, 0, 12.0, {"0": actor})
-    assert run.meets() and run.as_dict()["meets_target"]
+    run = e2e_lag.LagRun(
+        60.0, 500, 5, 30.0, 80.0, 200.0, 600.0, 90.0, 700.0, 1.0, 2.0, 2.5, 4.5, 0, 12.0,
+        {"0": actor},
+    )  # fmt: skip
+    assert run.meets() and run.as_dict()["meets_target"]  # trained rows' age has no target
     text = "\n".join(e2e_lag.format_lines({"1": run}))
-    assert "policy lag p95 2.0 versions and 4.5 s" in text
+    assert "arriving experience lag p95 2.0 versions and 4.5 s" in text
+    assert "trained rows' age p95 80.0 versions and 600.0 s" in text
     assert "actor 0: 41.5 env steps/s, 0 resends, 0 duplicates, 0 dropped, throttled 3.0 s" in text
     assert "zero resends and duplicates: met" in text
     assert not replace(run, actors={"0": actor | {"resends": 1.0}}).meets()
-    unmeasured = replace(run, lag_versions_p95=math.nan, lag_s_p95=math.nan)
-    assert not unmeasured.meets() and unmeasured.as_dict()["lag_s_p95"] is None
+    assert not replace(run, insert_lag_s_p95=11.0).meets()
+    unmeasured = replace(run, insert_lag_versions_p95=math.nan, insert_lag_s_p95=math.nan)
+    assert not unmeasured.meets() and unmeasured.as_dict()["insert_lag_s_p95"] is None
     assert "p95 n/a versions" in e2e_lag.format_lines({"1": unmeasured})[0]
 
 
-def test_local_run_stops_at_its_env_step_budget(tmp_path: Path) -> None:
+def test_local_trainer_and_services_train_for_the_same_env_steps(tmp_path: Path) -> None:
+    tiny = ["replay.min_size_transitions=50", "learner.batch_size=4", "world.max_steps=20",
+            "learner.batches_per_request=2", f"run.root_dir={tmp_path}"]  # fmt: skip
     out = tfd(
-        "bench", "learn", "--steps", "60", "--episodes", "1", "--json",
-        "--out", str(tmp_path / "curves.png"), "--set", f"run.root_dir={tmp_path}",
-        "--set", "replay.min_size_transitions=50", "--set", "learner.batch_size=4",
-        "--set", "world.max_steps=20", timeout=200,
+        "bench", "learn", "--services", "--steps", "60", "--episodes", "1", "--json",
+        *(flag for item in tiny for flag in ("--set", item)), timeout=280,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
-    local = data["runs"]["local"]
-    assert data["steps"] == 60 and data["seconds"] is None and set(data["runs"]) == {"local"}
+    assert data["steps"] == 60 and data["seconds"] is None and data["random"]["episodes"] == 1
+    local, services = data["runs"]["local"], data["runs"]["services"]
     assert local["env_steps"] == 60 and local["updates"] == 5  # 0.5 per step from 50 stored
-    assert local["episodes"] >= 2 and data["random"]["episodes"] == 1
-    assert (tmp_path / "curves.png").exists()
-    assert (tmp_path / "bench-learn" / "episodes.jsonl").exists()
+    assert local["episodes"] >= 2 and services["env_steps"] >= 60
+    assert services["actor_resends"] >= 0 and services["replay_duplicates"] >= 0
+    assert "lag_s_p95" in services and services["greedy"]["episodes"] == 1
+    assert data["curves_png"] == str(tmp_path / "bench-learn" / "curves.png")
+    assert cv2.imread(data["curves_png"]) is not None
+    assert (tmp_path / "bench-learn-services" / "checkpoint.safetensors").exists()
+
+
+def test_fresh_experience_phase_reports_every_service() -> None:
+    fast = ["--preset", "smoke"]
+    for item in ("learner.batch_size=4", "learner.batches_per_request=2",
+                 "learner.publish_every_updates=2"):  # fmt: skip
+        fast += ["--set", item]
+    runs = e2e_lag.measure(fast, 5.0, counts=(1,))
+    run = runs["1"]
+    assert run.seconds >= 5.0 and run.weights_version >= 0 and run.replay_duplicates >= 0
+    assert set(run.actors) == {"0"} and run.actors["0"]["env_steps"] > 0
+    assert set(run.actors["0"]) == set(e2e_lag.ACTOR_FIELDS)

@@ -8,7 +8,7 @@ import pytest
 from common.codec import compress, decompress
 from common.transition import RobotStep
 from common.wire import Chunk, decode, encode
-from services.actor.chunker import ChunkBuilder, seq_base
+from services.actor.chunker import ChunkBuilder
 from services.replay.storage import FrameStore
 
 
@@ -32,11 +32,13 @@ def play(builder: ChunkBuilder, steps: int, base: int = 0, end: str = "terminal"
     return out
 
 
-def test_chunk_sizes_context_and_sequence() -> None:
-    chunks = play(ChunkBuilder(actor=1, robots=1, chunk_steps=4, first_seq=100), 10)
+def test_chunk_sizes_context_and_names() -> None:
+    chunks = play(ChunkBuilder(actor=1, robots=1, chunk_steps=4, incarnation=0xABC), 10)
     assert [c.steps for c in chunks] == [4, 4, 2]
     assert [c.first_step for c in chunks] == [0, 4, 8]
-    assert [c.seq for c in chunks] == [100, 101, 102]
+    assert [(c.actor, c.incarnation, c.seq, c.sender) for c in chunks] == [
+        (1, 0xABC, 0, 0xABC), (1, 0xABC, 1, 0xABC), (1, 0xABC, 2, 0xABC),
+    ]  # fmt: skip
     assert [int(decompress(t, codec="lz4")[0, 0]) for t in chunks[1].top] == [
         1,
         2,
@@ -73,8 +75,7 @@ def test_the_store_rebuilds_the_same_stacks_with_or_without_the_earlier_chunks()
         assert got == expected
 
 
-def test_seq_base_grows_with_time_and_errors() -> None:
-    assert seq_base(1000.0) < seq_base(1000.001)
+def test_builder_errors() -> None:
     with pytest.raises(RuntimeError, match="before begin"):
         ChunkBuilder(0, 2, 4).step(RobotStep(1, b"x", b"x", 0, 0.0))
     with pytest.raises(ValueError):

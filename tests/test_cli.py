@@ -151,7 +151,7 @@ def test_bench_learner_json_shape() -> None:
 
 
 def test_bench_e2e_json_shape() -> None:
-    args = ["--preset", "smoke", "--steps", "30", "--updates", "3", "--json"]
+    args = ["--preset", "smoke", "--steps", "30", "--updates", "3", "--lag-seconds", "0", "--json"]
     out = tfd("bench", "e2e", *args, timeout=400)
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
@@ -162,3 +162,4 @@ def test_bench_e2e_json_shape() -> None:
     forward = data["policy_ms_per_sample"]
     assert set(forward) == {"contiguous_fp32", "channels_last_fp32", "channels_last_bf16"}
     assert all(set(v) == {"1", "2", "4", "8"} and min(v.values()) > 0 for v in forward.values())
+    assert data["lag"] == {}  # --lag-seconds 0 skips the fresh-experience phase

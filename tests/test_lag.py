@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from services.learner.lag import LagFigures, PolicyLag, summary
+from common.policy_lag import LagFigures, PolicyLag, summary
 
 
 def test_summary_is_mean_median_and_95th_percentile() -> None:
@@ -61,3 +62,20 @@ def test_only_the_newest_publication_times_are_kept() -> None:
     assert figures.lag_s_mean == pytest.approx((5.0 + 10.0) / 2)
     with pytest.raises(ValueError, match="keep"):
         PolicyLag(keep=0)
+
+
+def test_the_replay_measures_the_freshness_of_arriving_chunks() -> None:
+    from services.replay.node import Freshness
+    from tests.test_outbox import chunk
+
+    fresh = Freshness()
+    fresh.arrived(replace(chunk(0), weights_version=3), 0.0)  # no learner version yet: unknown
+    assert fresh.window().rows == 0 and math.isnan(fresh.figures.lag_s_p95)
+    fresh.learner_at(4, 10.0)
+    fresh.learner_at(5, 12.0)
+    fresh.learner_at(4, 13.0)  # an older request arriving late changes nothing
+    fresh.arrived(replace(chunk(1), weights_version=5), 13.0)
+    fresh.arrived(replace(chunk(2), weights_version=4), 14.0)
+    figures = fresh.window()
+    assert figures.rows == 2 and figures.lag_versions_mean == 0.5 and figures.lag_s_p95 > 3.0
+    assert fresh.window() is figures, "a window without inserts keeps the last figures"

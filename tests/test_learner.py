@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import stat
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 
 from bench.learner_bench import resident_batch
 from common.config import LearnerConfig
@@ -83,6 +87,99 @@ def test_unreadable_and_mismatched_checkpoints(tmp_path: Path) -> None:
     other = Learner(dataclasses.replace(CFG, variant="tdueling"))
     with pytest.raises(CheckpointError, match=r"variant 'tfdueling', the learner is 'tdueling'"):
         checkpoint.load(good, other)
+
+
+def saved_twice(tmp_path: Path) -> tuple[Path, Path, Learner]:
+    """A checkpoint at update 1 (``{"n": 1}``) moved aside by one at update 2 (``{"n": 2}``)."""
+    newest, prev = tmp_path / "c.safetensors", tmp_path / "c.prev.safetensors"
+    learner, batch = Learner(CFG), resident_batch(4)
+    for n in (1, 2):
+        learner.update(batch)
+        checkpoint.save(newest, learner, {"n": n}, "", prev)
+    return newest, prev, learner
+
+
+def test_the_previous_checkpoint_is_kept_and_a_cut_write_leaves_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    newest, prev, learner = saved_twice(tmp_path)
+    assert checkpoint.read_info(newest).counters == {"n": 2, "updates": 2}
+    assert checkpoint.read_info(prev).counters == {"n": 1, "updates": 1}
+    assert set(tmp_path.iterdir()) == {newest, prev}  # no temporary file left
+    synced: list[int] = []
+    real_fsync = os.fsync
+
+    def fsync(fd: int) -> None:
+        synced.append(os.fstat(fd).st_mode)
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    checkpoint.save(newest, learner, {"n": 2}, "", prev)
+    assert [stat.S_ISDIR(mode) for mode in synced] == [False, True]  # the file, then its folder
+
+    def no_disk(fd: int) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", no_disk)  # killed while the new file is written
+    with pytest.raises(OSError, match="No space"):
+        checkpoint.save(newest, learner, {"n": 3}, "", prev)
+    monkeypatch.undo()
+    assert set(tmp_path.iterdir()) == {newest, prev}
+    assert checkpoint.read_info(newest).counters["n"] == 2
+    assert checkpoint.read_info(prev).counters["n"] == 2  # from the save that counted fsyncs
+
+    renames: list[Path] = []
+    real_replace = os.replace
+
+    def cut_after_one(src: Path, dst: Path) -> None:
+        renames.append(Path(dst))
+        if len(renames) == 2:
+            raise OSError("killed between the renames")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", cut_after_one)
+    with pytest.raises(OSError, match="between"):
+        checkpoint.save(newest, learner, {"n": 3}, "", prev)
+    monkeypatch.undo()
+    assert renames == [prev, newest] and not newest.exists()
+    resumed = checkpoint.resume([newest, prev], Learner(CFG))
+    assert resumed is not None and resumed.path == prev and resumed.counters["n"] == 2
+
+
+def test_a_damaged_newest_checkpoint_falls_back_to_the_previous(tmp_path: Path) -> None:
+    newest, prev, _ = saved_twice(tmp_path)
+    raw = bytearray(newest.read_bytes())
+    raw[-3] ^= 0x01  # one flipped bit in the tensors: safetensors alone would not notice
+    newest.write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError, match=r"c\.safetensors: damaged"):
+        checkpoint.load(newest, Learner(CFG))
+    other = Learner(CFG)
+    resumed = checkpoint.resume([newest, prev], other)
+    assert resumed is not None and resumed.path == prev and resumed.counters["n"] == 1
+    assert other.updates == 1 and len(resumed.skipped) == 1 and "damaged" in resumed.skipped[0]
+    checkpoint.save(newest, other, {"n": 4}, "", prev)  # the damaged one is not kept as prev
+    assert checkpoint.read_info(prev).counters["n"] == 1
+    newest.write_bytes(newest.read_bytes()[:5000])  # cut short
+    resumed = checkpoint.resume([newest, prev], Learner(CFG))
+    assert resumed is not None and resumed.path == prev
+    prev.write_bytes(b"junk")
+    with pytest.raises(CheckpointError, match="no usable checkpoint"):
+        checkpoint.resume([newest, prev], Learner(CFG))
+    assert checkpoint.resume([tmp_path / "none", tmp_path / "nor"], Learner(CFG)) is None
+
+
+def test_a_checkpoint_of_format_version_1_still_loads(tmp_path: Path) -> None:
+    path = tmp_path / "v2.safetensors"
+    learner = Learner(CFG)
+    learner.update(resident_batch(4))
+    checkpoint.save(path, learner, {"episodes": 3}, "")
+    with safe_open(str(path), framework="pt") as f:
+        metadata = f.metadata()
+    del metadata["sha256"]
+    old = tmp_path / "v1.safetensors"  # as written before the digest
+    save_file(load_file(str(path)), str(old), metadata={**metadata, "version": "1"})
+    resumed = checkpoint.resume([old], Learner(CFG))
+    assert resumed is not None and resumed.counters == {"episodes": 3, "updates": 1}
 
 
 def test_q_values_for_acting() -> None:

@@ -16,7 +16,9 @@ import zenoh
 from bench.harness import free_port
 from common.bus import session_config
 from common.config import NetworkConfig
+from common.run_record import RunPaths
 from common.wire import ActorStatus, Keys, LearnerStatus, M, decode
+from services.learner import checkpoint
 from tests.test_actor_service import actor_args
 from tests.test_replay_service import RUN, Service, wait_alive
 
@@ -48,6 +50,22 @@ def wait_for(check: Callable[[], bool], timeout: float, what: str) -> None:
             return
         time.sleep(0.5)
     raise TimeoutError(what)
+
+
+def stop_all(procs: list[subprocess.Popen[bytes]], replay: Service, *logs: Path) -> None:
+    """SIGTERM every process still running (killed if it does not stop), then the replay; the
+    logs are printed (pytest shows them when the test fails)."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            p.kill()
+    replay.stop()
+    for path in (*logs, replay.log):
+        print(path.read_text(errors="replace"))
 
 
 def test_training_flows_and_a_restarted_learner_resumes(tmp_path: Path) -> None:
@@ -85,7 +103,8 @@ def test_training_flows_and_a_restarted_learner_resumes(tmp_path: Path) -> None:
             lagged = wait_for_lag(s, keys)
             learner.send_signal(signal.SIGTERM)
             assert learner.wait(timeout=60) == 0
-            assert (tmp_path / RUN / "checkpoint.safetensors").exists()
+            saved = checkpoint.read_info(RunPaths(tmp_path / RUN).checkpoint).counters
+            assert saved["weights_version"] >= lagged.weights_version  # the last one published
             with open(logs, "ab") as log:
                 again = subprocess.Popen(learner_args(port, tmp_path), stdout=log, stderr=log)
             procs.append(again)
@@ -95,19 +114,11 @@ def test_training_flows_and_a_restarted_learner_resumes(tmp_path: Path) -> None:
                 return st is not None and st.updates > first.updates
 
             wait_for(resumed, 120, "the restarted learner did not continue its update count")
+            st = status_of(s, keys.status("learner"), LearnerStatus)
+            assert st is not None and st.weights_version > saved["weights_version"]
         assert "resumed" in logs.read_text()
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        replay.stop()
-        print(logs.read_text(errors="replace"))
-        print(replay.log.read_text(errors="replace"))
+        stop_all(procs, replay, logs)
     episodes = (tmp_path / RUN / "episodes.jsonl").read_text().splitlines()
     assert episodes, "the learner records the actors' finished episodes"
     rows = [

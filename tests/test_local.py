@@ -37,18 +37,25 @@ def test_train_writes_the_run_record_and_resumes(tmp_path: Path) -> None:
     first_updates = info.counters["updates"]
     assert first_updates > 0  # 60 steps past the minimum at 0.5 updates per step
 
-    # a line written after the last checkpoint (as after a crash) is dropped on resume
+    assert len({e["incarnation"] for e in episodes}) == 1
+
+    # a line written after the last checkpoint (as by a trainer killed after it) is kept on
+    # resume, and numbering continues after it
+    late = {**episodes[-1], "episode": len(episodes) + 1, "score": -12345}
     with (run / "episodes.jsonl").open("a") as f:
-        f.write(json.dumps({**episodes[-1], "episode": len(episodes) + 1, "score": -12345}) + "\n")
+        f.write(json.dumps(late) + "\n")
     again = tfd("train", "--local", "--run", "t", "--steps", "50", *TINY, *root)
     assert again.returncode == 0, again.stderr
     assert "resumed" in again.stderr
     info = checkpoint.read_info(RunPaths(run).checkpoint)
     assert info.counters["global_step"] == 150 and info.counters["updates"] > first_updates
+    assert checkpoint.read_info(RunPaths(run).checkpoint_prev).counters["global_step"] == 100
     more = [json.loads(line) for line in (run / "episodes.jsonl").read_text().splitlines()]
-    assert all(e["score"] != -12345 for e in more)
+    assert more[: len(episodes) + 1] == [*episodes, late]  # nothing dropped or rewritten
     numbers = [e["episode"] for e in more]
     assert numbers == list(range(1, len(numbers) + 1))  # numbering continues, no repeats
+    resumed = {e["incarnation"] for e in more[len(episodes) + 1 :]}
+    assert len(resumed) <= 1 and resumed != {late["incarnation"]}
 
     ev = tfd("eval", "--checkpoint", str(RunPaths(run).checkpoint), "--episodes", "3", "--json")
     assert ev.returncode == 0, ev.stderr

@@ -4,11 +4,13 @@ tests/test_actor_service.py)."""
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable
 
 import numpy as np
+import pytest
 
 from common.bus import ReplayError, ThrottledError
 from common.wire import Ack, Chunk
@@ -37,8 +39,8 @@ class Replay:
             raise ThrottledError("throttled", 0.02)
         if kind == "timeout":
             raise ReplayError("no reply", timed_out=True)
-        if kind == "refused":
-            raise ReplayError("rejected (field: bad)")
+        if kind in ("field", "stale", "incarnation"):  # refusals, by the replay's reason
+            raise ReplayError(f"rejected ({kind}: ...)", reason=kind)
         return Ack(c.actor, c.seq, c.steps, kind == "duplicate")
 
 
@@ -125,19 +127,39 @@ def test_an_outage_drops_chunks_older_than_the_age_bound() -> None:
     assert [e.chunk.seq for e in outbox._entries] == [0, 3, 4]
 
 
-def test_a_refused_chunk_is_dropped_not_resent_and_duplicates_are_counted() -> None:
-    replay = Replay(lambda c: {0: "refused", 1: "duplicate"}.get(c.seq, "ok"))
+def test_refused_and_stale_chunks_are_dropped_not_resent_and_each_answer_is_counted(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    caplog.set_level(logging.INFO, logger="tfd.actor")
+    replay = Replay(lambda c: {0: "field", 1: "duplicate", 2: "stale"}.get(c.seq, "ok"))
     outbox = Outbox(replay.insert, max_inflight=4, outage_chunks=10, outage_s=60, retry_s=0.01)
     halt, sender = running(outbox)
     stop = threading.Event()
-    for seq in range(3):
+    for seq in range(4):
         outbox.put(chunk(seq), stop)
     wait_for(lambda: len(outbox) == 0)
     halt.set()
     sender.join(timeout=5)
-    assert [s.seq for s in replay.sent] == [0, 1, 2]
+    assert [s.seq for s in replay.sent] == [0, 1, 2, 3]
     c = outbox.counters
-    assert (c.refused, c.duplicates, c.chunks_sent, c.resends) == (1, 1, 2, 0)
+    assert (c.refused, c.stale, c.duplicates, c.chunks_sent, c.resends) == (1, 1, 1, 2, 0)
+    said = caplog.text
+    assert "replay refused chunk 0: rejected (field" in said
+    assert "chunk 1 was already stored" in said
+    assert "replay refused chunk 2 as stale" in said
+
+
+def test_an_incarnation_refusal_stops_sending_and_keeps_the_chunks() -> None:
+    replay = Replay(lambda c: "incarnation" if c.seq == 1 else "ok")
+    outbox = Outbox(replay.insert, max_inflight=2, outage_chunks=10, outage_s=60, retry_s=0.01)
+    _, sender = running(outbox)
+    stop = threading.Event()
+    for seq in range(4):  # would block at max_inflight=2 once sending stopped, were it not told
+        outbox.put(chunk(seq), stop)
+    wait_for(lambda: not sender.is_alive())
+    assert outbox.conflict is not None and "incarnation" in outbox.conflict
+    assert [s.seq for s in replay.sent] == [0, 1] and len(outbox) == 3  # kept for a later run
+    assert (outbox.counters.refused, outbox.counters.chunks_sent) == (1, 1)
 
 
 def test_drain_sends_what_is_left_as_final() -> None:

@@ -87,12 +87,13 @@ def test_a_chunk_after_a_gap_opens_from_its_context() -> None:
     assert stacks_by_id(store)[5] == ([0, 1, 2, 3], [1, 2, 3, 4])
 
 
-def test_duplicates_are_stored_once_per_actor() -> None:
+def test_duplicates_are_stored_once_per_actor_incarnation() -> None:
     store = FrameStore(100)
     assert store.insert_chunk(chunk(5, 0, 2)) == [0, 1]
     assert store.insert_chunk(chunk(5, 0, 2)) is None
     assert store.insert_chunk(chunk(5, 0, 2, actor=1)) == [2, 3]  # another actor's seq 5
-    assert store.size == 4
+    assert store.insert_chunk(chunk(5, 0, 2, incarnation=9)) == [4, 5]  # another process's
+    assert store.size == 6
 
 
 def test_two_robots_of_one_actor_are_separate_streams() -> None:

@@ -5,7 +5,9 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import msgpack
@@ -18,7 +20,8 @@ from bench.harness import free_port
 from common.bus import Prefetcher, ReplayClient, ReplayError, session_config
 from common.codec import compress
 from common.config import NetworkConfig
-from common.wire import Chunk, ErrorReply, Keys, Sample, decode, encode
+from common.wire import Ack, Chunk, ErrorReply, Keys, Sample, decode, encode
+from services.replay.duplicates import WINDOW_SEQS
 from services.replay.node import RateLimiter
 
 RUN = "svc-test"
@@ -135,6 +138,48 @@ def test_bad_input_is_rejected_and_counted(session: zenoh.Session) -> None:
     status = client.status()
     assert status.size == 4
     assert status.rejections == {"malformed": 1, "shape": 1, "version": 1}
+
+
+def test_a_second_process_under_a_live_actor_id_is_refused_and_so_is_a_stale_chunk(
+    session: zenoh.Session,
+) -> None:
+    client, keys = ReplayClient(session, Keys(RUN), timeout_s=10), Keys(RUN)
+
+    def made(seq: int, incarnation: int, sender: int) -> Chunk:
+        return replace(chunk(7, seq, 0, 4, base=0), incarnation=incarnation, sender=sender)
+
+    def until_accepted(c: Chunk) -> Ack:
+        """Insert ``c`` until the replay has seen the token change (it arrives on its own)."""
+        deadline = time.monotonic() + 10
+        while True:
+            try:
+                return client.insert(c)
+            except ReplayError as exc:
+                assert exc.reason == "incarnation" and time.monotonic() < deadline, exc
+                time.sleep(0.05)
+
+    token = session.liveliness().declare_token(keys.alive("actor", 7))  # actor 7 is alive
+    until_accepted(made(0, 0xA, 0xA))  # process 0xA holds actor id 7
+    with pytest.raises(ReplayError, match=r"incarnation: actor id 7 is held by another live "
+                       r"process \(incarnation 0xa\); this sender is 0xb") as err:  # fmt: skip
+        client.insert(made(0, 0xB, 0xB))
+    assert err.value.reason == "incarnation"
+    assert client.insert(made(1, 0xA, 0xA)).stored == 4  # the holder goes on
+    del token  # undeclared: 0xA's process is gone; its successor 0xB starts
+    token = session.liveliness().declare_token(keys.alive("actor", 7))
+    # 0xB first resends what 0xA left unacknowledged: under 0xA's name, sent by 0xB
+    assert until_accepted(made(1, 0xA, 0xB)).duplicate
+    assert client.insert(made(0, 0xB, 0xB)).stored == 4  # then its own, from seq 0
+    with pytest.raises(ReplayError, match="incarnation: actor id 7 is held"):
+        client.insert(made(2, 0xA, 0xA))  # 0xA again, while 0xB is live: refused
+    assert client.insert(made(WINDOW_SEQS + 10, 0xB, 0xB)).stored == 4
+    with pytest.raises(ReplayError, match=r"stale: chunk 1 of actor 7 incarnation 0xb") as err:
+        client.insert(made(1, 0xB, 0xB))  # below 0xB's window: neither stored nor a duplicate
+    assert err.value.reason == "stale"
+    status = client.status()
+    assert status.size == 16 and status.duplicates == 1
+    assert status.rejections["incarnation"] >= 2 and status.rejections["stale"] == 1
+    del token
 
 
 def test_corrupt_snapshot_stops_the_start_unless_told(tmp_path: Path) -> None:

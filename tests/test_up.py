@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -14,6 +15,7 @@ from bench.harness import free_port
 from common import config as cfgmod
 from common.wire import LearnerStatus
 from services.up import figures, format_status, status
+from tests.conftest import actor_status
 
 RUN = "up-test"
 
@@ -41,6 +43,13 @@ def test_the_learner_line_of_tfd_status_shows_the_policy_lag() -> None:
     assert learner_line(untimed).endswith("policy lag p95 3.0 versions")
     fresh = LearnerStatus(0, 0, 0.0, 0, 0.0, 0.0)
     assert learner_line(fresh) == "learner: updates 0, weights v0, policy lag not measured yet"
+
+
+def test_the_actor_line_of_tfd_status_shows_duplicates_refusals_and_stale_chunks() -> None:
+    msg = dataclasses.replace(actor_status(3, 100, 2, 5, 40.0), duplicates=4, refused=1, stale=2)
+    line = format_status({"run": "r", "alive": [], "actors": [figures(msg)]}).splitlines()[1]
+    assert line.startswith("actor 3: 100 env steps (40.0/s)")
+    assert line.endswith("replay answered 4 duplicates, refused 1 and 2 stale")
 
 
 def test_the_whole_stack_trains_restarts_a_killed_actor_and_stops_cleanly(tmp_path: Path) -> None:

@@ -23,6 +23,7 @@ from common.wire import (
     ReplayStatus,
     Sample,
     SampleRequest,
+    Throttled,
     ViewerStatus,
     WireError,
     decode,
@@ -46,20 +47,26 @@ def chunk(first_step: int = 0, steps: int = 3, **kw: Any) -> Chunk:
 
 
 def test_chunk_round_trip() -> None:
-    c = chunk(first_step=5, terminal=np.array([False, False, True]))
+    big = 2**63 - 1  # incarnations are int64 >= 0
+    c = chunk(first_step=5, terminal=np.array([False, False, True]), incarnation=big, sender=9)
     back = decode(encode(c), Chunk)
     assert back.context == 4 and len(back.top) == 7 and back.ends_episode
     assert back.top == c.top and back.fpv == c.fpv
     assert np.array_equal(back.actions, c.actions) and np.array_equal(back.rewards, c.rewards)
     assert (back.actor, back.seq, back.robot, back.episode, back.first_step) == (2, 7, 1, 4, 5)
+    assert (back.incarnation, back.sender) == (big, 9)
 
 
 def test_other_round_trips() -> None:
     assert decode(encode(Ack(1, 2, 3, False)), Ack) == Ack(1, 2, 3, False)
     assert decode(encode(SampleRequest(32)), SampleRequest).batch == 32
+    assert decode(encode(SampleRequest(8, 500, 7)), SampleRequest) == SampleRequest(8, 500, 7)
+    assert decode(encode(Throttled(1, 2, 250)), Throttled) == Throttled(1, 2, 250)
     p = decode(encode(Priorities(np.array([4, 9]), np.array([0.5, 2.0], np.float32))), Priorities)
     assert p.ids.tolist() == [4, 9] and p.priorities.tolist() == [0.5, 2.0]
-    s = ReplayStatus(40, 40, 32, 10.5, 8.0, 4096, 44, 1, 0.5, 0.0, 100, {"shape": 2})
+    s = ReplayStatus(
+        40, 40, 32, 10.5, 8.0, 4096, 44, 1, 0.5, 0.0, 100, {"shape": 2}, 1.0, 2.0, 0.5, 1.5
+    )
     assert decode(encode(s), ReplayStatus) == s
     assert decode(encode(ErrorReply("shape", "x")), ErrorReply) == ErrorReply("shape", "x")
     sample = Sample(
@@ -92,7 +99,9 @@ def test_sample_versions_are_checked() -> None:
 
 
 def test_status_messages_round_trip_and_every_field_is_checked() -> None:
-    replay = ReplayStatus(40, 40, 32, 10.5, 8.0, 4096, 44, 1, 0.5, 0.0, 100, {"shape": 2})
+    replay = ReplayStatus(
+        40, 40, 32, 10.5, 8.0, 4096, 44, 1, 0.5, 0.0, 100, {"shape": 2}, 1.0, 2.0, 0.5, 1.5
+    )
     learner = LearnerStatus(12, 2, 3.5, 4, 0.25, 1.5, 1.5, 4.0, 0.75, 2.5)  # lag: versions, s
     actor = actor_status(3, 100, 2, -1, 50.0)  # no weights applied yet
     viewer = ViewerStatus(drawn=10, dropped=1, rejected=0)
@@ -181,6 +190,10 @@ GOOD = encode(chunk())
         (tamper(GOOD, kind="ack"), "kind", "'ack'"),
         (tamper(GOOD, seq=None), "field", "chunk: missing field 'seq'"),
         (tamper(GOOD, seq=-1), "field", "chunk.seq"),
+        (tamper(GOOD, incarnation=None), "field", "chunk: missing field 'incarnation'"),
+        (tamper(GOOD, incarnation=-1), "field", "chunk.incarnation"),
+        (tamper(GOOD, incarnation=2**63), "field", "chunk.incarnation"),
+        (tamper(GOOD, sender="me"), "field", "chunk.sender"),
         (tamper(GOOD, truncated="no"), "field", "chunk.truncated"),
         (tamper(GOOD, top=[b"x"] * 3), "shape", "frames, expected 4"),
         (tamper(GOOD, top="frames"), "field", "chunk.top"),

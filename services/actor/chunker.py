@@ -1,13 +1,15 @@
 """Cutting each robot's episode into self-contained :class:`~common.wire.Chunk` messages.
 
-Pure: no sockets, and no clock but :func:`seq_base`'s default. Frames arrive compressed, once
-each. A chunk holds up to ``chunk_steps`` consecutive steps of one robot's episode, is cut early
-when the episode ends, and carries the ``min(first_step, frame_stack - 1) + 1`` frames that end
-at its first observation, so the replay can rebuild its first stacks whatever it holds.
+Pure: no sockets, no clocks. Frames arrive compressed, once each. A chunk holds up to
+``chunk_steps`` consecutive steps of one robot's episode, is cut early when the episode ends, and
+carries the ``min(first_step, frame_stack - 1) + 1`` frames that end at its first observation, so
+the replay can rebuild its first stacks whatever it holds. Chunks are named ``(actor,
+incarnation, seq)``: ``incarnation`` is the actor process's random id and ``seq`` counts from 0
+within it, so names never repeat across restarts and no clock is needed.
 
 Example::
 
-    chunks = ChunkBuilder(actor=3, robots=2, chunk_steps=32, first_seq=seq_base())
+    chunks = ChunkBuilder(actor=3, robots=2, chunk_steps=32, incarnation=secrets.randbits(63))
     chunks.begin(robot, episode, top0, fpv0)
     chunk = chunks.step(RobotStep(robot, top, fpv, action, reward, terminal))  # None or a Chunk
 
@@ -17,7 +19,6 @@ complete chunk to ``send``.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -30,15 +31,6 @@ from common.wire import Chunk, EpisodeEnd
 
 if TYPE_CHECKING:
     from services.actor.rollout import Start, Step
-
-SEQ_COUNTER_BITS = 20
-
-
-def seq_base(now_s: float | None = None) -> int:
-    """A first sequence number above any an earlier run of this actor used: the start time in
-    milliseconds, shifted left (an actor sends far fewer than a million chunks a millisecond)."""
-    millis = int(1000 * (time.time() if now_s is None else now_s))
-    return millis << SEQ_COUNTER_BITS
 
 
 @dataclass
@@ -53,12 +45,13 @@ class _Episode:
 class ChunkBuilder:
     """Per-robot episode buffers of one actor."""
 
-    def __init__(self, actor: int, robots: int, chunk_steps: int, first_seq: int = 0) -> None:
+    def __init__(self, actor: int, robots: int, chunk_steps: int, incarnation: int = 0) -> None:
         if chunk_steps < 1:
             raise ValueError(f"chunk_steps must be >= 1, got {chunk_steps}")
         self.actor = actor
+        self.incarnation = incarnation
         self.chunk_steps = chunk_steps
-        self.next_seq = first_seq
+        self.next_seq = 0
         self._open: list[_Episode | None] = [None] * robots
 
     def begin(self, robot: int, episode: int, top: bytes, fpv: bytes) -> None:
@@ -92,6 +85,7 @@ class ChunkBuilder:
             first_step=ep.first_step, top=[t for t, _ in frames], fpv=[f for _, f in frames],
             actions=np.asarray(ep.actions, dtype=np.uint8),
             rewards=np.asarray(ep.rewards, dtype=np.float32), terminal=done, truncated=truncated,
+            incarnation=self.incarnation, sender=self.incarnation,
         )  # fmt: skip
         self.next_seq += 1
         ep.first_step += steps

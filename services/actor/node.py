@@ -7,6 +7,12 @@ until it is acknowledged, resending after a timeout. While the replay is away th
 stepping until the outbox is full, then waits and says so: no experience is dropped silently.
 New weights (``tfd/<run>/weights``, or the learner's ``weights/latest`` at start) are applied
 between steps; weights of another variant or shape are refused with a log line.
+
+One process per actor id: at start the actor draws its incarnation (a random 63-bit id; its
+chunks are named ``(actor, incarnation, seq)`` with ``seq`` from 0) and, before it touches its
+spool or steps, looks for the id's liveliness token; if another process holds it, the actor
+exits with status 2 (:class:`ActorIdTakenError`). Two started at the same moment both pass that
+check; the replay then refuses the second one's chunks (``incarnation``) and it exits the same way.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from common.bus import ReplayClient
 from common.config import Config
 from common.exploration import epsilon
 from common.model import build_network, load_weights
+from common.run_record import RunPaths, new_incarnation
 from common.service import ServiceNode
 from common.wire import (
     ActorStatus,
@@ -41,14 +48,20 @@ from common.wire import (
     decode,
     encode,
 )
-from services.actor.chunker import ChunkBuilder, ChunkSink, seq_base
+from services.actor.chunker import ChunkBuilder, ChunkSink
 from services.actor.env import MultiRobotEnv
 from services.actor.outbox import Outbox, OutboxCounters
 from services.actor.rollout import Policy, Rollout
+from services.actor.spool import Spool, recover
 from services.actor.telemetry import TelemetrySink
 
 log = logging.getLogger("tfd.actor")
 POLL_S = 0.1
+ID_CHECK_S = 1.0  # how long a starting actor looks for its id's token once connected
+
+
+class ActorIdTakenError(RuntimeError):
+    """Another live process holds this actor id (``tfd actor`` exits with status 2)."""
 
 
 @dataclass
@@ -56,6 +69,7 @@ class ActorCounters:
     """What the actor counts besides stepping (the rollout) and sending (the outbox)."""
 
     weights_version: int = -1
+    learner_restarts: int = 0  # weights taken below the version held, from a new learner
     stepping_s: float = 0.0
 
 
@@ -103,12 +117,15 @@ class ActorNode(ServiceNode):
         self.env = MultiRobotEnv(config.world, config.reward)
         torch.set_num_threads(config.actor.torch_threads)
         self.net = build_network(config.learner.variant, "cpu").eval()
+        self.incarnation = new_incarnation()  # names this process's chunks, and sends them
         self.chunks = ChunkBuilder(
-            actor_id, config.world.num_robots, config.actor.chunk_steps, seq_base()
+            actor_id, config.world.num_robots, config.actor.chunk_steps, self.incarnation
         )
         self.outbox: Outbox | None = None  # made with the session's replay client
+        self.spool: Spool | None = None
         self._halt = threading.Event()  # ends the sender, after the outbox is drained
         self.counters = ActorCounters()
+        self._learners: set[int] = set()  # incarnations of the learners whose weights it took
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
         self._steps_then = 0  # ... and this actor's env steps when they arrived
         rng = np.random.default_rng(config.world.seed + 7919 * actor_id)
@@ -121,7 +138,14 @@ class ActorNode(ServiceNode):
 
     # ----------------------------------------------------------------- weights
     def on_weights(self, msg: Weights) -> None:
-        if msg.version <= self.counters.weights_version:
+        """Apply ``msg`` if its version is above the one held, or if it comes from a learner
+        incarnation this actor has never taken weights from: a new learner process may number
+        below what this actor holds (say, one resumed from an older checkpoint), and it is
+        the learner now. Anything else at or below the held version is old
+        news and ignored; another variant or shape is refused with a log line."""
+        held = self.counters.weights_version
+        new_learner = msg.incarnation not in self._learners
+        if msg.version <= held and not new_learner:
             return
         if msg.variant != self.config.learner.variant:
             log.error(
@@ -134,6 +158,13 @@ class ActorNode(ServiceNode):
         except ValueError as exc:
             log.error("refused weights v%d: %s", msg.version, exc)
             return
+        if msg.version <= held:
+            log.info(
+                "took weights v%d of a new learner (incarnation %d) over v%d",
+                msg.version, msg.incarnation, held,
+            )  # fmt: skip
+            self.counters.learner_restarts += 1
+        self._learners.add(msg.incarnation)
         self.counters.weights_version = msg.version
 
     def _poll_weights(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
@@ -173,7 +204,7 @@ class ActorNode(ServiceNode):
             chunks_sent=o.chunks_sent, buffered=len(self.outbox or ()), resends=o.resends,
             state=self.outbox.state if self.outbox is not None else "ok",
             waited_s=o.waited_s, throttled_s=o.throttled_s, outage_s=o.outage_s,
-            dropped=o.dropped, duplicates=o.duplicates,
+            dropped=o.dropped, duplicates=o.duplicates, refused=o.refused, stale=o.stale,
             policy_ms_per_step=1e3 * r.policy_s / max(r.env_steps, 1),
             env_ms_per_step=1e3 * r.env_s / max(r.env_steps, 1),
         )  # fmt: skip
@@ -182,12 +213,9 @@ class ActorNode(ServiceNode):
         """Step until ``max_env_steps``, SIGTERM or Ctrl-C; then deliver what is buffered.
         Returns the final counters (the rollout's and the actor's)."""
         with self.open_session() as session:
+            self._check_id_free(session)  # before the spool, which is this id's
             replay = ReplayClient(session, self.keys, self.config.network.timeout_s)
-            ac = self.config.actor
-            self.outbox = Outbox(
-                replay.insert, ac.max_inflight_chunks, ac.outage_buffer_chunks,
-                ac.outage_buffer_s, ac.retry_s,
-            )  # fmt: skip
+            outbox, spool, spooled = self._open_outbox(replay)
             weights_sub = session.declare_subscriber(
                 self.keys.weights, zenoh.handlers.RingChannel(1)
             )
@@ -200,31 +228,91 @@ class ActorNode(ServiceNode):
             for reply in session.get(self.keys.weights_latest, timeout=2.0):
                 if reply.ok is not None:
                     self.on_weights(decode(reply.ok.payload.to_bytes(), Weights))
-            sender = threading.Thread(target=self.outbox.run, args=(self._halt,), daemon=True)
+            sender = threading.Thread(target=outbox.run, args=(self._halt,), daemon=True)
             sender.start()
+            for chunk in spooled:  # what an earlier run left undelivered goes first, sent by us
+                outbox.put(dataclasses.replace(chunk, sender=self.incarnation), self.stop, True)
             self.rollout.begin()
-            log.info("actor %d of run %r stepping", self.ident, self.config.run.name)
-            self._started = time.monotonic()  # steps/s counts the stepping only
-            while not self.stop.is_set():
-                if max_env_steps is not None and self.rollout.counters.env_steps >= max_env_steps:
-                    break
-                self._poll_weights(weights_sub)
-                self._poll_stats(stats_sub)
-                self._step()
-            self.counters.stepping_s = time.monotonic() - self._started
-            left = self.outbox.drain(ac.drain_s)
+            log.info(
+                "actor %d (incarnation %#x) of run %r stepping",
+                self.ident, self.incarnation, self.config.run.name,
+            )  # fmt: skip
+            self._loop(weights_sub, stats_sub, max_env_steps)
+            conflict = outbox.conflict
+            left = outbox.drain(self.config.actor.drain_s) if conflict is None else len(outbox)
             if left:
-                log.warning("exiting with %d chunks unacknowledged", left)
+                log.warning("%d chunks unacknowledged: kept in %s for the next start",
+                            left, spool.path)  # fmt: skip
             self._halt.set()
             sender.join(timeout=5)
+            spool.close()
             self.rollout.sinks.remove(telemetry)
             del weights_sub, stats_sub, telemetry
         self.env.close()
+        if conflict is not None:
+            raise ActorIdTakenError(f"actor id {self.ident} is taken: {conflict}")
         return {
             **asdict(self.rollout.counters),
-            **asdict(self.outbox.counters),
+            **asdict(outbox.counters),
             **asdict(self.counters),
         }
+
+    def _loop(
+        self,
+        weights_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]],
+        stats_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]],
+        max_env_steps: int | None,
+    ) -> None:
+        """Step until ``max_env_steps``, :attr:`stop`, or the replay refusing this process."""
+        assert self.outbox is not None
+        self._started = time.monotonic()  # steps/s counts the stepping only
+        while not self.stop.is_set() and self.outbox.conflict is None:
+            if max_env_steps is not None and self.rollout.counters.env_steps >= max_env_steps:
+                break
+            self._poll_weights(weights_sub)
+            self._poll_stats(stats_sub)
+            self._step()
+        self.counters.stepping_s = time.monotonic() - self._started
+
+    def _check_id_free(self, session: zenoh.Session) -> None:
+        """Raise :class:`ActorIdTakenError` if another process holds this id's liveliness token.
+
+        Tokens reach a session a few milliseconds after it connects, so this waits for a
+        connection (at most ``network.timeout_s``), then looks for :data:`ID_CHECK_S`. With no
+        router or peer to ask, it says so and lets the actor start: the replay still refuses a
+        second live process under one id.
+        """
+        key = self.keys.alive("actor", self.ident)
+        info = session.info
+        deadline = time.monotonic() + self.config.network.timeout_s
+        while not (list(info.routers_zid()) or list(info.peers_zid())):
+            if time.monotonic() >= deadline:
+                log.warning("no router or peer: actor id %d not checked", self.ident)
+                return
+            time.sleep(POLL_S)
+        deadline = time.monotonic() + ID_CHECK_S
+        while time.monotonic() < deadline:
+            if any(r.ok is not None for r in session.liveliness().get(key, timeout=ID_CHECK_S)):
+                raise ActorIdTakenError(
+                    f"actor id {self.ident} is already alive in run {self.config.run.name!r} "
+                    f"(another process holds {key}): give this actor another --id"
+                )
+            time.sleep(POLL_S / 2)
+
+    def _open_outbox(self, replay: ReplayClient) -> tuple[Outbox, Spool, list[Chunk]]:
+        """The outbox, its spool, and the chunks an earlier run spooled and never delivered (to
+        be sent before anything new)."""
+        path = RunPaths.of(self.config.run).actor_spool(self.ident)
+        spooled = recover(path)
+        if spooled:
+            log.info("%d chunks an earlier run left undelivered: sending them first", len(spooled))
+        self.spool = Spool(path, spooled)
+        ac = self.config.actor
+        self.outbox = Outbox(
+            replay.insert, ac.max_inflight_chunks, ac.outage_buffer_chunks, ac.outage_buffer_s,
+            ac.retry_s, spool=self.spool,
+        )  # fmt: skip
+        return self.outbox, self.spool, spooled
 
     def _poll_stats(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
         sample = sub.try_recv()
@@ -238,6 +326,11 @@ def main(config: Config, actor_id: int, max_env_steps: int | None = None) -> int
     """``tfd actor``: step until SIGTERM or Ctrl-C; prints its final counters as JSON."""
     node = ActorNode(config, actor_id)
     node.handle_signals()
-    counters = node.serve(max_env_steps)
+    try:
+        counters = node.serve(max_env_steps)
+    except ActorIdTakenError as exc:
+        node.env.close()
+        log.error("%s", exc)
+        return 2
     print(json.dumps(counters), flush=True)
     return 0

@@ -15,7 +15,11 @@ the replay answers:
   age, and past either bound the *oldest unsent* chunks are dropped and counted. Experience that
   old was chosen by stale weights and is worth little; stepping on (rather than pausing) keeps
   the newest experience ready for when the replay is back;
-- **refused** (an error reply: the chunk is malformed): logged and dropped, never resent.
+- **refused** (an error reply): logged and counted. A malformed chunk is dropped and never
+  resent, and so is a ``stale`` one (below the replay's duplicate window: it cannot tell whether
+  the chunk is stored), counted apart. An ``incarnation`` refusal (another live process holds
+  this actor id) stops the sender with the chunk still here: :attr:`Outbox.conflict` says why,
+  and the actor stops.
 
 Log lines say each change of state, then once a minute how long it has lasted. ``drain`` marks
 everything still here ``final`` (the replay admits those past its rate limiter) and waits a
@@ -34,6 +38,7 @@ from dataclasses import dataclass
 
 from common.bus import ReplayError, ThrottledError
 from common.wire import Ack, Chunk
+from services.actor.spool import Spool
 
 log = logging.getLogger("tfd.actor")
 POLL_S = 0.1
@@ -48,7 +53,8 @@ class OutboxCounters:
     resends: int = 0  # sends after a chunk went unanswered
     duplicates: int = 0  # acknowledged as already stored (a resend whose first ack was lost)
     throttled: int = 0  # Throttled replies
-    refused: int = 0  # chunks the replay refused as malformed (dropped)
+    refused: int = 0  # chunks the replay refused: malformed (dropped) or the id held elsewhere
+    stale: int = 0  # chunks the replay refused as below its duplicate window (dropped)
     dropped: int = 0  # unsent chunks dropped from a full outage buffer
     waited_s: float = 0.0  # the step loop blocked on back-pressure
     throttled_s: float = 0.0  # the sender in the throttled state
@@ -72,8 +78,10 @@ class Outbox:
         outage_s: float,
         retry_s: float,
         clock: Callable[[], float] = time.monotonic,
+        spool: Spool | None = None,
     ) -> None:
         self.insert = insert
+        self.spool = spool
         self.max_inflight = max_inflight
         self.outage_chunks = outage_chunks
         self.outage_s = outage_s
@@ -81,6 +89,7 @@ class Outbox:
         self.clock = clock
         self.counters = OutboxCounters()
         self.state = "ok"  # "ok", "throttled" or "outage"
+        self.conflict: str | None = None  # why sending stopped: another process holds the id
         self._entries: collections.deque[_Entry] = collections.deque()
         self._cond = threading.Condition()
         self._final = False
@@ -92,15 +101,19 @@ class Outbox:
         return len(self._entries)
 
     # ----------------------------------------------------------------- the step loop's side
-    def put(self, chunk: Chunk, stop: threading.Event) -> None:
-        """Queue ``chunk``; under back-pressure first wait until fewer than ``max_inflight``
-        chunks are unacknowledged (or ``stop``). In an outage never wait: drop the oldest unsent
-        chunks beyond the buffer's bounds instead."""
+    def put(self, chunk: Chunk, stop: threading.Event, spooled: bool = False) -> None:
+        """Queue ``chunk`` (first written to the spool, unless it came from there); under
+        back-pressure first wait until fewer than ``max_inflight`` chunks are unacknowledged (or
+        ``stop``). In an outage never wait: drop the oldest unsent chunks beyond the buffer's
+        bounds instead."""
+        if self.spool is not None and not spooled:
+            self.spool.add(chunk)
         with self._cond:
             self._waiting_since = start = self.clock()
             while (
                 len(self._entries) >= self.max_inflight
                 and self.state != "outage"
+                and self.conflict is None
                 and not stop.is_set()
             ):
                 self._cond.wait(POLL_S)
@@ -117,6 +130,7 @@ class Outbox:
         while len(self._entries) > 1 and (
             len(self._entries) > self.outage_chunks or now - self._entries[1].born > self.outage_s
         ):
+            self._forget(self._entries[1].chunk)
             del self._entries[1]
             self.counters.dropped += 1
             if self.counters.dropped in (1, 10, 100) or self.counters.dropped % 1000 == 0:
@@ -150,8 +164,8 @@ class Outbox:
 
     # ----------------------------------------------------------------- the sender
     def run(self, halt: threading.Event) -> None:
-        """Send until ``halt``: the sender thread's loop."""
-        while not halt.is_set():
+        """Send until ``halt`` (or a :attr:`conflict`): the sender thread's loop."""
+        while not halt.is_set() and self.conflict is None:
             with self._cond:
                 if not self._entries:
                     self._cond.wait(POLL_S)
@@ -172,9 +186,7 @@ class Outbox:
             return min(max(exc.retry_after_s, RETRY_BOUNDS_S[0]), RETRY_BOUNDS_S[1])
         except ReplayError as exc:
             if not exc.timed_out:  # refused: resending the same bytes would be refused again
-                self.counters.refused += 1
-                log.error("replay refused chunk %d: %s (dropped)", chunk.seq, exc)
-                self._pop()
+                self._refused(chunk, exc)
                 return 0.0
             self.counters.resends += 1
             if self._enter("outage"):
@@ -192,10 +204,30 @@ class Outbox:
         self._pop()
         return 0.0
 
+    def _refused(self, chunk: Chunk, exc: ReplayError) -> None:
+        """Count and log a refusal; drop the chunk, unless another process holds the id."""
+        if exc.reason == "incarnation":
+            self.counters.refused += 1
+            self.conflict = str(exc)
+            log.error("replay refused chunk %d: %s (sending stops)", chunk.seq, exc)
+            return
+        if exc.reason == "stale":
+            self.counters.stale += 1
+            log.error("replay refused chunk %d as stale: %s (dropped)", chunk.seq, exc)
+        else:
+            self.counters.refused += 1
+            log.error("replay refused chunk %d: %s (dropped)", chunk.seq, exc)
+        self._pop()
+
     def _pop(self) -> None:
         with self._cond:
-            self._entries.popleft()
+            self._forget(self._entries.popleft().chunk)
             self._cond.notify_all()
+
+    def _forget(self, chunk: Chunk) -> None:
+        """``chunk`` is settled (stored, refused or dropped): never to be sent again."""
+        if self.spool is not None:
+            self.spool.done(chunk)
 
     def _enter(self, state: str) -> bool:
         """Account the time of the state left, log changes and minute summaries; True when the

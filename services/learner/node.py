@@ -5,15 +5,18 @@ decompression on its threads); each update's TD errors go back as priorities whe
 prioritised; weights are published every ``publish_every_updates`` (safetensors bytes with a
 version) and answered on ``weights/latest`` for late joiners; the target syncs every
 ``target_sync_updates``; a checkpoint is written every ``checkpoint_interval_s`` and on SIGTERM
-and resumed at start. ``learner.jsonl`` and ``episodes.jsonl`` (from the actors' episode
+and resumed at start (the newest that verifies, else the one before). Versions never go back
+across restarts (:func:`first_version`) and every message carries this process's
+``incarnation``. ``learner.jsonl`` and ``episodes.jsonl`` (from the actors' episode
 telemetry) are written to the run record. The time of every publication is kept, so the policy
-lag of the trained rows (:mod:`services.learner.lag`) is measured in versions and seconds; each
+lag of the trained rows (:mod:`common.policy_lag`) is measured in versions and seconds; each
 window's figures go into ``learner.jsonl`` and the latest measured into the status.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import time
 
@@ -23,15 +26,38 @@ import zenoh
 from common.bus import Prefetcher, ReplayClient
 from common.config import Config, to_toml
 from common.model import weights_to_bytes
-from common.run_record import EpisodeRow, LearnerRow, RunRecord
+from common.policy_lag import LagFigures, PolicyLag
+from common.run_record import EpisodeRow, LearnerRow, RunRecord, new_incarnation
 from common.service import ServiceNode
 from common.wire import EpisodeEnd, LearnerStatus, Weights, WireError, decode, encode
 from services.learner import checkpoint
-from services.learner.lag import LagFigures, PolicyLag
 from services.learner.update import Learner
 
 log = logging.getLogger("tfd.learner")
 LOG_EVERY = 100
+
+
+def first_version(saved: int | None, logged: int | None, publish_every_updates: int) -> int:
+    """The weights version a learner starts at: 0 in a new run; after a restart, one above
+    every version the learners before it can have published, so versions never go back and
+    the actors take the new weights at once.
+
+    ``saved`` is the checkpoint's version, ``logged`` that of the last line of
+    ``learner.jsonl``. A learner writes a line as it starts and one every ``LOG_EVERY``
+    updates, and publishes once every ``publish_every_updates``, so past its last line it can
+    have published at most ``ceil(LOG_EVERY / publish_every_updates)`` more versions before it
+    was killed: the start is ``max(saved, logged)`` plus that plus one. Lines are flushed at
+    once and the checkpoint is fsynced, so a SIGKILL loses neither; the checkpoint alone would
+    not do, being up to ``checkpoint_interval_s`` old. Asking the live actors which version
+    they hold would miss the actors that have gone, whose rows are still in the replay and
+    measured for the policy lag; the record covers them too. Should the lines be lost as well
+    (a power cut), the actors still take a lower version, since it comes from a learner
+    incarnation they have never seen (:class:`~common.wire.Weights`).
+    """
+    known = [v for v in (saved, logged) if v is not None]
+    if not known:
+        return 0
+    return max(known) + math.ceil(LOG_EVERY / publish_every_updates) + 1
 
 
 class LearnerNode(ServiceNode):
@@ -40,32 +66,56 @@ class LearnerNode(ServiceNode):
     def __init__(self, config: Config) -> None:
         super().__init__(config, "learner")
         self.learner = Learner(config.learner, seed=config.learner.seed)
-        self.record = RunRecord(config, fresh=False)
+        self.incarnation = new_incarnation()
+        self.record = RunRecord(config, fresh=False, incarnation=self.incarnation)
         self.episodes = 0
         self.recent = (0.0, 0.0)  # loss and mean Q of the last update, for the viewer
         self.lag = PolicyLag()
         self.lag_figures = LagFigures(rows=0, timed=0)  # the latest window that measured any
-        if self.record.checkpoint.exists():
-            counters = checkpoint.load(self.record.checkpoint, self.learner)
-            self.episodes = int(counters.get("episodes", 0))
-            self.record.trim(self.episodes, self.learner.updates)
-            log.info("resumed %s at update %d", self.record.checkpoint, self.learner.updates)
-        self.version = self.learner.updates // config.learner.publish_every_updates
+        self.version = self._resume()
         self.latest = self._weights()
         self._episode_queue: queue.Queue[bytes] = queue.Queue()
         self._started = time.monotonic()
         self._start_updates = self.learner.updates
 
+    def _resume(self) -> int:
+        """Restore the newest checkpoint that verifies and count episodes on from the record;
+        returns the first weights version (:func:`first_version`)."""
+        paths, every = self.record.paths, self.config.learner.publish_every_updates
+        resumed = checkpoint.resume([paths.checkpoint, paths.checkpoint_prev], self.learner)
+        saved: int | None = None
+        if resumed is not None:
+            for reason in resumed.skipped:
+                log.warning("checkpoint not used: %s", reason)
+            self.episodes = int(resumed.counters.get("episodes", 0))
+            saved = int(resumed.counters.get("weights_version", self.learner.updates // every))
+        self.episodes = max(self.episodes, self.record.last_episode)
+        logged = (self.record.last_learner or {}).get("weights_version")
+        version = first_version(saved, logged if isinstance(logged, int) else None, every)
+        source = f"resumed {resumed.path}" if resumed is not None else "no checkpoint to resume"
+        log.info(
+            "%s: update %d, episode %d, weights version %d",
+            source, self.learner.updates, self.episodes, version,
+        )  # fmt: skip
+        return version
+
     def _weights(self) -> bytes:
         lc = self.config.learner
         msg = Weights(
-            self.version, self.learner.updates, lc.variant, weights_to_bytes(self.learner.online)
-        )
+            self.version, self.learner.updates, lc.variant,
+            weights_to_bytes(self.learner.online), self.incarnation,
+        )  # fmt: skip
         return encode(msg)
 
     def save(self) -> None:
-        counters = {"episodes": self.episodes}
-        checkpoint.save(self.record.checkpoint, self.learner, counters, to_toml(self.config))
+        counters = {
+            "episodes": self.episodes, "weights_version": self.version,
+            "incarnation": self.incarnation,
+        }  # fmt: skip
+        paths = self.record.paths
+        checkpoint.save(
+            paths.checkpoint, self.learner, counters, to_toml(self.config), paths.checkpoint_prev
+        )
 
     def status(self) -> LearnerStatus:
         elapsed = max(time.monotonic() - self._started, 1e-9)
@@ -82,6 +132,12 @@ class LearnerNode(ServiceNode):
         """Put the latest weights on ``weights``, remembering when (for the lag in seconds)."""
         pub.put(self.latest)
         self.lag.published(self.version, time.monotonic())
+
+    def _record_start(self) -> None:
+        """A ``learner.jsonl`` line with the first version, written before any actor can see
+        it, so that the next learner numbers above it even if this one dies before its first
+        window (:func:`first_version`)."""
+        self.record.learner(LearnerRow(self.learner.updates, weights_version=self.version))
 
     def _on_latest(self, query: zenoh.Query) -> None:
         with query:
@@ -106,6 +162,7 @@ class LearnerNode(ServiceNode):
         """Train until ``max_updates`` more updates, SIGTERM or Ctrl-C; returns updates done."""
         cfg, lc = self.config, self.config.learner
         prioritized = cfg.replay.sampler == "prioritized"
+        self._record_start()
         with self.open_session() as session:
             replay = ReplayClient(session, self.keys, cfg.network.timeout_s)
             weights_pub = session.declare_publisher(
@@ -117,7 +174,8 @@ class LearnerNode(ServiceNode):
                 lambda s: self._episode_queue.put(s.payload.to_bytes()),
             )
             prefetch = Prefetcher(
-                replay.sample, lc.batch_size, lc.gamma, cfg.world.image_px, cfg.replay.codec,
+                lambda rows: replay.sample(rows, weights_version=self.version),
+                lc.batch_size, lc.gamma, cfg.world.image_px, cfg.replay.codec,
                 lc.prefetch_depth, lc.batches_per_request,
             )  # fmt: skip
             self.announce(session)

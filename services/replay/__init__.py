@@ -1,1 +1,1 @@
-"""The replay service (``tfd replay``): the experience store, samplers and snapshots."""
+"""The replay service (``tfd replay``): the experience store, samplers, snapshots and the log."""

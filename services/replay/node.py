@@ -5,7 +5,17 @@ go through the rate limiter (:class:`RateLimiter`): an insert is stored and ackn
 while the actors are not ahead of the target samples-per-insert ratio, and a sample is answered
 only once ``min_size_transitions`` are stored and while the learner is not ahead; the time each
 side waits is a stat. Bad input gets an error reply and a counted rejection and never reaches the
-store. A snapshot is written every ``snapshot_interval_s`` and on SIGTERM, and restored at start.
+store. So does a valid chunk the replay refuses: ``"incarnation"`` while another live process
+holds its actor id (:mod:`services.replay.claims`, fed by a liveliness subscriber on
+``alive/actor/*``), ``"stale"`` below its incarnation's duplicate window
+(:mod:`services.replay.duplicates`).
+
+Durability (:mod:`services.replay.durability`): an acknowledgement promises that the chunk is
+kept. Every chunk is appended to the log, as the bytes that arrived, before it is stored, and
+acknowledged only after that (and an fsync with ``replay.fsync = "always"``). A snapshot starts
+every ``snapshot_interval_s``, once ``snapshot_log_bytes`` of log have piled up, and on SIGTERM:
+the lock is held only to start a new log segment and copy the state; a snapshot thread writes
+it while inserts and samples go on. A start restores the snapshot and replays the log after it.
 """
 
 from __future__ import annotations
@@ -16,13 +26,13 @@ import queue
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zenoh
 
 from common.config import Config
+from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import RunPaths
 from common.service import ServiceNode
 from common.wire import (
@@ -38,9 +48,9 @@ from common.wire import (
     decode,
     encode,
 )
-from services.replay import snapshot
-from services.replay.sampler import Sampler, draw, make_sampler
-from services.replay.storage import FrameStore
+from services.replay.claims import ActorClaims
+from services.replay.durability import Durability, store_chunk
+from services.replay.sampler import draw
 
 log = logging.getLogger("tfd.replay")
 POLL_S = 0.1
@@ -74,6 +84,33 @@ class RateLimiter:
         return self._excess(inserted, sampled) - batch >= -self.buffer
 
 
+class Freshness:
+    """How fresh arriving experience is: the learner's version comes with its sample requests
+    (first seen then), each stored chunk's acting version with the chunk; the figures are those
+    of the last stats window that had inserts. Not thread-safe: used under the replay's lock."""
+
+    def __init__(self) -> None:
+        self.lag = PolicyLag()
+        self.current = -1  # the newest version the learner has asked with
+        self.figures = LagFigures(0, 0)
+
+    def learner_at(self, version: int, now_s: float) -> None:
+        if version > self.current:
+            self.current = version
+            self.lag.published(version, now_s)
+
+    def arrived(self, chunk: Chunk, now_s: float) -> None:
+        if chunk.weights_version >= 0 and self.current >= 0:
+            versions = np.full(chunk.steps, chunk.weights_version, dtype=np.int64)
+            self.lag.observe(versions, self.current, now_s)
+
+    def window(self) -> LagFigures:
+        figures = self.lag.window()
+        if figures.rows:
+            self.figures = figures
+        return self.figures
+
+
 class _Rate:
     """Transitions sampled per second over the last ``window_s``."""
 
@@ -105,10 +142,11 @@ class ReplayCounters:
 class ReplayNode(ServiceNode):
     """One replay service: store, sampler, limiter, and their Zenoh endpoints."""
 
-    def __init__(self, config: Config, snapshot_path: Path, start_empty: bool = False) -> None:
+    def __init__(self, config: Config, paths: RunPaths, start_empty: bool = False) -> None:
         super().__init__(config, "replay")
         cfg = config.replay
-        self.snapshot_path = snapshot_path
+        self.paths = paths
+        self.snapshot_path = paths.replay_snapshot
         self.rng = np.random.default_rng(config.learner.seed)
         lc = config.learner  # the default ratio is the local trainer's: Algorithm 1's
         spi = cfg.samples_per_insert or (
@@ -117,36 +155,23 @@ class ReplayNode(ServiceNode):
         self.limiter = RateLimiter(spi, cfg.min_size_transitions, cfg.rate_error_buffer)
         self.counters = ReplayCounters()
         self.lock = threading.Condition()
-        self.store, self.sampler = self._restore(start_empty)
+        self.durability = Durability(config, paths)
+        restored = self.durability.restore(start_empty)
+        self.store, self.sampler = restored.store, restored.sampler
+        self.counters.sampled = restored.sampled
+        self._snapshot_lock = threading.Lock()  # one snapshot at a time
+        self._snapshotter: threading.Thread | None = None
+        self._last_snapshot = time.monotonic()
         self._inserts: queue.Queue[zenoh.Query] = queue.Queue()
         self._samples: queue.Queue[tuple[float, zenoh.Query]] = queue.Queue()
         self._status: queue.Queue[zenoh.Query] = queue.Queue()
         self._priority_updates: queue.Queue[bytes] = queue.Queue()
         self._logged: set[str] = set()
+        self.claims = ActorClaims(live_s=2 * config.network.timeout_s)
+        self._token_events: queue.SimpleQueue[tuple[int, bool]] = queue.SimpleQueue()
         self._rates = (time.monotonic(), self.store.inserted, 0)
         self._sample_rate = _Rate()
-
-    def _restore(self, start_empty: bool) -> tuple[FrameStore, Sampler]:
-        cfg = self.config.replay
-        sampler = make_sampler(cfg)
-        if self.snapshot_path.exists():
-            try:
-                saved = snapshot.read(
-                    self.snapshot_path, cfg.capacity_transitions, self.config.world.frame_stack
-                )
-            except snapshot.SnapshotError:
-                if not start_empty:
-                    raise
-                log.warning(
-                    "snapshot %s unusable; starting empty as asked (file kept)", self.snapshot_path
-                )
-            else:
-                sampler.restore(saved.sampler, saved.store.size)
-                if "sampled" in saved.extra:  # the rate limiter continues where it stopped
-                    self.counters.sampled = int(saved.extra["sampled"][0])
-                log.info("restored %d transitions from %s", saved.store.size, self.snapshot_path)
-                return saved.store, sampler
-        return FrameStore(cfg.capacity_transitions, self.config.world.frame_stack), sampler
+        self.freshness = Freshness()
 
     # ----------------------------------------------------------------- handlers
     def _reject(self, query: zenoh.Query, exc: WireError) -> None:
@@ -159,9 +184,8 @@ class ReplayNode(ServiceNode):
 
     def _decode(self, query: zenoh.Query, expected: type[M]) -> M | None:
         """The query's message, or ``None`` after an error reply and a counted rejection."""
-        payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
-            return decode(payload, expected)
+            return decode(_payload(query), expected)
         except WireError as exc:
             self._reject(query, exc)
             return None
@@ -172,21 +196,63 @@ class ReplayNode(ServiceNode):
             if chunk is None:
                 return
             with self.lock:
+                refusal = self._refusal(chunk)
+                if refusal is not None:
+                    self._refuse(query, refusal)
+                    return
                 if not chunk.final:  # an actor's last chunks as it stops are always admitted
                     held = self._throttle(query, chunk)
                     if held:
                         return
                 if self.stop.is_set():
                     return  # unacknowledged: the actor resends after a restart
-                ids = self.store.insert_chunk(chunk)
+                self.durability.append(_payload(query))  # raises: nothing stored, no ack
+                ids = store_chunk(self.store, self.sampler, chunk)
                 if ids is None:
                     self.counters.duplicates += 1
                 else:
-                    for tid in ids:
-                        self.sampler.insert(tid % self.store.capacity)
+                    self.freshness.arrived(chunk, time.monotonic())
                 self.lock.notify_all()
+            self.durability.commit()
             ack = Ack(chunk.actor, chunk.seq, len(ids or []), ids is None)
             query.reply(query.key_expr, encode(ack))
+
+    def _refusal(self, chunk: Chunk) -> ErrorReply | None:
+        """Under the lock, before the rate limiter and the log: why a valid chunk is refused
+        (another live process holds its actor id, or it is below its incarnation's duplicate
+        window), or ``None``. Liveliness changes queued since the last insert are applied first."""
+        while True:
+            try:
+                self.claims.token(*self._token_events.get_nowait())
+            except queue.Empty:
+                break
+        holder = self.claims.claim(chunk.actor, chunk.sender, time.monotonic())
+        if holder is not None:
+            return ErrorReply(
+                "incarnation",
+                f"actor id {chunk.actor} is held by another live process (incarnation "
+                f"{holder:#x}); this sender is {chunk.sender:#x}",
+            )
+        if self.store.verdict(chunk) == "stale":
+            return ErrorReply(
+                "stale",
+                f"chunk {chunk.seq} of actor {chunk.actor} incarnation {chunk.incarnation:#x} is "
+                "below the duplicate filter's window: whether it is stored cannot be told",
+            )
+        return None
+
+    def _refuse(self, query: zenoh.Query, refusal: ErrorReply) -> None:
+        """Under the lock: count, log and answer a refused chunk (nothing of it is stored)."""
+        self.counters.rejections[refusal.reason] += 1
+        log.warning("refused a chunk (%s: %s)", refusal.reason, refusal.message)
+        query.reply_err(encode(refusal))
+
+    def on_token(self, sample: zenoh.Sample) -> None:
+        """An actor's liveliness token (``alive/actor/<id>``) declared or released: queued for
+        the insert worker (a Zenoh callback only enqueues)."""
+        ident = str(sample.key_expr).rsplit("/", 1)[-1]
+        if ident.isdigit():
+            self._token_events.put((int(ident), sample.kind == zenoh.SampleKind.PUT))
 
     def _throttle(self, query: zenoh.Query, chunk: Chunk) -> bool:
         """Under the lock: wait up to ``replay.throttle_reply_s`` for the rate limiter; if it
@@ -221,6 +287,7 @@ class ReplayNode(ServiceNode):
                 return
             deadline = arrived + request.timeout_ms / 1000
             with self.lock:
+                self.freshness.learner_at(request.weights_version, arrived)
                 waited = self._wait(
                     lambda: (
                         time.monotonic() >= deadline
@@ -288,15 +355,66 @@ class ReplayNode(ServiceNode):
                 duplicates=c.duplicates, insert_blocked_s=c.insert_blocked_s,
                 sample_blocked_s=c.sample_blocked_s, capacity=int(store.capacity),
                 rejections=dict(c.rejections),
+                insert_lag_versions_mean=self.freshness.figures.lag_versions_mean,
+                insert_lag_versions_p95=self.freshness.figures.lag_versions_p95,
+                insert_lag_s_mean=self.freshness.figures.lag_s_mean,
+                insert_lag_s_p95=self.freshness.figures.lag_s_p95,
             )  # fmt: skip
 
     def write_snapshot(self) -> float:
-        """Write the snapshot under the lock; returns the seconds it took."""
+        """Copy the state under the lock (the log moves on to a new segment there), write it
+        outside the lock, then delete the log segments it holds; returns the seconds it took.
+
+        Raises:
+            OSError: the snapshot or the new segment cannot be written (the log is kept).
+        """
         start = time.monotonic()
-        with self.lock:
-            sampled = np.array([self.counters.sampled], dtype=np.int64)
-            snapshot.write(self.snapshot_path, self.store, self.sampler, {"sampled": sampled})
-        return time.monotonic() - start
+        with self._snapshot_lock:
+            into = self.store.state_buffers()  # fresh memory touched outside the lock
+            with self.lock:
+                locked, c = time.monotonic(), self.counters
+                frozen = self.durability.freeze(self.store, self.sampler, c.sampled, into)
+                held = time.monotonic() - locked
+            size = self.durability.write(frozen)
+        seconds = time.monotonic() - start
+        log.info(
+            "snapshot of %d transitions, %.0f MB, in %.2f s (the lock held %.1f ms)",
+            frozen.state.size, size / 1e6, seconds, 1000 * held,
+        )  # fmt: skip
+        return seconds
+
+    def _snapshot_job(self) -> None:
+        try:
+            self.write_snapshot()
+        except OSError as exc:  # e.g. a full disk: keep serving, try again later
+            log.error("snapshot failed: %s", exc)
+
+    def _housekeeping(self, now: float) -> None:
+        """From the serve loop: start a snapshot when one is due; fsync the log when due."""
+        cfg = self.config.replay
+        piled = 0 < cfg.snapshot_log_bytes <= self.durability.log_bytes
+        due = now - self._last_snapshot >= cfg.snapshot_interval_s or piled
+        if due and (self._snapshotter is None or not self._snapshotter.is_alive()):
+            self._snapshotter = threading.Thread(target=self._snapshot_job, daemon=True)
+            self._snapshotter.start()
+            self._last_snapshot = now
+        try:
+            self.durability.sync_if_due(now)
+        except OSError as exc:
+            log.error("log fsync failed: %s", exc)
+
+    def _finish(self) -> None:
+        """At stop, once the workers are done: the last snapshot, or at least a synced log."""
+        if self._snapshotter is not None:
+            self._snapshotter.join()
+        try:
+            seconds = self.write_snapshot()
+        except OSError as exc:
+            log.error("stopped without a snapshot (%s); the log keeps what was stored", exc)
+            self.durability.close(sync=True)
+        else:
+            log.info("stopped: snapshot of %d transitions in %.2f s", self.store.size, seconds)
+            self.durability.close(sync=False)
 
     # ----------------------------------------------------------------- the service
     def _worker(self, jobs: queue.Queue[Any], handle: object) -> None:
@@ -329,6 +447,9 @@ class ReplayNode(ServiceNode):
                 self.keys.priorities, lambda s: self._priority_updates.put(s.payload.to_bytes())
             )
             stats_pub = session.declare_publisher(self.keys.stats)
+            tokens_sub = session.liveliness().declare_subscriber(
+                self.keys.alive("actor", "*"), self.on_token, history=True
+            )
             jobs = [(self._inserts, self.on_insert), (self._samples, self.on_sample)]
             jobs.append((self._status, self.reply_status))
             threads = [threading.Thread(target=self._worker, args=job, daemon=True) for job in jobs]
@@ -339,30 +460,30 @@ class ReplayNode(ServiceNode):
             log.info("replay of run %r serving (%d stored)", self.config.run.name, self.store.size)
             if ready is not None:
                 ready.set()
-            last_stats = last_snapshot = time.monotonic()
+            last_stats = self._last_snapshot = time.monotonic()
             while not self.stop.wait(POLL_S):
                 now = time.monotonic()
                 if now - last_stats >= cfg.stats_interval_s:
+                    with self.lock:
+                        self.freshness.window()
                     stats_pub.put(encode(self.status()))
                     last_stats = now
-                if now - last_snapshot >= cfg.snapshot_interval_s:
-                    try:
-                        log.info("snapshot written in %.2f s", self.write_snapshot())
-                    except OSError as exc:  # e.g. a full disk: keep serving, try again later
-                        log.error("snapshot failed: %s", exc)
-                    last_snapshot = now
+                self._housekeeping(now)
             with self.lock:
                 self.lock.notify_all()
             for t in threads:
                 t.join(timeout=5)
-            seconds = self.write_snapshot()
-            log.info("stopped: snapshot of %d transitions in %.2f s", self.store.size, seconds)
-            del insert_q, sample_q, prio_sub, stats_pub  # closed with the session
+            self._finish()
+            del insert_q, sample_q, prio_sub, stats_pub, tokens_sub  # closed with the session
+
+
+def _payload(query: zenoh.Query) -> bytes:
+    return query.payload.to_bytes() if query.payload is not None else b""
 
 
 def main(config: Config, start_empty: bool = False) -> int:
     """``tfd replay``: serve until SIGTERM or Ctrl-C, then snapshot and exit."""
-    node = ReplayNode(config, RunPaths.of(config.run).replay_snapshot, start_empty)
+    node = ReplayNode(config, RunPaths.of(config.run), start_empty)
     node.handle_signals()
     node.serve()
     return 0

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from collections.abc import Hashable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -32,8 +33,8 @@ import numpy.typing as npt
 from common.framestack import FRAME_STACK
 from common.transition import RobotStep
 from common.wire import Chunk, Sample
+from services.replay.duplicates import DuplicateFilter, SeenRow, StaleChunkError, Verdict
 
-SEEN_WINDOW = 8192
 RING_ARRAYS = ("refs", "actions", "rewards", "terminal", "ids", "next_ids", "versions")
 
 
@@ -41,7 +42,8 @@ RING_ARRAYS = ("refs", "actions", "rewards", "terminal", "ids", "next_ids", "ver
 class StoreState:
     """Everything a :class:`FrameStore` holds: its ring arrays, frame slots and open streams.
 
-    A stream key is whatever the store was given (an ``(actor, robot)`` tuple for chunks).
+    A stream key is whatever the store was given (an ``(actor, incarnation, robot)`` tuple for
+    chunks).
     """
 
     capacity: int
@@ -63,7 +65,16 @@ class StoreState:
     windows: dict[Hashable, list[int]]  # open episodes: their last `frame_stack` slots
     last: dict[Hashable, int]  # open episodes: id of their latest transition
     streams: dict[Hashable, tuple[int, int]]  # chunked streams: (episode, next step)
-    seen: dict[int, tuple[int, set[int]]]  # per actor: (floor, stored sequence numbers)
+    # the duplicate filter (services.replay.duplicates): one row per actor incarnation, each
+    # actor's least recently used first: (actor, incarnation, floor, high, missing seqs)
+    seen: list[SeenRow]
+
+
+def _copied(array: npt.NDArray[Any], into: npt.NDArray[Any] | None) -> npt.NDArray[Any]:
+    if into is None or into.shape != array.shape or into.dtype != array.dtype:
+        return array.copy()
+    np.copyto(into, array)
+    return into
 
 
 class FrameStore:
@@ -94,7 +105,7 @@ class FrameStore:
         ] = {}  # open episodes: their last `frame_stack` slots
         self._last: dict[Hashable, int] = {}  # open episodes: id of their latest transition
         self._streams: dict[Hashable, tuple[int, int]] = {}  # chunked stream: (episode, next step)
-        self._seen: dict[int, tuple[int, set[int]]] = {}  # actor: (floor, stored sequence numbers)
+        self._seen = DuplicateFilter()  # stored (actor, incarnation, seq) names
         self.frame_bytes = 0  # compressed bytes of the frames held
 
     # ----------------------------------------------------------------- frames
@@ -186,15 +197,24 @@ class FrameStore:
 
     # ----------------------------------------------------------------- chunks
     def insert_chunk(self, chunk: Chunk) -> list[int] | None:
-        """Store a chunk's transitions; ``None`` if this (actor, seq) was stored before.
+        """Store a chunk's transitions; ``None`` if this (actor, incarnation, seq) was stored.
 
-        A chunk that continues the stream where the store left it reuses the frames it holds;
-        otherwise (first chunk, a gap, a restart) its context frames open the stream. Every
-        transition keeps the chunk's ``weights_version``.
+        A chunk that continues its stream (``(actor, incarnation, robot)``) where the store left
+        it reuses the frames it holds; otherwise (first chunk, a gap, a restart) its context
+        frames open the stream. Every transition keeps the chunk's ``weights_version``.
+
+        Raises:
+            StaleChunkError: the chunk is below its incarnation's duplicate window (nothing stored).
         """
-        if self._seen_before(chunk.actor, chunk.seq):
+        verdict = self.verdict(chunk)
+        if verdict == "duplicate":
             return None
-        key = (chunk.actor, chunk.robot)
+        if verdict == "stale":
+            raise StaleChunkError(
+                f"chunk {chunk.seq} of actor {chunk.actor} incarnation {chunk.incarnation:#x} is "
+                "below the duplicate filter's window: whether it is stored cannot be told"
+            )
+        key = (chunk.actor, chunk.incarnation, chunk.robot)
         ctx = chunk.context
         if self._streams.get(key) != (chunk.episode, chunk.first_step) or key not in self._windows:
             self._begin_from(key, chunk.top[:ctx], chunk.fpv[:ctx])
@@ -211,21 +231,21 @@ class FrameStore:
             self._streams.pop(key, None)
         else:
             self._streams[key] = (chunk.episode, chunk.first_step + chunk.steps)
-        self._mark_seen(chunk.actor, chunk.seq)
+        for incarnation in self._seen.add(chunk.actor, chunk.incarnation, chunk.seq):
+            self._end_streams(chunk.actor, incarnation)
         return ids
 
-    def _seen_before(self, actor: int, seq: int) -> bool:
-        floor, seen = self._seen.get(actor, (0, set()))
-        return seq < floor or seq in seen
+    def verdict(self, chunk: Chunk) -> Verdict:
+        """What :meth:`insert_chunk` makes of ``chunk``: ``"new"`` (stored), ``"duplicate"`` or
+        ``"stale"`` (refused), by the duplicate filter (:mod:`services.replay.duplicates`)."""
+        return self._seen.verdict(chunk.actor, chunk.incarnation, chunk.seq)
 
-    def _mark_seen(self, actor: int, seq: int) -> None:
-        """Remember stored sequence numbers; far older ones collapse into a floor (an actor's
-        resend buffer is bounded, so it never resends that far back)."""
-        floor, seen = self._seen.setdefault(actor, (0, set()))
-        seen.add(seq)
-        if len(seen) > SEEN_WINDOW:
-            floor = max(seen) - SEEN_WINDOW // 2
-            self._seen[actor] = (floor, {s for s in seen if s >= floor})
+    def _end_streams(self, actor: int, incarnation: int) -> None:
+        """Close the open streams of an incarnation the filter forgot (their frames go)."""
+        held = self._windows.keys() | self._streams.keys()
+        for key in [k for k in held if isinstance(k, tuple) and k[:2] == (actor, incarnation)]:
+            self.end_episode(key)
+            self._streams.pop(key, None)
 
     def position(self, transition_id: int) -> int | None:
         """Ring position of a transition id, or ``None`` if it has been evicted."""
@@ -233,20 +253,28 @@ class FrameStore:
         return pos if transition_id >= 0 and self.ids[pos] == transition_id else None
 
     # ----------------------------------------------------------------- state
-    def state(self) -> StoreState:
-        """A copy of everything the store holds (the blobs themselves are shared: immutable)."""
+    def state(self, into: dict[str, npt.NDArray[Any]] | None = None) -> StoreState:
+        """A copy of everything the store holds (the blobs themselves are shared: immutable, so
+        a shallow copy of their lists is enough). With ``into`` (:meth:`state_buffers`, made
+        outside the caller's lock) the ring arrays are copied into memory already there."""
+        into = into or {}
+        ring = {name: _copied(getattr(self, name), into.get(name)) for name in RING_ARRAYS}
         return StoreState(
             capacity=self.capacity, frame_stack=self.frame_stack, size=self.size,
-            inserted=self.inserted,
-            frame_bytes=self.frame_bytes, refs=self.refs.copy(), actions=self.actions.copy(),
-            rewards=self.rewards.copy(), terminal=self.terminal.copy(), ids=self.ids.copy(),
-            next_ids=self.next_ids.copy(), versions=self.versions.copy(),
+            inserted=self.inserted, frame_bytes=self.frame_bytes, **ring,
             top=list(self._top), fpv=list(self._fpv),
             count=list(self._count), free=list(self._free),
             windows={k: list(v) for k, v in self._windows.items()}, last=dict(self._last),
             streams=dict(self._streams),
-            seen={a: (floor, set(seen)) for a, (floor, seen) in self._seen.items()},
+            seen=self._seen.rows(),
         )  # fmt: skip
+
+    def state_buffers(self) -> dict[str, npt.NDArray[Any]]:
+        """Ring arrays for one :meth:`state` copy, allocated and touched now: the replay calls
+        this outside its lock (nothing of the store's content is read), so the copy under the
+        lock costs a memcpy, not the page faults of fresh memory (tens of milliseconds for
+        400,000 transitions)."""
+        return {name: np.ones_like(getattr(self, name)) for name in RING_ARRAYS}
 
     def restore(self, state: StoreState) -> None:
         """Replace everything the store holds by (a copy of) ``state``.
@@ -275,7 +303,7 @@ class FrameStore:
         self._count, self._free = list(state.count), list(state.free)
         self._windows = {k: list(v) for k, v in state.windows.items()}
         self._last, self._streams = dict(state.last), dict(state.streams)
-        self._seen = {a: (floor, set(seen)) for a, (floor, seen) in state.seen.items()}
+        self._seen = DuplicateFilter(state.seen)
 
     # ----------------------------------------------------------------- sampling
     def gather(self, positions: npt.NDArray[np.int64]) -> Sample:

@@ -13,7 +13,7 @@ Entity tree (each actor's arena is shifted along x so that several actors never 
     plots/episodes/{score,successes_last_100,length,collisions}
     plots/learner/{loss,mean_q,updates_per_s}
     plots/learner/{lag_versions_mean,lag_versions_p95,lag_s_mean,lag_s_p95}   policy lag
-    plots/replay/{size,insert_per_s,sample_per_s}
+    plots/replay/{size,insert_per_s,sample_per_s,insert_lag_versions_p95,insert_lag_s_p95}
     plots/actors/actor_<a>/{steps_per_s,weights_lag,throttled_s,outage_s}
     log                                      a line per finished episode
 
@@ -290,6 +290,8 @@ class RunRecorder:
             base = "plots/replay"
             names = {"size": msg.size, "insert_per_s": msg.insert_per_s}
             names["sample_per_s"] = msg.sample_per_s
+            names["insert_lag_versions_p95"] = msg.insert_lag_versions_p95
+            names["insert_lag_s_p95"] = msg.insert_lag_s_p95
         elif isinstance(msg, LearnerStatus):
             base = "plots/learner"
             names = {"loss": msg.loss, "mean_q": msg.mean_q, "updates_per_s": msg.updates_per_s}
@@ -331,6 +333,11 @@ def blueprint(actors: list[int], image_actors: int = 4) -> rrb.Blueprint:
         _series("policy lag (s): mean, p95", f"{ln}/lag_s_mean", f"{ln}/lag_s_p95"),
         _series("replay size", f"{rp}/size"),
         _series("replay insert, sample rates", f"{rp}/insert_per_s", f"{rp}/sample_per_s"),
+        _series(
+            "arriving experience lag p95 (versions, s)",
+            f"{rp}/insert_lag_versions_p95",
+            f"{rp}/insert_lag_s_p95",
+        ),
         _series("actor steps/s", *(f"/plots/actors/actor_{a}/steps_per_s" for a in ids)),
         _series(
             "actor weights lag (versions)", *(f"/plots/actors/actor_{a}/weights_lag" for a in ids)

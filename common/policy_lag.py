@@ -1,4 +1,5 @@
-"""Policy lag: how old the weights that acted in the trained rows are, in versions and seconds.
+"""Policy lag: how old the weights that acted in some rows are, in versions and seconds (the
+learner measures it on the rows it trains on, the replay on the chunks it receives).
 
 Each row of a sample carries the weights version in force on the actor when its chunk was cut
 (-1: none applied yet, or the local trainer, whose policy is the learner itself). For a row of

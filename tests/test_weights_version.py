@@ -1,0 +1,79 @@
+"""Weights versions never go back across learner restarts, and actors take a lower version only
+from a learner incarnation they have never seen."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+
+import pytest
+import torch
+
+from common import config as cfgmod
+from common.model import QNetwork, build_network, weights_to_bytes
+from common.wire import Weights, decode, encode
+from services.actor.node import ActorNode
+from services.learner.node import LOG_EVERY, first_version
+
+
+def test_a_new_run_starts_at_version_0_and_a_resumed_one_above_the_record() -> None:
+    assert first_version(None, None, 5) == 0
+    assert first_version(7, None, 100) == 7 + 1 + 1
+    assert first_version(7, 30, 5) == 30 + 20 + 1  # 100 updates past the last line: 20 versions
+    assert first_version(40, 30, 5) == 40 + 20 + 1
+    assert first_version(3, 3, 1000) == 3 + 1 + 1
+
+
+@pytest.mark.parametrize("every", [1, 5, 7, 100, 250])
+def test_the_first_version_is_above_all_a_killed_learner_published(every: int) -> None:
+    """A learner that starts at ``v0``, publishes every ``every`` updates, writes a line at start
+    and every ``LOG_EVERY`` updates and checkpoints every 130, killed after each update."""
+    v0 = 12
+    version, logged, saved = v0, v0, v0
+    for update in range(1, 1000):
+        if update % every == 0:
+            version += 1  # published
+        if update % LOG_EVERY == 0:
+            logged = version
+        if update % 130 == 0:
+            saved = version
+        assert first_version(saved, logged, every) > version, update
+
+
+def weights(version: int, incarnation: int, net: QNetwork) -> Weights:
+    msg = Weights(version, 0, "tfdueling", weights_to_bytes(net), incarnation)
+    return decode(encode(msg), Weights)
+
+
+def holds(actor: ActorNode, net: torch.nn.Module) -> bool:
+    """The actor's network has ``net``'s weights."""
+    pairs = zip(net.parameters(), actor.net.parameters(), strict=True)
+    return all(torch.equal(x, y) for x, y in pairs)
+
+
+@pytest.fixture
+def actor() -> Iterator[ActorNode]:
+    node = ActorNode(cfgmod.load(preset="smoke"), 0)
+    yield node
+    node.env.close()
+
+
+def test_an_actor_takes_a_lower_version_only_from_a_new_learner(
+    actor: ActorNode, caplog: pytest.LogCaptureFixture
+) -> None:
+    a, b = build_network("tfdueling"), build_network("tfdueling")
+    actor.on_weights(weights(50, incarnation=111, net=a))
+    assert actor.counters.weights_version == 50 and holds(actor, a)
+    actor.on_weights(weights(50, incarnation=111, net=b))  # the same version again: ignored
+    actor.on_weights(weights(49, incarnation=111, net=b))  # older: ignored
+    assert actor.counters.weights_version == 50 and holds(actor, a)
+    with caplog.at_level(logging.INFO, logger="tfd.actor"):
+        actor.on_weights(weights(3, incarnation=222, net=b))  # a new learner, numbering low
+    assert actor.counters.weights_version == 3 and holds(actor, b)
+    assert actor.counters.learner_restarts == 1
+    assert "new learner (incarnation 222)" in caplog.text and "over v50" in caplog.text
+    actor.on_weights(weights(40, incarnation=111, net=a))  # the old learner, late: not new
+    actor.on_weights(weights(3, incarnation=222, net=a))
+    assert actor.counters.weights_version == 40 and holds(actor, a)  # 40 > 3: taken
+    actor.on_weights(weights(7, incarnation=222, net=b))  # known, not above 40: ignored
+    assert actor.counters.weights_version == 40 and actor.counters.learner_restarts == 1
