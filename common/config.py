@@ -551,23 +551,26 @@ def from_layers(layers: Sequence[tuple[str, Mapping[str, Any]]]) -> Config:
 
 def _check_across(config: Config, sources: dict[str, str]) -> None:
     """Rules that tie keys of different sections together."""
-    if config.replay.throttle_reply_s * 2 > config.network.timeout_s:
-        key = "replay.throttle_reply_s"
-        where = sources.get(key) or sources.get("network.timeout_s") or "config"
-        raise ConfigError(
-            f"{where}: {key} must be at most half of network.timeout_s "
-            f"({config.network.timeout_s:g} s), got {config.replay.throttle_reply_s:g}",
-            key,
-        )
-    rows = config.learner.batch_size * config.learner.batches_per_request
-    if config.replay.samples_per_insert >= 0 and config.replay.rate_error_buffer < 2 * rows:
-        key = "replay.rate_error_buffer"
-        where = sources.get(key) or sources.get("learner.batches_per_request") or "config"
-        raise ConfigError(
-            f"{where}: {key} must be at least 2 x learner.batch_size x "
-            f"learner.batches_per_request = {2 * rows}, got {config.replay.rate_error_buffer:g}",
-            key,
-        )
+    replay, network, learner = config.replay, config.network, config.learner
+    if replay.throttle_reply_s * 2 > network.timeout_s:
+        _refuse(
+            "replay.throttle_reply_s", "network.timeout_s", sources,
+            f"must be at most half of network.timeout_s ({network.timeout_s:g} s), "
+            f"got {replay.throttle_reply_s:g}",
+        )  # fmt: skip
+    rows = learner.batch_size * learner.batches_per_request
+    if replay.samples_per_insert >= 0 and replay.rate_error_buffer < 2 * rows:
+        _refuse(
+            "replay.rate_error_buffer", "learner.batches_per_request", sources,
+            f"must be at least 2 x learner.batch_size x learner.batches_per_request = "
+            f"{2 * rows}, got {replay.rate_error_buffer:g}",
+        )  # fmt: skip
+
+
+def _refuse(key: str, other: str, sources: dict[str, str], rule: str) -> None:
+    """A cross-section rule broken: name where ``key`` (or ``other``) was set."""
+    where = sources.get(key) or sources.get(other) or "config"
+    raise ConfigError(f"{where}: {key} {rule}", key)
 
 
 def load(
