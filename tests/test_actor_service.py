@@ -24,6 +24,12 @@ from services.replay import snapshot
 from tests.test_replay_service import RUN, Service, wait_alive
 from tests.test_replay_service import chunk as made_chunk
 
+# no learner samples: once 20 are stored the limiter admits 2000 / 8 = 250 more, then holds
+HOLDING = (
+    "--set", "replay.samples_per_insert=8", "--set", "replay.rate_error_buffer=2000",
+    "--set", "replay.capacity_transitions=5000",
+)  # fmt: skip
+
 
 def actor_args(port: int, root: Path, steps: int, *extra: str) -> list[str]:
     return [
@@ -128,10 +134,7 @@ def test_under_back_pressure_an_actor_waits_for_the_limiter_and_a_clean_stop_los
     port = free_port()
     service = Service(tmp_path, port)
     # no learner samples: once 20 are stored the limiter admits 2000 / 8 = 250 more, then holds
-    service.start(
-        "--set", "replay.samples_per_insert=8", "--set", "replay.rate_error_buffer=2000",
-        "--set", "replay.capacity_transitions=5000",
-    )  # fmt: skip
+    service.start(*HOLDING)
     actor = subprocess.Popen(
         actor_args(port, tmp_path, 100000, "--set", "actor.max_inflight_chunks=2"),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -179,10 +182,7 @@ def test_a_killed_actor_sends_what_it_had_spooled_on_its_next_start(tmp_path: Pa
     port = free_port()
     service = Service(tmp_path, port)
     # no learner: once 20 are stored the limiter admits 250 more and then holds the actor back
-    service.start(
-        "--set", "replay.samples_per_insert=8", "--set", "replay.rate_error_buffer=2000",
-        "--set", "replay.capacity_transitions=5000",
-    )  # fmt: skip
+    service.start(*HOLDING)
     actor = subprocess.Popen(
         actor_args(port, tmp_path, 100000), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )

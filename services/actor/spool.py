@@ -32,7 +32,7 @@ ChunkId = tuple[int, int]
 
 
 def _id(chunk: Chunk) -> ChunkId:
-    return (getattr(chunk, "incarnation", 0), chunk.seq)
+    return (chunk.incarnation, chunk.seq)
 
 
 def _records(data: bytes) -> list[tuple[bytes, bytes]]:
