@@ -149,7 +149,7 @@ def measure(
     bare = bare_rate(config, steps)
     replay_args = [
         *config_args, "--set", f"run.name={RUN}", "--set", f"run.root_dir={root}",
-        "--set", f"network.listen={harness.loopback(port)}",
+        "--set", f"network.listen={harness.loopback(port)}", "--set", "network.mode=peer",
         "--set", "replay.samples_per_insert=-1", "--set", "replay.min_size_transitions=1000",
     ]  # fmt: skip
     replay = subprocess.Popen(

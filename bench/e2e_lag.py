@@ -102,9 +102,14 @@ class Stack:
 
     def start(self, name: str, *args: str, listen: bool = False) -> None:
         """``tfd ARGS...`` logging to ``<name>.log``; it listens on the port, or connects to it."""
-        net = "network.listen" if listen else "network.connect"
         endpoint = harness.loopback(self.port)
-        argv = harness.tfd_argv(*args, *self.config_args, "--set", f"{net}={endpoint}")
+        net = (
+            ["network.mode=peer", f"network.listen={endpoint}"]
+            if listen
+            else [f"network.connect={endpoint}"]
+        )
+        flags = [arg for setting in net for arg in ("--set", setting)]
+        argv = harness.tfd_argv(*args, *self.config_args, *flags)
         with open(self.root / f"{name}.log", "wb") as log:
             self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT)
 

@@ -25,6 +25,7 @@ from common.config import Config, NetworkConfig
 from common.wire import Chunk, M, decode
 
 CHUNK_STEPS = 32
+EPISODE_CHUNKS = 4  # 128 steps: within world.max_steps of every preset
 FramePair = tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]  # (top, fpv)
 
 
@@ -46,8 +47,9 @@ def tfd_argv(*args: str) -> list[str]:
 
 
 def open_session(port: int) -> zenoh.Session:
-    """A peer session connected to the router or service listening on ``port``."""
-    return zenoh.open(session_config(NetworkConfig(connect=loopback(port))))
+    """A peer session (listening nowhere, connecting in the background) to the router or
+    service listening on ``port``."""
+    return zenoh.open(session_config(NetworkConfig(mode="peer", connect=loopback(port))))
 
 
 def wait_alive(session: zenoh.Session, key: str, timeout_s: float = 60.0) -> None:
@@ -101,19 +103,22 @@ def compress_pairs(frames: list[FramePair], codec: Codec) -> list[tuple[bytes, b
 
 
 def chunks(blobs: list[tuple[bytes, bytes]], count: int, actor: int) -> list[Chunk]:
-    """``count`` consecutive chunks of one robot's episode, cycling through ``blobs``; each
+    """``count`` consecutive chunks of one robot, cycling through ``blobs``, in episodes of
+    :data:`EPISODE_CHUNKS` chunks (the last one truncated, as at an episode's step limit); each
     carries the ``min(first_step, 3) + 1`` frames its first stacks need, as an actor's do."""
     out = []
     for seq in range(count):
-        first = seq * CHUNK_STEPS
+        first = (seq % EPISODE_CHUNKS) * CHUNK_STEPS
         context = min(first, 3) + 1
-        idx = [(first + j) % len(blobs) for j in range(-context + 1, CHUNK_STEPS + 1)]
+        t0 = seq * CHUNK_STEPS  # the robot's steps so far: which blobs it shows
+        idx = [(t0 + j) % len(blobs) for j in range(-context + 1, CHUNK_STEPS + 1)]
         fields: dict[str, Any] = {
-            "actor": actor, "seq": seq, "robot": 0, "episode": 0, "first_step": first,
-            "top": [blobs[i][0] for i in idx], "fpv": [blobs[i][1] for i in idx],
-            "actions": np.zeros(CHUNK_STEPS, np.uint8),
+            "actor": actor, "seq": seq, "robot": 0, "episode": seq // EPISODE_CHUNKS,
+            "first_step": first, "top": [blobs[i][0] for i in idx],
+            "fpv": [blobs[i][1] for i in idx], "actions": np.zeros(CHUNK_STEPS, np.uint8),
             "rewards": np.zeros(CHUNK_STEPS, np.float32),
             "terminal": np.zeros(CHUNK_STEPS, bool),
+            "truncated": seq % EPISODE_CHUNKS == EPISODE_CHUNKS - 1,
         }  # fmt: skip
         out.append(Chunk(**fields))
     return out

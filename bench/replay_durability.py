@@ -93,7 +93,7 @@ def served(config: Config, root: Path, capacity: int, *flags: str) -> Iterator[S
     port = harness.free_port()
     args = harness.tfd_argv(
         "replay", "--set", f"run.name={RUN}", "--set", f"run.root_dir={root}",
-        "--set", f"network.listen={harness.loopback(port)}",
+        "--set", f"network.listen={harness.loopback(port)}", "--set", "network.mode=peer",
         "--set", f"replay.capacity_transitions={capacity}",
         "--set", f"replay.min_size_transitions={min(1000, capacity)}",
         "--set", "replay.samples_per_insert=-1", "--set", f"replay.codec={config.replay.codec}",

@@ -5,8 +5,9 @@ Simulated actors (no simulator: random-walk poses of the configured world, a new
 ``tfd router``: first with nobody listening (the baseline), then to a real ``tfd viewer``, then
 to that viewer frozen by SIGSTOP. It reports what an actor pays per publication in each case
 (fire-and-forget: a stuck viewer must not make publishing slower), what the viewer drew and
-dropped, and its resident memory once a second (it must level off near
-``viewer.memory_limit`` plus the process's own size, not keep growing;
+dropped, and its resident memory once a second, that of the viewer process and of its Rerun
+server child together (the server holds the data for the browser: it must level off near
+``viewer.memory_limit`` plus the processes' own size, not keep growing;
 --set viewer.memory_limit=64MiB shows it sooner).
 """
 
@@ -118,17 +119,36 @@ def _publish(
     return step
 
 
+def _children(pid: int) -> list[int]:
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue  # gone meanwhile
+        if ppid == pid:
+            kids.append(int(stat.parent.name))
+    return kids
+
+
 def _rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
+    """The resident memory of ``pid`` and its children (the viewer and its Rerun server)."""
+    total = 0
+    for each in (pid, *_children(pid)):
+        try:
+            lines = Path(f"/proc/{each}/status").read_text().splitlines()
+        except OSError:
+            continue
+        total += sum(int(line.split()[1]) for line in lines if line.startswith("VmRSS:"))
+    return total / 1024 if total else float("nan")
 
 
 def _viewer_status(session: zenoh.Session) -> dict[str, float]:
     key = Keys(RUN).status("viewer")
     status = harness.query_status(session, key, ViewerStatus, timeout_s=5.0)
-    return {} if status is None else {k: float(v) for k, v in asdict(status).items()}
+    if status is None:
+        return {}
+    return {k: float(v) for k, v in asdict(status).items() if isinstance(v, int | float)}
 
 
 def _start_viewer(config: Config, root: str, port: int) -> subprocess.Popen[bytes]:

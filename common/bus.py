@@ -11,7 +11,9 @@ Only node modules and this one import zenoh. Example::
 
 from __future__ import annotations
 
+import ipaddress
 import json
+import logging
 import queue
 import threading
 from collections.abc import Callable
@@ -20,6 +22,7 @@ import numpy as np
 import numpy.typing as npt
 import zenoh
 
+from common.auth import authenticates, check_credentials, role_file
 from common.batch import Batch, split, to_batch
 from common.codec import Codec
 from common.config import ConfigError, NetworkConfig
@@ -39,30 +42,108 @@ from common.wire import (
 )
 from common.wire import decode as decode_message
 
+ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"  # where the router listens, and the services look for it
+SECURE_PROTOCOLS = ("tls", "quic")
+log = logging.getLogger("tfd.network")
 
-def session_config(net: NetworkConfig) -> zenoh.Config:
-    """A Zenoh configuration from the ``[network]`` section (multicast scouting off by default;
-    shared memory off: Zenoh's same-host shared-memory transport has a race that drops replies
-    under CPU load), starting from ``network.zenoh_config`` when one is given (TLS,
-    authentication, access control)."""
+
+def _endpoints(value: str) -> list[str]:
+    return [e.strip() for e in value.split(",") if e.strip()]
+
+
+def _file_endpoints(conf: zenoh.Config, key: str, mode: str) -> list[str]:
+    """The endpoints a Zenoh file gives for ``key`` (a list, or a map by mode)."""
+    value = json.loads(conf.get_json(f"{key}/endpoints"))
+    if isinstance(value, dict):
+        value = value.get(mode, [])
+    return [str(e) for e in value] if isinstance(value, list) else []
+
+
+def exposed(endpoint: str) -> bool:
+    """Whether a listening ``endpoint`` (``proto/host:port``) is reachable from other hosts:
+    anything but a loopback address, ``localhost`` or a Unix socket."""
+    proto, _, address = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return False
+    host = address.split("#", 1)[0].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return False
+    try:
+        return not ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: it resolves to whatever the network says
+        return True
+
+
+def _check_exposure(conf: zenoh.Config, listen: list[str], net: NetworkConfig) -> None:
+    """Refuse a listening endpoint beyond loopback without TLS and authentication, unless
+    ``network.insecure``; then warn, naming it."""
+    for endpoint in filter(exposed, listen):
+        secure = endpoint.split("/", 1)[0] in SECURE_PROTOCOLS and authenticates(conf)
+        if secure:
+            continue
+        if net.insecure:
+            log.warning(
+                "listening on %s without TLS and authentication (network.insecure): anyone "
+                "who reaches this port can read and write the run",
+                endpoint,
+            )
+            continue
+        key = "network.listen"
+        raise ConfigError(
+            f"{key}: {endpoint} listens beyond loopback without TLS and authentication; write "
+            "credentials with `tfd auth init DIR --host NAME` and set network.auth_dir = DIR "
+            "(a tls/ endpoint), listen on 127.0.0.1, or accept an open port with --insecure "
+            "(network.insecure = true)",
+            key,
+        )
+
+
+def session_config(net: NetworkConfig, role: str = "observer") -> zenoh.Config:
+    """A Zenoh configuration for a session of ``role`` (one of :data:`common.auth.ROLES`) from
+    the ``[network]`` section.
+
+    It starts from ``network.zenoh_config``, else from the role's file in ``network.auth_dir``
+    (TLS, user/password, the router's access control), else from Zenoh's defaults; mode,
+    endpoints and scouting are then written over it. Closed by default: the router listens on
+    :data:`ROUTER_ENDPOINT`, a client listens nowhere, a peer only on ``network.listen``;
+    multicast scouting and gossip are off (every session reaches the others through the
+    router, whose access control then holds for all); shared memory is off (Zenoh's same-host
+    shared-memory transport has a race that drops replies under CPU load).
+
+    Raises:
+        ConfigError: an unreadable file, a placeholder password, or a listening endpoint beyond
+            loopback without TLS and authentication (unless ``network.insecure``).
+    """
+    source = net.zenoh_config or (str(role_file(net.auth_dir, role)) if net.auth_dir else "")
     conf = zenoh.Config()
-    if net.zenoh_config:
+    if source:
+        key = "network.zenoh_config" if net.zenoh_config else "network.auth_dir"
         try:
-            conf = zenoh.Config.from_file(net.zenoh_config)
+            conf = zenoh.Config.from_file(source)
         except Exception as exc:  # zenoh raises its own ZError for syntax and unknown keys
-            key = "network.zenoh_config"
-            raise ConfigError(
-                f"{key}: {net.zenoh_config} is not a usable Zenoh config: {exc}", key
-            ) from exc
-    conf.insert_json5("mode", json.dumps(net.mode))
+            raise ConfigError(f"{key}: {source} is not a usable Zenoh config: {exc}", key) from exc
+        check_credentials(conf, source)
+    mode = "router" if role == "router" else net.mode
+
+    def from_file(key: str) -> list[str]:  # Zenoh's own defaults are not a file's
+        return _file_endpoints(conf, key, mode) if source else []
+
+    connect = _endpoints(net.connect) or from_file("connect")
+    if role == "router":  # the one router of a run connects to nothing
+        listen = _endpoints(net.listen) or from_file("listen")
+        listen, connect = listen or [ROUTER_ENDPOINT], []
+    else:  # a router's file read by the services next to it never makes them listen there
+        connect = connect or [ROUTER_ENDPOINT]
+        listen = _endpoints(net.listen) if mode == "peer" else []
+    _check_exposure(conf, listen, net)
+    if mode == "client":  # open() waits this long for the router (it may be starting too)
+        conf.insert_json5("connect/timeout_ms", json.dumps(int(1000 * net.timeout_s)))
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(net.multicast_scouting))
+    conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("transport/shared_memory/enabled", "false")
-    # With a file, the endpoints are always written over it (empty when unset): a router's file
-    # read by the services next to it must not make them listen on the router's endpoint.
-    for key, value in (("connect", net.connect), ("listen", net.listen)):
-        endpoints = [e.strip() for e in value.split(",") if e.strip()]
-        if endpoints or net.zenoh_config:
-            conf.insert_json5(f"{key}/endpoints", json.dumps(endpoints))
     return conf
 
 
@@ -86,52 +167,87 @@ class ThrottledError(ReplayError):
 
 
 class ReplayClient:
-    """Requests to the replay service of one run."""
+    """Requests to the replay service of one run.
 
-    def __init__(self, session: zenoh.Session, keys: Keys, timeout_s: float = 10.0) -> None:
+    Replies are checked: one that fails to decode (or an ack that names another chunk) is
+    skipped and reported to ``on_bad_reply(key, error)``, and the next is read; a request whose
+    replies were all bad counts as unanswered (the actor sends it again: the replay's duplicate
+    filter makes that safe), never as a refusal."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        timeout_s: float = 10.0,
+        on_bad_reply: Callable[[str, Exception], None] | None = None,
+    ) -> None:
         self.session = session
         self.keys = keys
         self.timeout_s = timeout_s
+        self.on_bad_reply = on_bad_reply or (lambda key, exc: None)
         self._priorities = session.declare_publisher(
             keys.priorities, congestion_control=zenoh.CongestionControl.BLOCK
         )
 
-    def _request(self, key: str, payload: bytes, expected: type[M], timeout_s: float | None) -> M:
+    def _request(
+        self,
+        key: str,
+        payload: bytes,
+        expected: type[M],
+        timeout_s: float | None,
+        check: Callable[[M], None] | None = None,
+    ) -> M:
+        timeout = timeout_s or self.timeout_s
         replies = self.session.get(
-            key,
-            payload=payload,
-            consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=timeout_s or self.timeout_s,
+            key, payload=payload, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout
         )
+        bad = 0
         for reply in replies:
-            if reply.ok is not None:
-                try:
-                    return decode_message(reply.ok.payload.to_bytes(), expected)
-                except WireError as exc:
-                    raise ReplayError(f"{key}: bad reply ({exc})") from exc
-            if reply.err is not None:
-                raw = reply.err.payload.to_bytes()
-                try:
-                    held = decode_message(raw, Throttled)
-                except WireError:
-                    pass
-                else:
-                    wait = held.retry_after_ms / 1000
-                    raise ThrottledError(f"{key}: throttled, retry after {wait:g} s", wait)
-                try:
-                    err = decode_message(raw, ErrorReply)
-                except WireError:  # not the replay's: Zenoh's own, a timeout
-                    text = raw.decode(errors="replace")
-                    raise ReplayError(
-                        f"{key}: no reply within {timeout_s or self.timeout_s:g} s ({text})", True
-                    ) from None
-                raise ReplayError(
-                    f"{key}: rejected ({err.reason}: {err.message})", reason=err.reason
-                )
-        raise ReplayError(f"{key}: no reply within {timeout_s or self.timeout_s:g} s", True)
+            try:
+                if reply.ok is not None:
+                    msg = decode_message(reply.ok.payload.to_bytes(), expected)
+                    if check is not None:
+                        check(msg)
+                    return msg
+                if reply.err is not None:
+                    self._raise_error(key, reply.err.payload.to_bytes(), timeout)
+            except WireError as exc:
+                bad += 1
+                self.on_bad_reply(key, exc)
+        said = f" ({bad} bad replies skipped)" if bad else ""
+        raise ReplayError(f"{key}: no reply within {timeout:g} s{said}", True)
+
+    @staticmethod
+    def _raise_error(key: str, raw: bytes, timeout: float) -> None:
+        """Raise what an error reply says; WireError when it is neither the replay's nor Zenoh's
+        (a timeout's text)."""
+        try:
+            held = decode_message(raw, Throttled)
+        except WireError:
+            pass
+        else:
+            wait = held.retry_after_ms / 1000
+            raise ThrottledError(f"{key}: throttled, retry after {wait:g} s", wait)
+        try:
+            err = decode_message(raw, ErrorReply)
+        except WireError as exc:
+            if exc.reason != "malformed":  # msgpack of the wrong kind: not Zenoh's text
+                raise
+            text = raw.decode(errors="replace")[:200]
+            raise ReplayError(f"{key}: no reply within {timeout:g} s ({text})", True) from None
+        unanswered = err.reason in ("timeout", "busy")  # nothing wrong with the request: ask again
+        raise ReplayError(
+            f"{key}: rejected ({err.reason}: {err.message})", unanswered, reason=err.reason
+        )
 
     def insert(self, chunk: Chunk, timeout_s: float | None = None) -> Ack:
-        return self._request(self.keys.insert, encode(chunk), Ack, timeout_s)
+        def same_chunk(ack: Ack) -> None:
+            if (ack.actor, ack.seq) != (chunk.actor, chunk.seq):
+                raise WireError(
+                    "field", f"ack of actor {ack.actor} chunk {ack.seq}, not {chunk.seq}"
+                )
+
+        return self._request(self.keys.insert, encode(chunk), Ack, timeout_s, same_chunk)
 
     def sample(
         self, batch: int, timeout_s: float | None = None, weights_version: int = -1
@@ -155,7 +271,16 @@ class ReplayClient:
 class Prefetcher:
     """Keeps ``depth`` sample queries in flight, each for ``batches_per_request`` mini-batches,
     and decodes replies into tensors on its own threads, so the training loop only takes ready
-    batches: ``batch = prefetcher.next()``."""
+    batches: ``batch = prefetcher.next()``.
+
+    A reply the replay holds back (a timeout) is asked again. A bad one is skipped and the
+    thread fetches on: an error reply of the replay, a sample that fails to decode or holds a
+    frame that does not decompress; it is counted in :attr:`bad_samples` and passed to
+    ``on_bad`` (on the prefetch thread). After either, the thread waits :attr:`RETRY_S` before
+    it asks again, so a replay that is absent or answers every query at once with an error or
+    garbage is not asked in a busy loop. Any other error is raised by :meth:`next`."""
+
+    RETRY_S = 0.1
 
     def __init__(
         self,
@@ -166,10 +291,14 @@ class Prefetcher:
         codec: Codec,
         depth: int = 2,
         batches_per_request: int = 1,
+        on_bad: Callable[[Exception], None] | None = None,
     ) -> None:
         self._fetch = fetch
         self._batch, self._per_request = batch, batches_per_request
         self._gamma, self._px, self._codec = gamma, px, codec
+        self._on_bad = on_bad or (lambda exc: None)
+        self._lock = threading.Lock()
+        self._bad_samples = 0
         self._ready: queue.Queue[Batch | BaseException] = queue.Queue(
             maxsize=depth * batches_per_request
         )
@@ -181,6 +310,20 @@ class Prefetcher:
         for t in self._threads:
             t.start()
 
+    @property
+    def bad_samples(self) -> int:
+        """Sample replies skipped so far (see the class docstring)."""
+        with self._lock:
+            return self._bad_samples
+
+    def _skip(self, exc: Exception) -> None:
+        with self._lock:
+            self._bad_samples += 1
+        try:
+            self._on_bad(exc)
+        except Exception:  # the caller's callback must not end the thread
+            log.exception("the prefetcher's on_bad callback failed")
+
     def _run(self) -> None:
         while not self._stop.is_set():
             items: list[Batch | BaseException]
@@ -189,11 +332,14 @@ class Prefetcher:
                 items = list(
                     split(to_batch(sample, self._gamma, self._px, self._codec), self._batch)
                 )
-            except ReplayError as exc:
-                if exc.timed_out:  # the replay holds samples back (too small, or rate limit)
-                    continue
-                items = [exc]
-            except Exception as exc:  # e.g. a corrupt frame: surface it, keep the thread alive
+            except (ReplayError, ValueError) as exc:
+                # ValueError: WireError, CodecError (a corrupt frame) and to_batch's own; a
+                # ReplayError that timed out is the replay holding samples back, not a bad one
+                if not (isinstance(exc, ReplayError) and exc.timed_out):
+                    self._skip(exc)
+                self._stop.wait(self.RETRY_S)
+                continue
+            except Exception as exc:  # anything else: surface it, keep the thread alive
                 items = [exc]
             for item in items:
                 while not self._stop.is_set():

@@ -53,6 +53,14 @@ def add_config_args(parser: argparse.ArgumentParser) -> None:
         dest="overrides",
         help="override one key, e.g. --set world.num_robots=3 (repeatable)",
     )
+    group.add_argument(
+        "--insecure",
+        action="append_const",
+        const="network.insecure=true",
+        dest="overrides",
+        help="allow listening beyond loopback without TLS and authentication (the same as "
+        "--set network.insecure=true; a warning names the open port)",
+    )
 
 
 def resolve(args: argparse.Namespace, *extra: str) -> Config:

@@ -251,8 +251,25 @@ class ReplayConfig(Section):
         "'throttled, retry after t' (never silence: the actor must not mistake it for an outage).",
     )  # fmt: skip
 
+    max_actor_id: int = knob(
+        1023, "Highest actor id whose chunks are accepted (a bound on the streams peers open)."
+    )
+    stream_idle_s: float = knob(
+        600.0,
+        "An actor stream (actor, incarnation, robot) with no chunk for this long is closed and "
+        "its frames freed; a later chunk reopens it from its own context frames.",
+    )
+    queue_limit: int = knob(
+        256,
+        "Requests of each kind (insert, sample, priorities, status) waiting for a worker; "
+        "beyond it a new one is refused with a reply (inserts: the actor sends it again).",
+    )
+
     def validate(self) -> None:
         self._require(self.capacity_transitions > 0, "capacity_transitions", "> 0")
+        self._require(self.max_actor_id >= 0, "max_actor_id", ">= 0")
+        self._require(self.stream_idle_s > 0, "stream_idle_s", "> 0")
+        self._require(self.queue_limit >= 1, "queue_limit", ">= 1")
         self._require(self.throttle_reply_s >= 0, "throttle_reply_s", ">= 0")
         self._require(self.rate_error_buffer > 0, "rate_error_buffer", "> 0")
         self._require(self.snapshot_interval_s > 0, "snapshot_interval_s", "> 0")
@@ -300,6 +317,10 @@ class LearnerConfig(Section):
     batches_per_request: int = knob(
         4, "Mini-batches fetched by one sample query (fewer round trips through Zenoh)."
     )
+    max_bad_updates: int = knob(
+        100, "Consecutive updates with a non-finite loss or gradient (each skipped, weights "
+        "unchanged) after which the learner stops, keeping its last good checkpoint.",
+    )  # fmt: skip
 
     def validate(self) -> None:
         self._require(self.batch_size > 0, "batch_size", "> 0")
@@ -313,6 +334,7 @@ class LearnerConfig(Section):
         self._require(self.prefetch_depth >= 1, "prefetch_depth", ">= 1")
         self._require(self.publish_every_updates >= 1, "publish_every_updates", ">= 1")
         self._require(self.batches_per_request >= 1, "batches_per_request", ">= 1")
+        self._require(self.max_bad_updates >= 1, "max_bad_updates", ">= 1")
         self._require(self.device.split(":")[0] in ("cpu", "cuda"), "device", "'cpu' or 'cuda[:N]'")
 
 
@@ -376,27 +398,53 @@ class ActorConfig(Section):
 
 @dataclass(frozen=True)
 class NetworkConfig(Section):
-    """How a service joins the Zenoh network (see docs/operations.md)."""
+    """How a service joins the Zenoh network (see docs/operations.md, "Security").
+
+    Closed by default: the router listens on loopback, every other service is a client of it
+    with no listening port, and scouting (multicast, gossip) is off. A listening endpoint beyond
+    loopback needs TLS and authentication (``auth_dir``) or ``insecure``."""
 
     section_name = "network"
-    mode: Literal["peer", "client", "router"] = knob("peer", "Zenoh session mode.")
-    connect: str = knob(
-        "tcp/127.0.0.1:7447", "Comma-separated endpoints to connect to (the router's by default)."
+    mode: Literal["client", "peer"] = knob(
+        "client",
+        "Zenoh mode of a service: client (through the router, no listening port) or peer "
+        "(listens on network.listen, e.g. a replay used without a router).",
     )
-    listen: str = knob("", "Comma-separated endpoints to listen on.")
+    connect: str = knob(
+        "",
+        "Comma-separated endpoints to connect to; empty: the Zenoh file's, else the router's "
+        "tcp/127.0.0.1:7447.",
+    )
+    listen: str = knob(
+        "",
+        "Comma-separated endpoints to listen on: the router's (empty: the Zenoh file's, else "
+        "tcp/127.0.0.1:7447), or a peer's (empty: none).",
+    )
     multicast_scouting: bool = knob(False, "Find peers by multicast (off: give endpoints).")
     timeout_s: float = knob(10.0, "How long a request (insert, sample) waits for its reply.")
+    auth_dir: str = knob(
+        "",
+        "Folder written by `tfd auth init`: each service logs in with its role's Zenoh file "
+        "(TLS, user/password; the router's holds the access control).",
+    )
     zenoh_config: str = knob(
         "",
-        "A Zenoh JSON5 config file (TLS, user/password, access control: deploy/zenoh/) that "
-        "every session starts from; the keys above are written over it.",
+        "A Zenoh JSON5 config file every session starts from (overrides auth_dir's); mode, "
+        "connect, listen and scouting above are written over it.",
+    )
+    insecure: bool = knob(
+        False,
+        "Allow listening beyond loopback without TLS and authentication (logs a warning).",
     )
 
     def validate(self) -> None:
         self._require(self.timeout_s > 0, "timeout_s", "> 0")
-        if self.zenoh_config and not Path(self.zenoh_config).is_file():
-            key = "network.zenoh_config"
-            raise ConfigError(f"{key}: no such file {self.zenoh_config!r}", key)
+        for name in ("zenoh_config", "auth_dir"):
+            path, key = getattr(self, name), f"network.{name}"
+            if name == "zenoh_config" and path and not Path(path).is_file():
+                raise ConfigError(f"{key}: no such file {path!r}", key)
+            if name == "auth_dir" and path and not Path(path).is_dir():
+                raise ConfigError(f"{key}: no such folder {path!r} (make one: tfd auth init)", key)
 
 
 @dataclass(frozen=True)

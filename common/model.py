@@ -148,7 +148,8 @@ def weights_to_bytes(net: QNetwork) -> bytes:
 
 
 def load_weights(net: QNetwork, data: bytes) -> None:
-    """Load safetensors bytes into ``net``; ``ValueError`` naming the first mismatch."""
+    """Load safetensors bytes into ``net``: the same names and shapes, float32 only, every value
+    finite; ``ValueError`` naming the first mismatch (``net`` is then unchanged)."""
     try:
         given = safetensors.torch.load(data)
     except Exception as exc:  # safetensors raises its own error types
@@ -163,6 +164,10 @@ def load_weights(net: QNetwork, data: bytes) -> None:
             raise ValueError(
                 f"{key}: shape {tuple(value.shape)}, expected {tuple(expected[key].shape)}"
             )
+        if value.dtype != torch.float32:
+            raise ValueError(f"{key}: dtype {value.dtype}, expected torch.float32")
+        if not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{key}: holds NaN or infinite values")
     net.load_state_dict(given)
 
 

@@ -104,7 +104,9 @@ class LearnerRow:
     policy lag of the rows it trained in those updates (only rows whose acting weights version
     is known): ``lag_versions_*``, its version minus the row's, and ``lag_s_*``, seconds from
     the publication of the row's version to its training (rows of versions it published
-    itself)."""
+    itself). ``skipped_updates`` (updates with a non-finite loss or gradient, not applied) and
+    ``bad_samples`` (sample replies the learner service skipped) count from the start of the
+    writing process (its ``incarnation``); lines written before they existed lack them."""
 
     update: int
     loss: float | None = None  # None only in the learner service's starting line
@@ -119,6 +121,8 @@ class LearnerRow:
     lag_s_mean: float | None = None
     lag_s_p50: float | None = None
     lag_s_p95: float | None = None
+    skipped_updates: int | None = None
+    bad_samples: int | None = None  # the learner service's
 
 
 def new_incarnation() -> int:

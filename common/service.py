@@ -8,6 +8,9 @@ subclasses :class:`ServiceNode` for the rest, so the shell is written once:
   message of :mod:`common.wire`, for ``tfd status``, the viewer and the tests;
 - a liveliness token on ``alive/<service>/<id>``, declared by :meth:`ServiceNode.announce`
   once the node's own endpoints are declared: a token seen means the node is listening;
+- :attr:`ServiceNode.rejected`: every payload a peer sends is decoded through :meth:`decode`,
+  which counts one that fails validation per key (``rejected`` in the node's status), logs it
+  rate-limited and goes on: nothing a peer sends ends a process;
 - a stop flag, :attr:`ServiceNode.stop`, set by SIGTERM and Ctrl-C (:meth:`handle_signals`) or
   by :meth:`request_stop`; the node's ``serve`` loop ends on it and then saves what it must.
 """
@@ -15,9 +18,12 @@ subclasses :class:`ServiceNode` for the rest, so the shell is written once:
 from __future__ import annotations
 
 import abc
+import collections
 import contextlib
+import logging
 import signal
 import threading
+import time
 from collections.abc import Callable, Iterator
 from types import FrameType
 
@@ -25,7 +31,49 @@ import zenoh
 
 from common.bus import session_config
 from common.config import Config
-from common.wire import Keys, Status, encode
+from common.wire import MAX_COUNTED_KEYS, Keys, M, Status, WireError, decode, encode
+
+CONNECT_RETRY_S = 1.0
+MAX_KEY_CHARS = 200
+OTHER_KEYS = "(other keys)"
+LOG_EVERY_S = 60.0
+
+
+class Rejections:
+    """Payloads refused from peers, counted per key (below the run's prefix): the first of each
+    key is logged at once, later ones in a summary at most every :data:`LOG_EVERY_S`.
+    Thread-safe (Zenoh callbacks count too)."""
+
+    def __init__(self, log: logging.Logger, prefix: str) -> None:
+        self._log, self._prefix = log, prefix + "/"
+        self._lock = threading.Lock()
+        self._counts: collections.Counter[str] = collections.Counter()
+        self._unlogged = 0
+        self._last_log = 0.0
+
+    def count(self, key: str, why: Exception | str) -> None:
+        key = key.removeprefix(self._prefix)[:MAX_KEY_CHARS]
+        now = time.monotonic()
+        with self._lock:
+            if key not in self._counts and len(self._counts) >= MAX_COUNTED_KEYS - 1:
+                key = OTHER_KEYS  # a peer's wildcard queries could name keys without end
+            first = key not in self._counts
+            self._counts[key] += 1
+            self._unlogged += 0 if first else 1
+            summary = self._unlogged and now - self._last_log >= LOG_EVERY_S
+            if first or summary:
+                self._last_log = now
+            unlogged, total = self._unlogged, dict(self._counts)
+            if summary:
+                self._unlogged = 0
+        if first:
+            self._log.warning("refused a message on %s: %s (further ones are counted)", key, why)
+        elif summary:
+            self._log.warning("refused %d more messages; by key so far: %s", unlogged, total)
+
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counts)
 
 
 class ServiceNode(abc.ABC):
@@ -59,7 +107,17 @@ class ServiceNode(abc.ABC):
         self.service = service
         self.ident = ident
         self.stop = threading.Event()
+        self.rejected = Rejections(logging.getLogger(f"tfd.{service}"), self.keys.prefix)
         self._token: zenoh.LivelinessToken | None = None
+
+    def decode(self, key: object, payload: bytes, expected: type[M]) -> M | None:
+        """``payload`` from a peer, received on ``key``, as an ``expected`` message; ``None``
+        (counted in :attr:`rejected`, logged rate-limited) if it fails validation."""
+        try:
+            return decode(payload, expected)
+        except WireError as exc:
+            self.rejected.count(str(key), exc)
+            return None
 
     @abc.abstractmethod
     def status(self) -> Status:
@@ -67,8 +125,8 @@ class ServiceNode(abc.ABC):
 
     def reply_status(self, query: zenoh.Query) -> None:
         """Answer a status query with :meth:`status`."""
-        with query:
-            query.reply(query.key_expr, encode(self.status()))
+        with query:  # on its own key, not the query's (a wildcard): the ACL allows only that
+            query.reply(self.keys.status(self.service, self.ident), encode(self.status()))
 
     @contextlib.contextmanager
     def open_session(
@@ -77,7 +135,7 @@ class ServiceNode(abc.ABC):
         """The node's Zenoh session, answering status queries with ``on_status`` (by default
         :meth:`reply_status` on Zenoh's thread; a node whose callbacks only enqueue passes its
         queue's ``put``). The token and the status queryable go when the block ends."""
-        with zenoh.open(session_config(self.config.network)) as session:
+        with self._connect() as session:
             key = self.keys.status(self.service, self.ident)
             status_q = session.declare_queryable(key, on_status or self.reply_status)
             try:
@@ -85,6 +143,24 @@ class ServiceNode(abc.ABC):
             finally:
                 self._token = None  # a dropped token is undeclared
                 del status_q  # closed with the session
+
+    def _connect(self) -> zenoh.Session:
+        """Open the session; while the router cannot be reached (not started yet, restarting),
+        try again every :data:`CONNECT_RETRY_S` until :attr:`stop`, saying so once a minute."""
+        conf = session_config(self.config.network, self.service)
+        last_log = -LOG_EVERY_S
+        while True:
+            try:
+                return zenoh.open(conf)
+            except zenoh.ZError as exc:
+                if self.stop.is_set():
+                    raise SystemExit(0) from exc  # stopped before it ever connected
+                if time.monotonic() - last_log >= LOG_EVERY_S:
+                    last_log = time.monotonic()
+                    logging.getLogger(f"tfd.{self.service}").warning(
+                        "cannot connect (%s); retrying every %g s", exc, CONNECT_RETRY_S
+                    )
+                self.stop.wait(CONNECT_RETRY_S)
 
     def announce(self, session: zenoh.Session) -> None:
         """Declare the liveliness token ``alive/<service>/<id>``: call it once the node's

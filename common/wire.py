@@ -34,23 +34,29 @@ import numpy.typing as npt
 from common.config import MAX_ROBOTS
 from common.framestack import FRAME_STACK
 
-SCHEMA_VERSION = 4  # 2: poses carry movers and targets; frames for the viewer
+SCHEMA_VERSION = 5  # 2: poses carry movers and targets; frames for the viewer
 # 3: typed status messages per service (ReplayStatus, ...) instead of Stats
 # 4: chunks carry their acting weights version and a final flag; the Throttled reply
 #    also: samples carry each row's acting weights version; the learner status, its lag
 #    also: weights carry the publishing learner's incarnation
 #    also: chunks carry their actor's incarnation and their sender (duplicates by (actor,
 #    incarnation, seq), no clocks); the refusals "stale" and "incarnation"
+# 5: every status counts the peer messages it refused per key (``rejected``); the learner's,
+#    its skipped updates and bad samples; the refusal "range"
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_FRAME_BYTES = 64 * 1024
 MAX_SAMPLE_ROWS = 4096
 MAX_MOVERS = 64  # telemetry bounds: what a viewer accepts from one message
 MAX_IMAGE_PX = 512
+MAX_COUNTED_KEYS = 64  # entries of a status's ``rejected`` map
+MAX_VERSION_JUMP = 10**6  # weights more versions ahead than this of the held ones are refused
 # why a message was turned away: the first seven fail validation (WireError); the replay refuses
-# a valid chunk as "stale" (below its duplicate filter's window) or "incarnation" (another live
-# process holds its actor id)
+# a valid chunk as "stale" (below its duplicate filter's window), "incarnation" (another live
+# process holds its actor id) or "range" (outside what this run allows: robot, actor id, steps
+# per chunk, a frame that does not decode to the run's image size)
 REASONS = (
-    "oversized", "malformed", "version", "kind", "field", "dtype", "shape", "stale", "incarnation"
+    "oversized", "malformed", "version", "kind", "field", "dtype", "shape", "stale", "incarnation",
+    "range",
 )  # fmt: skip
 NAMESPACE = "tfd"
 
@@ -224,6 +230,7 @@ class ReplayStatus:
     insert_lag_versions_p95: float = math.nan
     insert_lag_s_mean: float = math.nan
     insert_lag_s_p95: float = math.nan
+    rejected: dict[str, int] = field(default_factory=dict)  # refused payloads by key
 
 
 @dataclass(frozen=True)
@@ -246,6 +253,9 @@ class LearnerStatus:
     lag_versions_p95: float = math.nan
     lag_s_mean: float = math.nan
     lag_s_p95: float = math.nan
+    skipped_updates: int = 0  # a non-finite loss or gradient: not applied
+    bad_samples: int = 0  # sample replies that failed to decode or held a bad frame
+    rejected: dict[str, int] = field(default_factory=dict)  # refused payloads by key
 
 
 @dataclass(frozen=True)
@@ -272,6 +282,8 @@ class ActorStatus:
     stale: int  # refused as below the replay's duplicate window (dropped)
     policy_ms_per_step: float
     env_ms_per_step: float
+    # refused payloads by key; "weights": not applied (variant, dtype, shape, NaN, version jump)
+    rejected: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -281,7 +293,7 @@ class ViewerStatus:
     service: ClassVar[str] = "viewer"
     drawn: int
     dropped: int  # never drawn: the inbox was full, or still held it at the stop
-    rejected: int  # failed to decode or to draw
+    rejected: dict[str, int] = field(default_factory=dict)  # failed to decode or draw, by key
 
 
 Status = ReplayStatus | LearnerStatus | ActorStatus | ViewerStatus
@@ -490,6 +502,21 @@ class _Reader:
             )
         return value
 
+    def keyed_counts(self, name: str) -> dict[str, int]:
+        """A map from key names to counts (at most :data:`MAX_COUNTED_KEYS`)."""
+        value = self._get(name)
+        if (
+            not isinstance(value, dict)
+            or len(value) > MAX_COUNTED_KEYS
+            or not all(
+                isinstance(k, str) and len(k) <= 256 and isinstance(v, int)
+                and not isinstance(v, bool) and 0 <= v < 2**63
+                for k, v in value.items()
+            )
+        ):  # fmt: skip
+            raise WireError("field", f"{self.kind}.{name}: expected a map from keys to counts")
+        return value
+
     def array(self, name: str, dtype: str, shape: tuple[int | None, ...]) -> npt.NDArray[Any]:
         obj = self._get(name)
         where = f"{self.kind}.{name}"
@@ -560,11 +587,17 @@ def _sample(r: _Reader) -> Sample:
     versions = r.array("versions", "<i4", (rows,))
     if rows and versions.min() < -1:
         raise WireError("field", "sample.versions: a weights version is >= -1 (-1: unknown)")
+    actions = r.array("actions", "u1", (rows,))
+    if rows and int(actions.max()) > 2:
+        raise WireError("field", f"sample.actions: action {int(actions.max())} is not 0, 1 or 2")
+    rewards, weights = r.array("rewards", "<f4", (rows,)), r.array("weights", "<f4", (rows,))
+    for name, values in (("rewards", rewards), ("weights", weights), ("discounts", discounts)):
+        if values is not None and not np.isfinite(values).all():
+            raise WireError("field", f"sample.{name}: not finite")
     return Sample(
-        ids=ids, actions=r.array("actions", "u1", (rows,)).astype(np.int64),
-        rewards=r.array("rewards", "<f4", (rows,)), terminal=r.array("terminal", "|b1", (rows,)),
-        index=index, top=top, fpv=fpv, weights=r.array("weights", "<f4", (rows,)),
-        next_index=next_index, discounts=discounts, versions=versions,
+        ids=ids, actions=actions.astype(np.int64), rewards=rewards,
+        terminal=r.array("terminal", "|b1", (rows,)), index=index, top=top, fpv=fpv,
+        weights=weights, next_index=next_index, discounts=discounts, versions=versions,
     )  # fmt: skip
 
 
@@ -621,7 +654,7 @@ def _replay_status(r: _Reader) -> ReplayStatus:
         frame_bytes=r.integer("frame_bytes"), frames_held=r.integer("frames_held"),
         duplicates=r.integer("duplicates"), insert_blocked_s=r.number("insert_blocked_s"),
         sample_blocked_s=r.number("sample_blocked_s"), capacity=r.integer("capacity"),
-        rejections=r.counts("rejections", REASONS),
+        rejections=r.counts("rejections", REASONS), rejected=r.keyed_counts("rejected"),
         insert_lag_versions_mean=r.number("insert_lag_versions_mean"),
         insert_lag_versions_p95=r.number("insert_lag_versions_p95"),
         insert_lag_s_mean=r.number("insert_lag_s_mean"),
@@ -634,6 +667,8 @@ def _learner_status(r: _Reader) -> LearnerStatus:
         updates=r.integer("updates"), weights_version=r.integer("weights_version"),
         updates_per_s=r.number("updates_per_s"), episodes=r.integer("episodes"),
         loss=r.number("loss"), mean_q=r.number("mean_q"),
+        skipped_updates=r.integer("skipped_updates"), bad_samples=r.integer("bad_samples"),
+        rejected=r.keyed_counts("rejected"),
         lag_versions_mean=r.number("lag_versions_mean"),
         lag_versions_p95=r.number("lag_versions_p95"),
         lag_s_mean=r.number("lag_s_mean"), lag_s_p95=r.number("lag_s_p95"),
@@ -661,6 +696,7 @@ def _actor_status(r: _Reader) -> ActorStatus:
         duplicates=r.integer("duplicates"), refused=r.integer("refused"),
         stale=r.integer("stale"), policy_ms_per_step=r.number("policy_ms_per_step"),
         env_ms_per_step=r.number("env_ms_per_step"),
+        rejected=r.keyed_counts("rejected"),
     )  # fmt: skip
 
 
@@ -679,7 +715,7 @@ _PARSERS: dict[str, Callable[[_Reader], Message]] = {
     "learner_status": _learner_status,
     "actor_status": _actor_status,
     "viewer_status": lambda r: ViewerStatus(
-        r.integer("drawn"), r.integer("dropped"), r.integer("rejected")
+        r.integer("drawn"), r.integer("dropped"), r.keyed_counts("rejected")
     ),
     "error": lambda r: ErrorReply(r.text("reason"), r.text("message")),
     "weights": lambda r: Weights(

@@ -11,6 +11,11 @@ finished episode), ``learner.jsonl`` (loss, mean Q, updates/s), ``checkpoint.saf
 the one before it. A run that finds a checkpoint in its folder resumes from the newest that
 verifies (counters and networks; the store is filled anew); both logs are only appended to, and
 episodes are numbered on from the last line of ``episodes.jsonl``.
+
+An update with a non-finite loss or gradient is skipped as in the learner service
+(:mod:`services.learner.update`): no priorities for its rows, counted in ``learner.jsonl``
+(``skipped_updates``) and in the progress lines; ``learner.max_bad_updates`` of them in a row
+stop the run with :class:`~services.learner.update.BadUpdatesError` and no new checkpoint.
 """
 
 from __future__ import annotations
@@ -33,7 +38,8 @@ from common.wire import EpisodeEnd
 from services.actor.env import MultiRobotEnv
 from services.actor.rollout import Policy, Rollout, Start, Step
 from services.learner import checkpoint
-from services.learner.update import Learner
+from services.learner.checkpoint import CheckpointError
+from services.learner.update import BadUpdatesError, Learner, stop_message
 from services.replay.sampler import Sampler, draw, make_sampler
 from services.replay.storage import FrameStore
 
@@ -118,25 +124,44 @@ class Trainer:
     def run(
         self, max_env_steps: int | None = None, max_seconds: float | None = None
     ) -> TrainingCounters:
-        """Train until a budget is spent or SIGTERM/SIGINT; always ends with a checkpoint."""
+        """Train until a budget is spent or SIGTERM/SIGINT; ends with a checkpoint.
+
+        Raises:
+            BadUpdatesError: ``learner.max_bad_updates`` updates in a row were skipped; no
+                checkpoint is written (the message names the last good one).
+        """
         previous = signal.signal(signal.SIGTERM, self._request_stop)
+        failed = False
         try:
             return self._loop(max_env_steps, max_seconds)
         except KeyboardInterrupt:
             return self.counters
+        except BadUpdatesError as exc:
+            failed = True
+            path = self.record.paths.checkpoint
+            raise BadUpdatesError(stop_message(exc, path, path.exists())) from exc
         finally:
             signal.signal(signal.SIGTERM, previous)
-            self.save()
+            if not failed:
+                self.save()
             self.env.close()
             self.record.close()
 
-    def save(self) -> None:
+    def save(self) -> bool:
+        """Write a checkpoint; False (said on ``out``) when the weights are not finite and none
+        was written."""
         c = self.counters
         counters = {"global_step": c.global_step, "episodes": c.episodes, "elapsed_s": c.elapsed_s}
         paths = self.record.paths
-        checkpoint.save(
-            paths.checkpoint, self.learner, counters, to_toml(self.config), paths.checkpoint_prev
-        )
+        try:
+            checkpoint.save(
+                paths.checkpoint, self.learner, counters, to_toml(self.config),
+                paths.checkpoint_prev,
+            )  # fmt: skip
+        except CheckpointError as exc:
+            print(f"checkpoint not written: {exc}", file=self.out)
+            return False
+        return True
 
     def _loop(self, max_env_steps: int | None, max_seconds: float | None) -> TrainingCounters:
         cfg, c = self.config, self.counters
@@ -178,6 +203,8 @@ class Trainer:
         )
         batch = to_batch(sample, cfg.learner.gamma, cfg.world.image_px, cfg.replay.codec)
         result = self.learner.update(batch)
+        if not result.applied:  # non-finite: its TD errors must not become priorities
+            return
         self.sampler.update(positions, result.td_error)
         self._losses.append(result.loss)
         self._mean_qs.append(result.mean_q)
@@ -190,6 +217,7 @@ class Trainer:
                     loss=float(np.mean(self._losses)), mean_q=float(np.mean(self._mean_qs)),
                     updates_per_s=round(LEARNER_LOG_EVERY / max(now - self._last_log, 1e-9), 3),
                     time=round(self.counters.elapsed_s, 2),
+                    skipped_updates=self.learner.skipped_updates,
                 )
             )  # fmt: skip
             self._losses.clear()
@@ -207,10 +235,13 @@ class Trainer:
         wins = sum(self.recent)
         rate = (self.learner.updates - self._progress_updates) / max(interval, 1e-9)
         self._progress_updates = self.learner.updates
+        skipped = self.learner.skipped_updates
         print(
             f"[{c.elapsed_s:7.0f}s] episodes {c.episodes}  successes in last {len(self.recent)}: "
             f"{wins}  env steps {c.global_step} ({steps / max(seconds, 1e-9):.1f}/s)  "
-            f"updates {self.learner.updates} ({rate:.1f}/s)  eps {eps:.3f}  "
+            f"updates {self.learner.updates} ({rate:.1f}/s)"
+            + (f"  skipped {skipped}" if skipped else "")
+            + f"  eps {eps:.3f}  "
             f"replay {self.store.size}",
             file=self.out,
             flush=True,

@@ -23,6 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from services.learner.update import BadUpdatesError
     from services.local import Trainer
 
     if not args.local:
@@ -34,7 +35,11 @@ def run(args: argparse.Namespace) -> int:
     config = resolve(args, *run_override(args))
     trainer = Trainer(config, fresh=args.fresh)
     print(f"training {config.learner.variant} in {trainer.record.dir}", file=sys.stderr)
-    counters = trainer.run(max_env_steps=args.steps, max_seconds=args.seconds)
+    try:
+        counters = trainer.run(max_env_steps=args.steps, max_seconds=args.seconds)
+    except BadUpdatesError as exc:
+        print(f"tfd train: {exc}", file=sys.stderr)
+        return 1
     print(
         f"stopped after {counters.global_step} env steps, {trainer.learner.updates} updates, "
         f"{counters.episodes} episodes; checkpoint {trainer.record.checkpoint}"

@@ -9,6 +9,7 @@ restarted. ``--role actors --connect tcp/HOST:7447`` runs only actors, for a sec
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -23,6 +24,7 @@ from typing import Any
 
 import zenoh
 
+from common import bus
 from common.bus import session_config
 from common.config import Config, NetworkConfig
 from common.run_record import RunPaths, write_config
@@ -30,7 +32,8 @@ from common.wire import ActorStatus, Keys, Status, WireError, decode_status
 
 STOP_WAIT_S = 60
 # Where the router listens unless network.listen says otherwise: where every service looks for it.
-ROUTER_ENDPOINT = NetworkConfig().connect
+ROUTER_ENDPOINT = bus.ROUTER_ENDPOINT
+WILDCARDS = ("0.0.0.0", "[::]")
 
 PROGRAM = """
 [program:{name}]
@@ -79,10 +82,12 @@ def services(
     role: str, actors: int, first_actor: int, router: str, viewer: bool = True
 ) -> list[Service]:
     """What runs on this host: everything (``all``, with the viewer if asked) or only actors."""
-    connect = ["--set", f"network.connect={router}"]
+    # empty (--role actors without --connect): network.connect, else the auth file's endpoint
+    connect = ["--set", f"network.connect={local_endpoint(router)}"] if router else []
     out: list[Service] = []
     if role == "all":
-        out.append(Service("router", ["router", "--set", f"network.listen={router}"], 10))
+        listen = ["--set", f"network.listen={router}"] if router else []
+        out.append(Service("router", ["router", *listen], 10))
         out.append(Service("replay", ["replay", *connect], 20))
         out.append(Service("learner", ["learner", *connect], 30))
         if viewer:
@@ -91,6 +96,14 @@ def services(
         ident = first_actor + k
         out.append(Service(f"actor-{ident}", ["actor", "--id", str(ident), *connect], 40))
     return out
+
+
+def local_endpoint(endpoint: str) -> str:
+    """How a service on the router's host reaches a router listening on ``endpoint``: a
+    wildcard address (every interface) is reached on 127.0.0.1."""
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    return f"{proto}/127.0.0.1:{port}" if host in WILDCARDS else endpoint
 
 
 def write_supervisor_config(
@@ -117,7 +130,14 @@ def write_supervisor_config(
 
 
 def up(config: Config, role: str, actors: int, first_actor: int, router: str) -> int:
-    """Replace this process with supervisord running the run's services in the foreground."""
+    """Replace this process with supervisord running the run's services in the foreground.
+
+    Raises:
+        ConfigError: the router's endpoint is refused (beyond loopback without TLS and
+            authentication): said now, not in a log after supervisord's restarts.
+    """
+    if role == "all":
+        session_config(dataclasses.replace(config.network, listen=router), "router")
     path = write_supervisor_config(config, role, actors, first_actor, router)
     count = len(services(role, actors, first_actor, router, config.viewer.enabled))
     print(f"tfd up: {count} services of run {config.run.name!r}; logs in {path.parent / 'logs'}; "
@@ -132,16 +152,8 @@ def up(config: Config, role: str, actors: int, first_actor: int, router: str) ->
 
 def router(net: NetworkConfig) -> int:
     """``tfd router``: a Zenoh session in router mode until SIGTERM or Ctrl-C."""
-    endpoint = net.listen or ROUTER_ENDPOINT
-    conf = session_config(
-        NetworkConfig(
-            mode="router",
-            connect="",
-            listen=endpoint,
-            multicast_scouting=net.multicast_scouting,
-            zenoh_config=net.zenoh_config,
-        )
-    )
+    conf = session_config(net, "router")
+    endpoint = ", ".join(json.loads(conf.get_json("listen/endpoints")))
     stop = False
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -240,6 +252,15 @@ def format_status(s: dict[str, Any]) -> str:
     if "viewer" in s:
         v = s["viewer"]
         lines.append(f"viewer: {v['drawn']} messages drawn, {v['dropped']} dropped")
+    refusals = [
+        f"{name} {sum(s[name]['rejected'].values())}"
+        for name in ("replay", "learner", "viewer")
+        if s.get(name, {}).get("rejected")
+    ] + [f"actor {a['id']} {sum(a['rejected'].values())}" for a in s["actors"] if a["rejected"]]
+    if refusals:
+        lines.append(
+            f"refused peer messages (tfd status --json for the keys): {', '.join(refusals)}"
+        )
     for a in s["actors"]:
         lines.append(
             f"actor {a['id']}: {a['env_steps']} env steps ({a['steps_per_s']:.1f}/s), "

@@ -18,8 +18,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_run_arg(parser)
     parser.add_argument("--role", choices=["all", "actors"], default="all", help="what to run here")
     parser.add_argument(
-        "--connect", default=up.ROUTER_ENDPOINT, metavar="ENDPOINT",
-        help=f"the router's endpoint (where --role all starts it); default {up.ROUTER_ENDPOINT}",
+        "--connect", default="", metavar="ENDPOINT",
+        help="the router's endpoint (where --role all starts it, e.g. tls/0.0.0.0:7447 to take "
+        "actors from other hosts: that needs network.auth_dir, see `tfd auth init`); default "
+        f"network.connect, else the auth file's, else {up.ROUTER_ENDPOINT}",
     )  # fmt: skip
     parser.add_argument("--first-actor", type=int, default=0, help="id of this host's first actor")
     add_config_args(parser)
@@ -28,4 +30,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     extra = [*run_override(args), f"actor.actors={args.first_actor + args.actors}"]
     config = resolve(args, *extra)
-    return up.up(config, args.role, args.actors, args.first_actor, args.connect)
+    return up.up(
+        config, args.role, args.actors, args.first_actor, args.connect or config.network.connect
+    )

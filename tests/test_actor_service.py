@@ -42,7 +42,11 @@ def actor_args(port: int, root: Path, steps: int, *extra: str) -> list[str]:
 
 
 def test_an_actor_buffers_while_the_replay_is_down_then_delivers_all(tmp_path: Path) -> None:
-    port = free_port()
+    port = free_port()  # the router's: the actor, and later the replay, are its clients
+    router = subprocess.Popen(
+        harness.tfd_argv("router", "--set", f"network.listen=tcp/127.0.0.1:{port}"),
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
     actor = subprocess.Popen(
         actor_args(port, tmp_path, 150), stdout=subprocess.PIPE, stderr=subprocess.PIPE
     )
@@ -57,7 +61,7 @@ def test_an_actor_buffers_while_the_replay_is_down_then_delivers_all(tmp_path: P
         time.sleep(0.2)
     time.sleep(2)
     service = Service(tmp_path, port)
-    service.start()
+    service.start("--set", "network.mode=client", "--set", f"network.connect=tcp/127.0.0.1:{port}")
     try:
         actor.wait(timeout=180)
         out = actor.stdout.read()
@@ -66,7 +70,7 @@ def test_an_actor_buffers_while_the_replay_is_down_then_delivers_all(tmp_path: P
         assert actor.returncode == 0, err.decode()
         counters = json.loads(out.decode().strip().splitlines()[-1])
         assert counters["env_steps"] == 150 and counters["resends"] > 0
-        conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))
+        conf = session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
         with zenoh.open(conf) as s:
             wait_alive(s)
             status = ReplayClient(s, Keys(RUN)).status()
@@ -77,6 +81,7 @@ def test_an_actor_buffers_while_the_replay_is_down_then_delivers_all(tmp_path: P
         if actor.poll() is None:
             actor.kill()
         service.stop()
+        harness.stop(router)
         print(service.log.read_text(errors="replace"))
 
 
@@ -88,7 +93,7 @@ def test_an_actor_applies_weights_and_refuses_another_variant(tmp_path: Path) ->
         actor_args(port, tmp_path, 100000), stdout=subprocess.PIPE, stderr=subprocess.PIPE
     )
     try:
-        conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))
+        conf = session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
         with zenoh.open(conf) as s:
             wait_alive(s)
             keys = Keys(RUN)
@@ -116,11 +121,11 @@ def test_an_actor_applies_weights_and_refuses_another_variant(tmp_path: Path) ->
             time.sleep(2)
             status = actor_status()
             assert status is not None and status.weights_version == 7
-            assert status.env_steps > 0
+            assert status.env_steps > 0 and status.rejected == {"weights": 1}
         actor.terminate()
         _, err = actor.communicate(timeout=60)
         assert actor.returncode == 0
-        assert b"refused weights v9: variant 'tdueling', this actor runs 'tfdueling'" in err
+        assert b"on weights: weights v9: variant 'tdueling', this actor runs 'tfdueling'" in err
     finally:
         if actor.poll() is None:
             actor.kill()
@@ -140,7 +145,7 @@ def test_under_back_pressure_an_actor_waits_for_the_limiter_and_a_clean_stop_los
         stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )  # fmt: skip
     try:
-        conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))
+        conf = session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
         with zenoh.open(conf) as s:
             wait_alive(s)
             key = Keys(RUN).status("actor", 3)
@@ -187,7 +192,7 @@ def test_a_killed_actor_sends_what_it_had_spooled_on_its_next_start(tmp_path: Pa
         actor_args(port, tmp_path, 100000), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )
     try:
-        conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))
+        conf = session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
         with zenoh.open(conf) as s:
             wait_alive(s)
             key = Keys(RUN).status("actor", 3)
@@ -243,7 +248,9 @@ def test_an_actor_run_twice_against_one_replay_has_every_chunk_of_both_stored(
             )
             assert done.returncode == 0, done.stderr.decode()
             runs.append(json.loads(done.stdout.decode().strip().splitlines()[-1]))
-        with zenoh.open(session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))) as s:
+        with zenoh.open(
+            session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
+        ) as s:
             wait_alive(s)
             status = ReplayClient(s, Keys(RUN)).status()
         for run in runs:  # all but the chunk being cut at the end went, and none was turned away
@@ -276,7 +283,9 @@ def test_a_second_actor_under_a_live_id_exits_2_at_start_or_once_the_replay_refu
             actor_args(port, tmp_path, 100000), stdout=subprocess.DEVNULL, stderr=log
         )
     try:
-        with zenoh.open(session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))) as s:
+        with zenoh.open(
+            session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
+        ) as s:
             harness.wait_alive(s, Keys(RUN).alive("actor", 3), timeout_s=120)
             twin = subprocess.run(
                 actor_args(port, tmp_path, 10), capture_output=True, timeout=120, check=False

@@ -36,7 +36,8 @@ def test_the_walk_reaches_every_command_and_sub_command() -> None:
     assert {"train", "eval", "report", "config show", "config presets"} <= names
     benches = {"bench env", "bench learner", "bench replay", "bench e2e", "bench viewer"}
     assert benches | {"bench learn"} <= names
-    assert len(names) == 1 + 13 + 2 + 6  # tfd itself, its commands, config's and bench's
+    assert "auth init" in names
+    assert len(names) == 1 + 14 + 2 + 6 + 1  # tfd, its commands, config's, bench's, auth's
 
 
 @pytest.mark.parametrize("path", list(PARSERS), ids=lambda path: " ".join(path) or "tfd")

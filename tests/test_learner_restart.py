@@ -54,7 +54,7 @@ def test_a_killed_learner_resumes_above_its_versions_and_keeps_every_episode(
             procs.append(subprocess.Popen(learner, stdout=log, stderr=log))
             actor = actor_args(port, tmp_path, 10**6, *EPISODE_STEPS)
             procs.append(subprocess.Popen(actor, stdout=log, stderr=log))
-        conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))
+        conf = session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
         with zenoh.open(conf) as s:
             wait_alive(s)
             wait_for(lambda: actor_version(s) >= 2, 120, "the actor never took weights twice")

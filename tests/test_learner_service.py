@@ -82,7 +82,7 @@ def test_training_flows_and_a_restarted_learner_resumes(tmp_path: Path) -> None:
                 actor_args(port, tmp_path, 10**6, *FAST), stdout=log, stderr=log
             )
             procs.append(actor)
-        conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))
+        conf = session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
         keys = Keys(RUN)
         with zenoh.open(conf) as s:
             wait_alive(s)

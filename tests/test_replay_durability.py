@@ -29,6 +29,8 @@ from tests.test_replay_service import RUN, Service, wait_alive
 CAPACITY = 40_000
 FLAGS = (
     "--set", f"replay.capacity_transitions={CAPACITY}", "--set", "replay.min_size_transitions=1",
+    # one long episode of long chunks: allowed by the replay's range checks
+    "--set", "actor.chunk_steps=1024", "--set", "world.max_steps=100000000",
 )  # fmt: skip
 SNAPSHOTS_AT_ONCE = ("--set", "replay.snapshot_interval_s=0.2")  # one after another
 NO_SNAPSHOTS = ("--set", "replay.snapshot_interval_s=3600")
@@ -98,7 +100,9 @@ def _kill_and_print(svc: Service) -> None:
 
 
 def connect(svc: Service) -> zenoh.Session:
-    return zenoh.open(session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{svc.port}")))
+    return zenoh.open(
+        session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{svc.port}"))
+    )
 
 
 def paths(svc: Service) -> RunPaths:

@@ -39,7 +39,7 @@ class Service:
         args = [
             sys.executable, "-m", "services.cli", "replay", "--preset", "smoke",
             "--set", f"run.name={RUN}", "--set", f"run.root_dir={self.root}",
-            "--set", f"network.listen=tcp/127.0.0.1:{self.port}",
+            "--set", f"network.listen=tcp/127.0.0.1:{self.port}", "--set", "network.mode=peer",
             "--set", "replay.min_size_transitions=20", "--set", "replay.capacity_transitions=500",
             "--set", "replay.samples_per_insert=-1", *extra,
         ]  # fmt: skip
@@ -66,7 +66,9 @@ def service(tmp_path: Path) -> Iterator[Service]:
 
 @pytest.fixture
 def session(service: Service) -> Iterator[zenoh.Session]:
-    with zenoh.open(session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{service.port}"))) as s:
+    with zenoh.open(
+        session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{service.port}"))
+    ) as s:
         wait_alive(s)
         yield s
 
@@ -91,7 +93,9 @@ def chunk(actor: int, seq: int, first_step: int, steps: int, base: int) -> Chunk
 
 def test_inserts_duplicates_sampling_and_restart(service: Service, session: zenoh.Session) -> None:
     a = ReplayClient(session, Keys(RUN), timeout_s=10)
-    with zenoh.open(session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{service.port}"))) as s2:
+    with zenoh.open(
+        session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{service.port}"))
+    ) as s2:
         b = ReplayClient(s2, Keys(RUN), timeout_s=10)
         assert a.insert(chunk(0, 0, 0, 16, base=0)).stored == 16
         assert b.insert(chunk(1, 0, 0, 16, base=100)).stored == 16
@@ -138,6 +142,60 @@ def test_bad_input_is_rejected_and_counted(session: zenoh.Session) -> None:
     status = client.status()
     assert status.size == 4
     assert status.rejections == {"malformed": 1, "shape": 1, "version": 1}
+    assert status.rejected == {"replay/insert": 3}
+
+
+def test_chunks_outside_what_the_run_allows_are_refused_as_range(
+    session: zenoh.Session,
+) -> None:
+    client = ReplayClient(session, Keys(RUN), timeout_s=10)
+    good = chunk(0, 0, 0, 4, base=0)
+    small = compress(np.zeros((32, 32), np.uint8), "zstd")
+    refused = {
+        "robot 2 of a run of 1 robots": replace(good, robot=2),
+        "actor id 5000 > replay.max_actor_id": replace(good, actor=5000),
+        "steps up to 201 > world.max_steps 200": chunk(0, 0, 197, 4, base=0),
+        "frame 0: zstd frame decodes to 1024 bytes": replace(good, top=[small, *good.top[1:]]),
+        "frame 9: corrupt zstd frame": replace(good, fpv=[*good.fpv[:-1], b"junk"]),
+    }
+    for said, bad in refused.items():
+        with pytest.raises(ReplayError, match=f"rejected \\(range: .*{said}") as err:
+            client.insert(bad)
+        assert err.value.reason == "range"
+    long = chunk(0, 1, 0, 33, base=0)  # actor.chunk_steps is 32
+    with pytest.raises(ReplayError, match="33 steps > actor.chunk_steps"):
+        client.insert(long)
+    assert client.insert(good).stored == 4
+    status = client.status()
+    assert status.size == 4 and status.rejections == {"range": 6}
+
+
+def test_idle_streams_are_closed_and_their_frames_freed(tmp_path: Path) -> None:
+    svc = Service(tmp_path, free_port())
+    svc.start(
+        "--set", "replay.stream_idle_s=1", "--set", "replay.capacity_transitions=16",
+        "--set", "replay.min_size_transitions=1",
+    )  # fmt: skip
+    try:
+        with zenoh.open(
+            session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{svc.port}"))
+        ) as s:
+            wait_alive(s)
+            client = ReplayClient(s, Keys(RUN), timeout_s=10)
+            client.insert(chunk(1, 0, 0, 16, base=0))
+            client.insert(chunk(2, 0, 0, 16, base=100))  # evicts every transition of actor 1
+            held = client.status().frames_held  # actor 2's, and actor 1's last four frames
+            deadline = time.monotonic() + 20
+            while client.status().frames_held > held - 4 and time.monotonic() < deadline:
+                time.sleep(0.2)
+            assert client.status().frames_held == held - 4
+            assert client.insert(chunk(1, 1, 16, 8, base=0)).stored == 8  # reopened from context
+        assert svc.stop() == 0
+    finally:
+        if svc.proc is not None and svc.proc.poll() is None:
+            svc.proc.kill()
+        print(svc.log.read_text(errors="replace"))
+    assert "closed 2 streams idle for over 1 s" in svc.log.read_text()
 
 
 def test_a_second_process_under_a_live_actor_id_is_refused_and_so_is_a_stale_chunk(
@@ -193,7 +251,7 @@ def test_corrupt_snapshot_stops_the_start_unless_told(tmp_path: Path) -> None:
     assert snap.read_bytes().endswith(b"garbage")  # kept as it was
     svc.start("--start-empty")
     try:
-        conf = session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{svc.port}"))
+        conf = session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{svc.port}"))
         with zenoh.open(conf) as s:
             wait_alive(s)
             assert ReplayClient(s, Keys(RUN)).status().size == 0

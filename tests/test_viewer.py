@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import base64
 import json
+import logging
+import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -18,6 +21,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import pytest
 import rerun as rr
 import zenoh
 from rerun.chunk import RrdReader
@@ -84,7 +88,8 @@ def test_recorder_keeps_every_point_of_each_episode_however_slowly_it_draws(
             recorder.on_episode(EpisodeEnd(0, episode, 2, 0.5, episode == 1, 0, lengths[-1], step))
         env.reset(seed=99)
         recorder.on_poses(poses_of(env, 0, 3, step))  # already closed by its EpisodeEnd
-        lag = {"lag_versions_p95": 3.0, "lag_s_p95": 12.5}  # the means not measured: NaN
+        # the means not measured: NaN
+        lag: dict[str, Any] = {"lag_versions_p95": 3.0, "lag_s_p95": 12.5}
         recorder.on_status(LearnerStatus(70, 7, 2.0, 3, loss=0.25, mean_q=1.0, **lag))
         recorder.on_status(actor_status(0, 500, 3, 5, 50.0))  # v5: lag 2
     finally:
@@ -126,8 +131,6 @@ def test_an_episode_without_its_end_message_is_closed_by_the_next_one(tmp_path: 
 
 
 def test_a_taken_port_is_a_clear_error() -> None:
-    import socket
-
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
@@ -139,11 +142,13 @@ def test_a_taken_port_is_a_clear_error() -> None:
     assert refused.returncode == 2 and "--no-serve needs --save" in refused.stderr
 
 
-def test_bad_messages_are_counted_and_the_viewer_keeps_drawing(tmp_path: Path) -> None:
-    from common.wire import encode
+def test_bad_messages_are_counted_per_key_and_the_viewer_keeps_drawing(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from common.wire import decode_status, encode
     from services.viewer.node import Inbox, ViewerNode
 
-    config = cfgmod.load("smoke", None, ["world.num_robots=2"])
+    config = cfgmod.load("smoke", None, ["world.num_robots=2", "run.name=bad"])
     node = ViewerNode(config, save=tmp_path / "bad.rrd", serve=False)
     node.rec.set_sinks(rr.FileSink(str(tmp_path / "bad.rrd")))
     node.recorder = RunRecorder(node.rec, config.world, max_actors=2)
@@ -155,19 +160,33 @@ def test_bad_messages_are_counted_and_the_viewer_keeps_drawing(tmp_path: Path) -
         return encode(Poses(actor, episode, step, pose, np.zeros((0, 3), f32), t))
 
     node.draw("poses", b"\xc1 not msgpack")
+    node.draw("frames", poses(0, 0, 0))  # valid, but not a Frames
     nan_rate = actor_status(0, 5, 0, -1, float("nan"))
-    node.draw("status", encode(nan_rate))
+    node.draw("status", encode(nan_rate), node.status_key("tfd/bad/status/actor/0"))
+    node.draw("stats", encode(nan_rate))  # only the replay's stats come on replay/stats
+    node.draw("status", b"\x00", node.status_key("tfd/bad/status/nobody/7"))
     for step in range(3):
         node.draw("poses", poses(0, 0, step))
     node.draw("poses", poses(0, 0, 3, robots=3))  # another robot count: a new trajectory
     node.draw("poses", poses(0, 1, 4))  # back to 2 robots: robot 2's entities are cleared
     for step in range(3):
         node.draw("poses", poses(1, 0, step))
-    node.draw("poses", poses(2, 0, 0))  # a third actor, past max_actors=2
+    node.draw("poses", poses(2, 0, 0))  # a third actor, past max_actors=2: refused, on its key
     for step in range(2):  # actor 1 restarts: its step count goes back, same episode number
         node.draw("poses", poses(1, 0, step))
-    node.draw("episode", encode(EpisodeEnd(1, 0, 2, 1.0, True, 0, 1, 1)))
-    assert node.rejected == 2 and node.drawn == 12  # the NaN rate is ignored, not an error
+    episode_end = encode(EpisodeEnd(1, 0, 2, 1.0, True, 0, 1, 1))
+    with monkeypatch.context() as patch, caplog.at_level(logging.ERROR, logger="tfd.viewer"):
+        patch.setattr(node.recorder, "on_episode", lambda msg: 1 / 0)
+        node.draw("episode", episode_end)  # a bug of ours while drawing a valid message
+    assert "ZeroDivisionError" in caplog.text and "Traceback" in caplog.text
+    node.draw("episode", episode_end)  # the view goes on
+    status = node.status()
+    assert status.rejected == {
+        "telemetry/poses": 2, "telemetry/frames": 1, "replay/stats": 1, "status/other": 1,
+        "draw": 1,
+    }  # fmt: skip
+    assert status.drawn == 12  # the NaN rate is ignored, not an error
+    assert decode_status(encode(status)) == status
     node.recorder.close()
     rows = read_recording(tmp_path / "bad.rrd")
     first = rows["/world/actor_0/last_episode/robot_0"]
@@ -178,12 +197,15 @@ def test_bad_messages_are_counted_and_the_viewer_keeps_drawing(tmp_path: Path) -
     gone = rows["/world/actor_0/trajectory/robot_2"]
     assert len(gone) == 2 and any(k.startswith("Clear:") for k in gone[-1])
 
-    inbox = Inbox(poses_max=2)
+    inbox = Inbox(poses_max=2, max_bytes=8)
     for k in range(4):
-        inbox.put("poses", bytes([k]))
-    inbox.put("episode", b"e")
-    assert inbox.dropped == 2 and inbox.get(0.0) == ("episode", b"e")
-    assert inbox.get(0.0) == ("poses", b"\x00") and len(inbox) == 1
+        inbox.put("poses", bytes([k]), "p")
+    inbox.put("episode", b"e", "e")
+    assert inbox.dropped == 2 and inbox.get(0.0) == ("episode", b"e", "e")
+    assert inbox.get(0.0) == ("poses", b"\x00", "p") and len(inbox) == 1
+    inbox.put("frames", b"f" * 7, "f")  # 8 bytes held: at the bound
+    inbox.put("episode", b"e", "e")  # beyond it, whatever the count
+    assert inbox.dropped == 3 and len(inbox) == 2 and inbox.bytes == 8
 
 
 def test_eval_record_writes_every_test_episode(tmp_path: Path) -> None:
@@ -244,6 +266,98 @@ def established(port: int) -> int:
         if int(fields[1].split(":")[1], 16) == port and fields[3] == "01":
             count += 1
     return count
+
+
+def listening(port: int) -> list[str]:
+    """The addresses TCP ``port`` is listened on, on this machine (/proc/net/tcp and tcp6)."""
+    found = []
+    for family, table in ((socket.AF_INET, "tcp"), (socket.AF_INET6, "tcp6")):
+        path = Path("/proc/net") / table
+        for line in path.read_text().splitlines()[1:] if path.exists() else []:
+            fields = line.split()
+            addr, hex_port = fields[1].split(":")
+            if int(hex_port, 16) == port and fields[3] == "0A":  # LISTEN
+                raw = bytes.fromhex(addr)  # 32-bit words, each in host (little-endian) order
+                found.append(
+                    socket.inet_ntop(
+                        family, b"".join(raw[i : i + 4][::-1] for i in range(0, len(raw), 4))
+                    )
+                )
+    return found
+
+
+def children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (zombies left out)."""
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # gone meanwhile
+        if fields[0] != "Z" and int(fields[1]) == pid:
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+def start_viewer(root: Path, name: str, web: int, grpc: int) -> tuple[Proc, int]:
+    """`tfd viewer` on 127.0.0.1 (a peer: no router needed) once both its ports listen, and the
+    pid of its Rerun server."""
+    viewer = Proc(
+        name, root, "viewer", "--set", "run.name=viewer-bind", "--set", f"run.root_dir={root}",
+        "--set", "network.mode=peer", "--set", f"network.connect=tcp/127.0.0.1:{free_port()}",
+        "--set", "viewer.host=127.0.0.1", "--set", f"viewer.web_port={web}",
+        "--set", f"viewer.grpc_port={grpc}",
+    )  # fmt: skip
+    deadline = time.monotonic() + 60
+    while not (listening(web) and listening(grpc)):
+        assert viewer.proc.poll() is None, "the viewer exited"
+        assert time.monotonic() < deadline, "the viewer's ports never listened"
+        time.sleep(0.2)
+    (server,) = children(viewer.proc.pid)
+    return viewer, server
+
+
+def gone(*ports: int, timeout: float = 15) -> bool:
+    deadline = time.monotonic() + timeout
+    while any(listening(p) for p in ports) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    return not any(listening(p) for p in ports)
+
+
+def test_the_page_and_the_data_port_listen_on_viewer_host_alone(tmp_path: Path) -> None:
+    web, grpc = free_port(), free_port()
+    viewer, server = start_viewer(tmp_path, "viewer", web, grpc)
+    try:
+        assert listening(web) == ["127.0.0.1"] and listening(grpc) == ["127.0.0.1"]
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as page:
+            assert page.status == 200 and "html" in page.headers["Content-Type"]
+        assert os.getpgid(server) == os.getpgid(viewer.proc.pid)  # stopped as a group
+        assert viewer.stop() == 0
+        assert gone(web, grpc) and not children(viewer.proc.pid)
+    finally:
+        viewer.kill()
+
+
+def test_the_rerun_server_lives_and_dies_with_the_viewer(tmp_path: Path) -> None:
+    web, grpc = free_port(), free_port()
+    viewer, server = start_viewer(tmp_path, "viewer", web, grpc)
+    try:  # the server gone on its own: the viewer says so and exits 1, to be restarted
+        os.kill(server, signal.SIGKILL)
+        assert viewer.proc.wait(timeout=60) == 1
+        assert "the Rerun server (web viewer and data port) was killed by SIGKILL" in (
+            viewer.log.read_text()
+        )
+    finally:
+        viewer.kill()
+    viewer, server = start_viewer(tmp_path, "viewer2", web, grpc)
+    try:  # the viewer killed outright: its server goes too (PR_SET_DEATHSIG)
+        viewer.proc.kill()
+        viewer.proc.wait(timeout=30)
+        assert gone(web, grpc), "the Rerun server outlived the viewer"
+    finally:
+        viewer.kill()
+        if not gone(web, grpc, timeout=0):
+            os.kill(server, signal.SIGKILL)
 
 
 class Browser:
@@ -308,7 +422,9 @@ def test_a_live_run_is_served_to_a_browser_and_recorded_whole(tmp_path: Path) ->
     actor: Proc | None = None
     browser: Browser | None = None
     try:
-        with zenoh.open(session_config(NetworkConfig(connect=f"tcp/127.0.0.1:{port}"))) as s:
+        with zenoh.open(
+            session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
+        ) as s:
             wait_alive(s)
             wait_token(s, f"tfd/{RUN}/alive/viewer/0")
             steps = 150

@@ -104,7 +104,7 @@ def test_status_messages_round_trip_and_every_field_is_checked() -> None:
     )
     learner = LearnerStatus(12, 2, 3.5, 4, 0.25, 1.5, 1.5, 4.0, 0.75, 2.5)  # lag: versions, s
     actor = actor_status(3, 100, 2, -1, 50.0)  # no weights applied yet
-    viewer = ViewerStatus(drawn=10, dropped=1, rejected=0)
+    viewer = ViewerStatus(drawn=10, dropped=1, rejected={"telemetry/poses": 2})
     for msg in (replay, learner, actor, viewer):
         assert decode(encode(msg), type(msg)) == msg and decode_status(encode(msg)) == msg
     assert (replay.service, learner.service, actor.service) == ("replay", "learner", "actor")

@@ -36,6 +36,7 @@ from common.model import build_network, load_weights
 from common.run_record import RunPaths, new_incarnation
 from common.service import ServiceNode
 from common.wire import (
+    MAX_VERSION_JUMP,
     ActorStatus,
     Chunk,
     EpisodeEnd,
@@ -44,8 +45,6 @@ from common.wire import (
     Poses,
     ReplayStatus,
     Weights,
-    WireError,
-    decode,
     encode,
 )
 from services.actor.chunker import ChunkBuilder, ChunkSink
@@ -137,26 +136,31 @@ class ActorNode(ServiceNode):
         self._started = time.monotonic()
 
     # ----------------------------------------------------------------- weights
-    def on_weights(self, msg: Weights) -> None:
+    def on_weights(self, msg: Weights, key: str = "weights") -> None:
         """Apply ``msg`` if its version is above the one held, or if it comes from a learner
         incarnation this actor has never taken weights from: a new learner process may number
         below what this actor holds (say, one resumed from an older checkpoint), and it is
-        the learner now. Anything else at or below the held version is old
-        news and ignored; another variant or shape is refused with a log line."""
+        the learner now. Anything else at or below the held version is old news and ignored.
+        Refused (counted in ``rejected`` under ``key``, the last good weights kept): another
+        variant, other names or shapes, a dtype other than float32, a NaN or infinite value,
+        or a version more than :data:`~common.wire.MAX_VERSION_JUMP` ahead of the held one
+        (which would make every later publication look old)."""
         held = self.counters.weights_version
         new_learner = msg.incarnation not in self._learners
         if msg.version <= held and not new_learner:
             return
+        if held >= 0 and msg.version - held > MAX_VERSION_JUMP:
+            why = f"version {msg.version} jumps more than {MAX_VERSION_JUMP} over v{held}"
+            self.rejected.count(key, why)
+            return
         if msg.variant != self.config.learner.variant:
-            log.error(
-                "refused weights v%d: variant %r, this actor runs %r",
-                msg.version, msg.variant, self.config.learner.variant,
-            )  # fmt: skip
+            why = f"variant {msg.variant!r}, this actor runs {self.config.learner.variant!r}"
+            self.rejected.count(key, f"weights v{msg.version}: {why}")
             return
         try:
             load_weights(self.net, msg.tensors)
         except ValueError as exc:
-            log.error("refused weights v%d: %s", msg.version, exc)
+            self.rejected.count(key, f"weights v{msg.version}: {exc}")
             return
         if msg.version <= held:
             log.info(
@@ -170,10 +174,9 @@ class ActorNode(ServiceNode):
     def _poll_weights(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
         sample = sub.try_recv()
         if sample is not None:
-            try:
-                self.on_weights(decode(sample.payload.to_bytes(), Weights))
-            except WireError as exc:
-                log.error("refused a weights message: %s", exc)
+            msg = self.decode(sample.key_expr, sample.payload.to_bytes(), Weights)
+            if msg is not None:
+                self.on_weights(msg)
 
     # ----------------------------------------------------------------- sending
     def _enqueue(self, chunk: Chunk) -> None:
@@ -206,7 +209,7 @@ class ActorNode(ServiceNode):
             waited_s=o.waited_s, throttled_s=o.throttled_s, outage_s=o.outage_s,
             dropped=o.dropped, duplicates=o.duplicates, refused=o.refused, stale=o.stale,
             policy_ms_per_step=1e3 * r.policy_s / max(r.env_steps, 1),
-            env_ms_per_step=1e3 * r.env_s / max(r.env_steps, 1),
+            env_ms_per_step=1e3 * r.env_s / max(r.env_steps, 1), rejected=self.rejected.counts(),
         )  # fmt: skip
 
     def serve(self, max_env_steps: int | None = None) -> dict[str, float]:
@@ -225,9 +228,12 @@ class ActorNode(ServiceNode):
             telemetry = TelemetrySink(self.env, self.ident, publishers, frames_due)
             self.rollout.sinks.append(telemetry)
             self.announce(session)
-            for reply in session.get(self.keys.weights_latest, timeout=2.0):
+            key = self.keys.weights_latest
+            for reply in session.get(key, timeout=2.0):
                 if reply.ok is not None:
-                    self.on_weights(decode(reply.ok.payload.to_bytes(), Weights))
+                    msg = self.decode(key, reply.ok.payload.to_bytes(), Weights)
+                    if msg is not None:
+                        self.on_weights(msg, key)
             sender = threading.Thread(target=outbox.run, args=(self._halt,), daemon=True)
             sender.start()
             for chunk in spooled:  # what an earlier run left undelivered goes first, sent by us
@@ -317,9 +323,10 @@ class ActorNode(ServiceNode):
     def _poll_stats(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
         sample = sub.try_recv()
         if sample is not None:
-            inserted = decode(sample.payload.to_bytes(), ReplayStatus).inserted
-            self._replay_steps = inserted // self.config.world.num_robots
-            self._steps_then = self.rollout.counters.env_steps
+            msg = self.decode(sample.key_expr, sample.payload.to_bytes(), ReplayStatus)
+            if msg is not None:
+                self._replay_steps = msg.inserted // self.config.world.num_robots
+                self._steps_then = self.rollout.counters.env_steps
 
 
 def main(config: Config, actor_id: int, max_env_steps: int | None = None) -> int:

@@ -2,10 +2,12 @@
 Adam's state as tensors, with the variant, counters, optimiser hyper-parameters, the run's
 resolved config and the SHA-256 of the tensor bytes as JSON/TOML text in its metadata.
 
-Durable and never half-written: :func:`save` writes a temporary file, fsyncs it, moves the
-previous checkpoint aside (``previous``, when it verifies), renames the new one into place and
-fsyncs the folder, so after a crash or a power cut at any moment the folder holds the newest
-checkpoint or, between the two renames, the previous one. :func:`resume` restores the newest
+Durable and never half-written: :func:`save` writes a temporary file, fsyncs it and reads it
+back to verify it, and only then moves the previous checkpoint aside (``previous``, when it
+verifies), renames the new one into place and fsyncs the folder, so after a crash or a power
+cut at any moment the folder holds the newest checkpoint or, between the two renames, the
+previous one. A learner whose weights or optimiser state are not finite is never written: the
+checkpoints there stay as they were. :func:`resume` restores the newest
 file that verifies and says which it used and why it passed over the others.
 
 Example::
@@ -81,9 +83,11 @@ def _header(raw: bytes) -> tuple[dict[str, Any], int]:
     return header, 8 + size
 
 
-def _encode(learner: Learner, counters: dict[str, Any], config_toml: str) -> bytes:
-    """The bytes of a checkpoint of ``learner`` and ``counters`` (``updates`` is added)."""
-    tensors = _tensors(learner)
+def _encode(
+    learner: Learner, tensors: dict[str, torch.Tensor], counters: dict[str, Any], config_toml: str
+) -> bytes:
+    """The bytes of a checkpoint of ``learner`` (its ``tensors``) and ``counters`` (``updates``
+    is added)."""
     metadata = {
         "format": FORMAT,
         "version": str(VERSION),
@@ -119,8 +123,17 @@ def save(
     Raises:
         OSError: the file cannot be written (what the folder holds is still an earlier
             checkpoint).
+        CheckpointError: a tensor of ``learner`` is not finite, or the file written does not
+            read back (nothing is replaced).
     """
-    data = _encode(learner, counters, config_toml)
+    tensors = _tensors(learner)
+    damaged = [k for k, v in tensors.items() if v.is_floating_point() and not v.isfinite().all()]
+    if damaged:
+        raise CheckpointError(
+            f"{path}: not written: {len(damaged)} tensors hold non-finite values (first "
+            f"{damaged[0]}); the checkpoints there are kept"
+        )
+    data = _encode(learner, tensors, counters, config_toml)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     try:
@@ -128,7 +141,8 @@ def save(
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-    except OSError:
+        _verify(tmp)
+    except (OSError, CheckpointError):
         tmp.unlink(missing_ok=True)
         raise
     if previous is not None and path.exists():

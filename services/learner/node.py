@@ -11,6 +11,14 @@ across restarts (:func:`first_version`) and every message carries this process's
 telemetry) are written to the run record. The time of every publication is kept, so the policy
 lag of the trained rows (:mod:`common.policy_lag`) is measured in versions and seconds; each
 window's figures go into ``learner.jsonl`` and the latest measured into the status.
+
+Nothing a peer sends ends the learner: an episode message that fails validation is refused
+(:meth:`~common.service.ServiceNode.decode`, ``rejected`` in the status), and one that finds
+the bounded episode queue (:data:`EPISODE_QUEUE`) full is dropped and counted there too; a
+sample reply that fails to decode or holds a frame that does not decompress is skipped
+(``bad_samples``); an update with a non-finite loss or gradient is skipped (``skipped_updates``,
+neither published nor checkpointed) and ``learner.max_bad_updates`` of them in a row stop the
+learner without a checkpoint, so the last good one stays (:mod:`services.learner.update`).
 """
 
 from __future__ import annotations
@@ -28,13 +36,15 @@ from common.config import Config, to_toml
 from common.model import weights_to_bytes
 from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import EpisodeRow, LearnerRow, RunRecord, new_incarnation
-from common.service import ServiceNode
-from common.wire import EpisodeEnd, LearnerStatus, Weights, WireError, decode, encode
+from common.service import Rejections, ServiceNode
+from common.wire import EpisodeEnd, LearnerStatus, Weights, encode
 from services.learner import checkpoint
-from services.learner.update import Learner
+from services.learner.checkpoint import CheckpointError
+from services.learner.update import BadUpdatesError, Learner, stop_message
 
 log = logging.getLogger("tfd.learner")
 LOG_EVERY = 100
+EPISODE_QUEUE = 10_000  # episode messages waiting to be written; more are dropped (counted)
 
 
 def first_version(saved: int | None, logged: int | None, publish_every_updates: int) -> int:
@@ -74,7 +84,8 @@ class LearnerNode(ServiceNode):
         self.lag_figures = LagFigures(rows=0, timed=0)  # the latest window that measured any
         self.version = self._resume()
         self.latest = self._weights()
-        self._episode_queue: queue.Queue[bytes] = queue.Queue()
+        self._episode_queue: queue.Queue[EpisodeEnd] = queue.Queue(maxsize=EPISODE_QUEUE)
+        self._bad_samples = Rejections(log, self.keys.prefix)  # skipped sample replies, by key
         self._started = time.monotonic()
         self._start_updates = self.learner.updates
 
@@ -107,15 +118,33 @@ class LearnerNode(ServiceNode):
         )  # fmt: skip
         return encode(msg)
 
-    def save(self) -> None:
+    def save(self) -> bool:
+        """Write a checkpoint; False (logged) when the weights are not finite and none was
+        written (:func:`checkpoint.save`)."""
         counters = {
             "episodes": self.episodes, "weights_version": self.version,
             "incarnation": self.incarnation,
         }  # fmt: skip
         paths = self.record.paths
-        checkpoint.save(
-            paths.checkpoint, self.learner, counters, to_toml(self.config), paths.checkpoint_prev
-        )
+        try:
+            checkpoint.save(
+                paths.checkpoint, self.learner, counters, to_toml(self.config),
+                paths.checkpoint_prev,
+            )  # fmt: skip
+        except CheckpointError as exc:
+            log.error("%s", exc)
+            return False
+        return True
+
+    @property
+    def bad_samples(self) -> int:
+        """Sample replies skipped since this process started."""
+        return sum(self._bad_samples.counts().values())
+
+    def _on_bad_sample(self, key: str, exc: Exception) -> None:
+        """A sample reply skipped (on the prefetch or a Zenoh thread): counted, logged
+        rate-limited."""
+        self._bad_samples.count(key, exc)
 
     def status(self) -> LearnerStatus:
         elapsed = max(time.monotonic() - self._started, 1e-9)
@@ -126,6 +155,8 @@ class LearnerNode(ServiceNode):
             lag_versions_mean=self.lag_figures.lag_versions_mean,
             lag_versions_p95=self.lag_figures.lag_versions_p95,
             lag_s_mean=self.lag_figures.lag_s_mean, lag_s_p95=self.lag_figures.lag_s_p95,
+            skipped_updates=self.learner.skipped_updates, bad_samples=self.bad_samples,
+            rejected=self.rejected.counts(),
         )  # fmt: skip
 
     def _publish(self, pub: zenoh.Publisher) -> None:
@@ -143,78 +174,115 @@ class LearnerNode(ServiceNode):
         with query:
             query.reply(query.key_expr, self.latest)
 
+    def _on_episode(self, sample: zenoh.Sample) -> None:
+        """An actor's finished episode (on Zenoh's thread): checked, then queued for the
+        training loop to write; refused when invalid or when the queue is full."""
+        key = str(sample.key_expr)
+        ep = self.decode(key, sample.payload.to_bytes(), EpisodeEnd)
+        if ep is None:
+            return
+        try:
+            self._episode_queue.put_nowait(ep)
+        except queue.Full:
+            self.rejected.count(key, "episode queue full")
+
     def _drain_episodes(self) -> None:
         while True:
             try:
-                raw = self._episode_queue.get_nowait()
+                ep = self._episode_queue.get_nowait()
             except queue.Empty:
                 return
-            try:
-                ep = decode(raw, EpisodeEnd)
-            except WireError as exc:
-                log.warning("dropped an episode message: %s", exc)
-                continue
             self.episodes += 1
             elapsed = time.monotonic() - self._started
             self.record.episode(EpisodeRow(self.episodes, ep, elapsed))
 
     def serve(self, max_updates: int | None = None) -> int:
-        """Train until ``max_updates`` more updates, SIGTERM or Ctrl-C; returns updates done."""
+        """Train until ``max_updates`` more updates, SIGTERM or Ctrl-C; returns updates done
+        (skipped ones not counted).
+
+        Raises:
+            BadUpdatesError: ``learner.max_bad_updates`` updates in a row were skipped; the
+                learner stopped without writing a checkpoint (the message names the last good
+                one).
+        """
         cfg, lc = self.config, self.config.learner
-        prioritized = cfg.replay.sampler == "prioritized"
         self._record_start()
+        done = 0
+        failed: BadUpdatesError | None = None
         with self.open_session() as session:
-            replay = ReplayClient(session, self.keys, cfg.network.timeout_s)
+            replay = ReplayClient(
+                session, self.keys, cfg.network.timeout_s, on_bad_reply=self._on_bad_sample
+            )
             weights_pub = session.declare_publisher(
                 self.keys.weights, congestion_control=zenoh.CongestionControl.BLOCK
             )
             latest_q = session.declare_queryable(self.keys.weights_latest, self._on_latest)
             episodes_sub = session.declare_subscriber(
-                self.keys.telemetry_episodes,
-                lambda s: self._episode_queue.put(s.payload.to_bytes()),
+                self.keys.telemetry_episodes, self._on_episode
             )
             prefetch = Prefetcher(
                 lambda rows: replay.sample(rows, weights_version=self.version),
                 lc.batch_size, lc.gamma, cfg.world.image_px, cfg.replay.codec,
                 lc.prefetch_depth, lc.batches_per_request,
+                on_bad=lambda exc: self._on_bad_sample(self.keys.sample, exc),
             )  # fmt: skip
             self.announce(session)
             self._publish(weights_pub)
             log.info("learner of run %r at update %d", cfg.run.name, self.learner.updates)
-            last_checkpoint = time.monotonic()
-            losses: list[float] = []
-            done = 0
             try:
-                while not self.stop.is_set() and (max_updates is None or done < max_updates):
-                    self._drain_episodes()
-                    if time.monotonic() - last_checkpoint >= lc.checkpoint_interval_s:
-                        self.save()
-                        last_checkpoint = time.monotonic()
-                    try:
-                        batch = prefetch.next(timeout_s=0.5)
-                    except queue.Empty:
-                        continue
-                    self.lag.observe(batch.versions, self.version, time.monotonic())
-                    result = self.learner.update(batch)
-                    self.recent = (result.loss, result.mean_q)
-                    done += 1
-                    losses.append(result.loss)
-                    if prioritized:
-                        replay.update_priorities(batch.ids.numpy(), result.td_error)
-                    if self.learner.updates % lc.publish_every_updates == 0:
-                        self.version += 1
-                        self.latest = self._weights()
-                        self._publish(weights_pub)
-                    if len(losses) >= LOG_EVERY:
-                        self._record_losses(losses)
-                        losses.clear()
+                done = self._train(prefetch, replay, weights_pub, max_updates)
+            except BadUpdatesError as exc:
+                failed = exc
             finally:
                 prefetch.close()
                 self._drain_episodes()
-                self.save()
-                log.info("stopped at update %d; checkpoint written", self.learner.updates)
+                if failed is None and self.save():
+                    log.info("stopped at update %d; checkpoint written", self.learner.updates)
             del latest_q, episodes_sub, weights_pub
         self.record.close()
+        if failed is not None:
+            path = self.record.paths.checkpoint
+            raise BadUpdatesError(stop_message(failed, path, path.exists())) from failed
+        return done
+
+    def _train(
+        self,
+        prefetch: Prefetcher,
+        replay: ReplayClient,
+        weights_pub: zenoh.Publisher,
+        max_updates: int | None,
+    ) -> int:
+        """The training loop of :meth:`serve`; returns the updates applied."""
+        lc = self.config.learner
+        prioritized = self.config.replay.sampler == "prioritized"
+        last_checkpoint = time.monotonic()
+        losses: list[float] = []
+        done = 0
+        while not self.stop.is_set() and (max_updates is None or done < max_updates):
+            self._drain_episodes()
+            if time.monotonic() - last_checkpoint >= lc.checkpoint_interval_s:
+                self.save()
+                last_checkpoint = time.monotonic()
+            try:
+                batch = prefetch.next(timeout_s=0.5)
+            except queue.Empty:
+                continue
+            result = self.learner.update(batch)
+            if not result.applied:  # weights unchanged: no priorities, no publication
+                continue
+            self.lag.observe(batch.versions, self.version, time.monotonic())
+            self.recent = (result.loss, result.mean_q)
+            done += 1
+            losses.append(result.loss)
+            if prioritized:
+                replay.update_priorities(batch.ids.numpy(), result.td_error)
+            if self.learner.updates % lc.publish_every_updates == 0:
+                self.version += 1
+                self.latest = self._weights()
+                self._publish(weights_pub)
+            if len(losses) >= LOG_EVERY:
+                self._record_losses(losses)
+                losses.clear()
         return done
 
     def _record_losses(self, losses: list[float]) -> None:
@@ -231,13 +299,19 @@ class LearnerNode(ServiceNode):
             lag_versions_p50=lag.get("lag_versions_p50"),
             lag_versions_p95=lag.get("lag_versions_p95"), lag_s_mean=lag.get("lag_s_mean"),
             lag_s_p50=lag.get("lag_s_p50"), lag_s_p95=lag.get("lag_s_p95"),
+            skipped_updates=self.learner.skipped_updates, bad_samples=self.bad_samples,
         )  # fmt: skip
         self.record.learner(row)
 
 
 def main(config: Config, max_updates: int | None = None) -> int:
-    """``tfd learner``: train until SIGTERM or Ctrl-C, then checkpoint."""
+    """``tfd learner``: train until SIGTERM or Ctrl-C, then checkpoint; 1 (the reason logged)
+    after ``learner.max_bad_updates`` skipped updates in a row."""
     node = LearnerNode(config)
     node.handle_signals()
-    node.serve(max_updates)
+    try:
+        node.serve(max_updates)
+    except BadUpdatesError as exc:
+        log.error("%s", exc)
+        return 1
     return 0

@@ -10,6 +10,17 @@ holds its actor id (:mod:`services.replay.claims`, fed by a liveliness subscribe
 ``alive/actor/*``), ``"stale"`` below its incarnation's duplicate window
 (:mod:`services.replay.duplicates`).
 
+Nothing a peer sends ends the process: every payload is decoded and checked before it reaches the
+store, and a bad one gets an error reply and is counted per key (``rejected``) and by reason
+(``rejections``). A valid chunk outside what the run allows is refused as ``"range"``: more steps
+than ``actor.chunk_steps``, a robot beyond ``world.num_robots``, an actor id above
+``replay.max_actor_id``, steps past ``world.max_steps``, or a frame that does not decode to the
+run's ``image_px`` square (every frame is decompressed once, outside the lock: ~8 us a frame on
+these machines, ~0.5 ms for a chunk of 32 steps). Streams idle for ``replay.stream_idle_s`` are
+closed and their frames freed. Every queue a peer can fill holds at most ``replay.queue_limit``
+requests: beyond it an insert is answered :class:`Throttled` (sent again), a sample request
+``busy``, a priority update dropped (all counted).
+
 Durability (:mod:`services.replay.durability`): an acknowledgement promises that the chunk is
 kept. Every chunk is appended to the log, as the bytes that arrived, before it is stored, and
 acknowledged only after that (and an fsync with ``replay.fsync = "always"``). A snapshot starts
@@ -31,6 +42,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from common.codec import CodecError, decompress_into
 from common.config import Config
 from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import RunPaths
@@ -162,11 +174,13 @@ class ReplayNode(ServiceNode):
         self._snapshot_lock = threading.Lock()  # one snapshot at a time
         self._snapshotter: threading.Thread | None = None
         self._last_snapshot = time.monotonic()
-        self._inserts: queue.Queue[zenoh.Query] = queue.Queue()
-        self._samples: queue.Queue[tuple[float, zenoh.Query]] = queue.Queue()
-        self._status: queue.Queue[zenoh.Query] = queue.Queue()
-        self._priority_updates: queue.Queue[bytes] = queue.Queue()
-        self._logged: set[str] = set()
+        limit = cfg.queue_limit
+        self._inserts: queue.Queue[zenoh.Query] = queue.Queue(limit)
+        self._samples: queue.Queue[tuple[float, zenoh.Query]] = queue.Queue(limit)
+        self._status: queue.Queue[zenoh.Query] = queue.Queue(limit)
+        self._priority_updates: queue.Queue[bytes] = queue.Queue(limit)
+        self._frame = np.empty((config.world.image_px,) * 2, dtype=np.uint8)  # insert worker's
+        self._stream_seen = dict.fromkeys(self.store.open_streams, time.monotonic())
         self.claims = ActorClaims(live_s=2 * config.network.timeout_s)
         self._token_events: queue.SimpleQueue[tuple[int, bool]] = queue.SimpleQueue()
         self._rates = (time.monotonic(), self.store.inserted, 0)
@@ -177,9 +191,7 @@ class ReplayNode(ServiceNode):
     def _reject(self, query: zenoh.Query, exc: WireError) -> None:
         with self.lock:
             self.counters.rejections[exc.reason] += 1
-        if exc.reason not in self._logged:
-            self._logged.add(exc.reason)
-            log.warning("rejected a message (%s); further ones are only counted", exc)
+        self.rejected.count(str(query.key_expr), exc)
         query.reply_err(encode(ErrorReply(exc.reason, exc.detail)))
 
     def _decode(self, query: zenoh.Query, expected: type[M]) -> M | None:
@@ -190,10 +202,37 @@ class ReplayNode(ServiceNode):
             self._reject(query, exc)
             return None
 
+    def _check_range(self, chunk: Chunk) -> None:
+        """Raise ``WireError("range")`` for a valid chunk this run cannot hold (see the module's
+        docstring); decodes every frame, so call it outside the lock."""
+        cfg = self.config
+        limits = (
+            (chunk.steps <= cfg.actor.chunk_steps, f"{chunk.steps} steps > actor.chunk_steps"),
+            (chunk.robot < cfg.world.num_robots, f"robot {chunk.robot} of a run of "
+             f"{cfg.world.num_robots} robots"),
+            (chunk.actor <= cfg.replay.max_actor_id, f"actor id {chunk.actor} > "
+             f"replay.max_actor_id {cfg.replay.max_actor_id}"),
+            (chunk.first_step + chunk.steps <= cfg.world.max_steps, f"steps up to "
+             f"{chunk.first_step + chunk.steps} > world.max_steps {cfg.world.max_steps}"),
+        )  # fmt: skip
+        for ok, why in limits:
+            if not ok:
+                raise WireError("range", f"chunk {chunk.seq} of actor {chunk.actor}: {why}")
+        for k, blob in enumerate(chunk.top + chunk.fpv):
+            try:
+                decompress_into(blob, self._frame, cfg.replay.codec)
+            except CodecError as exc:
+                raise WireError("range", f"chunk {chunk.seq} frame {k}: {exc}") from exc
+
     def on_insert(self, query: zenoh.Query) -> None:
         with query:
             chunk = self._decode(query, Chunk)
             if chunk is None:
+                return
+            try:
+                self._check_range(chunk)
+            except WireError as exc:
+                self._reject(query, exc)
                 return
             with self.lock:
                 refusal = self._refusal(chunk)
@@ -208,6 +247,7 @@ class ReplayNode(ServiceNode):
                     return  # unacknowledged: the actor resends after a restart
                 self.durability.append(_payload(query))  # raises: nothing stored, no ack
                 ids = store_chunk(self.store, self.sampler, chunk)
+                self._stream_seen[(chunk.actor, chunk.incarnation, chunk.robot)] = time.monotonic()
                 if ids is None:
                     self.counters.duplicates += 1
                 else:
@@ -251,7 +291,7 @@ class ReplayNode(ServiceNode):
         """An actor's liveliness token (``alive/actor/<id>``) declared or released: queued for
         the insert worker (a Zenoh callback only enqueues)."""
         ident = str(sample.key_expr).rsplit("/", 1)[-1]
-        if ident.isdigit():
+        if ident.isdigit() and int(ident) <= self.config.replay.max_actor_id:
             self._token_events.put((int(ident), sample.kind == zenoh.SampleKind.PUT))
 
     def _throttle(self, query: zenoh.Query, chunk: Chunk) -> bool:
@@ -320,6 +360,7 @@ class ReplayNode(ServiceNode):
         except WireError as exc:
             with self.lock:
                 self.counters.rejections[exc.reason] += 1
+            self.rejected.count(self.keys.priorities, exc)
             return
         with self.lock:
             known = [
@@ -354,7 +395,7 @@ class ReplayNode(ServiceNode):
                 frame_bytes=int(store.frame_bytes), frames_held=int(store.frames_held),
                 duplicates=c.duplicates, insert_blocked_s=c.insert_blocked_s,
                 sample_blocked_s=c.sample_blocked_s, capacity=int(store.capacity),
-                rejections=dict(c.rejections),
+                rejections=dict(c.rejections), rejected=self.rejected.counts(),
                 insert_lag_versions_mean=self.freshness.figures.lag_versions_mean,
                 insert_lag_versions_p95=self.freshness.figures.lag_versions_p95,
                 insert_lag_s_mean=self.freshness.figures.lag_s_mean,
@@ -389,9 +430,22 @@ class ReplayNode(ServiceNode):
         except OSError as exc:  # e.g. a full disk: keep serving, try again later
             log.error("snapshot failed: %s", exc)
 
+    def _close_idle_streams(self, now: float) -> None:
+        """Close the streams without a chunk for ``replay.stream_idle_s`` (frames freed)."""
+        idle_s = self.config.replay.stream_idle_s
+        with self.lock:
+            idle = [k for k, seen in self._stream_seen.items() if now - seen > idle_s]
+            for key in idle:
+                self.store.close_stream(key)
+                del self._stream_seen[key]
+        if idle:
+            log.info("closed %d streams idle for over %g s", len(idle), idle_s)
+
     def _housekeeping(self, now: float) -> None:
-        """From the serve loop: start a snapshot when one is due; fsync the log when due."""
+        """From the serve loop: start a snapshot when one is due; fsync the log when due; close
+        idle streams."""
         cfg = self.config.replay
+        self._close_idle_streams(now)
         piled = 0 < cfg.snapshot_log_bytes <= self.durability.log_bytes
         due = now - self._last_snapshot >= cfg.snapshot_interval_s or piled
         if due and (self._snapshotter is None or not self._snapshotter.is_alive()):
@@ -416,6 +470,41 @@ class ReplayNode(ServiceNode):
             log.info("stopped: snapshot of %d transitions in %.2f s", self.store.size, seconds)
             self.durability.close(sync=False)
 
+    # ----------------------------------------------------------------- bounded queues
+    def _full(self, key: object, what: str) -> None:
+        self.rejected.count(str(key), f"{what} queue full ({self.config.replay.queue_limit})")
+
+    def _enqueue_insert(self, query: zenoh.Query) -> None:
+        """Zenoh's callback: queue an insert, or (queue full) answer Throttled: sent again."""
+        try:
+            self._inserts.put_nowait(query)
+        except queue.Full:
+            self._full(query.key_expr, "insert")
+            with query:
+                query.reply_err(encode(Throttled(0, 0, 1000)))
+
+    def _enqueue_sample(self, query: zenoh.Query) -> None:
+        try:
+            self._samples.put_nowait((time.monotonic(), query))
+        except queue.Full:
+            self._full(query.key_expr, "sample")
+            with query:
+                query.reply_err(encode(ErrorReply("busy", "sample queue full: ask again")))
+
+    def _enqueue_status(self, query: zenoh.Query) -> None:
+        try:
+            self._status.put_nowait(query)
+        except queue.Full:
+            self._full(query.key_expr, "status")
+            with query:  # unanswered: finished at once, the asker does not wait its timeout
+                pass
+
+    def _enqueue_priorities(self, sample: zenoh.Sample) -> None:
+        try:
+            self._priority_updates.put_nowait(sample.payload.to_bytes())
+        except queue.Full:
+            self._full(sample.key_expr, "priorities")
+
     # ----------------------------------------------------------------- the service
     def _worker(self, jobs: queue.Queue[Any], handle: object) -> None:
         while not self.stop.is_set():
@@ -438,14 +527,10 @@ class ReplayNode(ServiceNode):
     def serve(self, ready: threading.Event | None = None) -> None:
         """Run until :attr:`stop` is set (SIGTERM/SIGINT when run by :func:`main`)."""
         cfg = self.config.replay
-        with self.open_session(on_status=self._status.put) as session:
-            insert_q = session.declare_queryable(self.keys.insert, self._inserts.put)
-            sample_q = session.declare_queryable(
-                self.keys.sample, lambda q: self._samples.put((time.monotonic(), q))
-            )
-            prio_sub = session.declare_subscriber(
-                self.keys.priorities, lambda s: self._priority_updates.put(s.payload.to_bytes())
-            )
+        with self.open_session(on_status=self._enqueue_status) as session:
+            insert_q = session.declare_queryable(self.keys.insert, self._enqueue_insert)
+            sample_q = session.declare_queryable(self.keys.sample, self._enqueue_sample)
+            prio_sub = session.declare_subscriber(self.keys.priorities, self._enqueue_priorities)
             stats_pub = session.declare_publisher(self.keys.stats)
             tokens_sub = session.liveliness().declare_subscriber(
                 self.keys.alive("actor", "*"), self.on_token, history=True

@@ -240,12 +240,22 @@ class FrameStore:
         ``"stale"`` (refused), by the duplicate filter (:mod:`services.replay.duplicates`)."""
         return self._seen.verdict(chunk.actor, chunk.incarnation, chunk.seq)
 
+    @property
+    def open_streams(self) -> list[Hashable]:
+        """The keys of the streams holding frames for a next chunk or step."""
+        return list(self._windows.keys() | self._streams.keys())
+
+    def close_stream(self, key: Hashable) -> None:
+        """Close stream ``key``: its last frames are freed (its stored transitions stay); a later
+        chunk of it opens it again from its own context frames."""
+        self.end_episode(key)
+        self._streams.pop(key, None)
+
     def _end_streams(self, actor: int, incarnation: int) -> None:
         """Close the open streams of an incarnation the filter forgot (their frames go)."""
         held = self._windows.keys() | self._streams.keys()
         for key in [k for k in held if isinstance(k, tuple) and k[:2] == (actor, incarnation)]:
-            self.end_episode(key)
-            self._streams.pop(key, None)
+            self.close_stream(key)
 
     def position(self, transition_id: int) -> int | None:
         """Ring position of a transition id, or ``None`` if it has been evicted."""

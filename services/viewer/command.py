@@ -2,8 +2,10 @@
 observation images, episode results) and the services' figures, and draw them in Rerun: each
 actor's arena with trajectories, the images, and plots of score, successes in the last 100
 episodes, length, collisions, learner loss, mean Q, updates/s, replay size and rates, actor
-steps/s and weights lag. Serves the web viewer on viewer.web_port (data on viewer.grpc_port) and
-prints the address to open. ``tfd up`` starts it.
+steps/s and weights lag. Serves the web viewer on viewer.web_port and the data on
+viewer.grpc_port, both on viewer.host alone (the Rerun CLI, as a child process), and prints the
+address to open. ``tfd up`` starts it. Exit codes: 0 stopped, 1 the Rerun server exited on its
+own, 2 a port taken or bad arguments.
 """
 
 from __future__ import annotations

@@ -62,6 +62,11 @@ SUCCESS_WINDOW = 100
 MAX_ACTORS = 64  # arenas drawn side by side; more actors are not drawn (counted as rejected)
 
 
+class RefusedError(ValueError):
+    """A valid message the recorder will not draw: it is beyond the recorder's bounds (e.g. one
+    actor more than :data:`MAX_ACTORS`). The viewer counts it as rejected on the message's key."""
+
+
 def robot_colour(i: int) -> tuple[int, int, int]:
     return ROBOT_COLOURS[i % len(ROBOT_COLOURS)]
 
@@ -126,7 +131,7 @@ class RunRecorder:
         track = self.tracks.get(actor)
         if track is None:
             if len(self.tracks) >= self.max_actors:
-                raise ValueError(f"actor {actor}: already drawing {self.max_actors} actors")
+                raise RefusedError(f"actor {actor}: already drawing {self.max_actors} actors")
             w = self.world
             offset = len(self.tracks) * (w.arena_side_m + 2 * w.wall_thickness_m + ARENA_GAP_M)
             track = self.tracks[actor] = _Track(offset)
