@@ -1,12 +1,16 @@
 """The actor service: one simulator, a CPU copy of the network, experience to the replay.
 
 The only actor module that touches Zenoh. The step loop acts epsilon-greedily on the robots'
-stacks, cuts each robot's steps into chunks (:mod:`services.actor.chunker`) and puts them into a
-bounded outbox; a sender thread inserts them one by one with acknowledged queries and keeps each
-until it is acknowledged, resending after a timeout. While the replay is away the actor keeps
-stepping until the outbox is full, then waits and says so: no experience is dropped silently.
-New weights (``tfd/<run>/weights``, or the learner's ``weights/latest`` at start) are applied
-between steps; weights of another variant or shape are refused with a log line.
+stacks, cuts each robot's steps into chunks (:mod:`services.actor.chunker`) and puts them into
+the outbox (:mod:`services.actor.outbox`); a sender thread inserts them one by one with
+acknowledged queries and keeps each (spooled) until it is acknowledged. Under back-pressure the
+step loop runs at most ``actor.max_inflight_chunks`` ahead of the replay; while the replay does
+not answer it buffers up to ``actor.outage_buffer_chunks`` / ``outage_buffer_s`` and then drops
+the oldest unsent chunks, counted. New weights (``tfd/<run>/weights``, or the learner's
+``weights/latest`` at start) are applied between steps; every payload from a peer is decoded
+through :meth:`~common.service.ServiceNode.decode`, and weights that are not float32, not
+finite, of another variant or shape, or too far ahead in version are refused and counted
+(``rejected``): the actor keeps the last good ones.
 
 One process per actor id: at start the actor draws its incarnation (a random 63-bit id; its
 chunks are named ``(actor, incarnation, seq)`` with ``seq`` from 0) and, before it touches its
