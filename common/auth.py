@@ -118,8 +118,12 @@ GRANTS: dict[str, tuple[tuple[str, str], ...]] = {
         ("query", "replay/sample"),
         ("publish", "replay/priorities"),
         ("subscribe", "telemetry/episodes"),
+        ("serve", "config"),
     ),
     "actor": (
+        ("query", "config"),  # tfd join
+        ("announce", "claim/actor/**"),  # tfd actor --id auto
+        ("watch", "claim/**"),
         ("query", "replay/insert"),
         ("query", "weights/latest"),
         ("subscribe", "weights"),
@@ -135,6 +139,8 @@ GRANTS: dict[str, tuple[tuple[str, str], ...]] = {
         ("subscribe", "replay/stats"),
     ),
     "observer": (  # tfd status and other tools: read-only
+        ("query", "config"),
+        ("watch", "claim/**"),
         ("subscribe", "telemetry/poses"),
         ("subscribe", "telemetry/frames"),
         ("subscribe", "telemetry/episodes"),

@@ -2,7 +2,8 @@
 
 - the paper: epsilon falls linearly from 1.0 to 0.1 over the first 800,000 global environment
   steps (all actors together), then stays at 0.1;
-- Ape-X: actor ``i`` of ``N`` keeps ``epsilon_i = 0.4 ** (1 + 7 i / (N - 1))``;
+- Ape-X: actor ``i`` of ``N`` keeps ``epsilon_i = 0.4 ** (1 + 7 i / (N - 1))`` (ids from
+  ``N`` on, of hosts that joined, take rung ``i mod N``);
 - testing: 0.01.
 """
 
@@ -26,9 +27,14 @@ def linear_epsilon(step: int, start: float, end: float, decay_steps: int) -> flo
 def apex_epsilon(
     actor: int, actors: int, base: float = APEX_BASE, alpha: float = APEX_ALPHA
 ) -> float:
-    """The Ape-X ladder; a single actor gets ``base``."""
-    if not 0 <= actor < actors:
+    """The Ape-X ladder over ``actors`` rungs (``actor.actors``); a single actor gets ``base``.
+
+    The ladder does not follow the live count: an actor's epsilon depends on its id alone, and
+    an id beyond the rungs (a host that joined, ``tfd join``) takes rung ``actor % actors``, so
+    hosts may come and go without moving anyone else's epsilon."""
+    if actor < 0 or actors < 1:
         raise ValueError(f"actor index {actor} out of range for {actors} actors")
+    actor %= actors
     if actors == 1:
         return base
     return float(base ** (1 + alpha * actor / (actors - 1)))

@@ -20,8 +20,11 @@ from __future__ import annotations
 import abc
 import collections
 import contextlib
+import dataclasses
+import json
 import logging
 import signal
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -37,6 +40,22 @@ CONNECT_RETRY_S = 1.0
 MAX_KEY_CHARS = 200
 OTHER_KEYS = "(other keys)"
 LOG_EVERY_S = 60.0
+
+
+def source_address(endpoints: list[str]) -> str:
+    """The local address this host reaches the first of ``endpoints`` from (what the router
+    sees), or ``""`` when it cannot be told (no endpoint, a name that does not resolve)."""
+    for endpoint in endpoints:
+        address = endpoint.partition("/")[2].split("#", 1)[0]
+        host, _, port = address.rpartition(":")
+        try:
+            family = socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET
+            with socket.socket(family, socket.SOCK_DGRAM) as probe:
+                probe.connect((host.strip("[]"), int(port)))  # UDP: nothing is sent
+                return str(probe.getsockname()[0])
+        except (OSError, ValueError):
+            continue
+    return ""
 
 
 class Rejections:
@@ -108,6 +127,8 @@ class ServiceNode(abc.ABC):
         self.ident = ident
         self.stop = threading.Event()
         self.rejected = Rejections(logging.getLogger(f"tfd.{service}"), self.keys.prefix)
+        self.host = socket.gethostname()
+        self.address = ""  # known once connected: the address it reaches the router from
         self._token: zenoh.LivelinessToken | None = None
 
     def decode(self, key: object, payload: bytes, expected: type[M]) -> M | None:
@@ -124,9 +145,10 @@ class ServiceNode(abc.ABC):
         """The node's figures now (called on Zenoh's threads: take the node's lock if needed)."""
 
     def reply_status(self, query: zenoh.Query) -> None:
-        """Answer a status query with :meth:`status`."""
+        """Answer a status query with :meth:`status`, with this host's name and address."""
+        msg = dataclasses.replace(self.status(), host=self.host, address=self.address)
         with query:  # on its own key, not the query's (a wildcard): the ACL allows only that
-            query.reply(self.keys.status(self.service, self.ident), encode(self.status()))
+            query.reply(self.keys.status(self.service, self.ident), encode(msg))
 
     @contextlib.contextmanager
     def open_session(
@@ -151,7 +173,9 @@ class ServiceNode(abc.ABC):
         last_log = -LOG_EVERY_S
         while True:
             try:
-                return zenoh.open(conf)
+                session = zenoh.open(conf)
+                self.address = source_address(json.loads(conf.get_json("connect/endpoints")))
+                return session
             except zenoh.ZError as exc:
                 if self.stop.is_set():
                     raise SystemExit(0) from exc  # stopped before it ever connected

@@ -104,6 +104,11 @@ class Keys:
     telemetry_poses = _Key("telemetry/poses")
     telemetry_episodes = _Key("telemetry/episodes")
     telemetry_frames = _Key("telemetry/frames")
+    config = _Key("config")  # the learner serves the run's resolved configuration
+
+    def claim(self, service: str, ident: int | str = "*", nonce: int | str = "*") -> str:
+        """A liveliness token that claims an id (``tfd actor --id auto``, :mod:`services.join`)."""
+        return f"{self.prefix}/claim/{service}/{ident}/{nonce}"
 
     def status(self, service: str, ident: int | str = 0) -> str:
         return f"{self.prefix}/status/{service}/{ident}"
@@ -231,6 +236,8 @@ class ReplayStatus:
     insert_lag_s_mean: float = math.nan
     insert_lag_s_p95: float = math.nan
     rejected: dict[str, int] = field(default_factory=dict)  # refused payloads by key
+    host: str = ""  # the host name of the service's machine
+    address: str = ""  # the address it reaches the router from
 
 
 @dataclass(frozen=True)
@@ -256,6 +263,8 @@ class LearnerStatus:
     skipped_updates: int = 0  # a non-finite loss or gradient: not applied
     bad_samples: int = 0  # sample replies that failed to decode or held a bad frame
     rejected: dict[str, int] = field(default_factory=dict)  # refused payloads by key
+    host: str = ""  # the host name of the service's machine
+    address: str = ""  # the address it reaches the router from
 
 
 @dataclass(frozen=True)
@@ -284,6 +293,9 @@ class ActorStatus:
     env_ms_per_step: float
     # refused payloads by key; "weights": not applied (variant, dtype, shape, NaN, version jump)
     rejected: dict[str, int] = field(default_factory=dict)
+    last_delivered_s: float = math.nan  # seconds since its last acknowledged chunk
+    host: str = ""  # the host name of the service's machine
+    address: str = ""  # the address it reaches the router from
 
 
 @dataclass(frozen=True)
@@ -294,6 +306,8 @@ class ViewerStatus:
     drawn: int
     dropped: int  # never drawn: the inbox was full, or still held it at the stop
     rejected: dict[str, int] = field(default_factory=dict)  # failed to decode or draw, by key
+    host: str = ""  # the host name of the service's machine
+    address: str = ""  # the address it reaches the router from
 
 
 Status = ReplayStatus | LearnerStatus | ActorStatus | ViewerStatus
@@ -354,6 +368,15 @@ class EpisodeEnd:
 
 
 @dataclass(frozen=True)
+class RunConfigText:
+    """The run's resolved configuration as TOML (``config.toml``) and its SHA-256 (hex), served
+    by the learner on ``config`` for hosts that join the run (``tfd join``)."""
+
+    toml: str
+    sha256: str
+
+
+@dataclass(frozen=True)
 class ErrorReply:
     reason: str
     message: str
@@ -374,6 +397,7 @@ Message = (
     | Poses
     | Frames
     | EpisodeEnd
+    | RunConfigText
     | ErrorReply
 )
 KIND_OF: dict[type[Any], str] = {
@@ -391,6 +415,7 @@ KIND_OF: dict[type[Any], str] = {
     Poses: "poses",
     Frames: "frames",
     EpisodeEnd: "episode",
+    RunConfigText: "run_config",
     ErrorReply: "error",
 }
 M = TypeVar("M")
@@ -655,6 +680,7 @@ def _replay_status(r: _Reader) -> ReplayStatus:
         duplicates=r.integer("duplicates"), insert_blocked_s=r.number("insert_blocked_s"),
         sample_blocked_s=r.number("sample_blocked_s"), capacity=r.integer("capacity"),
         rejections=r.counts("rejections", REASONS), rejected=r.keyed_counts("rejected"),
+        host=r.text("host"), address=r.text("address"),
         insert_lag_versions_mean=r.number("insert_lag_versions_mean"),
         insert_lag_versions_p95=r.number("insert_lag_versions_p95"),
         insert_lag_s_mean=r.number("insert_lag_s_mean"),
@@ -668,7 +694,7 @@ def _learner_status(r: _Reader) -> LearnerStatus:
         updates_per_s=r.number("updates_per_s"), episodes=r.integer("episodes"),
         loss=r.number("loss"), mean_q=r.number("mean_q"),
         skipped_updates=r.integer("skipped_updates"), bad_samples=r.integer("bad_samples"),
-        rejected=r.keyed_counts("rejected"),
+        rejected=r.keyed_counts("rejected"), host=r.text("host"), address=r.text("address"),
         lag_versions_mean=r.number("lag_versions_mean"),
         lag_versions_p95=r.number("lag_versions_p95"),
         lag_s_mean=r.number("lag_s_mean"), lag_s_p95=r.number("lag_s_p95"),
@@ -696,7 +722,8 @@ def _actor_status(r: _Reader) -> ActorStatus:
         duplicates=r.integer("duplicates"), refused=r.integer("refused"),
         stale=r.integer("stale"), policy_ms_per_step=r.number("policy_ms_per_step"),
         env_ms_per_step=r.number("env_ms_per_step"),
-        rejected=r.keyed_counts("rejected"),
+        rejected=r.keyed_counts("rejected"), last_delivered_s=r.number("last_delivered_s"),
+        host=r.text("host"), address=r.text("address"),
     )  # fmt: skip
 
 
@@ -715,9 +742,14 @@ _PARSERS: dict[str, Callable[[_Reader], Message]] = {
     "learner_status": _learner_status,
     "actor_status": _actor_status,
     "viewer_status": lambda r: ViewerStatus(
-        r.integer("drawn"), r.integer("dropped"), r.keyed_counts("rejected")
+        r.integer("drawn"),
+        r.integer("dropped"),
+        r.keyed_counts("rejected"),
+        r.text("host"),
+        r.text("address"),
     ),
     "error": lambda r: ErrorReply(r.text("reason"), r.text("message")),
+    "run_config": lambda r: RunConfigText(r.text("toml"), r.text("sha256")),
     "weights": lambda r: Weights(
         r.integer("version"),
         r.integer("update"),

@@ -79,7 +79,12 @@ class Service:
 
 
 def services(
-    role: str, actors: int, first_actor: int, router: str, viewer: bool = True
+    role: str,
+    actors: int,
+    first_actor: int,
+    router: str,
+    viewer: bool = True,
+    auto_ids: bool = False,
 ) -> list[Service]:
     """What runs on this host: everything (``all``, with the viewer if asked) or only actors."""
     # empty (--role actors without --connect): network.connect, else the auth file's endpoint
@@ -93,6 +98,11 @@ def services(
         if viewer:
             out.append(Service("viewer", ["viewer", *connect], 50))
     for k in range(actors):
+        if auto_ids:  # tfd join: each claims a free id, the one of its slot when it can
+            out.append(
+                Service(f"actor-{k}", ["actor", "--id", "auto", "--slot", str(k), *connect], 40)
+            )
+            continue
         ident = first_actor + k
         out.append(Service(f"actor-{ident}", ["actor", "--id", str(ident), *connect], 40))
     return out
@@ -107,14 +117,14 @@ def local_endpoint(endpoint: str) -> str:
 
 
 def write_supervisor_config(
-    config: Config, role: str, actors: int, first_actor: int, router: str
+    config: Config, role: str, actors: int, first_actor: int, router: str, auto_ids: bool = False
 ) -> Path:
     """Write ``config.toml`` and ``supervisord.conf`` into the run folder; returns the latter."""
     paths = RunPaths(RunPaths.of(config.run).dir.resolve())
     paths.logs.mkdir(parents=True, exist_ok=True)
     config_file = write_config(paths, config)
     parts = [HEADER.format(dir=paths.dir)]
-    for svc in services(role, actors, first_actor, router, config.viewer.enabled):
+    for svc in services(role, actors, first_actor, router, config.viewer.enabled, auto_ids):
         argv = [sys.executable, "-m", "services.cli", *svc.args, "--config", str(config_file)]
         parts.append(
             PROGRAM.format(
@@ -129,7 +139,9 @@ def write_supervisor_config(
     return paths.supervisord_conf
 
 
-def up(config: Config, role: str, actors: int, first_actor: int, router: str) -> int:
+def up(
+    config: Config, role: str, actors: int, first_actor: int, router: str, auto_ids: bool = False
+) -> int:
     """Replace this process with supervisord running the run's services in the foreground.
 
     Raises:
@@ -138,8 +150,8 @@ def up(config: Config, role: str, actors: int, first_actor: int, router: str) ->
     """
     if role == "all":
         session_config(dataclasses.replace(config.network, listen=router), "router")
-    path = write_supervisor_config(config, role, actors, first_actor, router)
-    count = len(services(role, actors, first_actor, router, config.viewer.enabled))
+    path = write_supervisor_config(config, role, actors, first_actor, router, auto_ids)
+    count = len(services(role, actors, first_actor, router, config.viewer.enabled, auto_ids))
     print(f"tfd up: {count} services of run {config.run.name!r}; logs in {path.parent / 'logs'}; "
           "Ctrl-C stops them all", file=sys.stderr, flush=True)  # fmt: skip
     if role == "all" and config.viewer.enabled:
@@ -236,8 +248,20 @@ def policy_lag(learner: dict[str, Any]) -> str:
     return lag_text(learner, "lag_versions_p95", "lag_s_p95")
 
 
+def hosts(s: dict[str, Any]) -> dict[str, list[str]]:
+    """``host (address)``: the services that answered from it."""
+    out: dict[str, list[str]] = {}
+    named: list[tuple[str, Any]] = [(n, s[n]) for n in ("replay", "learner", "viewer") if n in s]
+    named += [(f"actor/{a['id']}", a) for a in s["actors"]]
+    for name, figs in named:
+        where = f"{figs.get('host') or '?'} ({figs.get('address') or '?'})"
+        out.setdefault(where, []).append(name)
+    return out
+
+
 def format_status(s: dict[str, Any]) -> str:
     lines = [f"run {s['run']}: alive {', '.join(s['alive']) or 'nobody'}"]
+    lines += [f"host {where}: {', '.join(names)}" for where, names in hosts(s).items()]
     if "replay" in s:
         r = s["replay"]
         lines.append(
@@ -265,11 +289,17 @@ def format_status(s: dict[str, Any]) -> str:
         lines.append(
             f"actor {a['id']}: {a['env_steps']} env steps ({a['steps_per_s']:.1f}/s), "
             f"{a['episodes']} episodes, weights v{a['weights_version']}; sender {a['state']}, "
-            f"{a['buffered']} buffered, waited {a['throttled_s']:.0f} s on the limiter and "
+            f"{a['buffered']} buffered, last delivered {delivered(a)}, "
+            f"waited {a['throttled_s']:.0f} s on the limiter and "
             f"{a['outage_s']:.0f} s on outages, {a['dropped']} dropped; replay answered "
             f"{a['duplicates']} duplicates, refused {a['refused']} and {a['stale']} stale"
         )
     return "\n".join(lines)
+
+
+def delivered(actor: dict[str, Any]) -> str:
+    ago = float(actor.get("last_delivered_s", math.nan))
+    return f"{ago:.1f} s ago" if math.isfinite(ago) else "never"
 
 
 def status_json(s: dict[str, Any]) -> str:

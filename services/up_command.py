@@ -14,7 +14,11 @@ from services import up
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--actors", type=int, default=2, help="actors on this host (default 2)")
+    parser.add_argument(
+        "--actors", type=int, default=2,
+        help="actors on this host (default 2; 0 with --role all: router, replay, learner and "
+        "viewer only, the actors join from other hosts)",
+    )  # fmt: skip
     add_run_arg(parser)
     parser.add_argument("--role", choices=["all", "actors"], default="all", help="what to run here")
     parser.add_argument(
@@ -28,7 +32,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    extra = [*run_override(args), f"actor.actors={args.first_actor + args.actors}"]
+    if args.actors < 0 or (args.actors == 0 and args.role == "actors"):
+        raise SystemExit("tfd up: --actors must be >= 0, and >= 1 with --role actors")
+    extra = run_override(args)
+    if not any(item.strip().startswith("actor.actors=") for item in args.overrides):
+        # the Ape-X ladder's rungs: this host's actors, unless told (actors that join others)
+        extra = [*extra, f"actor.actors={max(args.first_actor + args.actors, 1)}"]
     config = resolve(args, *extra)
     return up.up(
         config, args.role, args.actors, args.first_actor, args.connect or config.network.connect

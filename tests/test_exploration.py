@@ -25,8 +25,9 @@ def test_apex_ladder() -> None:
     assert epsilon(ExplorationConfig(schedule="apex"), 10**9, actor=3, actors=8) == pytest.approx(
         got[3]
     )
+    assert apex_epsilon(8, 8) == got[0] and apex_epsilon(11, 8) == got[3]  # joined hosts' ids
     with pytest.raises(ValueError, match="out of range"):
-        apex_epsilon(8, 8)
+        apex_epsilon(-1, 8)
 
 
 def test_epsilon_greedy_frequencies() -> None:

@@ -1,7 +1,7 @@
 """``tfd actor``: step one simulator with epsilon-greedy actions from a CPU copy of the network,
-send each robot's steps to the replay as acknowledged chunks (kept and resent until acknowledged;
-when the buffer is full the actor waits and says so), apply the learner's weights between steps,
-publish robot poses. Prints its counters as JSON at exit.
+send each robot's steps to the replay as acknowledged chunks (kept, spooled and resent until
+acknowledged; under back-pressure the actor waits), apply the learner's weights between steps,
+publish robot poses. Prints its counters as JSON at exit. ``--id auto`` claims a free id.
 """
 
 from __future__ import annotations
@@ -12,7 +12,14 @@ from common.cliargs import add_config_args, log_to_stderr, resolve
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--id", type=int, default=0, help="actor id, unique in the run (0)")
+    parser.add_argument(
+        "--id", default="0", metavar="ID",
+        help="actor id, unique in the run (0); 'auto' claims the lowest free one",
+    )  # fmt: skip
+    parser.add_argument(
+        "--slot", type=int, metavar="K",
+        help="with --id auto: reclaim the id this slot had before, when it is free (its spool)",
+    )  # fmt: skip
     parser.add_argument("--steps", type=int, metavar="N", help="stop after N environment steps")
     add_config_args(parser)
 
@@ -21,4 +28,8 @@ def run(args: argparse.Namespace) -> int:
     from services.actor import node
 
     log_to_stderr()
-    return node.main(resolve(args), args.id, args.steps)
+    if args.id == "auto":
+        return node.main_auto(resolve(args), args.slot, args.steps)
+    if not args.id.isdigit():
+        raise SystemExit(f"tfd actor: --id {args.id!r}: give a number >= 0 or 'auto'")
+    return node.main(resolve(args), int(args.id), args.steps)

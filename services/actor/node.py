@@ -33,7 +33,7 @@ import numpy as np
 import torch
 import zenoh
 
-from common.bus import ReplayClient
+from common.bus import ReplayClient, session_config
 from common.config import Config
 from common.exploration import epsilon
 from common.model import build_network, load_weights
@@ -61,6 +61,7 @@ from services.actor.telemetry import TelemetrySink
 log = logging.getLogger("tfd.actor")
 POLL_S = 0.1
 ID_CHECK_S = 1.0  # how long a starting actor looks for its id's token once connected
+CLAIM_SETTLE_S = 0.5  # a claimer waits this long for rival claims of the same id
 
 
 class ActorIdTakenError(RuntimeError):
@@ -214,6 +215,7 @@ class ActorNode(ServiceNode):
             dropped=o.dropped, duplicates=o.duplicates, refused=o.refused, stale=o.stale,
             policy_ms_per_step=1e3 * r.policy_s / max(r.env_steps, 1),
             env_ms_per_step=1e3 * r.env_s / max(r.env_steps, 1), rejected=self.rejected.counts(),
+            last_delivered_s=(self.outbox.clock() if self.outbox else math.nan) - o.last_ack_at,
         )  # fmt: skip
 
     def serve(self, max_env_steps: int | None = None) -> dict[str, float]:
@@ -221,7 +223,11 @@ class ActorNode(ServiceNode):
         Returns the final counters (the rollout's and the actor's)."""
         with self.open_session() as session:
             self._check_id_free(session)  # before the spool, which is this id's
-            replay = ReplayClient(session, self.keys, self.config.network.timeout_s)
+            claim = self.keys.claim("actor", self.ident, self.incarnation)
+            claim_token = session.liveliness().declare_token(claim)  # seen by --id auto
+            replay = ReplayClient(
+                session, self.keys, self.config.network.timeout_s, self.rejected.count
+            )
             outbox, spool, spooled = self._open_outbox(replay)
             weights_sub = session.declare_subscriber(
                 self.keys.weights, zenoh.handlers.RingChannel(1)
@@ -257,7 +263,7 @@ class ActorNode(ServiceNode):
             sender.join(timeout=5)
             spool.close()
             self.rollout.sinks.remove(telemetry)
-            del weights_sub, stats_sub, telemetry
+            del weights_sub, stats_sub, telemetry, claim_token
         self.env.close()
         if conflict is not None:
             raise ActorIdTakenError(f"actor id {self.ident} is taken: {conflict}")
@@ -293,13 +299,9 @@ class ActorNode(ServiceNode):
         second live process under one id.
         """
         key = self.keys.alive("actor", self.ident)
-        info = session.info
-        deadline = time.monotonic() + self.config.network.timeout_s
-        while not (list(info.routers_zid()) or list(info.peers_zid())):
-            if time.monotonic() >= deadline:
-                log.warning("no router or peer: actor id %d not checked", self.ident)
-                return
-            time.sleep(POLL_S)
+        if not _wait_connected(session, self.config.network.timeout_s):
+            log.warning("no router or peer: actor id %d not checked", self.ident)
+            return
         deadline = time.monotonic() + ID_CHECK_S
         while time.monotonic() < deadline:
             if any(r.ok is not None for r in session.liveliness().get(key, timeout=ID_CHECK_S)):
@@ -331,6 +333,86 @@ class ActorNode(ServiceNode):
             if msg is not None:
                 self._replay_steps = msg.inserted // self.config.world.num_robots
                 self._steps_then = self.rollout.counters.env_steps
+
+
+def _ids(session: zenoh.Session, key: str, position: int) -> list[tuple[int, str]]:
+    """The (id, rest) of the liveliness tokens matching ``key``, by the id's ``position`` among
+    the key's chunks below the run's prefix."""
+    out = []
+    for reply in session.liveliness().get(key, timeout=ID_CHECK_S):
+        if reply.ok is not None:
+            parts = str(reply.ok.key_expr).split("/")
+            if len(parts) > position and parts[position].isdigit():
+                out.append((int(parts[position]), "/".join(parts[position + 1 :])))
+    return out
+
+
+def claim_actor_id(
+    session: zenoh.Session, config: Config, preferred: int | None
+) -> tuple[int, zenoh.LivelinessToken]:
+    """Claim a free actor id: ``preferred`` if free, else the lowest free one; returns it and
+    the claim token (hold it for the process's life).
+
+    An id is taken while a claim token ``claim/actor/<id>/<nonce>`` or an ``alive/actor/<id>``
+    token exists. The claimer declares its token and waits :data:`CLAIM_SETTLE_S` (far longer
+    than a token takes to reach every session); of the claims it then sees on that id, the
+    smallest nonce keeps it and the others try again (the winner's token now marks it taken).
+    The replay's refusal of a second live process under one id is the last guard.
+
+    Raises:
+        RuntimeError: no id up to ``replay.max_actor_id`` is free.
+    """
+    keys = Keys(config.run.name)
+    nonce = new_incarnation()
+    rng = np.random.default_rng(nonce)
+    _wait_connected(session, config.network.timeout_s)
+    while True:
+        taken = {i for i, _ in _ids(session, keys.claim("actor", "*", "*"), 4)}
+        taken |= {i for i, _ in _ids(session, keys.alive("actor", "*"), 4)}
+        free = [i for i in range(config.replay.max_actor_id + 1) if i not in taken]
+        if not free:
+            raise RuntimeError(f"no free actor id up to replay.max_actor_id in run {keys.run!r}")
+        ident = preferred if preferred in free else free[0]
+        token = session.liveliness().declare_token(keys.claim("actor", ident, nonce))
+        time.sleep(CLAIM_SETTLE_S)
+        rivals = [
+            int(n) for _, n in _ids(session, keys.claim("actor", ident, "*"), 4) if n.isdigit()
+        ]
+        if min(rivals, default=nonce) >= nonce:
+            return ident, token
+        del token  # a dropped token is undeclared
+        log.info("actor id %d claimed by another process at once: trying another", ident)
+        time.sleep(float(rng.uniform(0, CLAIM_SETTLE_S / 2)))
+
+
+def _wait_connected(session: zenoh.Session, timeout_s: float) -> bool:
+    """Until the session has a router or a peer (at most ``timeout_s``); whether it has."""
+    info = session.info
+    deadline = time.monotonic() + timeout_s
+    while not (list(info.routers_zid()) or list(info.peers_zid())):
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(POLL_S)
+    return True
+
+
+def main_auto(config: Config, slot: int | None, max_env_steps: int | None = None) -> int:
+    """``tfd actor --id auto``: claim an id (the one ``slot`` had, when free), then run as
+    :func:`main` while holding the claim."""
+    slot_file = RunPaths.of(config.run).dir / f"actor-slot-{slot}.id" if slot is not None else None
+    preferred = None
+    if slot_file is not None and slot_file.is_file() and slot_file.read_text().strip().isdigit():
+        preferred = int(slot_file.read_text())
+    with zenoh.open(session_config(config.network, "actor")) as session:
+        ident, token = claim_actor_id(session, config, preferred)
+        log.info("claimed actor id %d", ident)
+        if slot_file is not None:
+            slot_file.parent.mkdir(parents=True, exist_ok=True)
+            slot_file.write_text(f"{ident}\n")
+        try:
+            return main(config, ident, max_env_steps)
+        finally:
+            del token  # the claim goes with the process's stop
 
 
 def main(config: Config, actor_id: int, max_env_steps: int | None = None) -> int:

@@ -31,6 +31,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -59,6 +60,7 @@ class OutboxCounters:
     waited_s: float = 0.0  # the step loop blocked on back-pressure
     throttled_s: float = 0.0  # the sender in the throttled state
     outage_s: float = 0.0  # the sender in the outage state
+    last_ack_at: float = math.nan  # the clock's time of the last acknowledgement
 
 
 @dataclass
@@ -201,6 +203,7 @@ class Outbox:
         with self._cond:
             self.counters.chunks_sent += 1
             self.counters.transitions_sent += chunk.steps
+            self.counters.last_ack_at = self.clock()
         self._pop()
         return 0.0
 

@@ -23,6 +23,7 @@ learner without a checkpoint, so the last good one stays (:mod:`services.learner
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import queue
@@ -37,7 +38,7 @@ from common.model import weights_to_bytes
 from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import EpisodeRow, LearnerRow, RunRecord, new_incarnation
 from common.service import Rejections, ServiceNode
-from common.wire import EpisodeEnd, LearnerStatus, Weights, encode
+from common.wire import EpisodeEnd, LearnerStatus, RunConfigText, Weights, encode
 from services.learner import checkpoint
 from services.learner.checkpoint import CheckpointError
 from services.learner.update import BadUpdatesError, Learner, stop_message
@@ -172,7 +173,12 @@ class LearnerNode(ServiceNode):
 
     def _on_latest(self, query: zenoh.Query) -> None:
         with query:
-            query.reply(query.key_expr, self.latest)
+            query.reply(self.keys.weights_latest, self.latest)
+
+    def _on_config(self, query: zenoh.Query) -> None:
+        """The run's resolved configuration, for a host that joins (``tfd join``)."""
+        with query:
+            query.reply(self.keys.config, self._config_reply)
 
     def _on_episode(self, sample: zenoh.Sample) -> None:
         """An actor's finished episode (on Zenoh's thread): checked, then queued for the
@@ -217,6 +223,10 @@ class LearnerNode(ServiceNode):
                 self.keys.weights, congestion_control=zenoh.CongestionControl.BLOCK
             )
             latest_q = session.declare_queryable(self.keys.weights_latest, self._on_latest)
+            text = to_toml(cfg, comments=False)
+            digest = hashlib.sha256(text.encode()).hexdigest()
+            self._config_reply = encode(RunConfigText(text, digest))
+            config_q = session.declare_queryable(self.keys.config, self._on_config)
             episodes_sub = session.declare_subscriber(
                 self.keys.telemetry_episodes, self._on_episode
             )
@@ -238,7 +248,7 @@ class LearnerNode(ServiceNode):
                 self._drain_episodes()
                 if failed is None and self.save():
                     log.info("stopped at update %d; checkpoint written", self.learner.updates)
-            del latest_q, episodes_sub, weights_pub
+            del latest_q, config_q, episodes_sub, weights_pub
         self.record.close()
         if failed is not None:
             path = self.record.paths.checkpoint

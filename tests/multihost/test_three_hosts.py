@@ -1,0 +1,266 @@
+"""Three hosts, one run, TLS and passwords on: host A runs the router, the replay and the
+learner (``tfd up --actors 0``), hosts B and C join with two actors each (``tfd join``).
+
+One stack for both tests (the second goes on where the first left it): every actor delivers
+and takes learned weights, ``tfd status`` from C shows every service with its host and address;
+then B is cut off for 15 s (its actors step on, buffer, and deliver everything once the link is
+back, each chunk stored exactly once, and take the newest weights), then the router's host A is
+cut off for 15 s (every service finds its way back by itself), and no process is restarted.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.multihost.cluster import (
+    Cluster,
+    Supervised,
+    actors_by_id,
+    learner,
+    read_snapshot,
+    wait_for,
+)
+from tests.multihost.netns import Host, Network
+
+RUN = "mh-three"
+ACTORS_PER_HOST = 2
+STARTUP_S = 300  # everything trained from cold on a shared 2-core machine
+CUT_S = 15.0
+LEASE_S = 10.0  # Zenoh's link lease: how long a cut link takes to be declared gone
+CATCH_UP_S = 5.0 + LEASE_S  # the newest weights after the link is back
+RECONNECT_S = 60.0
+CHUNK_STEPS = 16  # actor.chunk_steps of the run (cluster.SMALL)
+MAX_INFLIGHT = 4  # actor.max_inflight_chunks (default)
+
+
+@dataclass
+class Stack:
+    cluster: Cluster
+    a: Host
+    b: Host
+    c: Host
+    top: Supervised  # tfd up on A
+    joined: dict[str, Supervised]  # tfd join on B and C
+    started: float
+
+    def all(self) -> dict[str, Supervised]:
+        return {"a": self.top, **self.joined}
+
+    def ids(self, host: str) -> set[int]:
+        """The actor ids the host's actors run as (from their logs)."""
+        return {p.actor for p in self.joined[host].actors()}
+
+
+@pytest.fixture(scope="module")
+def stack(network: Network, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    tmp = tmp_path_factory.mktemp("three")
+    a, b, c = network.host("a"), network.host("b"), network.host("c")
+    cluster = Cluster(tmp, RUN, a)
+    started = time.monotonic()
+    top = cluster.up(a, actors=0)
+    joined = {h.name: cluster.join(h, ACTORS_PER_HOST) for h in (b, c)}
+    try:
+        yield Stack(cluster, a, b, c, top, joined, started)
+    finally:
+        cluster.close()
+
+
+@contextlib.contextmanager
+def reporting(cluster: Cluster) -> Iterator[None]:
+    """On a failure, the end of every log of every host goes into the report."""
+    try:
+        yield
+    except BaseException:
+        print(cluster.tails())
+        raise
+
+
+def trained(s: dict[str, Any], actors: int) -> bool:
+    """The replay and the learner answer, learning has begun, and ``actors`` actors have
+    delivered experience and applied learned weights."""
+    found = s.get("actors", [])
+    return bool(
+        "replay" in s and learner(s).get("updates", 0) > 0 and len(found) == actors
+        and all(a["chunks_sent"] > 0 and a["weights_version"] >= 1 for a in found)
+    )  # fmt: skip
+
+
+def wait_trained(stack: Stack) -> dict[str, Any]:
+    total = ACTORS_PER_HOST * len(stack.joined)
+    return wait_for(
+        stack.cluster.status, lambda s: trained(s, total), STARTUP_S,
+        f"the three hosts did not train with {total} actors delivering on learned weights",
+    )  # fmt: skip
+
+
+def report(name: str, figures: dict[str, Any]) -> None:
+    print(f"multihost figures {name}: {json.dumps(figures, sort_keys=True)}")
+
+
+def test_three_hosts_train_and_a_third_host_sees_every_service(stack: Stack) -> None:
+    cluster = stack.cluster
+    with reporting(cluster):
+        wait_trained(stack)
+        trained_s = time.monotonic() - stack.started
+        seen = cluster.status_from(stack.c)  # tfd status --json, run on C
+        ids = [a["id"] for a in seen["actors"]]
+        assert len(ids) == 2 * ACTORS_PER_HOST == len(set(ids)), seen["actors"]
+        assert {"replay", "learner"} <= set(seen), f"tfd status on C: {seen}"
+        assert {"replay/0", "learner/0", *(f"actor/{i}" for i in ids)} <= set(seen["alive"])
+        assert all(a["chunks_sent"] > 0 and a["weights_version"] >= 1 for a in seen["actors"])
+        on = {name: stack.ids(name) for name in stack.joined}
+        assert all(len(found) == ACTORS_PER_HOST for found in on.values()), on
+        assert on["b"].isdisjoint(on["c"]) and on["b"] | on["c"] == set(ids), on
+        hosts = {"b": stack.b, "c": stack.c}
+        for actor in seen["actors"]:
+            host = next(hosts[n] for n, found in on.items() if actor["id"] in found)
+            assert actor["address"] == host.address, (actor["id"], actor["address"], host)
+            if host.hostname is not None:
+                assert actor["host"] == host.hostname, (actor["id"], actor["host"])
+        for service in ("replay", "learner"):
+            assert seen[service]["address"] == stack.a.address, seen[service]
+            if stack.a.hostname is not None:
+                assert seen[service]["host"] == stack.a.hostname, seen[service]
+        report("three-hosts", {
+            "trained_after_s": round(trained_s, 1), "actor_ids": on,
+            "addresses": {a["id"]: a["address"] for a in seen["actors"]},
+            "learner_updates": seen["learner"]["updates"],
+            "weights_version": seen["learner"]["weights_version"],
+        })  # fmt: skip
+
+
+def test_a_cut_off_host_steps_on_and_delivers_everything_once_and_all_reconnect(
+    stack: Stack,
+) -> None:
+    cluster, figures = stack.cluster, {}
+    with reporting(cluster):
+        start = wait_trained(stack)
+        pids = {name: s.pids() for name, s in stack.all().items()}
+        ids_b, ids_c = stack.ids("b"), stack.ids("c")
+        before = actors_by_id(start)
+
+        # ---- B cut off: the rest trains on; B's actors step on and buffer
+        stack.b.cut()
+        cut_at = time.monotonic()
+        wait_for(
+            cluster.status, lambda s: learner(s).get("updates", 0) > learner(start)["updates"],
+            CUT_S, "the learner stalled while B was cut off",
+        )  # fmt: skip
+        time.sleep(max(CUT_S - (time.monotonic() - cut_at), 0))  # the partition's length
+        newest = learner(cluster.status())["weights_version"]
+        stack.b.heal()
+        healed_at = time.monotonic()
+        caught = wait_for(
+            cluster.status,
+            lambda s: all(
+                actors_by_id(s).get(i, {}).get("weights_version", -1) >= newest for i in ids_b
+            ),
+            CATCH_UP_S,
+            f"B's actors did not take the newest weights (v{newest}) after the link came back",
+        )  # fmt: skip
+        figures["b_weights_catch_up_s"] = round(time.monotonic() - healed_at, 2)
+        after = actors_by_id(caught)
+        for i in ids_b:  # stepped through the cut: more than a blocked actor could have made
+            stepped = after[i]["env_steps"] - before[i]["env_steps"]
+            assert stepped > (MAX_INFLIGHT + 1) * CHUNK_STEPS, (i, before[i], after[i])
+            assert after[i]["outage_s"] > before[i]["outage_s"], (i, after[i])
+            figures[f"b_actor_{i}_steps_during_cut"] = stepped
+        drained = wait_for(
+            cluster.status,
+            lambda s: all(
+                actors_by_id(s).get(i, {}).get("state") == "ok"
+                and actors_by_id(s)[i]["buffered"] <= MAX_INFLIGHT
+                for i in ids_b
+            ),
+            RECONNECT_S, "B's actors did not deliver what they buffered during the cut",
+        )  # fmt: skip
+        figures["b_drained_after_heal_s"] = round(time.monotonic() - healed_at, 2)
+        for i in ids_b:
+            figures[f"b_actor_{i}_chunks_acked_since_cut"] = (
+                actors_by_id(drained)[i]["chunks_sent"] - before[i]["chunks_sent"]
+            )
+        for i in ids_b:
+            log = stack.joined["b"].log(next(p.program for p in stack.joined["b"].actors()
+                                             if p.actor == i))  # fmt: skip
+            held = [line for line in log.splitlines() if "replay not answering" in line]
+            figures[f"b_actor_{i}_outage_log"] = held[-1].split(";")[-1].strip() if held else ""
+
+        # ---- the router's host A cut off: every service reconnects by itself
+        edge = cluster.status()
+        stack.a.cut()
+        time.sleep(CUT_S)
+        stack.a.heal()
+        healed_at = time.monotonic()
+        first = wait_for(
+            cluster.status, lambda s: "learner" in s, RECONNECT_S, "A cannot be reached again"
+        )
+        figures["a_reachable_after_heal_s"] = round(time.monotonic() - healed_at, 2)
+        was = actors_by_id(edge)
+        back = wait_for(
+            cluster.status,
+            lambda s: learner(s).get("updates", 0) > learner(first)["updates"]
+            and len(s["actors"]) == len(was)
+            and all(
+                actors_by_id(s).get(i, {}).get("chunks_sent", 0) > was[i]["chunks_sent"]
+                for i in was
+            ),
+            RECONNECT_S,
+            "after A's link came back, training did not go on with every actor delivering",
+        )  # fmt: skip
+        figures["a_all_delivering_after_heal_s"] = round(time.monotonic() - healed_at, 2)
+        figures["learner_updates"] = [learner(start)["updates"], learner(back)["updates"]]
+        assert {name: s.pids() for name, s in stack.all().items()} == pids, "a restart"
+
+        # ---- a clean stop everywhere, then the accounting
+        for name in ("b", "c"):
+            stack.joined[name].proc.send_signal(15)
+        for name in ("b", "c"):
+            assert stack.joined[name].stop() == 0, stack.joined[name].said()
+        assert stack.top.stop() == 0, stack.top.said()
+        assert "stopped: snapshot of" in stack.top.log("replay")
+        figures |= account(stack, ids_b | ids_c)
+        report("partition", figures)
+
+
+def account(stack: Stack, ids: set[int]) -> dict[str, Any]:
+    """Every actor process of B and C stopped cleanly; the replay holds each one's chunks
+    0..k exactly once, as many as its final counters say were acknowledged as new, and none
+    were dropped."""
+    snap = read_snapshot(stack.top.run_dir)
+    procs = [p for s in stack.joined.values() for p in s.actors()]
+    assert {p.actor for p in procs} == ids
+    assert all(p.counters is not None for p in procs), "an actor printed no final counters"
+    assert set(snap.stored) == {(p.actor, p.incarnation) for p in procs}, snap.stored
+    out: dict[str, Any] = {}
+    sent = duplicates = 0
+    for p in procs:
+        assert p.counters is not None
+        stored = snap.stored[(p.actor, p.incarnation)]
+        assert stored.contiguous, (p, stored)
+        acked_new = p.counters["chunks_sent"] - p.counters["duplicates"]
+        assert acked_new == stored.count, (p, stored)
+        assert p.counters["dropped"] == 0, p
+        sent += p.counters["transitions_sent"]
+        duplicates += p.counters["duplicates"]
+        out[f"actor_{p.actor}"] = {
+            "stored_chunks": stored.count, "chunks_sent": p.counters["chunks_sent"],
+            "duplicates": p.counters["duplicates"], "dropped": p.counters["dropped"],
+            "resends": p.counters["resends"], "outage_s": round(p.counters["outage_s"], 1),
+        }  # fmt: skip
+    # no transition stored twice: what the actors had acknowledged is what the replay inserted
+    # (a duplicate's acknowledgement counts in transitions_sent but stores nothing)
+    assert 0 <= sent - snap.inserted <= CHUNK_STEPS * duplicates, (sent, snap.inserted)
+    out["transitions"] = {"acked": sent, "inserted": snap.inserted}
+    return out
+
+
+def _unused(path: Path) -> None:  # pragma: no cover
+    del path
