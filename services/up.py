@@ -261,7 +261,6 @@ def hosts(s: dict[str, Any]) -> dict[str, list[str]]:
 
 def format_status(s: dict[str, Any]) -> str:
     lines = [f"run {s['run']}: alive {', '.join(s['alive']) or 'nobody'}"]
-    lines += [f"host {where}: {', '.join(names)}" for where, names in hosts(s).items()]
     if "replay" in s:
         r = s["replay"]
         lines.append(
@@ -294,6 +293,7 @@ def format_status(s: dict[str, Any]) -> str:
             f"{a['outage_s']:.0f} s on outages, {a['dropped']} dropped; replay answered "
             f"{a['duplicates']} duplicates, refused {a['refused']} and {a['stale']} stale"
         )
+    lines += [f"host {where}: {', '.join(names)}" for where, names in hosts(s).items()]
     return "\n".join(lines)
 
 

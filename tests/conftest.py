@@ -26,7 +26,8 @@ def actor_status(
         actor=actor, env_steps=env_steps, episodes=episodes, weights_version=weights_version,
         steps_per_s=steps_per_s, chunks_sent=6, buffered=1, resends=0, state="ok", waited_s=0.0,
         throttled_s=0.0, outage_s=0.0, dropped=0, duplicates=0, refused=0, stale=0,
-        policy_ms_per_step=1.5, env_ms_per_step=4.0,
+        policy_ms_per_step=1.5, env_ms_per_step=4.0, last_delivered_s=0.5, host="h",
+        address="10.0.0.2",
     )  # fmt: skip
 
 
