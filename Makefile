@@ -6,7 +6,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test lint typecheck pytest browser preview bench clean
+.PHONY: run install test lint typecheck pytest browser preview bench clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python >= 3.11 is required (set PYTHON=...)")'
@@ -14,6 +14,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	@touch $(STAMP)
+
+## Create the virtual environment and install tfdueling (e.g. on an actor host; no tests run).
+install: $(STAMP)
 
 ## Start the system: router, replay, learner, 2 actors and the viewer under supervisord
 ## (Ctrl-C stops it; the live view's address is printed at start).
