@@ -184,6 +184,7 @@ def test_the_prefetcher_skips_bad_replies_and_fetches_on() -> None:
 # ----------------------------------------------------------------- the learner service
 
 RUN = "faults"
+OVERFLOWING = 3.0e38  # a float32 reward whose squared (or summed) TD error is infinite
 KEYS = Keys(RUN)
 
 
@@ -271,12 +272,13 @@ def test_the_learner_service_skips_bad_data_and_stops_after_too_many_bad_updates
         assert st is not None and 1 <= st.episodes <= 36  # the queue holds 4 at a time
         assert st.rejected["telemetry/episodes"] >= 5
 
-        # a replay that sends garbage, a frame that does not decompress and a NaN reward
+        # a replay that sends garbage, a frame that does not decompress, and a reward that is
+        # finite on the wire (NaN is refused there) but overflows the loss
         replay = FakeReplay(s)
         garbage_frame = [b"not a zstd frame", *frames(20, 30, 40, 50)]
         with replay.lock:
             replay.script = [b"\x93garbage", encode(sample(1.0, top=garbage_frame))]
-            replay.script.append(encode(sample(math.nan)))
+            replay.script.append(encode(sample(OVERFLOWING)))
 
         def trained() -> bool:
             st = status_of(s, KEYS.status("learner"), LearnerStatus)
@@ -288,9 +290,9 @@ def test_the_learner_service_skips_bad_data_and_stops_after_too_many_bad_updates
         assert math.isfinite(st.loss)
         wait_for(RunPaths(tmp_path / RUN).checkpoint.exists, 30, "no checkpoint")
 
-        # only NaN rewards from now on: max_bad_updates skipped in a row stop the learner
+        # only overflowing rewards from now on: max_bad_updates skipped in a row stop the learner
         with replay.lock:
-            replay.script = [encode(sample(math.nan)) for _ in range(50)]
+            replay.script = [encode(sample(OVERFLOWING)) for _ in range(50)]
         thread.join(timeout=60)
         assert not thread.is_alive()
     finally:

@@ -282,3 +282,19 @@ def test_codecs_are_safe_across_threads() -> None:
     for t in threads:
         t.join()
     assert failures == []
+
+
+def test_sample_actions_and_values_are_checked() -> None:
+    sample = Sample(
+        ids=np.array([1, 2]), actions=np.array([0, 1]), rewards=np.zeros(2, np.float32),
+        terminal=np.zeros(2, bool), index=np.zeros((2, 5), np.int64), top=[b"a"], fpv=[b"b"],
+    )  # fmt: skip
+    wide = {"dtype": "|u1", "shape": [2], "data": bytes([0, 255])}
+    nan = {"dtype": "<f4", "shape": [2], "data": np.array([0, np.nan], np.float32).tobytes()}
+    for field, bad, said in (
+        ("actions", wide, "action 255 is not 0, 1 or 2"),
+        ("rewards", nan, "sample.rewards: not finite"),
+        ("weights", nan, "sample.weights: not finite"),
+    ):
+        with pytest.raises(WireError, match=said):
+            decode(tamper(encode(sample), **{field: bad}), Sample)
