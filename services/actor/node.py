@@ -62,6 +62,7 @@ log = logging.getLogger("tfd.actor")
 POLL_S = 0.1
 ID_CHECK_S = 1.0  # how long a starting actor looks for its id's token once connected
 CLAIM_SETTLE_S = 0.5  # a claimer waits this long for rival claims of the same id
+WEIGHTS_REFRESH_S = 10.0  # with no publication for this long, an actor asks weights/latest
 
 
 class ActorIdTakenError(RuntimeError):
@@ -130,6 +131,9 @@ class ActorNode(ServiceNode):
         self._halt = threading.Event()  # ends the sender, after the outbox is drained
         self.counters = ActorCounters()
         self._learners: set[int] = set()  # incarnations of the learners whose weights it took
+        self._weights_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]] | None = None
+        self._weights_at = self._weights_asked = -math.inf  # monotonic: applied, asked for
+        self._was_outage = False
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
         self._steps_then = 0  # ... and this actor's env steps when they arrived
         rng = np.random.default_rng(config.world.seed + 7919 * actor_id)
@@ -175,6 +179,30 @@ class ActorNode(ServiceNode):
             self.counters.learner_restarts += 1
         self._learners.add(msg.incarnation)
         self.counters.weights_version = msg.version
+        self._weights_at = time.monotonic()
+
+    def _fetch_latest(self, session: zenoh.Session) -> None:
+        """Ask the learner for its newest weights (``weights/latest``): at start, after an
+        outage, and when no publication came for :data:`WEIGHTS_REFRESH_S` (publications are
+        dropped under congestion, so that one cut-off host never stalls the others)."""
+        self._weights_asked = time.monotonic()
+        key = self.keys.weights_latest
+        for reply in session.get(key, timeout=2.0):
+            if reply.ok is not None:
+                msg = self.decode(key, reply.ok.payload.to_bytes(), Weights)
+                if msg is not None:
+                    self.on_weights(msg, key)
+
+    def _refresh_weights(self, session: zenoh.Session) -> None:
+        """From the step loop: :meth:`_fetch_latest` once an outage is over, or when the
+        weights are :data:`WEIGHTS_REFRESH_S` old."""
+        assert self.outbox is not None
+        state = self.outbox.state
+        recovered = self._was_outage and state != "outage"
+        self._was_outage = state == "outage"
+        stale = time.monotonic() - max(self._weights_at, self._weights_asked) > WEIGHTS_REFRESH_S
+        if recovered or stale:
+            self._fetch_latest(session)
 
     def _poll_weights(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
         sample = sub.try_recv()
@@ -187,7 +215,14 @@ class ActorNode(ServiceNode):
     def _enqueue(self, chunk: Chunk) -> None:
         assert self.outbox is not None, "chunks are made only while serving"
         version = self.counters.weights_version
-        self.outbox.put(dataclasses.replace(chunk, weights_version=version), self.stop)
+        self.outbox.put(
+            dataclasses.replace(chunk, weights_version=version), self.stop, idle=self._idle
+        )
+
+    def _idle(self) -> None:
+        """While the step loop waits for the replay: new weights are still taken."""
+        if self._weights_sub is not None:
+            self._poll_weights(self._weights_sub)
 
     @property
     def global_step(self) -> int:
@@ -215,7 +250,8 @@ class ActorNode(ServiceNode):
             dropped=o.dropped, duplicates=o.duplicates, refused=o.refused, stale=o.stale,
             policy_ms_per_step=1e3 * r.policy_s / max(r.env_steps, 1),
             env_ms_per_step=1e3 * r.env_s / max(r.env_steps, 1), rejected=self.rejected.counts(),
-            last_delivered_s=(self.outbox.clock() if self.outbox else math.nan) - o.last_ack_at,
+            last_delivered_s=(self.outbox.clock() if self.outbox is not None else math.nan)
+            - o.last_ack_at,
         )  # fmt: skip
 
     def serve(self, max_env_steps: int | None = None) -> dict[str, float]:
@@ -238,12 +274,8 @@ class ActorNode(ServiceNode):
             telemetry = TelemetrySink(self.env, self.ident, publishers, frames_due)
             self.rollout.sinks.append(telemetry)
             self.announce(session)
-            key = self.keys.weights_latest
-            for reply in session.get(key, timeout=2.0):
-                if reply.ok is not None:
-                    msg = self.decode(key, reply.ok.payload.to_bytes(), Weights)
-                    if msg is not None:
-                        self.on_weights(msg, key)
+            self._weights_sub = weights_sub
+            self._fetch_latest(session)
             sender = threading.Thread(target=outbox.run, args=(self._halt,), daemon=True)
             sender.start()
             for chunk in spooled:  # what an earlier run left undelivered goes first, sent by us
@@ -253,7 +285,7 @@ class ActorNode(ServiceNode):
                 "actor %d (incarnation %#x) of run %r stepping",
                 self.ident, self.incarnation, self.config.run.name,
             )  # fmt: skip
-            self._loop(weights_sub, stats_sub, max_env_steps)
+            self._loop(session, weights_sub, stats_sub, max_env_steps)
             conflict = outbox.conflict
             left = outbox.drain(self.config.actor.drain_s) if conflict is None else len(outbox)
             if left:
@@ -275,6 +307,7 @@ class ActorNode(ServiceNode):
 
     def _loop(
         self,
+        session: zenoh.Session,
         weights_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]],
         stats_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]],
         max_env_steps: int | None,
@@ -286,6 +319,7 @@ class ActorNode(ServiceNode):
             if max_env_steps is not None and self.rollout.counters.env_steps >= max_env_steps:
                 break
             self._poll_weights(weights_sub)
+            self._refresh_weights(session)
             self._poll_stats(stats_sub)
             self._step()
         self.counters.stepping_s = time.monotonic() - self._started

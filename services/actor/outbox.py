@@ -103,11 +103,17 @@ class Outbox:
         return len(self._entries)
 
     # ----------------------------------------------------------------- the step loop's side
-    def put(self, chunk: Chunk, stop: threading.Event, spooled: bool = False) -> None:
+    def put(
+        self,
+        chunk: Chunk,
+        stop: threading.Event,
+        spooled: bool = False,
+        idle: Callable[[], None] | None = None,
+    ) -> None:
         """Queue ``chunk`` (first written to the spool, unless it came from there); under
         back-pressure first wait until fewer than ``max_inflight`` chunks are unacknowledged (or
-        ``stop``). In an outage never wait: drop the oldest unsent chunks beyond the buffer's
-        bounds instead."""
+        ``stop``), calling ``idle()`` (outside the lock) every poll while it waits. In an outage
+        never wait: drop the oldest unsent chunks beyond the buffer's bounds instead."""
         if self.spool is not None and not spooled:
             self.spool.add(chunk)
         with self._cond:
@@ -119,6 +125,12 @@ class Outbox:
                 and not stop.is_set()
             ):
                 self._cond.wait(POLL_S)
+                if idle is not None:
+                    self._cond.release()
+                    try:
+                        idle()
+                    finally:
+                        self._cond.acquire()
             self._waiting_since = None
             self.counters.waited_s += self.clock() - start
             self._entries.append(_Entry(chunk, self.clock()))

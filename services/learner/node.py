@@ -219,8 +219,10 @@ class LearnerNode(ServiceNode):
             replay = ReplayClient(
                 session, self.keys, cfg.network.timeout_s, on_bad_reply=self._on_bad_sample
             )
+            # DROP: with BLOCK one cut-off host's full queue at the router holds back every
+            # other host's messages; an actor that missed a publication asks weights/latest
             weights_pub = session.declare_publisher(
-                self.keys.weights, congestion_control=zenoh.CongestionControl.BLOCK
+                self.keys.weights, congestion_control=zenoh.CongestionControl.DROP
             )
             latest_q = session.declare_queryable(self.keys.weights_latest, self._on_latest)
             text = to_toml(cfg, comments=False)

@@ -15,6 +15,7 @@ from its snapshot (the duplicate filter's rows), after a clean stop.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import re
@@ -22,8 +23,9 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -32,7 +34,6 @@ import zenoh
 
 from bench.harness import tfd_argv
 from common import config as cfgmod
-from common.config import Config
 from services.replay import snapshot
 from services.up import status
 from tests.multihost.netns import Host
@@ -64,6 +65,23 @@ def wait_for(
         if time.monotonic() > deadline:
             raise AssertionError(f"{what} (within {timeout_s:g} s); last seen: {value}")
         time.sleep(every_s)
+
+
+class Expectations:
+    """Checks whose failure does not end a test at once: the test goes on measuring (the
+    figures of a failed run are the point) and :meth:`verify` fails it at the end with every
+    one that did not hold."""
+
+    def __init__(self) -> None:
+        self.failed: list[str] = []
+
+    def check(self, ok: bool, what: str) -> bool:
+        if not ok:
+            self.failed.append(what)
+        return ok
+
+    def verify(self) -> None:
+        assert not self.failed, "expectations that did not hold:\n- " + "\n- ".join(self.failed)
 
 
 def sets(items: Sequence[str]) -> list[str]:
@@ -272,6 +290,90 @@ class Cluster:
                 s.proc.wait()
 
 
+# ------------------------------------------------------------------ watching and reporting
+@contextlib.contextmanager
+def reporting(cluster: Cluster) -> Iterator[None]:
+    """On a failure, the end of every log of every host goes into the report."""
+    try:
+        yield
+    except BaseException:
+        print(cluster.tails())
+        raise
+
+
+def report(name: str, figures: dict[str, Any]) -> None:
+    """The measured figures of a scenario, one line (``pytest -s`` or ``-rP`` shows them)."""
+    print(f"multihost figures {name}: {json.dumps(figures, sort_keys=True, default=sorted)}")
+
+
+Series = list[tuple[float, dict[str, Any]]]  # (monotonic time, status)
+
+
+def watch(cluster: Cluster, seconds: float) -> Series:
+    """The run's status, asked every half second for ``seconds``, with the time of each."""
+    out: Series = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        out.append((time.monotonic(), cluster.status()))
+        time.sleep(0.5)
+    return out
+
+
+class Watcher:
+    """:func:`watch` on a thread, until :meth:`stop`; :attr:`series` holds what it read."""
+
+    def __init__(self, cluster: Cluster) -> None:
+        self.series: Series = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(cluster,), daemon=True)
+        self._thread.start()
+
+    def _run(self, cluster: Cluster) -> None:
+        while not self._stop.is_set():
+            self.series.append((time.monotonic(), cluster.status()))
+            self._stop.wait(0.5)
+
+    def stop(self) -> Series:
+        self._stop.set()
+        self._thread.join(timeout=30)
+        return self.series
+
+
+def blind(series: Series, since: float) -> float:
+    """The longest stretch from ``since`` on in which the learner's status could not be read."""
+    longest, last_seen = 0.0, since
+    for t, s in series:
+        if t >= since and "learner" in s:
+            longest, last_seen = max(longest, t - last_seen), t
+    return max(longest, series[-1][0] - last_seen) if series else 0.0
+
+
+def longest_stall(series: Series, since: float, until: float) -> float:
+    """The longest time in ``[since, until]`` between two readings that saw the learner's
+    update count grow (a reading that could not see the learner counts as no growth)."""
+    grew_at, last, longest = since, -1, 0.0
+    for t, s in series:
+        updates = learner(s).get("updates", -1)
+        if t < since:
+            last = max(last, updates)
+            continue
+        if t > until:
+            break
+        if updates > last:
+            longest, grew_at, last = max(longest, t - grew_at), t, updates
+    return max(longest, min(until, series[-1][0] if series else until) - grew_at)
+
+
+def trained(s: dict[str, Any], actors: int) -> bool:
+    """The replay and the learner answer, learning has begun, and ``actors`` actors have
+    delivered experience and applied learned weights."""
+    found = s.get("actors", [])
+    return bool(
+        "replay" in s and learner(s).get("updates", 0) > 0 and len(found) == actors
+        and all(a["chunks_sent"] > 0 and a["weights_version"] >= 1 for a in found)
+    )  # fmt: skip
+
+
 # ------------------------------------------------------------------ reading the figures
 def actors_by_id(s: dict[str, Any]) -> dict[int, dict[str, Any]]:
     return {int(a["id"]): a for a in s.get("actors", [])}
@@ -321,5 +423,9 @@ def read_snapshot(run_dir: Path) -> ReplaySnapshot:
         (actor, inc): Stored(floor, high, tuple(missing))
         for actor, inc, floor, high, missing in state.seen
     }
-    streams = [tuple(k) for k in snap.store.open_streams() if isinstance(k, tuple)]
-    return ReplaySnapshot(stored, state.inserted, state.size, streams)  # type: ignore[arg-type]
+    streams = [
+        (int(k[0]), int(k[1]), int(k[2]))
+        for k in snap.store.open_streams
+        if isinstance(k, tuple) and len(k) == 3
+    ]
+    return ReplaySnapshot(stored, state.inserted, state.size, streams)

@@ -92,13 +92,12 @@ def uts_available() -> bool:
 
 
 def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, killed but not yet reaped, does not)."""
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
         return False
-    except PermissionError:
-        return True
-    return True
+    return state != "Z"
 
 
 def namespace_pids(ns: str) -> list[int]:
@@ -155,9 +154,8 @@ def _allocation_lock() -> Iterator[None]:
 
 def _free_subnet() -> int:
     """The lowest K such that no address of the root namespace is in 10.77.K.0/24."""
-    used = set(
-        int(m) for m in re.findall(rf"inet {re.escape(SUBNET)}\.(\d+)\.", ip("-o", "-4", "addr").stdout)
-    )  # fmt: skip
+    shown = ip("-o", "-4", "addr").stdout
+    used = {int(m) for m in re.findall(rf"inet {re.escape(SUBNET)}\.(\d+)\.", shown)}
     for k in range(256):
         if k not in used:
             return k

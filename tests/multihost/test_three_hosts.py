@@ -10,25 +10,32 @@ cut off for 15 s (every service finds its way back by itself), and no process is
 
 from __future__ import annotations
 
-import contextlib
-import json
+import math
+import signal
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import pytest
 
 from tests.multihost.cluster import (
     Cluster,
+    Expectations,
     Supervised,
     actors_by_id,
+    blind,
     learner,
     read_snapshot,
+    report,
+    reporting,
+    trained,
     wait_for,
+    watch,
 )
 from tests.multihost.netns import Host, Network
+
+pytestmark = pytest.mark.timeout(480)  # a module's stack starts within its first test
 
 RUN = "mh-three"
 ACTORS_PER_HOST = 2
@@ -39,6 +46,11 @@ CATCH_UP_S = 5.0 + LEASE_S  # the newest weights after the link is back
 RECONNECT_S = 60.0
 CHUNK_STEPS = 16  # actor.chunk_steps of the run (cluster.SMALL)
 MAX_INFLIGHT = 4  # actor.max_inflight_chunks (default)
+# The learner makes 1-3 updates/s on a shared 2-core machine beside four simulators: at the
+# default ratio (4 sampled per inserted transition) the rate limiter would hold the actors back
+# and 15 s of B's buffered chunks would take minutes to drain. One sampled per four inserted
+# keeps the limiter in place (the learner waits for data) without throttling the actors.
+LOOSE_LIMITER = ("replay.samples_per_insert=0.25",)
 
 
 @dataclass
@@ -63,7 +75,7 @@ class Stack:
 def stack(network: Network, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     tmp = tmp_path_factory.mktemp("three")
     a, b, c = network.host("a"), network.host("b"), network.host("c")
-    cluster = Cluster(tmp, RUN, a)
+    cluster = Cluster(tmp, RUN, a, LOOSE_LIMITER)
     started = time.monotonic()
     top = cluster.up(a, actors=0)
     joined = {h.name: cluster.join(h, ACTORS_PER_HOST) for h in (b, c)}
@@ -71,26 +83,6 @@ def stack(network: Network, tmp_path_factory: pytest.TempPathFactory) -> Iterato
         yield Stack(cluster, a, b, c, top, joined, started)
     finally:
         cluster.close()
-
-
-@contextlib.contextmanager
-def reporting(cluster: Cluster) -> Iterator[None]:
-    """On a failure, the end of every log of every host goes into the report."""
-    try:
-        yield
-    except BaseException:
-        print(cluster.tails())
-        raise
-
-
-def trained(s: dict[str, Any], actors: int) -> bool:
-    """The replay and the learner answer, learning has begun, and ``actors`` actors have
-    delivered experience and applied learned weights."""
-    found = s.get("actors", [])
-    return bool(
-        "replay" in s and learner(s).get("updates", 0) > 0 and len(found) == actors
-        and all(a["chunks_sent"] > 0 and a["weights_version"] >= 1 for a in found)
-    )  # fmt: skip
 
 
 def wait_trained(stack: Stack) -> dict[str, Any]:
@@ -101,12 +93,8 @@ def wait_trained(stack: Stack) -> dict[str, Any]:
     )  # fmt: skip
 
 
-def report(name: str, figures: dict[str, Any]) -> None:
-    print(f"multihost figures {name}: {json.dumps(figures, sort_keys=True)}")
-
-
 def test_three_hosts_train_and_a_third_host_sees_every_service(stack: Stack) -> None:
-    cluster = stack.cluster
+    cluster, expect = stack.cluster, Expectations()
     with reporting(cluster):
         wait_trained(stack)
         trained_s = time.monotonic() - stack.started
@@ -129,18 +117,27 @@ def test_three_hosts_train_and_a_third_host_sees_every_service(stack: Stack) -> 
             assert seen[service]["address"] == stack.a.address, seen[service]
             if stack.a.hostname is not None:
                 assert seen[service]["host"] == stack.a.hostname, seen[service]
+        for actor in seen["actors"]:  # delivered: seconds since the last acknowledgement
+            since = actor.get("last_delivered_s")
+            expect.check(
+                isinstance(since, int | float) and math.isfinite(since) and since >= 0,
+                f"actor {actor['id']} has delivered {actor['chunks_sent']} chunks, but its "
+                f"status says last_delivered_s = {since!r} (buffered {actor['buffered']})",
+            )
         report("three-hosts", {
             "trained_after_s": round(trained_s, 1), "actor_ids": on,
             "addresses": {a["id"]: a["address"] for a in seen["actors"]},
             "learner_updates": seen["learner"]["updates"],
             "weights_version": seen["learner"]["weights_version"],
         })  # fmt: skip
+        expect.verify()
 
 
 def test_a_cut_off_host_steps_on_and_delivers_everything_once_and_all_reconnect(
     stack: Stack,
 ) -> None:
-    cluster, figures = stack.cluster, {}
+    cluster, expect = stack.cluster, Expectations()
+    figures: dict[str, Any] = {}
     with reporting(cluster):
         start = wait_trained(stack)
         pids = {name: s.pids() for name, s in stack.all().items()}
@@ -150,29 +147,46 @@ def test_a_cut_off_host_steps_on_and_delivers_everything_once_and_all_reconnect(
         # ---- B cut off: the rest trains on; B's actors step on and buffer
         stack.b.cut()
         cut_at = time.monotonic()
-        wait_for(
-            cluster.status, lambda s: learner(s).get("updates", 0) > learner(start)["updates"],
-            CUT_S, "the learner stalled while B was cut off",
-        )  # fmt: skip
-        time.sleep(max(CUT_S - (time.monotonic() - cut_at), 0))  # the partition's length
-        newest = learner(cluster.status())["weights_version"]
+        during = watch(cluster, CUT_S)  # the partition's length, watched from this host
+        figures["blind_during_b_cut_s"] = round(blind(during, cut_at), 2)
+        trained_during = max(learner(s).get("updates", 0) for _, s in during)
+        expect.check(
+            trained_during > learner(start)["updates"],
+            f"the learner was not seen training while B was cut off (updates "
+            f"{learner(start)['updates']} -> {trained_during}; its status unreadable through "
+            f"the router for {figures['blind_during_b_cut_s']} s of the {CUT_S:g} s)",
+        )
+        last = [*during, (time.monotonic(), cluster.status())]
+        newest = max(learner(s).get("weights_version", -1) for _, s in last)
         stack.b.heal()
         healed_at = time.monotonic()
-        caught = wait_for(
+        back = wait_for(
+            cluster.status, lambda s: ids_b <= set(actors_by_id(s)), RECONNECT_S,
+            "B's actors did not come back after the link did",
+        )  # fmt: skip
+        figures["b_back_after_heal_s"] = round(time.monotonic() - healed_at, 2)
+        wait_for(
             cluster.status,
             lambda s: all(
                 actors_by_id(s).get(i, {}).get("weights_version", -1) >= newest for i in ids_b
             ),
-            CATCH_UP_S,
-            f"B's actors did not take the newest weights (v{newest}) after the link came back",
+            RECONNECT_S,
+            f"B's actors never took the newest weights (v{newest}) after the link came back",
         )  # fmt: skip
-        figures["b_weights_catch_up_s"] = round(time.monotonic() - healed_at, 2)
-        after = actors_by_id(caught)
+        catch_up = time.monotonic() - healed_at
+        figures["b_weights_catch_up_s"] = round(catch_up, 2)
+        expect.check(
+            catch_up <= CATCH_UP_S,
+            f"B's actors took the newest weights (v{newest}) {catch_up:.1f} s after the link "
+            f"came back: more than 5 s + the {LEASE_S:g} s lease",
+        )
+        after = actors_by_id(back)
         for i in ids_b:  # stepped through the cut: more than a blocked actor could have made
             stepped = after[i]["env_steps"] - before[i]["env_steps"]
             assert stepped > (MAX_INFLIGHT + 1) * CHUNK_STEPS, (i, before[i], after[i])
             assert after[i]["outage_s"] > before[i]["outage_s"], (i, after[i])
             figures[f"b_actor_{i}_steps_during_cut"] = stepped
+            figures[f"b_actor_{i}_held_at_reconnect"] = after[i]["buffered"]
         drained = wait_for(
             cluster.status,
             lambda s: all(
@@ -194,7 +208,10 @@ def test_a_cut_off_host_steps_on_and_delivers_everything_once_and_all_reconnect(
             figures[f"b_actor_{i}_outage_log"] = held[-1].split(";")[-1].strip() if held else ""
 
         # ---- the router's host A cut off: every service reconnects by itself
-        edge = cluster.status()
+        edge = wait_for(
+            cluster.status, lambda s: "learner" in s and len(s["actors"]) == len(before),
+            RECONNECT_S, "every service in the status before A's cut",
+        )  # fmt: skip
         stack.a.cut()
         time.sleep(CUT_S)
         stack.a.heal()
@@ -221,19 +238,20 @@ def test_a_cut_off_host_steps_on_and_delivers_everything_once_and_all_reconnect(
 
         # ---- a clean stop everywhere, then the accounting
         for name in ("b", "c"):
-            stack.joined[name].proc.send_signal(15)
+            stack.joined[name].proc.send_signal(signal.SIGTERM)
         for name in ("b", "c"):
             assert stack.joined[name].stop() == 0, stack.joined[name].said()
         assert stack.top.stop() == 0, stack.top.said()
         assert "stopped: snapshot of" in stack.top.log("replay")
         figures |= account(stack, ids_b | ids_c)
         report("partition", figures)
+        expect.verify()
 
 
 def account(stack: Stack, ids: set[int]) -> dict[str, Any]:
     """Every actor process of B and C stopped cleanly; the replay holds each one's chunks
-    0..k exactly once, as many as its final counters say were acknowledged as new, and none
-    were dropped."""
+    0..k exactly once, as many as its final counters say were acknowledged, and none were
+    dropped."""
     snap = read_snapshot(stack.top.run_dir)
     procs = [p for s in stack.joined.values() for p in s.actors()]
     assert {p.actor for p in procs} == ids
@@ -245,8 +263,9 @@ def account(stack: Stack, ids: set[int]) -> dict[str, Any]:
         assert p.counters is not None
         stored = snap.stored[(p.actor, p.incarnation)]
         assert stored.contiguous, (p, stored)
-        acked_new = p.counters["chunks_sent"] - p.counters["duplicates"]
-        assert acked_new == stored.count, (p, stored)
+        # an actor counts a chunk once, at the first ack it receives: a resend after a lost ack
+        # is answered "duplicate" and counted then
+        assert p.counters["chunks_sent"] == stored.count, (p, stored)
         assert p.counters["dropped"] == 0, p
         sent += p.counters["transitions_sent"]
         duplicates += p.counters["duplicates"]
@@ -255,12 +274,7 @@ def account(stack: Stack, ids: set[int]) -> dict[str, Any]:
             "duplicates": p.counters["duplicates"], "dropped": p.counters["dropped"],
             "resends": p.counters["resends"], "outage_s": round(p.counters["outage_s"], 1),
         }  # fmt: skip
-    # no transition stored twice: what the actors had acknowledged is what the replay inserted
-    # (a duplicate's acknowledgement counts in transitions_sent but stores nothing)
-    assert 0 <= sent - snap.inserted <= CHUNK_STEPS * duplicates, (sent, snap.inserted)
-    out["transitions"] = {"acked": sent, "inserted": snap.inserted}
+    # no transition stored twice: what the actors were acknowledged for is what was inserted
+    assert sent == snap.inserted, (sent, snap.inserted)
+    out["transitions"] = {"acked": sent, "inserted": snap.inserted, "duplicate_acks": duplicates}
     return out
-
-
-def _unused(path: Path) -> None:  # pragma: no cover
-    del path
