@@ -6,6 +6,7 @@ and dropped; each actor's env steps, episodes, weights version and steps/s.
 from __future__ import annotations
 
 import argparse
+import sys
 
 from common.cliargs import add_config_args, add_run_arg, resolve, run_override
 
@@ -27,6 +28,14 @@ def run(args: argparse.Namespace) -> int:
     extra = run_override(args)
     if args.connect:
         extra.append(f"network.connect={args.connect}")
-    result = up.status(resolve(args, *extra))
+    import zenoh
+
+    config = resolve(args, *extra)
+    try:
+        result = up.status(config)
+    except zenoh.ZError as exc:  # no router there, or the login refused
+        where = config.network.connect or up.ROUTER_ENDPOINT
+        print(f"tfd status: cannot reach the run's router at {where} ({exc})", file=sys.stderr)
+        return 1
     print(up.status_json(result) if args.json else up.format_status(result))
     return 0

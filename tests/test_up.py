@@ -113,3 +113,13 @@ def test_the_whole_stack_trains_restarts_a_killed_actor_and_stops_cleanly(tmp_pa
     run_dir = tmp_path / RUN
     assert (run_dir / "replay.snap").exists() and (run_dir / "checkpoint.safetensors").exists()
     assert "stopped: snapshot of" in (run_dir / "logs" / "replay.log").read_text()
+
+
+def test_tfd_status_without_a_router_says_so() -> None:
+    from tests.conftest import tfd
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tfd("status", "--connect", endpoint, "--set", "network.timeout_s=1", timeout=60)
+    assert out.returncode == 1
+    assert f"cannot reach the run's router at {endpoint}" in out.stderr
+    assert "Traceback" not in out.stderr
