@@ -365,7 +365,7 @@ class ActorConfig(Section):
     actors: int = knob(1, "Actors in the run (for the Ape-X epsilon ladder).")
     chunk_steps: int = knob(32, "Steps of one robot per experience chunk sent to the replay.")
     max_inflight_chunks: int = knob(
-        4, "Chunks an actor may run ahead of what the replay has accepted: under back-pressure "
+        1, "Chunks an actor may run ahead of what the replay has accepted: under back-pressure "
         "it waits for the rate limiter, so experience reaches the replay fresh.",
     )  # fmt: skip
     outage_buffer_chunks: int = knob(

@@ -45,7 +45,7 @@ LEASE_S = 10.0  # Zenoh's link lease: how long a cut link takes to be declared g
 CATCH_UP_S = 5.0 + LEASE_S  # the newest weights after the link is back
 RECONNECT_S = 60.0
 CHUNK_STEPS = 16  # actor.chunk_steps of the run (cluster.SMALL)
-MAX_INFLIGHT = 4  # actor.max_inflight_chunks (default)
+MAX_INFLIGHT = 1  # actor.max_inflight_chunks (default)
 # The learner makes 1-3 updates/s on a shared 2-core machine beside four simulators: at the
 # default ratio (4 sampled per inserted transition) the rate limiter would hold the actors back
 # and 15 s of B's buffered chunks would take minutes to drain. One sampled per four inserted
