@@ -44,6 +44,8 @@ from common.wire import decode as decode_message
 
 ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"  # where the router listens, and the services look for it
 SECURE_PROTOCOLS = ("tls", "quic")
+OPEN_TIMEOUT_MS = 3000  # one attempt to open a link (TCP, TLS and Zenoh's handshake)
+CONNECT_RETRY = {"period_init_ms": 500, "period_max_ms": 2000, "period_increase_factor": 2}
 log = logging.getLogger("tfd.network")
 
 
@@ -138,6 +140,10 @@ def session_config(net: NetworkConfig, role: str = "observer") -> zenoh.Config:
     _check_exposure(conf, listen, net)
     if mode == "client":  # open() waits this long for the router (it may be starting too)
         conf.insert_json5("connect/timeout_ms", json.dumps(int(1000 * net.timeout_s)))
+    if role != "router":  # back soon after a cut: a try made while the link was down gives up
+        # in OPEN_TIMEOUT_MS (Zenoh's default 10 s held reconnects ~10 s past a heal)
+        conf.insert_json5("transport/unicast/open_timeout", json.dumps(OPEN_TIMEOUT_MS))
+        conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("listen/endpoints", json.dumps(listen))
