@@ -31,7 +31,7 @@ from typing import TextIO
 import numpy as np
 
 from common.batch import to_batch
-from common.config import Config, to_toml
+from common.config import Config
 from common.exploration import epsilon
 from common.run_record import EpisodeRow, LearnerRow, RunRecord, new_incarnation
 from common.wire import EpisodeEnd
@@ -152,12 +152,8 @@ class Trainer:
         was written."""
         c = self.counters
         counters = {"global_step": c.global_step, "episodes": c.episodes, "elapsed_s": c.elapsed_s}
-        paths = self.record.paths
         try:
-            checkpoint.save(
-                paths.checkpoint, self.learner, counters, to_toml(self.config),
-                paths.checkpoint_prev,
-            )  # fmt: skip
+            checkpoint.save_run(self.record.paths, self.learner, counters, self.config)
         except CheckpointError as exc:
             print(f"checkpoint not written: {exc}", file=self.out)
             return False

@@ -22,8 +22,6 @@ import numpy as np
 import safetensors.numpy
 import zenoh
 
-from bench.harness import free_port
-from common import config as cfgmod
 from common.bus import session_config
 from common.codec import compress
 from common.model import build_network, weights_to_bytes
@@ -41,7 +39,7 @@ from common.wire import (
     encode,
 )
 from services.up import status
-from tests.test_up import wait_for
+from tests.test_up import start_stack, wait_for
 
 RUN = "fuzz-test"
 FUZZ_S = 60.0
@@ -181,23 +179,7 @@ def fuzz(session: zenoh.Session, seconds: float) -> tuple[Counter[str], int]:
 def test_a_hostile_peer_ends_no_process_reaches_no_store_and_stops_no_training(
     tmp_path: Path,
 ) -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    overrides = [
-        f"run.root_dir={tmp_path}", "replay.min_size_transitions=200",
-        "learner.publish_every_updates=5", "learner.batch_size=8",
-        "learner.batches_per_request=2", "actor.chunk_steps=16", "viewer.enabled=false",
-    ]  # fmt: skip
-    args = ["up", "--preset", "smoke", "--actors", "1", "--run", RUN, "--connect", endpoint]
-    for item in overrides:
-        args += ["--set", item]
-    log = tmp_path / "up.log"
-    with open(log, "wb") as out:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", *args], stdout=out, stderr=out
-        )
-    config = cfgmod.load(
-        "smoke", None, [*overrides, f"run.name={RUN}", f"network.connect={endpoint}"]
-    )
+    proc, config, _ = start_stack(tmp_path, RUN, 1, "viewer.enabled=false")
     conf = tmp_path / RUN / "supervisord.conf"
     trained: Callable[[dict[str, Any]], bool] = lambda s: (  # noqa: E731
         s.get("learner", {}).get("updates", 0) > 0

@@ -30,6 +30,35 @@ def wait_for(read: Any, check: Any, timeout: float, what: str) -> Any:
     raise TimeoutError(f"{what}: last seen {value}")
 
 
+# quick training on the smoke preset: learning starts after 200 transitions, small batches
+QUICK = (
+    "replay.min_size_transitions=200", "learner.publish_every_updates=5", "learner.batch_size=8",
+    "learner.batches_per_request=2", "actor.chunk_steps=16",
+)  # fmt: skip
+
+
+def start_stack(
+    root: Path, run: str, actors: int, *extra: str
+) -> tuple[subprocess.Popen[bytes], cfgmod.Config, Path]:
+    """``tfd up --preset smoke`` of run ``run`` under ``root`` on a free router port with the
+    :data:`QUICK` settings and ``extra`` overrides; its process, the configuration a client of
+    it uses (``tfd status``), and its log."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    overrides = [f"run.root_dir={root}", *QUICK, *extra]
+    args = ["up", "--preset", "smoke", "--actors", str(actors), "--run", run]
+    args += ["--connect", endpoint]
+    for item in overrides:
+        args += ["--set", item]
+    log = root / "up.log"
+    with open(log, "wb") as out:
+        argv = [sys.executable, "-m", "services.cli", *args]
+        proc = subprocess.Popen(argv, stdout=out, stderr=out)
+    config = cfgmod.load(
+        "smoke", None, [*overrides, f"run.name={run}", f"network.connect={endpoint}"]
+    )
+    return proc, config, log
+
+
 def test_the_learner_line_of_tfd_status_shows_the_policy_lag() -> None:
     def learner_line(msg: LearnerStatus) -> str:
         s = {"run": "r", "alive": ["learner/0"], "learner": figures(msg), "actors": []}
@@ -53,24 +82,8 @@ def test_the_actor_line_of_tfd_status_shows_duplicates_refusals_and_stale_chunks
 
 
 def test_the_whole_stack_trains_restarts_a_killed_actor_and_stops_cleanly(tmp_path: Path) -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    overrides = [
-        f"run.root_dir={tmp_path}", "replay.min_size_transitions=200",
-        "learner.publish_every_updates=5", "learner.batch_size=8",
-        "learner.batches_per_request=2", "actor.chunk_steps=16",
-        f"viewer.web_port={free_port()}", f"viewer.grpc_port={free_port()}",
-    ]  # fmt: skip
-    args = ["up", "--preset", "smoke", "--actors", "2", "--run", RUN, "--connect", endpoint]
-    for item in overrides:
-        args += ["--set", item]
-    log = tmp_path / "up.log"
-    with open(log, "wb") as out:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", *args], stdout=out, stderr=out
-        )
-    config = cfgmod.load(
-        "smoke", None, [*overrides, f"run.name={RUN}", f"network.connect={endpoint}"]
-    )
+    ports = (f"viewer.web_port={free_port()}", f"viewer.grpc_port={free_port()}")
+    proc, config, log = start_stack(tmp_path, RUN, 2, *ports)
     try:
         first = wait_for(
             lambda: status(config),

@@ -33,6 +33,8 @@ from safetensors import SafetensorError
 from safetensors.torch import load as load_tensors
 from safetensors.torch import save as save_tensors
 
+from common.config import Config, to_toml
+from common.run_record import RunPaths
 from services.learner.update import Learner
 
 FORMAT = "tfdueling-checkpoint"
@@ -107,6 +109,12 @@ def _fsync_dir(folder: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def save_run(paths: RunPaths, learner: Learner, counters: dict[str, Any], config: Config) -> None:
+    """:func:`save` into a run's folder: its checkpoint, the previous one kept, with the run's
+    configuration (the learner service and the local trainer both save this way)."""
+    save(paths.checkpoint, learner, counters, to_toml(config), paths.checkpoint_prev)
 
 
 def save(

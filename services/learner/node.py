@@ -126,12 +126,8 @@ class LearnerNode(ServiceNode):
             "episodes": self.episodes, "weights_version": self.version,
             "incarnation": self.incarnation,
         }  # fmt: skip
-        paths = self.record.paths
         try:
-            checkpoint.save(
-                paths.checkpoint, self.learner, counters, to_toml(self.config),
-                paths.checkpoint_prev,
-            )  # fmt: skip
+            checkpoint.save_run(self.record.paths, self.learner, counters, self.config)
         except CheckpointError as exc:
             log.error("%s", exc)
             return False

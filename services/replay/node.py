@@ -15,8 +15,9 @@ store, and a bad one gets an error reply and is counted per key (``rejected``) a
 (``rejections``). A valid chunk outside what the run allows is refused as ``"range"``: more steps
 than ``actor.chunk_steps``, a robot beyond ``world.num_robots``, an actor id above
 ``replay.max_actor_id``, steps past ``world.max_steps``, or a frame that does not decode to the
-run's ``image_px`` square (every frame is decompressed once, outside the lock: ~8 us a frame on
-these machines, ~0.5 ms for a chunk of 32 steps). Streams idle for ``replay.stream_idle_s`` are
+run's ``image_px`` square (every frame is decompressed once, outside the lock: ``tfd bench replay``
+reports ~6 us a top + first-person pair with zstd on these machines, ~0.2 ms for a chunk of 32
+steps). Streams idle for ``replay.stream_idle_s`` are
 closed and their frames freed. Every queue a peer can fill holds at most ``replay.queue_limit``
 requests: beyond it an insert is answered :class:`Throttled` (sent again), a sample request
 ``busy``, a priority update dropped (all counted).
@@ -33,6 +34,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 import queue
 import threading
 import time
@@ -66,6 +68,7 @@ from services.replay.sampler import draw
 
 log = logging.getLogger("tfd.replay")
 POLL_S = 0.1
+IDLE_CHECK_S = 1.0
 
 
 @dataclass
@@ -181,6 +184,7 @@ class ReplayNode(ServiceNode):
         self._priority_updates: queue.Queue[bytes] = queue.Queue(limit)
         self._frame = np.empty((config.world.image_px,) * 2, dtype=np.uint8)  # insert worker's
         self._stream_seen = dict.fromkeys(self.store.open_streams, time.monotonic())
+        self._idle_checked = -math.inf
         self.claims = ActorClaims(live_s=2 * config.network.timeout_s)
         self._token_events: queue.SimpleQueue[tuple[int, bool]] = queue.SimpleQueue()
         self._rates = (time.monotonic(), self.store.inserted, 0)
@@ -431,8 +435,12 @@ class ReplayNode(ServiceNode):
             log.error("snapshot failed: %s", exc)
 
     def _close_idle_streams(self, now: float) -> None:
-        """Close the streams without a chunk for ``replay.stream_idle_s`` (frames freed)."""
+        """Close the streams without a chunk for ``replay.stream_idle_s`` (frames freed); looks
+        at most once per :data:`IDLE_CHECK_S`, as it walks every stream under the lock."""
         idle_s = self.config.replay.stream_idle_s
+        if now - self._idle_checked < min(IDLE_CHECK_S, idle_s / 2):
+            return
+        self._idle_checked = now
         with self.lock:
             idle = [k for k, seen in self._stream_seen.items() if now - seen > idle_s]
             for key in idle:
