@@ -18,12 +18,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench import learn_services
+from bench import learn_ablation, learn_services
 from bench.learn_curves import TrainingCurve, plot_curves
 from common import config as cfgmod
 from common.cliargs import add_config_args
@@ -59,13 +60,15 @@ class TrainedRun:
         g = self.greedy.successes
         return g >= RANDOM_FACTOR * random.successes and g >= MIN_RATE * self.greedy.episodes
 
-    def as_dict(self, random: EvalResult) -> dict[str, Any]:
+    def as_dict(self, random: EvalResult | None) -> dict[str, Any]:
+        """``random=None`` (not tested): no ratio and no verdict."""
         return {
             "train_seconds": round(self.train_seconds, 1), "env_steps": self.env_steps,
             "updates": self.updates, "updates_per_s": round(self.updates_per_s, 3),
             "episodes": self.curve.episodes, "greedy": self.greedy.as_dict(),
-            "ratio": ratio(self.greedy.successes, random.successes),
-            "meets_target": self.meets(random), "curve": self.curve.points(),
+            "ratio": ratio(self.greedy.successes, random.successes) if random else None,
+            "meets_target": self.meets(random) if random else None,
+            "curve": self.curve.points(),
             **{k: None if isinstance(v, float) and math.isnan(v) else v  # JSON: null, not NaN
                for k, v in self.figures.items()},
         }  # fmt: skip
@@ -75,7 +78,7 @@ class TrainedRun:
 class LearnBench:
     steps: int | None  # the env-step budget of each run
     seconds: float | None  # the wall-clock cap of each run
-    random: EvalResult
+    random: EvalResult | None  # None: not tested (--no-random)
     runs: dict[str, TrainedRun]  # "local", "services"
     curves_png: str | None = None
 
@@ -86,7 +89,8 @@ class LearnBench:
 
     def as_dict(self) -> dict[str, Any]:
         return {
-            "steps": self.steps, "seconds": self.seconds, "random": self.random.as_dict(),
+            "steps": self.steps, "seconds": self.seconds,
+            "random": self.random.as_dict() if self.random else None,
             "runs": {name: r.as_dict(self.random) for name, r in self.runs.items()},
             "services_vs_local": self.services_vs_local(), "curves_png": self.curves_png,
         }  # fmt: skip
@@ -150,16 +154,20 @@ def measure(
     protocol: Protocol,
     sides: tuple[str, ...] = ("local",),
     png: Path | None = None,
+    test_random: bool = True,
 ) -> LearnBench:
     """Train and test each of ``sides`` ("local", "services"; ``flags`` are the configuration
-    flags the services start with), test the random policy, and overlay the curves in ``png``."""
+    flags the services start with), test the random policy (unless not ``test_random``), and
+    overlay the curves in ``png``."""
     runs: dict[str, TrainedRun] = {}
     if "local" in sides:
         runs["local"] = train_local(config, budget, protocol)
     if "services" in sides:
         runs["services"] = train_services(flags, Path(config.run.root_dir), budget, protocol)
-    say("testing the uniform-random policy")
-    random = protocol.test(None, config)
+    random = None
+    if test_random:
+        say("testing the uniform-random policy")
+        random = protocol.test(None, config)
     if png is not None:
         curves = {LABELS[name]: r.curve for name, r in runs.items()}
         plot_curves(curves, png, f"{config.run.name}: {_budget_text(budget)}")
@@ -179,17 +187,22 @@ def _num(x: float, digits: int = 1) -> str:
     return "n/a" if math.isnan(x) else f"{x:.{digits}f}"  # NaN: not measured
 
 
-def _run_lines(name: str, r: TrainedRun, random: EvalResult) -> list[str]:
+def _run_lines(name: str, r: TrainedRun, random: EvalResult | None) -> list[str]:
     g = r.greedy
+    versus = (
+        f"ratio to random {ratio(g.successes, random.successes):.2f} (target >= "
+        f"{RANDOM_FACTOR:g} and >= {100 * MIN_RATE:.0f} %: "
+        f"{'met' if r.meets(random) else 'missed'})"
+        if random is not None
+        else "random not tested"
+    )
     lines = [
         f"{LABELS[name]}: {r.env_steps} env steps, {r.updates} updates in {r.train_seconds:.1f} s "
         f"({r.updates_per_s:.2f} updates/s on this host), {r.curve.episodes} training episodes",
         "  learning curve (time s, env step, successes in the last 100 training episodes):",
         *(f"    {t:8.0f} {s:8d} {n:4d}" for t, s, n in r.curve.points()),
         f"  test, {g.episodes} episodes: greedy {g.successes} successes "
-        f"({100 * g.successes / max(g.episodes, 1):.0f} %), ratio to random "
-        f"{ratio(g.successes, random.successes):.2f} (target >= {RANDOM_FACTOR:g} and "
-        f">= {100 * MIN_RATE:.0f} %: {'met' if r.meets(random) else 'missed'})",
+        f"({100 * g.successes / max(g.episodes, 1):.0f} %), {versus}",
     ]
     f = r.figures
     if f:
@@ -211,7 +224,10 @@ def format_report(result: LearnBench) -> str:
     lines = [f"budget of each training run: {_budget_text(Budget(result.steps, result.seconds))}"]
     for name, run in result.runs.items():
         lines += _run_lines(name, run, r)
-    lines.append(f"uniform-random policy: {r.successes} successes in {r.episodes} test episodes")
+    if r is not None:
+        lines.append(
+            f"uniform-random policy: {r.successes} successes in {r.episodes} test episodes"
+        )
     versus = result.services_vs_local()
     if versus is not None:
         met = versus >= 1 / SERVICES_WITHIN
@@ -244,6 +260,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the training curves overlaid (default with --services: "
         "<run.root_dir>/bench-learn/curves.png)",
     )  # fmt: skip
+    parser.add_argument(
+        "--ablation", action="store_true",
+        help="train each arm of the ablation (uniform / prioritised replay x n = 1 / 3, and "
+        "additions) for --steps (default 10000) env steps from the same seeds, with the local "
+        "trainer; a table and one PNG of the curves",
+    )  # fmt: skip
+    parser.add_argument(
+        "--seeds", type=int, default=2, metavar="S",
+        help="with --ablation: seeds of the baseline and the best arm (default 2; the others 1)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--jobs", type=int, metavar="J",
+        help="with --ablation: arms trained at once (default: one per two cores, at least one)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--no-random", action="store_true", help="do not test the uniform-random policy"
+    )
     parser.add_argument("--episodes", type=int, default=100, help="test episodes (default 100)")
     parser.add_argument(
         "--epsilon", type=float,
@@ -270,20 +303,52 @@ def budget_of(args: argparse.Namespace) -> Budget:
     return Budget(args.steps, args.seconds)
 
 
+def test_flags(args: argparse.Namespace) -> list[str]:
+    """The test protocol's flags, for the ablation's children."""
+    eps = ["--epsilon", str(args.epsilon)] if args.epsilon is not None else []
+    return ["--episodes", str(args.episodes), *eps]
+
+
 def run(args: argparse.Namespace) -> int:
     if (args.services and args.steps is None) or (args.no_local and not args.services):
         print("tfd bench learn: --services needs --steps N, --no-local needs --services",
               file=sys.stderr)  # fmt: skip
         return 2
+    if args.ablation and (args.services or args.no_random or args.seeds < 1):
+        print("tfd bench learn: --ablation trains with the local trainer and tests the random "
+              "policy; it takes neither --services nor --no-random, and --seeds >= 1",
+              file=sys.stderr)  # fmt: skip
+        return 2
     preset = args.preset or (None if args.config else "smoke")
     config = cfgmod.load(preset, args.config, ["run.name=bench-learn", *args.overrides])
     eps = config.exploration.eval_epsilon if args.epsilon is None else args.epsilon
+    if args.ablation:
+        return run_ablation(args, config, Protocol(args.episodes, eps))
     sides = (
         ("services",) if args.no_local else ("local", "services") if args.services else ("local",)
     )
     png = args.out or (RunPaths.of(config.run).dir / "curves.png" if args.services else None)
     result = measure(
-        config, config_flags(args), budget_of(args), Protocol(args.episodes, eps), sides, png
-    )
+        config, config_flags(args), budget_of(args), Protocol(args.episodes, eps), sides, png,
+        test_random=not args.no_random,
+    )  # fmt: skip
     print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
+    return 0
+
+
+def run_ablation(args: argparse.Namespace, config: Config, protocol: Protocol) -> int:
+    root = Path(config.run.root_dir) / learn_ablation.FOLDER
+    jobs = args.jobs or max(1, (os.cpu_count() or 1) // 2)
+    plan = learn_ablation.Plan(
+        config_flags(args), args.steps or learn_ablation.DEFAULT_STEPS, args.seconds,
+        test_flags(args), root, jobs,
+    )  # fmt: skip
+    result = learn_ablation.measure(
+        config, plan, args.seeds, protocol, args.out or root / "curves.png"
+    )
+    print(
+        json.dumps(result.as_dict(), indent=2)
+        if args.json
+        else learn_ablation.format_report(result)
+    )
     return 0
