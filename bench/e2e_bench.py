@@ -165,7 +165,7 @@ def measure(
             say("the policy forward alone, per robot, by batch size and precision")
             forward = policy_ms_per_sample(config.learner.variant)
             say("learner: batches from the replay vs resident tensors")
-            fed_s, bare_s = _learner_seconds(ReplayClient(s, keys, timeout_s=30), config, updates)
+            fed_s, bare_s = learner_seconds(ReplayClient(s, keys, timeout_s=30), config, updates)
             say("weights: publish -> applied by every actor")
             weights_ms, size = _weights_latency(s, keys, config, config_args, root, port)
     finally:
@@ -197,12 +197,15 @@ def _actor_figures(
     return rates, step_ms
 
 
-def _learner_seconds(client: ReplayClient, config: Config, updates: int) -> tuple[float, float]:
+def learner_seconds(
+    client: ReplayClient, config: Config, updates: int, filler: ReplayClient | None = None
+) -> tuple[float, float]:
     """Seconds of ``updates`` updates on prefetched replay batches and on resident tensors,
-    alternating one by one; the replay is first given real frames."""
+    alternating one by one; the replay is first given real frames (through ``filler``, else
+    ``client``)."""
     blobs = harness.compress_pairs(harness.render_frames(config, 2000), config.replay.codec)
     for chunk in harness.chunks(blobs, 100, actor=99):
-        client.insert(chunk)
+        (filler or client).insert(chunk)
     lc = config.learner
     learner = Learner(lc)
     prefetch = Prefetcher(
@@ -243,26 +246,34 @@ def _weights_latency(
         for k in range(2)
     ]
     try:
-        for k in range(2):
-            harness.wait_alive(s, keys.alive("actor", 10 + k))
-        pub = s.declare_publisher(keys.weights, congestion_control=zenoh.CongestionControl.BLOCK)
-        tensors = weights_to_bytes(build_network(config.learner.variant))
-        out = []
-        for version in range(1, trials + 1):
-            payload = encode(Weights(1000 + version, 0, config.learner.variant, tensors))
-            start = time.perf_counter()
-            pub.put(payload)
-            pending = {10, 11}
-            while pending and time.perf_counter() - start < 30:
-                for k in list(pending):
-                    st = harness.query_status(s, keys.status("actor", k), ActorStatus)
-                    if st is not None and st.weights_version >= 1000 + version:
-                        pending.discard(k)
-            out.append(1000 * (time.perf_counter() - start))
-            time.sleep(0.5)
-        return out, len(payload)
+        return weights_applied(s, keys, config, [10, 11], trials)
     finally:
         harness.stop(*procs)
+
+
+def weights_applied(
+    s: zenoh.Session, keys: Keys, config: Config, actors: list[int], trials: int = 5
+) -> tuple[list[float], int]:
+    """Publish a full-size network on ``weights`` ``trials`` times; the ms from each put until
+    every actor of ``actors`` reports it applied (its status, polled), and the payload's size."""
+    for k in actors:
+        harness.wait_alive(s, keys.alive("actor", k))
+    pub = s.declare_publisher(keys.weights, congestion_control=zenoh.CongestionControl.BLOCK)
+    tensors = weights_to_bytes(build_network(config.learner.variant))
+    out = []
+    for version in range(1, trials + 1):
+        payload = encode(Weights(1000 + version, 0, config.learner.variant, tensors))
+        start = time.perf_counter()
+        pub.put(payload)
+        pending = set(actors)
+        while pending and time.perf_counter() - start < 30:
+            for k in list(pending):
+                st = harness.query_status(s, keys.status("actor", k), ActorStatus)
+                if st is not None and st.weights_version >= 1000 + version:
+                    pending.discard(k)
+        out.append(1000 * (time.perf_counter() - start))
+        time.sleep(0.5)
+    return out, len(payload)
 
 
 def format_report(r: E2EBench) -> str:
@@ -304,11 +315,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="wall time of each fresh-experience configuration (1 and 2 actors under the rate "
         "limiter); 0 skips that phase (default 60)",
     )  # fmt: skip
+    parser.add_argument(
+        "--hosts", type=int, metavar="N",
+        help="instead: the run across N hosts (Linux network namespaces; router and replay on "
+        "one, actors on the others, TLS on) against the same run on one host (needs root)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--actors-per-host", type=int, default=2, metavar="K",
+        help="with --hosts: actors on each actor host (default 2)",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_config_args(parser)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.hosts is not None:
+        return run_hosts(args)
     result = measure(resolve(args), config_flags(args), args.steps, args.updates, args.lag_seconds)
     print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
+    return 0
+
+
+def run_hosts(args: argparse.Namespace) -> int:
+    from bench import e2e_hosts, netns
+
+    if args.hosts < 2 or args.actors_per_host < 1:
+        print("tfd bench e2e: --hosts needs N >= 2 and --actors-per-host >= 1", file=sys.stderr)
+        return 2
+    why = netns.unavailable()
+    if why is not None:
+        print(f"tfd bench e2e --hosts: {why}", file=sys.stderr)
+        return 2
+    result = e2e_hosts.measure(
+        resolve(args), config_flags(args), args.hosts, args.actors_per_host, args.steps,
+        args.updates,
+    )  # fmt: skip
+    print(json.dumps(result.as_dict(), indent=2) if args.json else e2e_hosts.format_report(result))
     return 0

@@ -65,7 +65,6 @@ ARMS = (
         (*PRIO_N3, "exploration.epsilon_decay_steps=5000"),
     ),
 )
-BASELINE = ARMS[0].name
 
 
 @dataclass(frozen=True)
@@ -172,34 +171,54 @@ class Ablation:
     steps: int
     random: EvalResult
     runs: list[ArmRun]
+    baseline: str  # the first arm run
     best: str
     curves_png: str
 
     def as_dict(self) -> dict[str, Any]:
         return {
-            "steps": self.steps, "random": self.random.as_dict(), "baseline": BASELINE,
+            "steps": self.steps, "random": self.random.as_dict(), "baseline": self.baseline,
             "best": self.best, "runs": [r.as_dict(self.random) for r in self.runs],
             "curves_png": self.curves_png,
         }  # fmt: skip
 
 
-def measure(config: Config, plan: Plan, seeds: int, protocol: Protocol, png: Path) -> Ablation:
-    """Every arm from seed 0, the random policy meanwhile; then the baseline and the best arm
-    from seeds 1 .. ``seeds`` - 1; the curves of seed 0 in ``png``."""
+def pick_arms(names: str | None) -> tuple[Arm, ...]:
+    """The arms named (comma-separated; None: all of :data:`ARMS`), in :data:`ARMS` order.
+
+    Raises:
+        ValueError: a name that is not an arm's.
+    """
+    if names is None:
+        return ARMS
+    wanted = {n.strip() for n in names.split(",") if n.strip()}
+    unknown = wanted - {a.name for a in ARMS}
+    if unknown or not wanted:
+        known = ", ".join(a.name for a in ARMS)
+        raise ValueError(f"--arms: unknown {', '.join(sorted(unknown)) or '(none)'}; arms: {known}")
+    return tuple(a for a in ARMS if a.name in wanted)
+
+
+def measure(
+    config: Config, plan: Plan, seeds: int, protocol: Protocol, png: Path,
+    arms: tuple[Arm, ...] = ARMS,
+) -> Ablation:  # fmt: skip
+    """Every arm of ``arms`` from seed 0, the random policy meanwhile; then the first arm (the
+    baseline) and the best from seeds 1 .. ``seeds`` - 1; the curves of seed 0 in ``png``."""
     plan.root.mkdir(parents=True, exist_ok=True)
     with ThreadPoolExecutor(plan.jobs) as pool:
-        firsts = [pool.submit(plan.run_arm, arm, 0, config) for arm in ARMS]
+        firsts = [pool.submit(plan.run_arm, arm, 0, config) for arm in arms]
         say("testing the uniform-random policy")
         random = protocol.test(None, config)
         runs = [f.result() for f in firsts]
         winner = best(runs)
-        again = {a.name: a for a in (ARMS[0], winner)}.values()
+        again = {a.name: a for a in (arms[0], winner)}.values()
         more = [pool.submit(plan.run_arm, a, s, config) for s in range(1, seeds) for a in again]
         runs += [f.result() for f in more]
     curves = {f"{r.arm.name} ({r.successes}/{r.episodes})": r.curve for r in runs if r.seed == 0}
     title = f"{config.run.name}: {plan.steps} env steps per arm, seed 0 (greedy test successes)"
     plot_curves(curves, png, title)
-    return Ablation(plan.steps, random, runs, winner.name, str(png))
+    return Ablation(plan.steps, random, runs, arms[0].name, winner.name, str(png))
 
 
 def format_report(result: Ablation) -> str:
@@ -218,13 +237,13 @@ def format_report(result: Ablation) -> str:
             f"{_ratio(run.successes, r.successes):8.2f} {met:>7} {f['updates']:8d} "
             f"{f['train_seconds']:7.0f} {f['updates_per_s']:9.2f}"
         )
-    for name in dict.fromkeys((BASELINE, result.best)):
+    for name in dict.fromkeys((result.baseline, result.best)):
         got = [x.successes for x in result.runs if x.arm.name == name]
         lines.append(
             f"{name}: mean {sum(got) / len(got):.1f} greedy successes over {len(got)} seeds"
         )
     lines.append(f"best arm (seed 0): {result.best}")
-    for arm in ARMS:
+    for arm in dict.fromkeys(r.arm for r in result.runs):
         lines.append(
             f"  {arm.name}: {arm.what}" + (f" ({', '.join(arm.sets)})" if arm.sets else "")
         )

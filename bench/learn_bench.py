@@ -275,6 +275,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --ablation: arms trained at once (default: one per two cores, at least one)",
     )  # fmt: skip
     parser.add_argument(
+        "--arms", metavar="A,B",
+        help="with --ablation: only these arms, the first the baseline (default: all; "
+        f"{', '.join(a.name for a in learn_ablation.ARMS)})",
+    )  # fmt: skip
+    parser.add_argument(
         "--no-random", action="store_true", help="do not test the uniform-random policy"
     )
     parser.add_argument("--episodes", type=int, default=100, help="test episodes (default 100)")
@@ -314,6 +319,9 @@ def run(args: argparse.Namespace) -> int:
         print("tfd bench learn: --services needs --steps N, --no-local needs --services",
               file=sys.stderr)  # fmt: skip
         return 2
+    if not args.ablation and (args.arms or args.jobs):
+        print("tfd bench learn: --arms and --jobs go with --ablation", file=sys.stderr)
+        return 2
     if args.ablation and (args.services or args.no_random or args.seeds < 1):
         print("tfd bench learn: --ablation trains with the local trainer and tests the random "
               "policy; it takes neither --services nor --no-random, and --seeds >= 1",
@@ -343,9 +351,13 @@ def run_ablation(args: argparse.Namespace, config: Config, protocol: Protocol) -
         config_flags(args), args.steps or learn_ablation.DEFAULT_STEPS, args.seconds,
         test_flags(args), root, jobs,
     )  # fmt: skip
-    result = learn_ablation.measure(
-        config, plan, args.seeds, protocol, args.out or root / "curves.png"
-    )
+    try:
+        arms = learn_ablation.pick_arms(args.arms)
+    except ValueError as exc:
+        print(f"tfd bench learn: {exc}", file=sys.stderr)
+        return 2
+    png = args.out or root / "curves.png"
+    result = learn_ablation.measure(config, plan, args.seeds, protocol, png, arms)
     print(
         json.dumps(result.as_dict(), indent=2)
         if args.json

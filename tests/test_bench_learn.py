@@ -164,3 +164,51 @@ def test_fresh_experience_phase_reports_every_service() -> None:
     assert run.seconds >= 5.0 and run.weights_version >= 0 and run.replay_duplicates >= 0
     assert set(run.actors) == {"0"} and run.actors["0"]["env_steps"] > 0
     assert set(run.actors["0"]) == set(e2e_lag.ACTOR_FIELDS)
+
+
+def test_ablation_arms_are_picked_by_name_and_the_best_wins_on_successes() -> None:
+    from bench import learn_ablation as ab
+
+    assert ab.pick_arms(None) == ab.ARMS
+    picked = ab.pick_arms("prioritized-n3, uniform-n1")
+    assert [a.name for a in picked] == ["uniform-n1", "prioritized-n3"]  # ARMS order
+    with pytest.raises(ValueError, match="unknown nope"):
+        ab.pick_arms("uniform-n1,nope")
+    curve = TrainingCurve([], [], [])
+
+    def ran(arm: ab.Arm, seed: int, successes: int, updates: int) -> ab.ArmRun:
+        return ab.ArmRun(arm, seed, {"greedy": {"successes": successes, "episodes": 100},
+                                     "updates": updates}, curve)  # fmt: skip
+
+    a, b, c = ab.ARMS[:3]
+    runs = [ran(a, 0, 10, 50), ran(b, 0, 30, 90), ran(c, 0, 30, 60), ran(a, 1, 99, 1)]
+    assert ab.best(runs) == c  # the most successes from seed 0; fewer updates breaks the tie
+    assert ab.meets(30, 100, 10) and not ab.meets(29, 100, 10) and not ab.meets(19, 100, 1)
+
+
+def test_ablation_runs_each_arm_for_the_same_steps_and_reruns_the_baseline_and_the_best(
+    tmp_path: Path,
+) -> None:
+    tiny = ["replay.min_size_transitions=50", "learner.batch_size=4", "world.max_steps=20",
+            f"run.root_dir={tmp_path}"]  # fmt: skip
+    out = tfd(
+        "bench", "learn", "--ablation", "--arms", "uniform-n1,prioritized-n3", "--steps", "60",
+        "--episodes", "1", "--seeds", "2", "--jobs", "2", "--json",
+        *(flag for item in tiny for flag in ("--set", item)), timeout=400,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    runs = data["runs"]
+    assert [(r["arm"], r["seed"]) for r in runs[:2]] == [("uniform-n1", 0), ("prioritized-n3", 0)]
+    assert data["baseline"] == "uniform-n1" and data["best"] in ("uniform-n1", "prioritized-n3")
+    again = {r["arm"] for r in runs[2:]}
+    assert {r["seed"] for r in runs[2:]} == {1} and again == {"uniform-n1", data["best"]}
+    assert all(r["env_steps"] == 60 and r["updates"] == 5 for r in runs)  # same budget
+    assert runs[1]["sets"] == ["replay.sampler=prioritized", "learner.n_step=3"]
+    assert data["random"]["episodes"] == 1 and all(r["greedy"]["episodes"] == 1 for r in runs)
+    root = tmp_path / "bench-learn-ablation"
+    config = (root / "prioritized-n3-s0" / "config.toml").read_text()  # the child's own record
+    assert 'sampler = "prioritized"' in config and "n_step = 3" in config
+    assert (root / "uniform-n1-s1.log").exists() and cv2.imread(data["curves_png"]) is not None
+    bad = tfd("bench", "learn", "--ablation", "--arms", "nope", timeout=60)
+    assert bad.returncode == 2 and "unknown nope" in bad.stderr

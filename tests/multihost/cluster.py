@@ -1,4 +1,4 @@
-"""A tfd run across the hosts of :mod:`tests.multihost.netns`, with TLS and passwords on.
+"""A tfd run across the hosts of :mod:`bench.netns`, with TLS and passwords on.
 
 :class:`Cluster` writes the run's credentials (``tfd auth init`` naming the router host's
 address), starts ``tfd up`` on the router's host (:meth:`Cluster.up`) and ``tfd join`` on the
@@ -33,10 +33,10 @@ from typing import Any, TypeVar
 import zenoh
 
 from bench.harness import tfd_argv
+from bench.netns import Host
 from common import config as cfgmod
 from services.replay import snapshot
 from services.up import status
-from tests.multihost.netns import Host
 
 T = TypeVar("T")
 PORT = 7447

@@ -1,4 +1,4 @@
-"""Fixtures of the multi-host tests: a fresh :class:`~tests.multihost.netns.Network` per module,
+"""Fixtures of the multi-host tests: a fresh :class:`~bench.netns.Network` per module,
 always removed (its processes killed) in the finalizer; every test here is skipped, with the
 reason, where network namespaces cannot be made (not root, no ``ip``)."""
 
@@ -9,7 +9,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from tests.multihost.netns import Network, unavailable
+from bench.netns import Network, unavailable
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -23,6 +23,7 @@ from typing import Any
 
 import pytest
 
+from bench.netns import Host, Network
 from services.learner import checkpoint
 from tests.multihost.cluster import (
     ActorProcess,
@@ -39,7 +40,6 @@ from tests.multihost.cluster import (
     trained,
     wait_for,
 )
-from tests.multihost.netns import Host, Network
 
 pytestmark = pytest.mark.timeout(480)  # a module's stack starts within its first test
 

@@ -19,6 +19,7 @@ from typing import Any
 
 import pytest
 
+from bench.netns import Host, Network
 from tests.multihost.cluster import (
     Cluster,
     Expectations,
@@ -33,7 +34,6 @@ from tests.multihost.cluster import (
     wait_for,
     watch,
 )
-from tests.multihost.netns import Host, Network
 
 pytestmark = pytest.mark.timeout(480)  # a module's stack starts within its first test
 
@@ -41,8 +41,7 @@ RUN = "mh-three"
 ACTORS_PER_HOST = 2
 STARTUP_S = 300  # everything trained from cold on a shared 2-core machine
 CUT_S = 15.0
-LEASE_S = 10.0  # Zenoh's link lease: how long a cut link takes to be declared gone
-CATCH_UP_S = 5.0 + LEASE_S  # the newest weights after the link is back
+CATCH_UP_S = 5.0  # the newest weights after the link is back
 RECONNECT_S = 60.0
 CHUNK_STEPS = 16  # actor.chunk_steps of the run (cluster.SMALL)
 MAX_INFLIGHT = 1  # actor.max_inflight_chunks (default)
@@ -178,7 +177,7 @@ def test_a_cut_off_host_steps_on_and_delivers_everything_once_and_all_reconnect(
         expect.check(
             catch_up <= CATCH_UP_S,
             f"B's actors took the newest weights (v{newest}) {catch_up:.1f} s after the link "
-            f"came back: more than 5 s + the {LEASE_S:g} s lease",
+            f"came back: more than {CATCH_UP_S:g} s",
         )
         after = actors_by_id(back)
         for i in ids_b:  # stepped through the cut: more than a blocked actor could have made

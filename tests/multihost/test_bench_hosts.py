@@ -1,0 +1,41 @@
+"""``tfd bench e2e --hosts``: the run across namespace hosts against one host, in one invocation
+(tiny: one actor per host, a few steps and updates); the figures' shape, not their values."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from bench.netns import unavailable
+from tests.conftest import tfd
+
+pytestmark = pytest.mark.timeout(600)
+
+
+def test_hosts_bench_reports_both_layouts_and_their_ratios() -> None:
+    reason = unavailable()
+    if reason is not None:
+        pytest.skip(f"multihost: {reason}")
+    out = tfd(
+        "bench", "e2e", "--preset", "smoke", "--hosts", "3", "--actors-per-host", "1",
+        "--steps", "40", "--updates", "3", "--json", timeout=540,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    data = json.loads(out.stdout)
+    assert data["hosts"] == 3 and data["actors_per_host"] == 1
+    for layout in ("one_host", "hosts_run"):
+        figures = data[layout]
+        assert figures["actors"] == 2 and len(figures["actor_steps_per_s"]) == 2
+        assert all(x > 0 for x in figures["actor_steps_per_s"])
+        assert figures["learner_fed_updates_per_s"] > 0 and 0 < figures["learner_ratio"]
+        assert len(figures["weights_ms"]) == 5 and max(figures["weights_ms"]) < 30_000
+    assert data["hosts_run"]["layout"] == "3 hosts" and data["one_host"]["layout"] == "one host"
+    assert all(math.isfinite(v) and v > 0 for v in data["ratios"].values())
+    assert data["weights_bytes"] > 1_000_000  # the full-size network
+
+
+def test_hosts_bench_refuses_fewer_than_two_hosts() -> None:
+    out = tfd("bench", "e2e", "--hosts", "1", timeout=60)
+    assert out.returncode == 2 and "--hosts needs N >= 2" in out.stderr
