@@ -72,7 +72,7 @@ def test_side_by_side_report_and_targets() -> None:
     runs = {"local": trained(30), "services": trained(18, figures)}
     bench = learn_bench.LearnBench(200, None, result(5), runs, "curves.png")
     assert bench.services_vs_local() == pytest.approx(0.6)
-    assert runs["local"].meets(bench.random) and not runs["services"].meets(result(7))
+    assert runs["local"].meets(result(5)) and not runs["services"].meets(result(7))
     text = learn_bench.format_report(bench)
     assert "budget of each training run: 200 env steps, no time cap" in text
     assert "100 updates in 40.0 s (2.50 updates/s on this host)" in text
