@@ -35,6 +35,7 @@ from typing import Any
 import zenoh
 
 from bench import harness
+from bench.e2e_parts import learner_seconds, weights_applied
 from bench.netns import Host, Network
 from common import auth
 from common.bus import ReplayClient, session_config
@@ -141,8 +142,6 @@ def run_layout(
     lay: Layout, config: Config, auth_dir: Path, steps: int, updates: int, per_host: int
 ) -> tuple[LayoutFigures, int]:
     """Router, replay, then the stepping actors, the learner phase and the weights phase."""
-    from bench.e2e_bench import learner_seconds, weights_applied
-
     net = ["--set", f"network.auth_dir={auth_dir}"]
     lay.start(lay.router_host, "router", "router", *lay.flags, *net,
               "--set", f"network.listen={lay.endpoint}")  # fmt: skip

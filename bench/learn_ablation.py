@@ -28,19 +28,18 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from bench import harness
 from bench.learn_curves import TrainingCurve, plot_curves
+from bench.learn_target import meets, ratio
 from common.config import Config
 from common.run_record import RunPaths
 from services.evaluate import EvalResult
-
-if TYPE_CHECKING:
-    from bench.learn_bench import Protocol
 
 DEFAULT_STEPS = 10_000
 FOLDER = "bench-learn-ablation"
@@ -90,22 +89,10 @@ class ArmRun:
             "arm": self.arm.name, "seed": self.seed, "sets": list(self.arm.sets),
             "env_steps": f["env_steps"], "updates": f["updates"],
             "train_seconds": f["train_seconds"], "updates_per_s": f["updates_per_s"],
-            "greedy": f["greedy"], "ratio": _ratio(self.successes, random.successes),
+            "greedy": f["greedy"], "ratio": ratio(self.successes, random.successes),
             "meets_target": meets(self.successes, self.episodes, random.successes),
             "curve": self.curve.points(),
         }  # fmt: skip
-
-
-def meets(successes: int, episodes: int, random_successes: int) -> bool:
-    """Greedy successes >= 3x random's and >= 20 % of the test episodes (as ``tfd bench
-    learn``)."""
-    from bench.learn_bench import MIN_RATE, RANDOM_FACTOR
-
-    return successes >= RANDOM_FACTOR * random_successes and successes >= MIN_RATE * episodes
-
-
-def _ratio(a: float, b: float) -> float:
-    return a / b if b else (float("inf") if a else 0.0)
 
 
 def say(msg: str) -> None:
@@ -200,7 +187,7 @@ def pick_arms(names: str | None) -> tuple[Arm, ...]:
 
 
 def measure(
-    config: Config, plan: Plan, seeds: int, protocol: Protocol, png: Path,
+    config: Config, plan: Plan, seeds: int, test_random: Callable[[], EvalResult], png: Path,
     arms: tuple[Arm, ...] = ARMS,
 ) -> Ablation:  # fmt: skip
     """Every arm of ``arms`` from seed 0, the random policy meanwhile; then the first arm (the
@@ -209,7 +196,7 @@ def measure(
     with ThreadPoolExecutor(plan.jobs) as pool:
         firsts = [pool.submit(plan.run_arm, arm, 0, config) for arm in arms]
         say("testing the uniform-random policy")
-        random = protocol.test(None, config)
+        random = test_random()
         runs = [f.result() for f in firsts]
         winner = best(runs)
         again = {a.name: a for a in (arms[0], winner)}.values()
@@ -234,7 +221,7 @@ def format_report(result: Ablation) -> str:
         met = "met" if meets(run.successes, run.episodes, r.successes) else "missed"
         lines.append(
             f"{run.arm.name:28} {run.seed:4d} {run.successes:4d}/{run.episodes:<3d}"
-            f"{_ratio(run.successes, r.successes):8.2f} {met:>7} {f['updates']:8d} "
+            f"{ratio(run.successes, r.successes):8.2f} {met:>7} {f['updates']:8d} "
             f"{f['train_seconds']:7.0f} {f['updates_per_s']:9.2f}"
         )
     for name in dict.fromkeys((result.baseline, result.best)):

@@ -16,6 +16,7 @@ each >= 3x random's and >= 20 %. --no-local skips the local trainer.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -26,6 +27,7 @@ from typing import Any
 
 from bench import learn_ablation, learn_services
 from bench.learn_curves import TrainingCurve, plot_curves
+from bench.learn_target import MIN_RATE, RANDOM_FACTOR, meets, ratio
 from common import config as cfgmod
 from common.cliargs import add_config_args
 from common.config import Config
@@ -35,8 +37,6 @@ from services.evaluate import EvalResult, evaluate, load_policy
 from services.local import Trainer
 
 DEFAULT_SECONDS = 1500.0  # the budget when neither --steps nor --seconds is given
-RANDOM_FACTOR = 3.0  # greedy successes >= 3x random's ...
-MIN_RATE = 0.2  # ... and >= 20 % of the test episodes
 SERVICES_WITHIN = 1.5  # the services' greedy successes within 1.5x of the local trainer's
 
 
@@ -57,8 +57,7 @@ class TrainedRun:
 
     def meets(self, random: EvalResult) -> bool:
         """Greedy successes >= 3x random's and >= 20 % of the test episodes."""
-        g = self.greedy.successes
-        return g >= RANDOM_FACTOR * random.successes and g >= MIN_RATE * self.greedy.episodes
+        return meets(self.greedy.successes, self.greedy.episodes, random.successes)
 
     def as_dict(self, random: EvalResult | None) -> dict[str, Any]:
         """``random=None`` (not tested): no ratio and no verdict."""
@@ -94,10 +93,6 @@ class LearnBench:
             "runs": {name: r.as_dict(self.random) for name, r in self.runs.items()},
             "services_vs_local": self.services_vs_local(), "curves_png": self.curves_png,
         }  # fmt: skip
-
-
-def ratio(a: float, b: float) -> float:
-    return a / b if b else (float("inf") if a else 0.0)
 
 
 def say(msg: str) -> None:
@@ -357,7 +352,8 @@ def run_ablation(args: argparse.Namespace, config: Config, protocol: Protocol) -
         print(f"tfd bench learn: {exc}", file=sys.stderr)
         return 2
     png = args.out or root / "curves.png"
-    result = learn_ablation.measure(config, plan, args.seeds, protocol, png, arms)
+    random = functools.partial(protocol.test, None, config)
+    result = learn_ablation.measure(config, plan, args.seeds, random, png, arms)
     print(
         json.dumps(result.as_dict(), indent=2)
         if args.json

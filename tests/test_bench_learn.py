@@ -14,6 +14,7 @@ import pytest
 
 from bench import e2e_lag, learn_bench
 from bench.learn_curves import TrainingCurve, plot_curves
+from bench.learn_target import meets
 from services.evaluate import EvalResult
 from tests.conftest import tfd
 
@@ -183,7 +184,7 @@ def test_ablation_arms_are_picked_by_name_and_the_best_wins_on_successes() -> No
     a, b, c = ab.ARMS[:3]
     runs = [ran(a, 0, 10, 50), ran(b, 0, 30, 90), ran(c, 0, 30, 60), ran(a, 1, 99, 1)]
     assert ab.best(runs) == c  # the most successes from seed 0; fewer updates breaks the tie
-    assert ab.meets(30, 100, 10) and not ab.meets(29, 100, 10) and not ab.meets(19, 100, 1)
+    assert meets(30, 100, 10) and not meets(29, 100, 10) and not meets(19, 100, 1)
 
 
 def test_ablation_runs_each_arm_for_the_same_steps_and_reruns_the_baseline_and_the_best(

@@ -29,7 +29,7 @@ def test_hosts_bench_reports_both_layouts_and_their_ratios() -> None:
         figures = data[layout]
         assert figures["actors"] == 2 and len(figures["actor_steps_per_s"]) == 2
         assert all(x > 0 for x in figures["actor_steps_per_s"])
-        assert figures["learner_fed_updates_per_s"] > 0 and 0 < figures["learner_ratio"]
+        assert figures["learner_fed_updates_per_s"] > 0 and figures["learner_ratio"] > 0
         assert len(figures["weights_ms"]) == 5 and max(figures["weights_ms"]) < 30_000
     assert data["hosts_run"]["layout"] == "3 hosts" and data["one_host"]["layout"] == "one host"
     assert all(math.isfinite(v) and v > 0 for v in data["ratios"].values())

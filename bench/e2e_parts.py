@@ -1,0 +1,73 @@
+"""What ``tfd bench e2e`` measures in each of its layouts (one host, several hosts): the learner's
+updates on batches sampled from a real replay against resident tensors, and a weights
+publication until every actor reports it applied."""
+
+from __future__ import annotations
+
+import time
+
+import zenoh
+
+from bench import harness
+from bench.learner_bench import resident_batch
+from common.bus import Prefetcher, ReplayClient
+from common.config import Config
+from common.model import build_network, weights_to_bytes
+from common.wire import ActorStatus, Keys, Weights, encode
+from services.learner.update import Learner
+
+
+def learner_seconds(
+    client: ReplayClient, config: Config, updates: int, filler: ReplayClient | None = None
+) -> tuple[float, float]:
+    """Seconds of ``updates`` updates on prefetched replay batches and on resident tensors,
+    alternating one by one; the replay is first given real frames (through ``filler``, else
+    ``client``)."""
+    blobs = harness.compress_pairs(harness.render_frames(config, 2000), config.replay.codec)
+    for chunk in harness.chunks(blobs, 100, actor=99):
+        (filler or client).insert(chunk)
+    lc = config.learner
+    learner = Learner(lc)
+    prefetch = Prefetcher(
+        client.sample, lc.batch_size, lc.gamma, config.world.image_px, config.replay.codec,
+        lc.prefetch_depth, lc.batches_per_request,
+    )  # fmt: skip
+    resident = resident_batch(lc.batch_size)
+    fed_s = bare_s = 0.0
+    try:
+        learner.update(prefetch.next(timeout_s=60))
+        for _ in range(updates):
+            t0 = time.perf_counter()
+            learner.update(prefetch.next(timeout_s=60))
+            t1 = time.perf_counter()
+            learner.update(resident)
+            fed_s += t1 - t0
+            bare_s += time.perf_counter() - t1
+    finally:
+        prefetch.close()
+    return fed_s, bare_s
+
+
+def weights_applied(
+    s: zenoh.Session, keys: Keys, config: Config, actors: list[int], trials: int = 5
+) -> tuple[list[float], int]:
+    """Publish a full-size network on ``weights`` ``trials`` times; the ms from each put until
+    every actor of ``actors`` reports it applied (its status, polled), and the payload's size."""
+    for k in actors:
+        harness.wait_alive(s, keys.alive("actor", k))
+    pub = s.declare_publisher(keys.weights, congestion_control=zenoh.CongestionControl.BLOCK)
+    tensors = weights_to_bytes(build_network(config.learner.variant))
+    out = []
+    for version in range(1, trials + 1):
+        payload = encode(Weights(1000 + version, 0, config.learner.variant, tensors))
+        start = time.perf_counter()
+        pub.put(payload)
+        pending = set(actors)
+        while pending and time.perf_counter() - start < 30:
+            for k in list(pending):
+                st = harness.query_status(s, keys.status("actor", k), ActorStatus)
+                if st is not None and st.weights_version >= 1000 + version:
+                    pending.discard(k)
+        out.append(1000 * (time.perf_counter() - start))
+        time.sleep(0.5)
+    return out, len(payload)
