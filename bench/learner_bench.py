@@ -24,7 +24,7 @@ from common.config import Config
 from common.model import VARIANTS
 from common.transition import RobotStep
 from services.actor.env import MultiRobotEnv
-from services.learner.update import Learner
+from services.learner.update import Learner, synthetic_batch
 from services.replay.storage import FrameStore
 
 FILL_TRANSITIONS = 2000
@@ -36,20 +36,7 @@ SETTINGS: tuple[tuple[str, bool, Literal["fp32", "bf16"]], ...] = (  # name, lay
 
 
 def resident_batch(batch: int, px: int = 64, frame_stack: int = 4, seed: int = 0) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-
-    def frames() -> torch.Tensor:
-        return torch.randint(0, 256, (batch, frame_stack, px, px), dtype=torch.uint8, generator=g)
-
-    return Batch(
-        frames(), frames(), frames(), frames(),
-        actions=torch.randint(0, 3, (batch,), generator=g),
-        rewards=torch.randn(batch, generator=g),
-        discounts=torch.full((batch,), 0.99),
-        ids=torch.arange(batch),
-        weights=torch.ones(batch),
-        versions=np.full(batch, -1, np.int32),
-    )  # fmt: skip
+    return synthetic_batch(batch, px, frame_stack, seed)
 
 
 def fill_store(config: Config, transitions: int, seed: int = 0) -> FrameStore:

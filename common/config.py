@@ -307,9 +307,10 @@ class LearnerConfig(Section):
     max_grad_norm: float = knob(0.0, "Clip the gradient norm to this; 0 turns clipping off.")
     device: str = knob("cpu", "Torch device of the learner: 'cpu' or 'cuda'.")
     channels_last: bool = knob(True, "On CPU, keep weights and inputs in channels_last layout.")
-    precision: Literal["fp32", "bf16"] = knob(
-        "fp32", "'bf16': bfloat16 autocast of the forward passes (fp32 weights and loss)."
-    )
+    precision: Literal["auto", "fp32", "bf16"] = knob(
+        "auto", "'bf16': bfloat16 autocast of the forward passes (fp32 weights and loss); "
+        "'auto': time a few updates of each on the device at start and keep the faster.",
+    )  # fmt: skip
     seed: int = knob(0, "Seed of the network initialisation and of sampling.")
     checkpoint_interval_s: float = knob(300.0, "Seconds between checkpoints (and one at the end).")
     publish_every_updates: int = knob(100, "Updates between weight publications to the actors.")
@@ -377,6 +378,10 @@ class ActorConfig(Section):
     )
     retry_s: float = knob(1.0, "Wait before resending after the replay did not answer.")
     torch_threads: int = knob(1, "Torch threads of the actor's policy (one core per actor).")
+    device: str = knob("cpu", "Torch device of the actor's policy forward: 'cpu' or 'cuda[:N]'.")
+    precision: Literal["auto", "fp32", "bf16"] = knob(
+        "auto", "The policy forward's precision; 'auto': time each at start, keep the faster."
+    )
     drain_s: float = knob(
         5.0, "On stop, how long the actor still tries to deliver its buffered chunks."
     )
@@ -392,6 +397,7 @@ class ActorConfig(Section):
         self._require(self.outage_buffer_s > 0, "outage_buffer_s", "> 0")
         self._require(self.retry_s > 0, "retry_s", "> 0")
         self._require(self.torch_threads >= 1, "torch_threads", ">= 1")
+        self._require(self.device.split(":")[0] in ("cpu", "cuda"), "device", "'cpu' or 'cuda[:N]'")
         self._require(self.drain_s >= 0, "drain_s", ">= 0")
         self._require(self.image_period_s >= 0, "image_period_s", ">= 0")
 

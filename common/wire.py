@@ -34,7 +34,7 @@ import numpy.typing as npt
 from common.config import MAX_ROBOTS
 from common.framestack import FRAME_STACK
 
-SCHEMA_VERSION = 5  # 2: poses carry movers and targets; frames for the viewer
+SCHEMA_VERSION = 6  # 2: poses carry movers and targets; frames for the viewer
 # 3: typed status messages per service (ReplayStatus, ...) instead of Stats
 # 4: chunks carry their acting weights version and a final flag; the Throttled reply
 #    also: samples carry each row's acting weights version; the learner status, its lag
@@ -43,6 +43,7 @@ SCHEMA_VERSION = 5  # 2: poses carry movers and targets; frames for the viewer
 #    incarnation, seq), no clocks); the refusals "stale" and "incarnation"
 # 5: every status counts the peer messages it refused per key (``rejected``); the learner's,
 #    its skipped updates and bad samples; the refusal "range"
+# 6: the learner's and each actor's status say the precision they run and how it was chosen
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_FRAME_BYTES = 64 * 1024
 MAX_SAMPLE_ROWS = 4096
@@ -265,6 +266,7 @@ class LearnerStatus:
     rejected: dict[str, int] = field(default_factory=dict)  # refused payloads by key
     host: str = ""  # the host name of the service's machine
     address: str = ""  # the address it reaches the router from
+    precision: str = ""  # of its forward passes, and how it was chosen
 
 
 @dataclass(frozen=True)
@@ -296,6 +298,7 @@ class ActorStatus:
     last_delivered_s: float = math.nan  # seconds since its last acknowledged chunk
     host: str = ""  # the host name of the service's machine
     address: str = ""  # the address it reaches the router from
+    precision: str = ""  # of its forward passes, and how it was chosen
 
 
 @dataclass(frozen=True)
@@ -695,7 +698,7 @@ def _learner_status(r: _Reader) -> LearnerStatus:
         loss=r.number("loss"), mean_q=r.number("mean_q"),
         skipped_updates=r.integer("skipped_updates"), bad_samples=r.integer("bad_samples"),
         rejected=r.keyed_counts("rejected"), host=r.text("host"), address=r.text("address"),
-        lag_versions_mean=r.number("lag_versions_mean"),
+        precision=r.text("precision"), lag_versions_mean=r.number("lag_versions_mean"),
         lag_versions_p95=r.number("lag_versions_p95"),
         lag_s_mean=r.number("lag_s_mean"), lag_s_p95=r.number("lag_s_p95"),
     )  # fmt: skip
@@ -723,7 +726,7 @@ def _actor_status(r: _Reader) -> ActorStatus:
         stale=r.integer("stale"), policy_ms_per_step=r.number("policy_ms_per_step"),
         env_ms_per_step=r.number("env_ms_per_step"),
         rejected=r.keyed_counts("rejected"), last_delivered_s=r.number("last_delivered_s"),
-        host=r.text("host"), address=r.text("address"),
+        host=r.text("host"), address=r.text("address"), precision=r.text("precision"),
     )  # fmt: skip
 
 

@@ -88,7 +88,7 @@ class Trainer:
         self.learner = Learner(config.learner, seed=config.learner.seed)
         self.rng = np.random.default_rng(config.learner.seed)
         self.counters = self._resume()
-        policy = Policy(self.learner.online, self.rng, config.learner.precision)
+        policy = Policy(self.learner.online, self.rng, self.learner.cfg.precision)
         self.rollout = Rollout(
             self.env, policy, [StoreSink(self.store, self.sampler)], config.replay.codec,
             seed_of=lambda k: config.world.seed + k, first_episode=self.counters.episodes,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from dataclasses import replace
 from typing import Any
 
 import msgpack
@@ -103,7 +104,8 @@ def test_status_messages_round_trip_and_every_field_is_checked() -> None:
         40, 40, 32, 10.5, 8.0, 4096, 44, 1, 0.5, 0.0, 100, {"shape": 2}, 1.0, 2.0, 0.5, 1.5
     )
     learner = LearnerStatus(12, 2, 3.5, 4, 0.25, 1.5, 1.5, 4.0, 0.75, 2.5)  # lag: versions, s
-    actor = actor_status(3, 100, 2, -1, 50.0)  # no weights applied yet
+    learner = replace(learner, precision="bf16 (auto: fp32 9.00 ms, bf16 5.00 ms)")
+    actor = replace(actor_status(3, 100, 2, -1, 50.0), precision="fp32 (as configured)")
     viewer = ViewerStatus(drawn=10, dropped=1, rejected={"telemetry/poses": 2})
     for msg in (replay, learner, actor, viewer):
         assert decode(encode(msg), type(msg)) == msg and decode_status(encode(msg)) == msg

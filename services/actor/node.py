@@ -37,6 +37,7 @@ from common.bus import ReplayClient, session_config
 from common.config import Config
 from common.exploration import epsilon
 from common.model import build_network, load_weights
+from common.precision import Choice, torch_device
 from common.run_record import RunPaths, new_incarnation
 from common.service import ServiceNode
 from common.wire import (
@@ -54,7 +55,7 @@ from common.wire import (
 from services.actor.chunker import ChunkBuilder, ChunkSink
 from services.actor.env import MultiRobotEnv
 from services.actor.outbox import Outbox, OutboxCounters
-from services.actor.rollout import Policy, Rollout
+from services.actor.rollout import Policy, Rollout, choose_policy_precision
 from services.actor.spool import Spool, recover
 from services.actor.telemetry import TelemetrySink
 
@@ -121,7 +122,14 @@ class ActorNode(ServiceNode):
         super().__init__(config, "actor", actor_id)
         self.env = MultiRobotEnv(config.world, config.reward)
         torch.set_num_threads(config.actor.torch_threads)
-        self.net = build_network(config.learner.variant, "cpu").eval()
+        device = torch_device(config.actor.device, "actor.device")
+        self.net = build_network(config.learner.variant, device).eval()
+        if config.actor.precision == "auto":
+            self.precision = choose_policy_precision(self.net, config.world.num_robots)
+        else:
+            self.precision = Choice(config.actor.precision)
+        log.info("actor %d policy on %s, precision %s", actor_id, device,
+                 self.precision.describe())  # fmt: skip
         self.incarnation = new_incarnation()  # names this process's chunks, and sends them
         self.chunks = ChunkBuilder(
             actor_id, config.world.num_robots, config.actor.chunk_steps, self.incarnation
@@ -139,7 +147,8 @@ class ActorNode(ServiceNode):
         rng = np.random.default_rng(config.world.seed + 7919 * actor_id)
         sinks = [ChunkSink(self.chunks, self._enqueue)]
         self.rollout = Rollout(
-            self.env, Policy(self.net, rng), sinks, config.replay.codec, actor=actor_id,
+            self.env, Policy(self.net, rng, self.precision.precision), sinks, config.replay.codec,
+            actor=actor_id,
             global_step=lambda: self.global_step,
         )  # fmt: skip
         self._started = time.monotonic()
@@ -250,6 +259,7 @@ class ActorNode(ServiceNode):
             dropped=o.dropped, duplicates=o.duplicates, refused=o.refused, stale=o.stale,
             policy_ms_per_step=1e3 * r.policy_s / max(r.env_steps, 1),
             env_ms_per_step=1e3 * r.env_s / max(r.env_steps, 1), rejected=self.rejected.counts(),
+            precision=self.precision.describe(),
             last_delivered_s=(self.outbox.clock() if self.outbox is not None else math.nan)
             - o.last_ack_at,
         )  # fmt: skip

@@ -31,8 +31,9 @@ import torch
 
 from common.codec import Codec, compress
 from common.exploration import epsilon_greedy
-from common.framestack import RobotStacks
+from common.framestack import FRAME_STACK, RobotStacks
 from common.model import NUM_ACTIONS, QNetwork
+from common.precision import Choice, candidates_on, choose, time_calls
 from common.transition import RobotStep
 from common.wire import EpisodeEnd
 from services.actor.env import MultiRobotEnv, Obs
@@ -79,6 +80,27 @@ class Policy:
         else:
             q = self.q_values(top, fpv)
         return epsilon_greedy(q, eps, self.rng)
+
+
+TIMING_S = 0.1  # each candidate precision, each round, at start (actor.precision = "auto")
+
+
+def choose_policy_precision(net: QNetwork, batch: int) -> Choice:
+    """``actor.precision = "auto"``: time the forward of ``batch`` stacks (one per robot) in
+    each candidate precision on the network's device and keep the faster."""
+    device = next(net.parameters()).device
+    frames = np.zeros((batch, FRAME_STACK, 64, 64), dtype=np.uint8)
+    rng = np.random.default_rng(0)
+
+    def timer(precision: str) -> float:
+        policy = Policy(net, rng, precision)
+        return time_calls(
+            lambda: policy.q_values(frames, frames), 3, TIMING_S, device.type == "cuda"
+        )
+
+    layout = str(net.input_format)
+    key = ("policy", net.variant, layout, batch, str(device), torch.get_num_threads())
+    return choose(key, timer, candidates_on(device))
 
 
 @dataclass(frozen=True)

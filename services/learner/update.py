@@ -19,6 +19,8 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import math
 from dataclasses import dataclass
 
@@ -29,6 +31,7 @@ import torch
 from common.batch import Batch
 from common.config import LearnerConfig
 from common.model import QNetwork, build_network
+from common.precision import Choice, candidates_on, choose, time_calls, torch_device
 from services.learner.losses import double_dqn_target, dqn_target, q_taken, td_loss
 
 
@@ -56,12 +59,59 @@ def stop_message(exc: BadUpdatesError, checkpoint: object, exists: bool) -> str:
     return f"{exc}; stopping without a checkpoint (none was written yet, {checkpoint})"
 
 
+log = logging.getLogger("tfd.learner")
+TIMING_S = 0.25  # each candidate precision, each round, at start (learner.precision = "auto")
+
+
+def synthetic_batch(batch: int, px: int = 64, frame_stack: int = 4, seed: int = 0) -> Batch:
+    """A mini-batch of random frames and rewards: for timing, never for training."""
+    g = torch.Generator().manual_seed(seed)
+
+    def frames() -> torch.Tensor:
+        return torch.randint(0, 256, (batch, frame_stack, px, px), dtype=torch.uint8, generator=g)
+
+    return Batch(
+        frames(), frames(), frames(), frames(),
+        actions=torch.randint(0, 3, (batch,), generator=g),
+        rewards=torch.randn(batch, generator=g),
+        discounts=torch.full((batch,), 0.99),
+        ids=torch.arange(batch),
+        weights=torch.ones(batch),
+        versions=np.full(batch, -1, np.int32),
+    )  # fmt: skip
+
+
+def choose_precision(cfg: LearnerConfig, device: torch.device) -> Choice:
+    """``learner.precision = "auto"``: time updates of each candidate precision on ``device``
+    (throwaway networks, a random batch of ``batch_size``) and keep the faster."""
+    trials: dict[str, Learner] = {}
+    batch = synthetic_batch(cfg.batch_size).to(device)
+
+    def timer(precision: str) -> float:
+        if precision not in trials:
+            trials[precision] = Learner(dataclasses.replace(cfg, precision=precision))  # type: ignore[arg-type]
+        trial = trials[precision]
+        return time_calls(lambda: trial.update(batch), 2, TIMING_S, device.type == "cuda")
+
+    key = ("learner", cfg.variant, cfg.batch_size, str(device), cfg.channels_last,
+           torch.get_num_threads())  # fmt: skip
+    return choose(key, timer, candidates_on(device))
+
+
 class Learner:
-    """Networks, optimiser and counters of one learner."""
+    """Networks, optimiser and counters of one learner. With ``precision = "auto"`` the
+    precision is chosen by :func:`choose_precision` (:attr:`precision` says which, and what
+    each measured)."""
 
     def __init__(self, cfg: LearnerConfig, seed: int = 0) -> None:
+        self.device = torch_device(cfg.device, "learner.device")
+        if cfg.precision == "auto":
+            self.precision = choose_precision(cfg, self.device)
+            log.info("learner precision %s", self.precision.describe())
+            cfg = dataclasses.replace(cfg, precision=self.precision.precision)  # type: ignore[arg-type]
+        else:
+            self.precision = Choice(cfg.precision)
         self.cfg = cfg
-        self.device = torch.device(cfg.device)
         torch.manual_seed(seed)
         self.online = build_network(
             cfg.variant, self.device, cfg.channels_last and self.device.type == "cpu"

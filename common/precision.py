@@ -1,0 +1,103 @@
+"""Devices and precisions, chosen where the code runs.
+
+``precision = "auto"`` (``learner.precision``, ``actor.precision``) times each candidate of
+:data:`CANDIDATES` on the actual device at start and keeps the fastest: bf16 autocast is ~1.7x
+faster than fp32 for the learner's update on a CPU with AMX, but about half as fast on one with
+AVX-512 only, so no fixed choice is right for every machine. :func:`choose` runs a timer over
+the candidates in alternation (two rounds, the better round of each counts, so a noisy moment
+on a shared machine does not decide) and remembers its choice for the process, by what was
+timed (:func:`choose` with the same ``key`` again returns the same choice without timing).
+
+:func:`torch_device` turns ``"cpu"``/``"cuda[:N]"`` into a device, or a
+:class:`~common.config.ConfigError` naming the key when CUDA is asked for and torch sees none.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Hashable
+from dataclasses import dataclass, field
+
+import torch
+
+from common.config import ConfigError
+
+CANDIDATES = ("fp32", "bf16")
+ROUNDS = 2
+
+
+@dataclass(frozen=True)
+class Choice:
+    """The precision kept and what each candidate measured (ms per call, the better round)."""
+
+    precision: str
+    ms: dict[str, float] = field(default_factory=dict)  # empty: not timed (a fixed setting)
+
+    def describe(self) -> str:
+        if not self.ms:
+            return f"{self.precision} (as configured)"
+        each = ", ".join(f"{p} {ms:.2f} ms" for p, ms in self.ms.items())
+        return f"{self.precision} (auto: {each})"
+
+
+_chosen: dict[Hashable, Choice] = {}
+
+
+def choose(
+    key: Hashable, timer: Callable[[str], float], candidates: tuple[str, ...] = CANDIDATES
+) -> Choice:
+    """The fastest of ``candidates`` by ``timer(precision)`` (seconds per call, warmed up by
+    the timer itself); remembered under ``key`` for this process."""
+    if key in _chosen:
+        return _chosen[key]
+    best: dict[str, float] = {}
+    for _ in range(ROUNDS):
+        for p in candidates:
+            best[p] = min(best.get(p, float("inf")), timer(p))
+    choice = Choice(min(best, key=lambda p: best[p]), {p: 1e3 * s for p, s in best.items()})
+    _chosen[key] = choice
+    return choice
+
+
+def candidates_on(device: torch.device) -> tuple[str, ...]:
+    """What may run on ``device``: bf16 only where the GPU supports it."""
+    if device.type == "cuda" and not torch.cuda.is_bf16_supported():
+        return ("fp32",)
+    return CANDIDATES
+
+
+def time_calls(call: Callable[[], object], warmup: int, seconds: float, sync: bool) -> float:
+    """Seconds per ``call()`` after ``warmup`` calls, over at least ``seconds`` (and 2 calls)."""
+    for _ in range(warmup):
+        call()
+    if sync:
+        torch.cuda.synchronize()
+    n, start = 0, time.perf_counter()
+    while n < 2 or time.perf_counter() - start < seconds:
+        call()
+        n += 1
+    if sync:
+        torch.cuda.synchronize()
+    return (time.perf_counter() - start) / n
+
+
+def torch_device(name: str, key: str) -> torch.device:
+    """``name`` as a torch device.
+
+    Raises:
+        ConfigError: ``cuda`` asked for, and torch sees no CUDA device (say which torch build).
+    """
+    device = torch.device(name)
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            build = torch.version.cuda or "none: a CPU-only build"
+            raise ConfigError(
+                f"{key} = {name!r}, but torch {torch.__version__} sees no CUDA device (its CUDA "
+                f"version: {build}); set {key} = 'cpu', or install a CUDA build of torch",
+                key,
+            )
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ConfigError(
+                f"{key} = {name!r}, but only {torch.cuda.device_count()} CUDA devices exist", key
+            )
+    return device

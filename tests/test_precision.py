@@ -1,0 +1,68 @@
+"""Precision chosen by measurement, and devices named in the config: the choice follows the
+timer, is remembered per process, and the learner and the actor report what they run."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from common import config as cfgmod
+from common import precision
+from common.config import ConfigError
+from common.model import build_network
+from services.actor.rollout import choose_policy_precision
+from services.learner.update import Learner, synthetic_batch
+from tests.conftest import tfd
+
+
+def test_the_faster_candidate_wins_and_the_choice_is_kept_for_the_process() -> None:
+    timed: list[str] = []
+
+    def timer(p: str) -> float:
+        timed.append(p)
+        return {"fp32": 0.004, "bf16": 0.002}[p] + (0.01 if len(timed) == 1 else 0.0)
+
+    key = ("test", object())
+    choice = precision.choose(key, timer)
+    assert choice.precision == "bf16"
+    assert timed == ["fp32", "bf16", "fp32", "bf16"]  # two rounds, alternating
+    assert choice.ms == pytest.approx({"fp32": 4.0, "bf16": 2.0})  # the better round counts
+    assert precision.choose(key, lambda p: 1.0) is choice and len(timed) == 4  # not timed again
+    slow_bf16 = precision.choose(("test", 2), lambda p: {"fp32": 1.0, "bf16": 2.0}[p])
+    assert slow_bf16.precision == "fp32"  # e.g. a CPU without AMX
+    assert slow_bf16.describe() == "fp32 (auto: fp32 1000.00 ms, bf16 2000.00 ms)"
+    assert precision.Choice("bf16").describe() == "bf16 (as configured)"
+
+
+def test_learner_auto_times_both_on_the_device_and_trains_in_the_chosen_one() -> None:
+    cfg = dataclasses.replace(cfgmod.load("smoke").learner, batch_size=4)
+    assert cfg.precision == "auto"  # the smoke preset's, and the default
+    learner = Learner(cfg)
+    chosen = learner.precision
+    assert chosen.precision in precision.CANDIDATES and set(chosen.ms) == {"fp32", "bf16"}
+    assert all(ms > 0 for ms in chosen.ms.values())
+    assert learner.cfg.precision == chosen.precision  # what _autocast reads
+    assert learner.update(synthetic_batch(4)).applied
+    fixed = Learner(dataclasses.replace(cfg, precision="fp32"))
+    assert fixed.precision == precision.Choice("fp32") and fixed.precision.ms == {}
+
+
+def test_policy_auto_times_the_forward_at_the_actors_batch() -> None:
+    net = build_network("tfdueling").eval()
+    choice = choose_policy_precision(net, 2)
+    assert choice.precision in precision.CANDIDATES and set(choice.ms) == {"fp32", "bf16"}
+
+
+def test_cuda_without_a_gpu_is_a_config_error_naming_the_key() -> None:
+    if torch.cuda.is_available():
+        assert precision.torch_device("cuda", "actor.device").type == "cuda"
+        return
+    with pytest.raises(ConfigError, match=r"actor.device = 'cuda', but torch .* no CUDA device"):
+        precision.torch_device("cuda", "actor.device")
+    assert precision.torch_device("cpu", "actor.device").type == "cpu"
+    out = tfd("actor", "--preset", "smoke", "--set", "actor.device=cuda", timeout=120)
+    assert out.returncode == 2 and "actor.device = 'cuda'" in out.stderr, out.stderr
+    bad = tfd("config", "show", "--set", "actor.device=tpu", timeout=60)
+    assert bad.returncode == 2 and "actor.device" in bad.stderr
