@@ -56,6 +56,9 @@ class E2EBench:
     # the actor's forward alone, one thread, per robot: setting -> {batch: ms per sample}
     policy_ms_per_sample: dict[str, dict[str, float]]
     lag: dict[str, e2e_lag.LagRun] = field(default_factory=dict)  # "1" / "2" actors; {}: skipped
+    # one actor with K simulators: "K/overlap" -> robot steps/s over the bare simulator's
+    envs_ratio: dict[str, float] = field(default_factory=dict)
+    envs_robot_steps_per_s: dict[str, float] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -139,9 +142,25 @@ def say(msg: str) -> None:
     print(f"bench e2e: {msg}", file=sys.stderr, flush=True)
 
 
+def envs_figures(
+    config_args: list[str], root: str, port: int, steps: int, envs: tuple[int, ...]
+) -> dict[str, float]:
+    """One actor's robot steps/s with K simulators, overlap off and on (``"K/off"``,
+    ``"K/on"``; K = 1 only off), ``steps`` env steps per simulator, through the replay."""
+    out: dict[str, float] = {}
+    for k in envs:
+        for overlap in ("off", "on") if k > 1 else ("off",):
+            say(f"1 actor, {k} simulator(s), overlap {overlap}: {steps} steps each")
+            extra = ["--set", f"actor.envs={k}", "--set", f"actor.overlap={overlap}"]
+            counters = actors_rates([*config_args, *extra], root, port, 1, steps * k)[0]
+            out[f"{k}/{overlap}"] = counters["env_steps"] / counters["stepping_s"]
+    return out
+
+
 def measure(
-    config: Config, config_args: list[str], steps: int, updates: int, lag_seconds: float = 0.0
-) -> E2EBench:
+    config: Config, config_args: list[str], steps: int, updates: int, lag_seconds: float = 0.0,
+    envs: tuple[int, ...] = (),
+) -> E2EBench:  # fmt: skip
     root = tempfile.mkdtemp(prefix="tfd-bench-e2e-")
     port = harness.free_port()
     say(f"bare simulator loop, {steps} steps")
@@ -150,6 +169,7 @@ def measure(
         *config_args, "--set", f"run.name={RUN}", "--set", f"run.root_dir={root}",
         "--set", f"network.listen={harness.loopback(port)}", "--set", "network.mode=peer",
         "--set", "replay.samples_per_insert=-1", "--set", "replay.min_size_transitions=1000",
+        "--set", f"actor.envs={max(envs, default=1)}",
     ]  # fmt: skip
     replay = subprocess.Popen(
         harness.tfd_argv("replay", *replay_args),
@@ -161,6 +181,7 @@ def measure(
             keys = Keys(RUN)
             harness.wait_alive(s, keys.alive("replay"))
             rates, step_ms = _actor_figures(config_args, root, port, steps)
+            by_envs = envs_figures(config_args, root, port, steps, envs) if envs else {}
             say("the policy forward alone, per robot, by batch size and precision")
             forward = policy_ms_per_sample(config.learner.variant)
             say("learner: batches from the replay vs resident tensors")
@@ -174,6 +195,8 @@ def measure(
         bare, rates, {k: min(v) / bare for k, v in rates.items()}, step_ms,
         step_ms["env"] / (step_ms["env"] + step_ms["policy"]),
         updates / fed_s, updates / bare_s, bare_s / fed_s, weights_ms, size, forward, lag,
+        {k: v / bare for k, v in by_envs.items()},
+        {k: v * config.world.num_robots for k, v in by_envs.items()},
     )  # fmt: skip
 
 
@@ -246,6 +269,13 @@ def format_report(r: E2EBench) -> str:
         f"weights ({r.weights_bytes / 1e6:.1f} MB) publish -> applied by both actors: {ms} ms "
         "(target <= 100)"
     )
+    for key, ratio in r.envs_ratio.items():
+        k, overlap = key.split("/")
+        lines.append(
+            f"1 actor, {k} simulator(s), overlap {overlap}: {r.envs_robot_steps_per_s[key]:.1f} "
+            f"robot steps/s, {ratio:.3f} of the bare simulator (targets >= 0.80 batched, >= 0.95 "
+            "with overlap on a second core)"
+        )
     lines += e2e_lag.format_lines(r.lag)
     return "\n".join(lines)
 
@@ -257,6 +287,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--lag-seconds", type=float, default=60.0, metavar="S",
         help="wall time of each fresh-experience configuration (1 and 2 actors under the rate "
         "limiter); 0 skips that phase (default 60)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--envs", default="1,2,4,8", metavar="K,...",
+        help="simulators per actor to measure one actor with, overlap off and on (default "
+        "1,2,4,8; '' skips that phase)",
     )  # fmt: skip
     parser.add_argument(
         "--hosts", type=int, metavar="N",
@@ -274,7 +309,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.hosts is not None:
         return run_hosts(args)
-    result = measure(resolve(args), config_flags(args), args.steps, args.updates, args.lag_seconds)
+    try:
+        envs = tuple(int(k) for k in args.envs.split(",") if k.strip())
+    except ValueError:
+        envs = (0,)
+    if any(not 1 <= k <= 64 for k in envs):
+        print(f"tfd bench e2e: --envs {args.envs!r}: whole numbers 1-64", file=sys.stderr)
+        return 2
+    result = measure(
+        resolve(args), config_flags(args), args.steps, args.updates, args.lag_seconds, envs
+    )
     print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
     return 0
 

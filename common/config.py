@@ -378,6 +378,13 @@ class ActorConfig(Section):
     )
     retry_s: float = knob(1.0, "Wait before resending after the replay did not answer.")
     torch_threads: int = knob(1, "Torch threads of the actor's policy (one core per actor).")
+    envs: int = knob(
+        1, "Simulators one actor steps, its policy acting for all their robots in one forward."
+    )
+    overlap: Literal["auto", "on", "off"] = knob(
+        "auto", "Step half the simulators while the policy runs for the other half ('auto': "
+        "where there are 2+ simulators and 2+ cores).",
+    )  # fmt: skip
     device: str = knob("cpu", "Torch device of the actor's policy forward: 'cpu' or 'cuda[:N]'.")
     precision: Literal["auto", "fp32", "bf16"] = knob(
         "auto", "The policy forward's precision; 'auto': time each at start, keep the faster."
@@ -397,6 +404,7 @@ class ActorConfig(Section):
         self._require(self.outage_buffer_s > 0, "outage_buffer_s", "> 0")
         self._require(self.retry_s > 0, "retry_s", "> 0")
         self._require(self.torch_threads >= 1, "torch_threads", ">= 1")
+        self._require(1 <= self.envs <= 64, "envs", "between 1 and 64")
         self._require(self.device.split(":")[0] in ("cpu", "cuda"), "device", "'cpu' or 'cuda[:N]'")
         self._require(self.drain_s >= 0, "drain_s", ">= 0")
         self._require(self.image_period_s >= 0, "image_period_s", ">= 0")

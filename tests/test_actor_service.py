@@ -316,3 +316,43 @@ def test_a_second_actor_under_a_live_id_exits_2_at_start_or_once_the_replay_refu
             first.kill()
         service.stop()
         print(first_log.read_text(errors="replace"), service.log.read_text(errors="replace"))
+
+
+def test_an_actor_with_two_simulators_streams_each_robot_of_each_and_the_replay_checks_the_range(
+    tmp_path: Path,
+) -> None:
+    """actor.envs = 2 (smoke: 1 robot each), overlap on: robots 0 and 1 are two streams, every
+    chunk is stored once; a replay whose run has one simulator per actor refuses robot 1."""
+    port = free_port()
+    service = Service(tmp_path, port)
+    service.start("--set", "actor.envs=2")
+    two = ("--set", "actor.envs=2", "--set", "actor.overlap=on")
+    try:
+        done = subprocess.run(
+            actor_args(port, tmp_path, 80, *two), capture_output=True, timeout=180, check=False
+        )
+        assert done.returncode == 0, done.stderr.decode()
+        assert b"steps 2 simulators (2 robots), overlap on" in done.stderr
+        counters = json.loads(done.stdout.decode().strip().splitlines()[-1])
+        assert counters["env_steps"] >= 80 and counters["policy_s"] > 0
+        assert (counters["duplicates"], counters["refused"], counters["dropped"]) == (0, 0, 0)
+        with zenoh.open(
+            session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
+        ) as s:
+            wait_alive(s)
+            status = ReplayClient(s, Keys(RUN)).status()
+        assert status.inserted == status.size == counters["transitions_sent"] > 0
+        assert status.rejections == {}
+        assert service.stop() == 0
+        state = snapshot.read(tmp_path / RUN / "replay.snap").store.state()
+        keys = [key for key in state.streams if isinstance(key, tuple)]
+        assert {key[2] for key in keys} == {0, 1}  # (actor, incarnation, robot): one per simulator
+        service.start()  # the run's actors have one simulator each
+        refused = subprocess.run(
+            actor_args(port, tmp_path, 40, *two), capture_output=True, timeout=180, check=False
+        )
+        assert b"robot 1 of a run of 1 robots x 1 simulators per actor" in refused.stderr
+    finally:
+        if service.proc is not None and service.proc.poll() is None:
+            service.stop()
+        print(service.log.read_text(errors="replace"))

@@ -19,6 +19,7 @@ complete chunk to ``send``.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -97,16 +98,22 @@ class ChunkBuilder:
 class ChunkSink:
     """A rollout sink: every robot's steps into ``builder``, each complete chunk to ``send``."""
 
-    def __init__(self, builder: ChunkBuilder, send: Callable[[Chunk], None]) -> None:
+    def __init__(
+        self, builder: ChunkBuilder, send: Callable[[Chunk], None], offset: int = 0
+    ) -> None:
         self.builder = builder
         self.send = send
+        self.offset = offset  # the builder's number of this rollout's robot 0 (actor.envs)
 
     def begin(self, start: Start) -> None:
         for robot, (top, fpv) in enumerate(start.frames):
-            self.builder.begin(robot, start.episode, top, fpv)
+            self.builder.begin(self.offset + robot, start.episode, top, fpv)
 
     def step(self, step: Step) -> None:
-        for robot_step in step.robots:
+        for own in step.robots:
+            robot_step = (
+                dataclasses.replace(own, robot=self.offset + own.robot) if self.offset else own
+            )
             chunk = self.builder.step(robot_step)
             if chunk is not None:
                 self.send(chunk)

@@ -22,6 +22,7 @@ check; the replay then refuses the second one's chunks (``incarnation``) and it 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import logging
 import math
@@ -58,7 +59,9 @@ from services.actor.outbox import Outbox, OutboxCounters
 from services.actor.rollout import Policy, Rollout, choose_policy_precision
 from services.actor.spool import Spool, recover
 from services.actor.telemetry import TelemetrySink
+from services.actor.vector import Rollouts, overlap_on
 
+SIM_SEED_STRIDE = 1_000_003  # simulator k > 0 of an actor starts its stream this far apart
 log = logging.getLogger("tfd.actor")
 POLL_S = 0.1
 ID_CHECK_S = 1.0  # how long a starting actor looks for its id's token once connected
@@ -120,20 +123,22 @@ class ActorNode(ServiceNode):
 
     def __init__(self, config: Config, actor_id: int) -> None:
         super().__init__(config, "actor", actor_id)
-        self.env = MultiRobotEnv(config.world, config.reward)
+        ac, robots = config.actor, config.world.num_robots
+        self.envs = [MultiRobotEnv(config.world, config.reward) for _ in range(ac.envs)]
+        for k, env in enumerate(self.envs[1:], 1):  # each simulator its own episode stream
+            env.reset(seed=config.world.seed + 7919 * actor_id + SIM_SEED_STRIDE * k)
+        self.env = self.envs[0]  # the one whose robots the viewer draws
         torch.set_num_threads(config.actor.torch_threads)
         device = torch_device(config.actor.device, "actor.device")
         self.net = build_network(config.learner.variant, device).eval()
         if config.actor.precision == "auto":
-            self.precision = choose_policy_precision(self.net, config.world.num_robots)
+            self.precision = choose_policy_precision(self.net, robots * ac.envs)
         else:
             self.precision = Choice(config.actor.precision)
         log.info("actor %d policy on %s, precision %s", actor_id, device,
                  self.precision.describe())  # fmt: skip
         self.incarnation = new_incarnation()  # names this process's chunks, and sends them
-        self.chunks = ChunkBuilder(
-            actor_id, config.world.num_robots, config.actor.chunk_steps, self.incarnation
-        )
+        self.chunks = ChunkBuilder(actor_id, robots * ac.envs, ac.chunk_steps, self.incarnation)
         self.outbox: Outbox | None = None  # made with the session's replay client
         self.spool: Spool | None = None
         self._halt = threading.Event()  # ends the sender, after the outbox is drained
@@ -145,12 +150,22 @@ class ActorNode(ServiceNode):
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
         self._steps_then = 0  # ... and this actor's env steps when they arrived
         rng = np.random.default_rng(config.world.seed + 7919 * actor_id)
-        sinks = [ChunkSink(self.chunks, self._enqueue)]
-        self.rollout = Rollout(
-            self.env, Policy(self.net, rng, self.precision.precision), sinks, config.replay.codec,
-            actor=actor_id,
-            global_step=lambda: self.global_step,
+        policy = Policy(self.net, rng, self.precision.precision)
+        numbers = itertools.count()  # one episode numbering across the simulators
+        self.rollout = Rollouts(
+            [
+                Rollout(
+                    env, policy, [ChunkSink(self.chunks, self._enqueue, offset=k * robots)],
+                    config.replay.codec, actor=actor_id, global_step=lambda: self.global_step,
+                    numbers=lambda: next(numbers),
+                )
+                for k, env in enumerate(self.envs)
+            ],
+            policy, overlap=overlap_on(ac.overlap, ac.envs),
         )  # fmt: skip
+        if ac.envs > 1:
+            log.info("actor %d steps %d simulators (%d robots), overlap %s", actor_id, ac.envs,
+                     robots * ac.envs, "on" if self.rollout.overlap else "off")  # fmt: skip
         self._started = time.monotonic()
 
     # ----------------------------------------------------------------- weights
@@ -282,7 +297,7 @@ class ActorNode(ServiceNode):
             publishers = _Publishers(session, self.keys)
             frames_due = _Every(self.config.actor.image_period_s)
             telemetry = TelemetrySink(self.env, self.ident, publishers, frames_due)
-            self.rollout.sinks.append(telemetry)
+            self.rollout.first.sinks.append(telemetry)  # the viewer draws simulator 0
             self.announce(session)
             self._weights_sub = weights_sub
             self._fetch_latest(session)
@@ -304,9 +319,11 @@ class ActorNode(ServiceNode):
             self._halt.set()
             sender.join(timeout=5)
             spool.close()
-            self.rollout.sinks.remove(telemetry)
+            self.rollout.first.sinks.remove(telemetry)
             del weights_sub, stats_sub, telemetry, claim_token
-        self.env.close()
+        self.rollout.close()
+        for env in self.envs:
+            env.close()
         if conflict is not None:
             raise ActorIdTakenError(f"actor id {self.ident} is taken: {conflict}")
         return {

@@ -70,9 +70,14 @@ class Policy:
         return q
 
     def act(self, stacks: RobotStacks, eps: float) -> npt.NDArray[np.int64]:
-        """One action per robot; at ``eps >= 1`` the forward is skipped (it would not count),
+        """One action per robot of ``stacks``: :meth:`act_on` their batch."""
+        return self.act_on(*stacks.batch(), eps)
+
+    def act_on(
+        self, top: npt.NDArray[np.uint8], fpv: npt.NDArray[np.uint8], eps: float
+    ) -> npt.NDArray[np.int64]:
+        """One action per row; at ``eps >= 1`` the forward is skipped (it would not count),
         and without a network every action is uniform whatever ``eps`` says."""
-        top, fpv = stacks.batch()
         if self.net is None:
             eps = 1.0
         if eps >= 1.0:
@@ -125,6 +130,18 @@ class Step:
     infos: Infos
 
 
+@dataclass(frozen=True)
+class Outcome:
+    """What one simulator step returned (PettingZoo's five dicts) and how long it took."""
+
+    obs: Observations
+    rewards: dict[str, float]
+    terms: dict[str, bool]
+    truncs: dict[str, bool]
+    infos: Infos
+    seconds: float
+
+
 class Sink(Protocol):
     """What takes a rollout's records: the actor's chunker, the local store, a recorder."""
 
@@ -152,8 +169,9 @@ class Rollout:
     """One env, one policy, any number of sinks.
 
     ``seed_of(k)`` gives the reset seed of episode ``k`` (``None``: the env's own stream);
-    episodes are numbered from ``first_episode`` and env steps counted from ``first_env_step``
-    (a resumed run). Each finished episode is an :class:`~common.wire.EpisodeEnd` of ``actor``
+    episodes are numbered from ``first_episode`` (or each by ``numbers()``, when several
+    rollouts of one actor share a numbering) and env steps counted from ``first_env_step`` (a
+    resumed run). Each finished episode is an :class:`~common.wire.EpisodeEnd` of ``actor``
     whose ``global_step`` is ``global_step()`` (default: this rollout's env steps).
     """
 
@@ -168,6 +186,7 @@ class Rollout:
         first_env_step: int = 0,
         actor: int = 0,
         global_step: Callable[[], int] | None = None,
+        numbers: Callable[[], int] | None = None,
     ) -> None:
         self.env = env
         self.policy = policy
@@ -179,15 +198,18 @@ class Rollout:
         self.actor = actor
         self.global_step = global_step
         self.counters = RolloutCounters(env_steps=first_env_step, episodes=first_episode)
+        self.numbers = numbers
+        self._number = first_episode
         self._tally: _Tally | None = None
 
     @property
     def episode(self) -> int:
-        """The number of the episode running (or the next one)."""
-        return self.counters.episodes
+        """The number of the episode running (or the last one)."""
+        return self._number
 
     def begin(self) -> Observations:
         """Reset the env for a new episode (a running one is abandoned) and tell the sinks."""
+        self._number = self.numbers() if self.numbers is not None else self.counters.episodes
         obs, _ = self.env.reset(seed=self.seed_of(self.episode))
         self.stacks.reset(obs)
         frames = [self._compress(obs[a]) for a in self.agents] if self.codec else []
@@ -199,33 +221,45 @@ class Rollout:
 
     def step(self, eps: float) -> EpisodeEnd | None:
         """One epsilon-greedy step of every robot; the episode's summary when it ended."""
-        if self._tally is None:
-            self.begin()
-        tally, c = self._tally, self.counters
-        assert tally is not None
+        self.ready()
         start = time.perf_counter()
         actions = self.policy.act(self.stacks, eps)
-        acted = time.perf_counter()
-        obs, rewards, terms, truncs, infos = self.env.step(
-            {a: int(actions[i]) for i, a in enumerate(self.agents)}
-        )
-        c.policy_s += acted - start
-        c.env_s += time.perf_counter() - acted
+        self.counters.policy_s += time.perf_counter() - start
+        return self.record(actions, self.advance(actions))
+
+    def ready(self) -> None:
+        """Begin an episode unless one is running (the first step after one ended)."""
+        if self._tally is None:
+            self.begin()
+
+    def advance(self, actions: npt.NDArray[np.int64]) -> Outcome:
+        """The simulator's step alone (safe on another thread: it touches nothing else)."""
+        start = time.perf_counter()
+        result = self.env.step({a: int(actions[i]) for i, a in enumerate(self.agents)})
+        return Outcome(*result, seconds=time.perf_counter() - start)
+
+    def record(self, actions: npt.NDArray[np.int64], out: Outcome) -> EpisodeEnd | None:
+        """Count the step, push the frames, compress and hand every sink its records; the
+        episode's summary when it ended."""
+        tally, c = self._tally, self.counters
+        assert tally is not None, "record() of an episode that never began"
+        c.env_s += out.seconds
         c.env_steps += 1
+        obs, rewards = out.obs, out.rewards
         self.stacks.push(obs)
         robots = []
         if self.codec:
             for i, a in enumerate(self.agents):
                 top, fpv = self._compress(obs[a])
-                robots.append(
-                    RobotStep(i, top, fpv, int(actions[i]), rewards[a], terms[a], truncs[a])
-                )
-        step = Step(self.episode, c.env_steps, obs, robots, infos)
+                robots.append(RobotStep(
+                    i, top, fpv, int(actions[i]), rewards[a], out.terms[a], out.truncs[a]
+                ))  # fmt: skip
+        step = Step(self.episode, c.env_steps, obs, robots, out.infos)
         for sink in self.sinks:
             sink.step(step)
         tally.score += sum(rewards.values())
         tally.steps += 1
-        tally.infos = infos
+        tally.infos = out.infos
         return self._end() if not self.env.agents else None
 
     def _end(self) -> EpisodeEnd:

@@ -212,8 +212,8 @@ class ReplayNode(ServiceNode):
         cfg = self.config
         limits = (
             (chunk.steps <= cfg.actor.chunk_steps, f"{chunk.steps} steps > actor.chunk_steps"),
-            (chunk.robot < cfg.world.num_robots, f"robot {chunk.robot} of a run of "
-             f"{cfg.world.num_robots} robots"),
+            (chunk.robot < cfg.world.num_robots * cfg.actor.envs, f"robot {chunk.robot} of a "
+             f"run of {cfg.world.num_robots} robots x {cfg.actor.envs} simulators per actor"),
             (chunk.actor <= cfg.replay.max_actor_id, f"actor id {chunk.actor} > "
              f"replay.max_actor_id {cfg.replay.max_actor_id}"),
             (chunk.first_step + chunk.steps <= cfg.world.max_steps, f"steps up to "
