@@ -190,18 +190,22 @@ def measure(
     config: Config, plan: Plan, seeds: int, test_random: Callable[[], EvalResult], png: Path,
     arms: tuple[Arm, ...] = ARMS,
 ) -> Ablation:  # fmt: skip
-    """Every arm of ``arms`` from seed 0, the random policy meanwhile; then the first arm (the
-    baseline) and the best from seeds 1 .. ``seeds`` - 1; the curves of seed 0 in ``png``."""
+    """Every arm of ``arms`` from seed 0 and the first arm (the baseline) from seeds 1 ..
+    ``seeds`` - 1, the random policy meanwhile; then the best arm from those seeds too; the
+    curves of seed 0 in ``png``."""
     plan.root.mkdir(parents=True, exist_ok=True)
     with ThreadPoolExecutor(plan.jobs) as pool:
         firsts = [pool.submit(plan.run_arm, arm, 0, config) for arm in arms]
+        # the baseline's further seeds need no winner: queued at once, they fill idle jobs
+        baseline = [pool.submit(plan.run_arm, arms[0], s, config) for s in range(1, seeds)]
         say("testing the uniform-random policy")
         random = test_random()
         runs = [f.result() for f in firsts]
         winner = best(runs)
-        again = {a.name: a for a in (arms[0], winner)}.values()
-        more = [pool.submit(plan.run_arm, a, s, config) for s in range(1, seeds) for a in again]
-        runs += [f.result() for f in more]
+        more = [] if winner == arms[0] else [
+            pool.submit(plan.run_arm, winner, s, config) for s in range(1, seeds)
+        ]  # fmt: skip
+        runs += [f.result() for f in baseline + more]
     curves = {f"{r.arm.name} ({r.successes}/{r.episodes})": r.curve for r in runs if r.seed == 0}
     title = f"{config.run.name}: {plan.steps} env steps per arm, seed 0 (greedy test successes)"
     plot_curves(curves, png, title)
