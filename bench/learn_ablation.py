@@ -8,7 +8,7 @@ the learner service share the loss (:mod:`services.learner.update`) and the samp
 (:mod:`services.replay.sampler`), so what an arm shows holds for ``tfd up`` too.
 
 The arms (:data:`ARMS`): the paper's plain one-step double DQN from a uniform replay, and
-{uniform, prioritised} x {n = 1, n = 3}; then one addition on top of prioritised n = 3: epsilon
+{uniform, prioritised} x {n = 1, n = 3}; then one addition on top of each n = 3 arm: epsilon
 annealed over 5,000 steps instead of 20,000 (the budget is 10,000 steps). Every
 arm runs with seed 0; the baseline and the best arm (most greedy successes; the fewer updates
 breaks a tie) run again with each further seed (``--seeds``).
@@ -62,6 +62,11 @@ ARMS = (
         "prioritized-n3-eps5k",
         "prioritised, n = 3, epsilon annealed over 5,000 steps",
         (*PRIO_N3, "exploration.epsilon_decay_steps=5000"),
+    ),
+    Arm(
+        "uniform-n3-eps5k",
+        "uniform, n = 3, epsilon annealed over 5,000 steps",
+        ("learner.n_step=3", "exploration.epsilon_decay_steps=5000"),
     ),
 )
 

@@ -15,7 +15,7 @@ from matplotlib.figure import Figure
 
 from services.report.stats import SUCCESS_WINDOW, success_counts
 
-COLOURS = ("#08306b", "#cb181d", "#238b45", "#6a51a3")
+COLOURS = ("#08306b", "#cb181d", "#238b45", "#6a51a3", "#ff7f00", "#a6761d", "#e7298a", "#666666")
 
 
 @dataclass(frozen=True)
