@@ -8,8 +8,9 @@ the learner service share the loss (:mod:`services.learner.update`) and the samp
 (:mod:`services.replay.sampler`), so what an arm shows holds for ``tfd up`` too.
 
 The arms (:data:`ARMS`): the paper's plain one-step double DQN from a uniform replay, and
-{uniform, prioritised} x {n = 1, n = 3}; then one addition on top of each n = 3 arm: epsilon
-annealed over 5,000 steps instead of 20,000 (the budget is 10,000 steps). Every
+{uniform, prioritised} x {n = 1, n = 3}; then additions on top of the n = 3 arms: epsilon
+annealed over 5,000 steps instead of 20,000 (the budget is 10,000 steps), and one update per
+env step instead of 0.5 (twice the updates, so about twice the wall time). Every
 arm runs with seed 0; the baseline and the best arm (most greedy successes; the fewer updates
 breaks a tie) run again with each further seed (``--seeds``).
 
@@ -67,6 +68,11 @@ ARMS = (
         "uniform-n3-eps5k",
         "uniform, n = 3, epsilon annealed over 5,000 steps",
         ("learner.n_step=3", "exploration.epsilon_decay_steps=5000"),
+    ),
+    Arm(
+        "uniform-n3-upd1",
+        "uniform, n = 3, one update per env step (twice the updates)",
+        ("learner.n_step=3", "learner.updates_per_env_step=1.0"),
     ),
 )
 
