@@ -60,7 +60,21 @@ EXPERIMENTS = [*TABLE1, (3, "tdueling"), (3, "fdueling")]
 def test_every_experiment_of_the_paper_has_a_preset() -> None:
     experiments = {f"paper-{n}-{variant}" for n, variant in EXPERIMENTS}
     paper = {name for name in cfgmod.preset_names() if name.startswith("paper-")}
-    assert paper == experiments | {"paper-2", "paper-3", "paper-4"}
+    future = {f"paper-{n}-tfdueling-per" for n in (2, 3, 4)}  # the paper's future work (§7)
+    assert paper == experiments | future | {"paper-2", "paper-3", "paper-4"}
+
+
+@pytest.mark.parametrize("robots", [2, 3, 4])
+def test_future_work_presets_add_only_prioritised_replay_and_3_step_returns(robots: int) -> None:
+    name = f"paper-{robots}-tfdueling-per"
+    c = cfgmod.load(preset=name)
+    base = cfgmod.load(preset=f"paper-{robots}-tfdueling")
+    assert c == dataclasses.replace(
+        base,
+        run=dataclasses.replace(base.run, name=name),
+        replay=dataclasses.replace(base.replay, sampler="prioritized"),
+        learner=dataclasses.replace(base.learner, n_step=3),
+    )
 
 
 @pytest.mark.parametrize("robots,variant", EXPERIMENTS)
