@@ -1,11 +1,12 @@
 """``tfd bench learn``: evidence that the system learns. Train a preset (``smoke`` unless
 --preset/--config say otherwise) with the local trainer for a budget of environment steps
-(--steps) or of wall-clock time (--seconds; with neither, 1500 s), then run the test protocol
+(--steps; with neither flag 20,000) or of wall-clock time (--seconds alone; with --steps, a
+cap), then run the test protocol
 (--episodes, at exploration.eval_epsilon unless --epsilon) for the trained network and for the
 uniform-random policy on the same start poses. Target: greedy successes >= 3x random's and
 >= 20 %.
 
-With --services (which needs --steps) the same experiment also runs through the real services,
+With --services (which needs an env-step budget) the same experiment also runs through the real services,
 ``tfd up --actors 1`` without the viewer, for the same number of environment steps, and the two
 are reported side by side: test successes, updates and wall time, the training curves overlaid in
 one PNG (--out), the learner's policy lag and the delivery figures of the actor and the replay.
@@ -36,7 +37,7 @@ from common.run_record import RunPaths
 from services.evaluate import EvalResult, evaluate, load_policy
 from services.local import Trainer
 
-DEFAULT_SECONDS = 1500.0  # the budget when neither --steps nor --seconds is given
+DEFAULT_STEPS = 20_000  # the budget when neither --steps nor --seconds is given
 SERVICES_WITHIN = 1.5  # the services' greedy successes within 1.5x of the local trainer's
 
 
@@ -236,11 +237,14 @@ def format_report(result: LearnBench) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--steps", type=int, metavar="N", help="env steps of each training run")
+    parser.add_argument(
+        "--steps", type=int, metavar="N",
+        help=f"env steps of each training run (default {DEFAULT_STEPS} unless --seconds is "
+        "given alone; with --ablation 10000)",
+    )  # fmt: skip
     parser.add_argument(
         "--seconds", type=float, metavar="S",
-        help=f"wall-clock cap of each training run (default: none with --steps, otherwise "
-        f"{DEFAULT_SECONDS:g})",
+        help="wall-clock cap of each training run (none by default); alone, the only budget",
     )  # fmt: skip
     parser.add_argument(
         "--services", action="store_true",
@@ -297,9 +301,9 @@ def config_flags(args: argparse.Namespace) -> list[str]:
 
 
 def budget_of(args: argparse.Namespace) -> Budget:
-    """--steps, capped by --seconds; with neither, ``DEFAULT_SECONDS``."""
+    """--steps, capped by --seconds; with neither, ``DEFAULT_STEPS``."""
     if args.steps is None and args.seconds is None:
-        return Budget(None, DEFAULT_SECONDS)
+        return Budget(DEFAULT_STEPS, None)
     return Budget(args.steps, args.seconds)
 
 
@@ -310,9 +314,9 @@ def test_flags(args: argparse.Namespace) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    if (args.services and args.steps is None) or (args.no_local and not args.services):
-        print("tfd bench learn: --services needs --steps N, --no-local needs --services",
-              file=sys.stderr)  # fmt: skip
+    if (args.services and budget_of(args).steps is None) or (args.no_local and not args.services):
+        print("tfd bench learn: --services needs an env-step budget (not --seconds alone), "
+              "--no-local needs --services", file=sys.stderr)  # fmt: skip
         return 2
     if not args.ablation and (args.arms or args.jobs):
         print("tfd bench learn: --arms and --jobs go with --ablation", file=sys.stderr)

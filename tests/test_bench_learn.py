@@ -97,7 +97,8 @@ def parse(*argv: str) -> argparse.Namespace:
 
 
 def test_budget_and_flags_from_the_arguments(tmp_path: Path) -> None:
-    assert learn_bench.budget_of(parse()) == learn_bench.Budget(None, 1500.0)
+    assert learn_bench.budget_of(parse()) == learn_bench.Budget(20_000, None)
+    assert learn_bench.budget_of(parse("--seconds", "60")) == learn_bench.Budget(None, 60.0)
     assert learn_bench.budget_of(parse("--steps", "300")) == learn_bench.Budget(300, None)
     both = learn_bench.budget_of(parse("--steps", "300", "--seconds", "9"))
     assert both == learn_bench.Budget(300, 9.0)
@@ -106,7 +107,7 @@ def test_budget_and_flags_from_the_arguments(tmp_path: Path) -> None:
     assert learn_bench.config_flags(parse("--preset", "paper-2-tfdqn"))[:2] == [
         "--preset", "paper-2-tfdqn",
     ]  # fmt: skip
-    assert learn_bench.run(parse("--services")) == 2  # --services needs --steps
+    assert learn_bench.run(parse("--services", "--seconds", "9")) == 2  # it needs steps
     assert learn_bench.run(parse("--steps", "5", "--no-local")) == 2
 
 
