@@ -7,7 +7,9 @@ test start poses) against the uniform-random policy on those same poses. The loc
 the learner service share the loss (:mod:`services.learner.update`) and the samplers
 (:mod:`services.replay.sampler`), so what an arm shows holds for ``tfd up`` too.
 
-The arms (:data:`ARMS`): the paper's plain one-step double DQN from a uniform replay, and
+The arms (:data:`ARMS`), each from :data:`BASE` (the knobs the arms vary, at the paper's
+algorithm and the old smoke values: uniform, n = 1, 0.5 updates per env step, epsilon over
+20,000 steps) plus its own settings: the paper's plain one-step double DQN, and
 {uniform, prioritised} x {n = 1, n = 3}; then additions on top of the n = 3 arms: epsilon
 annealed over 5,000 steps instead of 20,000 (the budget is 10,000 steps), and one update per
 env step instead of 0.5 (twice the updates, so about twice the wall time). Every
@@ -53,6 +55,12 @@ class Arm:
     sets: tuple[str, ...]
 
 
+# Every arm starts from these (then its own sets): the knobs the arms vary, at the values of the
+# paper's algorithm and of smoke before this ablation, so no arm depends on the preset's choice.
+BASE = (
+    "replay.sampler=uniform", "learner.n_step=1", "learner.updates_per_env_step=0.5",
+    "exploration.epsilon_decay_steps=20000",
+)  # fmt: skip
 PRIO_N3 = ("replay.sampler=prioritized", "learner.n_step=3")
 ARMS = (
     Arm("uniform-n1", "the paper: uniform replay, one-step returns", ()),
@@ -125,7 +133,7 @@ class Plan:
     def argv(self, arm: Arm, seed: int) -> list[str]:
         sets = [
             f"run.name={arm.name}-s{seed}", f"run.root_dir={self.root}",
-            f"learner.seed={seed}", f"world.seed={seed}", *arm.sets,
+            f"learner.seed={seed}", f"world.seed={seed}", *BASE, *arm.sets,
         ]  # fmt: skip
         cap = ["--seconds", f"{self.seconds:g}"] if self.seconds is not None else []
         return harness.tfd_argv(

@@ -6,8 +6,9 @@ cap), then run the test protocol
 uniform-random policy on the same start poses. Target: greedy successes >= 3x random's and
 >= 20 %.
 
-With --services (which needs an env-step budget) the same experiment also runs through the real services,
-``tfd up --actors 1`` without the viewer, for the same number of environment steps, and the two
+With --services (which needs an env-step budget) the same experiment also runs through the real
+services, ``tfd up --actors 1`` without the viewer, for the same number of environment steps, and
+the two
 are reported side by side: test successes, updates and wall time, the training curves overlaid in
 one PNG (--out), the learner's policy lag and the delivery figures of the actor and the replay.
 Target: the services' greedy successes within 1.5x of the local trainer's (ratio >= 1 / 1.5),

@@ -147,7 +147,7 @@ def test_local_trainer_and_services_train_for_the_same_env_steps(tmp_path: Path)
     data = json.loads(out.stdout)
     assert data["steps"] == 60 and data["seconds"] is None and data["random"]["episodes"] == 1
     local, services = data["runs"]["local"], data["runs"]["services"]
-    assert local["env_steps"] == 60 and local["updates"] == 5  # 0.5 per step from 50 stored
+    assert local["env_steps"] == 60 and local["updates"] == 11  # 1 per step from 50 stored on
     assert local["episodes"] >= 2 and services["env_steps"] >= 60
     assert services["actor_resends"] >= 0 and services["replay_duplicates"] >= 0
     assert "lag_s_p95" in services and services["greedy"]["episodes"] == 1
@@ -205,12 +205,15 @@ def test_ablation_runs_each_arm_for_the_same_steps_and_reruns_the_baseline_and_t
     assert data["baseline"] == "uniform-n1" and data["best"] in ("uniform-n1", "prioritized-n3")
     again = {r["arm"] for r in runs[2:]}
     assert {r["seed"] for r in runs[2:]} == {1} and again == {"uniform-n1", data["best"]}
-    assert all(r["env_steps"] == 60 and r["updates"] == 5 for r in runs)  # same budget
+    assert all(r["env_steps"] == 60 and r["updates"] == 5 for r in runs)  # BASE: 0.5 per step
     assert runs[1]["sets"] == ["replay.sampler=prioritized", "learner.n_step=3"]
     assert data["random"]["episodes"] == 1 and all(r["greedy"]["episodes"] == 1 for r in runs)
     root = tmp_path / "bench-learn-ablation"
     config = (root / "prioritized-n3-s0" / "config.toml").read_text()  # the child's own record
     assert 'sampler = "prioritized"' in config and "n_step = 3" in config
+    base = (root / "uniform-n1-s0" / "config.toml").read_text()  # BASE, whatever smoke says
+    assert 'sampler = "uniform"' in base and "n_step = 1" in base
+    assert "updates_per_env_step = 0.5" in base
     assert (root / "uniform-n1-s1.log").exists() and cv2.imread(data["curves_png"]) is not None
     bad = tfd("bench", "learn", "--ablation", "--arms", "nope", timeout=60)
     assert bad.returncode == 2 and "unknown nope" in bad.stderr
