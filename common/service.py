@@ -120,12 +120,14 @@ class ServiceNode(abc.ABC):
         node.serve()
     """
 
-    def __init__(self, config: Config, service: str, ident: int = 0) -> None:
+    def __init__(
+        self, config: Config, service: str, ident: int = 0, stop: threading.Event | None = None
+    ) -> None:
         self.config = config
         self.keys = Keys(config.run.name)
         self.service = service
         self.ident = ident
-        self.stop = threading.Event()
+        self.stop = stop or threading.Event()  # given: one that signals already set
         self.rejected = Rejections(logging.getLogger(f"tfd.{service}"), self.keys.prefix)
         self.host = socket.gethostname()
         self.address = ""  # known once connected: the address it reaches the router from
@@ -194,6 +196,16 @@ class ServiceNode(abc.ABC):
     def request_stop(self, signum: int = 0, frame: FrameType | None = None) -> None:
         """Set :attr:`stop` (also the signal handler)."""
         self.stop.set()
+
+    @staticmethod
+    def stop_on_signals() -> threading.Event:
+        """An event SIGTERM and SIGINT set, for a node's ``stop`` (from the main thread): a
+        signal that comes while the node is still starting (building networks, timing
+        precisions) stops it cleanly as soon as it serves."""
+        stop = threading.Event()
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(signum, lambda *_: stop.set())
+        return stop
 
     def handle_signals(self) -> None:
         """Make SIGTERM and SIGINT (Ctrl-C) call :meth:`request_stop`; from the main thread."""

@@ -41,7 +41,7 @@ class Service:
             "--set", f"run.name={RUN}", "--set", f"run.root_dir={self.root}",
             "--set", f"network.listen=tcp/127.0.0.1:{self.port}", "--set", "network.mode=peer",
             "--set", "replay.min_size_transitions=20", "--set", "replay.capacity_transitions=500",
-            "--set", "replay.samples_per_insert=-1", *extra,
+            "--set", "replay.samples_per_insert=-1", "--set", "learner.n_step=1", *extra,
         ]  # fmt: skip
         with open(self.log, "ab") as log:
             self.proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)

@@ -121,8 +121,8 @@ class ActorNode(ServiceNode):
     """One actor: simulator, policy copy, outbox and its sender; :attr:`stop` ends the step
     loop."""
 
-    def __init__(self, config: Config, actor_id: int) -> None:
-        super().__init__(config, "actor", actor_id)
+    def __init__(self, config: Config, actor_id: int, stop: threading.Event | None = None) -> None:
+        super().__init__(config, "actor", actor_id, stop)
         ac, robots = config.actor, config.world.num_robots
         self.envs = [MultiRobotEnv(config.world, config.reward) for _ in range(ac.envs)]
         for k, env in enumerate(self.envs[1:], 1):  # each simulator its own episode stream
@@ -478,12 +478,13 @@ def main_auto(config: Config, slot: int | None, max_env_steps: int | None = None
 
 def main(config: Config, actor_id: int, max_env_steps: int | None = None) -> int:
     """``tfd actor``: step until SIGTERM or Ctrl-C; prints its final counters as JSON."""
-    node = ActorNode(config, actor_id)
+    node = ActorNode(config, actor_id, ServiceNode.stop_on_signals())  # before its slow start
     node.handle_signals()
     try:
         counters = node.serve(max_env_steps)
     except ActorIdTakenError as exc:
-        node.env.close()
+        for env in node.envs:
+            env.close()
         log.error("%s", exc)
         return 2
     print(json.dumps(counters), flush=True)

@@ -27,6 +27,7 @@ import hashlib
 import logging
 import math
 import queue
+import threading
 import time
 
 import numpy as np
@@ -74,8 +75,8 @@ def first_version(saved: int | None, logged: int | None, publish_every_updates: 
 class LearnerNode(ServiceNode):
     """One learner: networks, optimiser, prefetcher, publications, checkpoints."""
 
-    def __init__(self, config: Config) -> None:
-        super().__init__(config, "learner")
+    def __init__(self, config: Config, stop: threading.Event | None = None) -> None:
+        super().__init__(config, "learner", stop=stop)
         self.learner = Learner(config.learner, seed=config.learner.seed)
         self.incarnation = new_incarnation()
         self.record = RunRecord(config, fresh=False, incarnation=self.incarnation)
@@ -315,7 +316,7 @@ class LearnerNode(ServiceNode):
 def main(config: Config, max_updates: int | None = None) -> int:
     """``tfd learner``: train until SIGTERM or Ctrl-C, then checkpoint; 1 (the reason logged)
     after ``learner.max_bad_updates`` skipped updates in a row."""
-    node = LearnerNode(config)
+    node = LearnerNode(config, ServiceNode.stop_on_signals())  # before the precision timing
     node.handle_signals()
     try:
         node.serve(max_updates)
