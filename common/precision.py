@@ -5,8 +5,10 @@
 faster than fp32 for the learner's update on a CPU with AMX, but about half as fast on one with
 AVX-512 only, so no fixed choice is right for every machine. :func:`choose` runs a timer over
 the candidates in alternation (two rounds, the better round of each counts, so a noisy moment
-on a shared machine does not decide) and remembers its choice for the process, by what was
-timed (:func:`choose` with the same ``key`` again returns the same choice without timing).
+on a shared machine does not decide; the second only when the first took under
+:data:`ROUNDS_WITHIN_S`, so a loaded machine still starts in seconds) and remembers its
+choice for the process, by what was timed (:func:`choose` with the same ``key`` again returns
+the same choice without timing).
 
 :func:`torch_device` turns ``"cpu"``/``"cuda[:N]"`` into a device, or a
 :class:`~common.config.ConfigError` naming the key when CUDA is asked for and torch sees none.
@@ -24,6 +26,7 @@ from common.config import ConfigError
 
 CANDIDATES = ("fp32", "bf16")
 ROUNDS = 2
+ROUNDS_WITHIN_S = 2.0  # a second round only if the first took less (a loaded machine: one)
 
 
 @dataclass(frozen=True)
@@ -51,9 +54,12 @@ def choose(
     if key in _chosen:
         return _chosen[key]
     best: dict[str, float] = {}
+    start = time.perf_counter()
     for _ in range(ROUNDS):
         for p in candidates:
             best[p] = min(best.get(p, float("inf")), timer(p))
+        if time.perf_counter() - start > ROUNDS_WITHIN_S:
+            break
     choice = Choice(min(best, key=lambda p: best[p]), {p: 1e3 * s for p, s in best.items()})
     _chosen[key] = choice
     return choice
@@ -67,13 +73,13 @@ def candidates_on(device: torch.device) -> tuple[str, ...]:
 
 
 def time_calls(call: Callable[[], object], warmup: int, seconds: float, sync: bool) -> float:
-    """Seconds per ``call()`` after ``warmup`` calls, over at least ``seconds`` (and 2 calls)."""
+    """Seconds per ``call()`` after ``warmup`` calls, over at least ``seconds`` (and 1 call)."""
     for _ in range(warmup):
         call()
     if sync:
         torch.cuda.synchronize()
     n, start = 0, time.perf_counter()
-    while n < 2 or time.perf_counter() - start < seconds:
+    while n < 1 or time.perf_counter() - start < seconds:
         call()
         n += 1
     if sync:

@@ -36,6 +36,18 @@ def test_the_faster_candidate_wins_and_the_choice_is_kept_for_the_process() -> N
     assert precision.Choice("bf16").describe() == "bf16 (as configured)"
 
 
+def test_a_slow_first_round_is_the_only_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(precision, "ROUNDS_WITHIN_S", 0.0)  # any first round is "slow"
+    timed: list[str] = []
+
+    def timer(p: str) -> float:
+        timed.append(p)
+        return 1.0
+
+    choice = precision.choose(("test", 3), timer)
+    assert timed == ["fp32", "bf16"] and choice.precision == "fp32"
+
+
 def test_learner_auto_times_both_on_the_device_and_trains_in_the_chosen_one() -> None:
     cfg = dataclasses.replace(cfgmod.load("smoke").learner, batch_size=4)
     assert cfg.precision == "auto"  # the smoke preset's, and the default
