@@ -382,8 +382,9 @@ class ActorConfig(Section):
         1, "Simulators one actor steps, its policy acting for all their robots in one forward."
     )
     overlap: Literal["auto", "on", "off"] = knob(
-        "auto", "Step half the simulators while the policy runs for the other half ('auto': "
-        "where there are 2+ simulators and 2+ cores).",
+        "off", "Step half the simulators on a second thread while the policy runs for the other "
+        "half ('auto': where there are 2+ simulators and 2+ cores). Off by default: measured "
+        "slower on a 2-core box (tfd bench e2e --envs), the simulator holding the GIL.",
     )  # fmt: skip
     device: str = knob("cpu", "Torch device of the actor's policy forward: 'cpu' or 'cuda[:N]'.")
     precision: Literal["auto", "fp32", "bf16"] = knob(
