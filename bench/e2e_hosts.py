@@ -27,7 +27,6 @@ import json
 import subprocess
 import sys
 import tempfile
-from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -120,6 +119,12 @@ class Layout:
     def log(self, name: str) -> str:
         return (self.logs / f"{self.name.replace(' ', '-')}-{name}.log").read_text()
 
+    def __enter__(self) -> Layout:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def close(self) -> None:
         live = [p for p in self.procs if p.poll() is None]
         with contextlib.suppress(subprocess.TimeoutExpired):
@@ -187,15 +192,6 @@ def run_layout(
     return figures, size
 
 
-@contextlib.contextmanager
-def _layout(*args: Any) -> Iterator[Layout]:
-    lay = Layout(*args)
-    try:
-        yield lay
-    finally:
-        lay.close()
-
-
 def measure(
     config: Config, config_args: list[str], hosts: int, per_host: int, steps: int, updates: int
 ) -> HostsBench:
@@ -208,12 +204,12 @@ def measure(
         auth_dir = logs / "auth"
         auth.init(auth_dir, [a.address], port=PORT)
         local_port = harness.free_port()
-        with _layout(
+        with Layout(
             "one host", f"tls/127.0.0.1:{local_port}", None, [None] * (hosts - 1),
             [*flags, "--set", "run.root_dir=" + str(logs / "one")], logs,
         ) as lay:  # fmt: skip
             one, size = run_layout(lay, config, auth_dir, steps, updates, per_host)
-        with _layout(
+        with Layout(
             f"{hosts} hosts", f"tls/{a.address}:{PORT}", a, remote,
             [*flags, "--set", "run.root_dir=" + str(logs / "many")], logs,
         ) as lay:  # fmt: skip
