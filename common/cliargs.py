@@ -18,8 +18,10 @@ needs no torch, PyBullet or Zenoh (``tfd config show``) does not wait for them.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
 import logging
+import signal
 import sys
 import textwrap
 from collections.abc import Sequence
@@ -92,12 +94,14 @@ def run_override(args: argparse.Namespace) -> list[str]:
 
 
 def log_to_stderr() -> None:
-    """A service's log lines, on stderr (its stdout stays for results)."""
+    """A service's log lines, on stderr (its stdout stays for results); SIGUSR1 writes every
+    thread's stack there too (``kill -USR1 PID``: where a service that stopped answering hangs)."""
     logging.basicConfig(
         level=logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
         stream=sys.stderr,
     )
+    faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
 
 
 class ParagraphFormatter(argparse.HelpFormatter):

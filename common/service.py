@@ -5,7 +5,9 @@ subclasses :class:`ServiceNode` for the rest, so the shell is written once:
 
 - one Zenoh session from ``[network]`` (:func:`common.bus.session_config`);
 - a queryable on ``status/<service>/<id>`` answering :meth:`ServiceNode.status`, a typed
-  message of :mod:`common.wire`, for ``tfd status``, the viewer and the tests;
+  message of :mod:`common.wire`, for ``tfd status``, the viewer and the tests, from a thread of
+  its own: Zenoh runs a callback on the thread that reads the link, so a callback that waits
+  (for the GIL, a lock, a full send queue) stalls everything else arriving on it;
 - a liveliness token on ``alive/<service>/<id>``, declared by :meth:`ServiceNode.announce`
   once the node's own endpoints are declared: a token seen means the node is listening;
 - :attr:`ServiceNode.rejected`: every payload a peer sends is decoded through :meth:`decode`,
@@ -37,6 +39,7 @@ from common.config import Config
 from common.wire import MAX_COUNTED_KEYS, Keys, M, Status, WireError, decode, encode
 
 CONNECT_RETRY_S = 1.0
+STATUS_QUERIES_HELD = 8  # status queries waiting for the replying thread; older ones go
 MAX_KEY_CHARS = 200
 OTHER_KEYS = "(other keys)"
 LOG_EVERY_S = 60.0
@@ -146,6 +149,22 @@ class ServiceNode(abc.ABC):
     def status(self) -> Status:
         """The node's figures now (called on Zenoh's threads: take the node's lock if needed)."""
 
+    def _reply_statuses(
+        self, queries: zenoh.Queryable[zenoh.handlers.Handler[zenoh.Query]]
+    ) -> None:
+        """Answer status queries until the session closes; a failure to answer is logged (the
+        first, then every 100th) and the next query answered."""
+        failed = 0
+        for query in queries:
+            try:
+                self.reply_status(query)
+            except Exception:
+                failed += 1
+                if failed == 1 or failed % 100 == 0:
+                    logging.getLogger(f"tfd.{self.service}").exception(
+                        "status reply failed (%d so far)", failed
+                    )
+
     def reply_status(self, query: zenoh.Query) -> None:
         """Answer a status query with :meth:`status`, with this host's name and address."""
         msg = dataclasses.replace(self.status(), host=self.host, address=self.address)
@@ -156,17 +175,28 @@ class ServiceNode(abc.ABC):
     def open_session(
         self, on_status: Callable[[zenoh.Query], None] | None = None
     ) -> Iterator[zenoh.Session]:
-        """The node's Zenoh session, answering status queries with ``on_status`` (by default
-        :meth:`reply_status` on Zenoh's thread; a node whose callbacks only enqueue passes its
-        queue's ``put``). The token and the status queryable go when the block ends."""
+        """The node's Zenoh session, answering status queries with ``on_status`` (called on
+        Zenoh's thread: a node whose callbacks only enqueue passes its queue's ``put``), by
+        default with :meth:`reply_status` on a thread of its own. The token and the status
+        queryable go when the block ends."""
         with self._connect() as session:
             key = self.keys.status(self.service, self.ident)
-            status_q = session.declare_queryable(key, on_status or self.reply_status)
+            status_q: object  # the queryable: undeclared when the session closes
+            if on_status is not None:
+                status_q = session.declare_queryable(key, on_status)
+            else:
+                queries = session.declare_queryable(
+                    key, zenoh.handlers.RingChannel(STATUS_QUERIES_HELD)
+                )
+                threading.Thread(
+                    target=self._reply_statuses, args=(queries,), name="status", daemon=True
+                ).start()
+                status_q = queries
             try:
                 yield session
             finally:
                 self._token = None  # a dropped token is undeclared
-                del status_q  # closed with the session
+                del status_q
 
     def _connect(self) -> zenoh.Session:
         """Open the session; while the router cannot be reached (not started yet, restarting),

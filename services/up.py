@@ -182,9 +182,12 @@ def router(net: NetworkConfig) -> int:
 
 
 def status(config: Config, timeout_s: float = 3.0) -> dict[str, Any]:
-    """Who is alive in the run and each service's figures."""
+    """Who is alive in the run and each service's figures; ``silent``: the alive services that
+    sent no status in time, ``unreadable``: status replies that failed validation (key: why)."""
     keys = Keys(config.run.name)
     out: dict[str, Any] = {"run": config.run.name, "alive": [], "actors": []}
+    answered: set[str] = set()
+    unreadable: list[str] = []
     with zenoh.open(session_config(config.network)) as session:
         alive: set[str] = set()
 
@@ -207,9 +210,12 @@ def status(config: Config, timeout_s: float = 3.0) -> dict[str, Any]:
         for reply in replies:
             if reply.ok is None:
                 continue
+            key = str(reply.ok.key_expr)
+            answered.add(key.removeprefix(f"{keys.prefix}/status/"))
             try:
                 msg = decode_status(reply.ok.payload.to_bytes())
-            except WireError:
+            except WireError as exc:
+                unreadable.append(f"{key}: {exc}")
                 continue
             if isinstance(msg, ActorStatus):
                 out["actors"].append(figures(msg))
@@ -217,6 +223,8 @@ def status(config: Config, timeout_s: float = 3.0) -> dict[str, Any]:
                 out[msg.service] = figures(msg)
         read_alive()  # again, now that the session has seen every token
         out["alive"] = sorted(alive)
+    out["silent"] = sorted(alive - answered)
+    out["unreadable"] = unreadable
     out["actors"].sort(key=lambda a: a.get("id", 0))
     return out
 
@@ -294,6 +302,9 @@ def format_status(s: dict[str, Any]) -> str:
             f"{a['duplicates']} duplicates, refused {a['refused']} and {a['stale']} stale"
         )
     lines += [f"host {where}: {', '.join(names)}" for where, names in hosts(s).items()]
+    if s.get("silent"):
+        lines.append(f"alive but sent no status in time: {', '.join(s['silent'])}")
+    lines += [f"unreadable status reply {why}" for why in s.get("unreadable", ())]
     return "\n".join(lines)
 
 

@@ -11,9 +11,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+import zenoh
+
 from bench.harness import free_port
 from common import config as cfgmod
-from common.wire import LearnerStatus
+from common.bus import session_config
+from common.wire import Keys, LearnerStatus, encode
 from services.up import figures, format_status, status
 from tests.conftest import actor_status
 
@@ -79,6 +82,46 @@ def test_the_actor_line_of_tfd_status_shows_duplicates_refusals_and_stale_chunks
     line = format_status({"run": "r", "alive": [], "actors": [figures(msg)]}).splitlines()[1]
     assert line.startswith("actor 3: 100 env steps (40.0/s)")
     assert line.endswith("replay answered 4 duplicates, refused 1 and 2 stale")
+
+
+def test_tfd_status_names_alive_services_that_sent_no_status_and_unreadable_replies(
+    tmp_path: Path,
+) -> None:
+    """Peers on a real router: actor 7 holds a token but no status queryable, actor 8 answers
+    garbage, actor 9 a valid status: 9 is listed, 7 silent, 8 unreadable, and the text says so."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "router", "--set", f"network.listen={endpoint}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    config = cfgmod.load("smoke", None, [f"run.name={RUN}", f"network.connect={endpoint}"])
+    keys = Keys(RUN)
+    try:
+        with zenoh.open(session_config(config.network)) as peer:
+            tokens = [peer.liveliness().declare_token(keys.alive("actor", i)) for i in (7, 8, 9)]
+            garbage = peer.declare_queryable(
+                keys.status("actor", 8), lambda q: q.reply(keys.status("actor", 8), b"\x93junk")
+            )
+            valid = peer.declare_queryable(
+                keys.status("actor", 9),
+                lambda q: q.reply(keys.status("actor", 9), encode(actor_status(9, 5, 0, 1, 2.0))),
+            )
+            seen = wait_for(
+                lambda: status(config, timeout_s=2.0), lambda s: len(s["alive"]) == 3, 30,
+                "the peer's tokens never reached tfd status",
+            )  # fmt: skip
+            del tokens, garbage, valid
+    finally:
+        router.terminate()
+        router.wait(timeout=30)
+    assert [a["id"] for a in seen["actors"]] == [9]
+    assert seen["silent"] == ["actor/7"]
+    assert len(seen["unreadable"]) == 1 and seen["unreadable"][0].startswith(
+        f"{keys.prefix}/status/actor/8: "
+    ), seen["unreadable"]
+    text = format_status(seen)
+    assert "alive but sent no status in time: actor/7\n" in text
+    assert f"unreadable status reply {keys.prefix}/status/actor/8: " in text
 
 
 def test_the_whole_stack_trains_restarts_a_killed_actor_and_stops_cleanly(tmp_path: Path) -> None:

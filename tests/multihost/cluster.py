@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import re
 import shutil
 import signal
@@ -187,10 +188,17 @@ class Supervised:
             self.proc.send_signal(signal.SIGTERM)
         return self.proc.wait(timeout=timeout_s)
 
+    def dump_stacks(self) -> None:
+        """SIGUSR1 to every running service: each writes its threads' stacks to its log."""
+        for pid in self.pids().values():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGUSR1)
+
     def tails(self, chars: int = 2500) -> str:
-        """The end of each log, for a failure's report."""
+        """The end of each log, for a failure's report: the actors' first (a report may be cut
+        short, and what hangs is most often an actor)."""
         parts = [f"=== {self.host.name}: tfd\n{self.said()[-chars:]}"]
-        for prog in self.programs():
+        for prog in sorted(self.programs(), key=lambda p: not p.startswith("actor")):
             parts.append(f"--- {self.host.name}: {prog}\n{self.log(prog)[-chars:]}")
         return "\n".join(parts)
 
@@ -273,7 +281,13 @@ class Cluster:
         return result
 
     def tails(self) -> str:
-        return "\n".join(s.tails() for s in self.started)
+        """Every host's logs, after each running service wrote its stacks there; the actors'
+        hosts first."""
+        for s in self.started:
+            s.dump_stacks()
+        time.sleep(1.0)
+        ordered = sorted(self.started, key=lambda s: s.host is self.router_host)
+        return "\n".join(s.tails() for s in ordered)
 
     def close(self) -> None:
         """Stop what still runs: SIGTERM, then SIGKILL of everything in the hosts (the
