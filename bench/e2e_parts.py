@@ -51,8 +51,11 @@ def learner_seconds(
 def weights_applied(
     s: zenoh.Session, keys: Keys, config: Config, actors: list[int], trials: int = 5
 ) -> tuple[list[float], int]:
-    """Publish a full-size network on ``weights`` ``trials`` times; the ms from each put until
-    every actor of ``actors`` reports it applied (its status, polled), and the payload's size."""
+    """Publish a full-size network on ``weights`` ``trials`` times; for each, the ms from the put
+    until the last of ``actors`` applied it (each actor's status says when, on its wall clock:
+    this process shares that clock, on one machine or in its network namespaces), and the
+    payload's size. Statuses are polled only to read that time, so their round trips are not
+    counted."""
     for k in actors:
         harness.wait_alive(s, keys.alive("actor", k))
     pub = s.declare_publisher(keys.weights, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -60,14 +63,18 @@ def weights_applied(
     out = []
     for version in range(1, trials + 1):
         payload = encode(Weights(1000 + version, 0, config.learner.variant, tensors))
-        start = time.perf_counter()
+        start = time.time()
         pub.put(payload)
-        pending = set(actors)
-        while pending and time.perf_counter() - start < 30:
-            for k in list(pending):
+        applied: dict[int, float] = {}
+        while len(applied) < len(actors) and time.time() - start < 30:
+            for k in set(actors) - set(applied):
                 st = harness.query_status(s, keys.status("actor", k), ActorStatus)
                 if st is not None and st.weights_version >= 1000 + version:
-                    pending.discard(k)
-        out.append(1000 * (time.perf_counter() - start))
+                    applied[k] = st.weights_applied_at
+        if len(applied) < len(actors):
+            raise RuntimeError(
+                f"actors {sorted(set(actors) - set(applied))} never applied v{1000 + version}"
+            )
+        out.append(1000 * (max(applied.values()) - start))
         time.sleep(0.5)
     return out, len(payload)

@@ -34,7 +34,7 @@ import numpy.typing as npt
 from common.config import MAX_ROBOTS
 from common.framestack import FRAME_STACK
 
-SCHEMA_VERSION = 6  # 2: poses carry movers and targets; frames for the viewer
+SCHEMA_VERSION = 7  # 2: poses carry movers and targets; frames for the viewer
 # 3: typed status messages per service (ReplayStatus, ...) instead of Stats
 # 4: chunks carry their acting weights version and a final flag; the Throttled reply
 #    also: samples carry each row's acting weights version; the learner status, its lag
@@ -44,6 +44,7 @@ SCHEMA_VERSION = 6  # 2: poses carry movers and targets; frames for the viewer
 # 5: every status counts the peer messages it refused per key (``rejected``); the learner's,
 #    its skipped updates and bad samples; the refusal "range"
 # 6: the learner's and each actor's status say the precision they run and how it was chosen
+# 7: an actor's status says when (its wall clock) it applied the weights it holds
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_FRAME_BYTES = 64 * 1024
 MAX_SAMPLE_ROWS = 4096
@@ -299,6 +300,9 @@ class ActorStatus:
     host: str = ""  # the host name of the service's machine
     address: str = ""  # the address it reaches the router from
     precision: str = ""  # of its forward passes, and how it was chosen
+    # when it applied the weights it holds, in seconds since the epoch on its own clock (NaN
+    # before any): publish -> applied, measured by a publisher that shares the clock
+    weights_applied_at: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -727,6 +731,7 @@ def _actor_status(r: _Reader) -> ActorStatus:
         env_ms_per_step=r.number("env_ms_per_step"),
         rejected=r.keyed_counts("rejected"), last_delivered_s=r.number("last_delivered_s"),
         host=r.text("host"), address=r.text("address"), precision=r.text("precision"),
+        weights_applied_at=r.number("weights_applied_at"),
     )  # fmt: skip
 
 

@@ -4,6 +4,8 @@ from a learner incarnation they have never seen."""
 from __future__ import annotations
 
 import logging
+import math
+import time
 from collections.abc import Iterator
 
 import pytest
@@ -62,11 +64,16 @@ def test_an_actor_takes_a_lower_version_only_from_a_new_learner(
     actor: ActorNode, caplog: pytest.LogCaptureFixture
 ) -> None:
     a, b = build_network("tfdueling"), build_network("tfdueling")
+    assert math.isnan(actor.status().weights_applied_at)
+    before = time.time()
     actor.on_weights(weights(50, incarnation=111, net=a))
     assert actor.counters.weights_version == 50 and holds(actor, a)
+    applied = actor.status().weights_applied_at
+    assert before <= applied <= time.time()  # when it applied them, on the wall clock
     actor.on_weights(weights(50, incarnation=111, net=b))  # the same version again: ignored
     actor.on_weights(weights(49, incarnation=111, net=b))  # older: ignored
     assert actor.counters.weights_version == 50 and holds(actor, a)
+    assert actor.status().weights_applied_at == applied
     with caplog.at_level(logging.INFO, logger="tfd.actor"):
         actor.on_weights(weights(3, incarnation=222, net=b))  # a new learner, numbering low
     assert actor.counters.weights_version == 3 and holds(actor, b)

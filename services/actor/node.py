@@ -78,6 +78,7 @@ class ActorCounters:
     """What the actor counts besides stepping (the rollout) and sending (the outbox)."""
 
     weights_version: int = -1
+    weights_applied_at: float = math.nan  # time.time() when it was applied
     learner_restarts: int = 0  # weights taken below the version held, from a new learner
     stepping_s: float = 0.0
 
@@ -203,6 +204,7 @@ class ActorNode(ServiceNode):
             self.counters.learner_restarts += 1
         self._learners.add(msg.incarnation)
         self.counters.weights_version = msg.version
+        self.counters.weights_applied_at = time.time()
         self._weights_at = time.monotonic()
 
     def _fetch_latest(self, session: zenoh.Session) -> None:
@@ -274,7 +276,7 @@ class ActorNode(ServiceNode):
             dropped=o.dropped, duplicates=o.duplicates, refused=o.refused, stale=o.stale,
             policy_ms_per_step=1e3 * r.policy_s / max(r.env_steps, 1),
             env_ms_per_step=1e3 * r.env_s / max(r.env_steps, 1), rejected=self.rejected.counts(),
-            precision=self.precision.describe(),
+            precision=self.precision.describe(), weights_applied_at=c.weights_applied_at,
             last_delivered_s=(self.outbox.clock() if self.outbox is not None else math.nan)
             - o.last_ack_at,
         )  # fmt: skip

@@ -43,6 +43,9 @@ from services.actor.spool import Spool
 
 log = logging.getLogger("tfd.actor")
 POLL_S = 0.1
+# how often a step loop blocked on back-pressure calls its idle(): new weights are taken that
+# soon (a 4 MB publication reaches an actor in ~10 ms; a 0.1 s poll would add up to 100 ms)
+IDLE_POLL_S = 0.01
 SUMMARY_EVERY_S = 60.0
 RETRY_BOUNDS_S = (0.01, 2.0)  # a Throttled reply's wait, clamped
 
@@ -112,8 +115,9 @@ class Outbox:
     ) -> None:
         """Queue ``chunk`` (first written to the spool, unless it came from there); under
         back-pressure first wait until fewer than ``max_inflight`` chunks are unacknowledged (or
-        ``stop``), calling ``idle()`` (outside the lock) every poll while it waits. In an outage
-        never wait: drop the oldest unsent chunks beyond the buffer's bounds instead."""
+        ``stop``), calling ``idle()`` (outside the lock) every :data:`IDLE_POLL_S` while it
+        waits. In an outage never wait: drop the oldest unsent chunks beyond the buffer's bounds
+        instead."""
         if self.spool is not None and not spooled:
             self.spool.add(chunk)
         with self._cond:
@@ -124,7 +128,7 @@ class Outbox:
                 and self.conflict is None
                 and not stop.is_set()
             ):
-                self._cond.wait(POLL_S)
+                self._cond.wait(IDLE_POLL_S if idle is not None else POLL_S)
                 if idle is not None:
                     self._cond.release()
                     try:
