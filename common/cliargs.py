@@ -101,6 +101,11 @@ def log_to_stderr() -> None:
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
         stream=sys.stderr,
     )
+    stacks_on_sigusr1()
+
+
+def stacks_on_sigusr1() -> None:
+    """SIGUSR1 writes every thread's stack to stderr, and the process goes on."""
     faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
 
 

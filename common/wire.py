@@ -44,13 +44,15 @@ SCHEMA_VERSION = 7  # 2: poses carry movers and targets; frames for the viewer
 # 5: every status counts the peer messages it refused per key (``rejected``); the learner's,
 #    its skipped updates and bad samples; the refusal "range"
 # 6: the learner's and each actor's status say the precision they run and how it was chosen
-# 7: an actor's status says when (its wall clock) it applied the weights it holds
+# 7: an actor's status says when (its wall clock) it applied the weights it holds; poses,
+#    frames and episode ends say which of the actor's simulators (``env``) they come from
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_FRAME_BYTES = 64 * 1024
 MAX_SAMPLE_ROWS = 4096
 MAX_MOVERS = 64  # telemetry bounds: what a viewer accepts from one message
 MAX_IMAGE_PX = 512
 MAX_COUNTED_KEYS = 64  # entries of a status's ``rejected`` map
+MAX_ENVS = 64  # simulators of one actor (actor.envs)
 MAX_VERSION_JUMP = 10**6  # weights more versions ahead than this of the held ones are refused
 # why a message was turned away: the first seven fail validation (WireError); the replay refuses
 # a valid chunk as "stale" (below its duplicate filter's window), "incarnation" (another live
@@ -347,6 +349,7 @@ class Poses:
     poses: npt.NDArray[np.float32]  # [N, 3] robots: x, y, heading (rad)
     movers: npt.NDArray[np.float32]  # [M, 3] moving obstacles: x, y, direction (rad)
     targets: npt.NDArray[np.float32]  # [N, 2] target centres
+    env: int = 0  # which of the actor's simulators (actor.envs)
 
 
 @dataclass(frozen=True)
@@ -358,6 +361,7 @@ class Frames:
     step: int
     top: npt.NDArray[np.uint8]  # [N, H, W] grayscale
     fpv: npt.NDArray[np.uint8]  # [N, H, W]
+    env: int = 0  # which of the actor's simulators (actor.envs)
 
 
 @dataclass(frozen=True)
@@ -372,6 +376,7 @@ class EpisodeEnd:
     collisions: int
     steps: int
     global_step: int
+    env: int = 0  # which of the actor's simulators (actor.envs)
 
 
 @dataclass(frozen=True)
@@ -461,11 +466,11 @@ def encode(msg: Message) -> bytes:
     elif isinstance(msg, Priorities):
         body |= {"ids": _array(msg.ids), "priorities": _array(msg.priorities)}
     elif isinstance(msg, Poses):
-        body |= {"actor": msg.actor, "episode": msg.episode, "step": msg.step}
+        body |= {"actor": msg.actor, "episode": msg.episode, "step": msg.step, "env": msg.env}
         for name in ("poses", "movers", "targets"):
             body[name] = _array(getattr(msg, name).astype(np.float32))
     elif isinstance(msg, Frames):
-        body |= {"actor": msg.actor, "episode": msg.episode, "step": msg.step}
+        body |= {"actor": msg.actor, "episode": msg.episode, "step": msg.step, "env": msg.env}
         body |= {"top": _array(msg.top), "fpv": _array(msg.fpv)}
     else:
         body |= msg.__dict__
@@ -653,12 +658,20 @@ def _count(kind: str, name: str, n: int, low: int, high: int) -> None:
         raise WireError("shape", f"{kind}.{name}: {n} rows, expected {low} to {high}")
 
 
+def _env(r: _Reader) -> int:
+    env = r.integer("env")
+    if env >= MAX_ENVS:
+        raise WireError("field", f"{r.kind}.env: simulator {env}, at most {MAX_ENVS - 1}")
+    return env
+
+
 def _poses(r: _Reader) -> Poses:
     poses = r.array("poses", "<f4", (None, 3))
     _count("poses", "poses", len(poses), 1, MAX_ROBOTS)
     msg = Poses(
         r.integer("actor"), r.integer("episode"), r.integer("step"), poses,
         r.array("movers", "<f4", (None, 3)), r.array("targets", "<f4", (len(poses), 2)),
+        _env(r),
     )  # fmt: skip
     _count("poses", "movers", len(msg.movers), 0, MAX_MOVERS)
     if not all(np.isfinite(a).all() for a in (msg.poses, msg.movers, msg.targets)):
@@ -675,7 +688,7 @@ def _frames(r: _Reader) -> Frames:
         )
     return Frames(
         r.integer("actor"), r.integer("episode"), r.integer("step"), top,
-        r.array("fpv", "u1", top.shape),
+        r.array("fpv", "u1", top.shape), _env(r),
     )  # fmt: skip
 
 
@@ -774,6 +787,7 @@ _PARSERS: dict[str, Callable[[_Reader], Message]] = {
         r.integer("collisions"),
         r.integer("steps"),
         r.integer("global_step"),
+        _env(r),
     ),
     "poses": _poses,
     "frames": _frames,

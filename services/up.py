@@ -26,6 +26,7 @@ import zenoh
 
 from common import bus
 from common.bus import session_config
+from common.cliargs import stacks_on_sigusr1
 from common.config import Config, NetworkConfig
 from common.run_record import RunPaths, write_config
 from common.wire import ActorStatus, Keys, Status, WireError, decode_status
@@ -174,6 +175,7 @@ def router(net: NetworkConfig) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    stacks_on_sigusr1()
     with zenoh.open(conf):
         print(f"tfd router: listening on {endpoint}", file=sys.stderr, flush=True)
         while not stop:

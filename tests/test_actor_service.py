@@ -41,7 +41,12 @@ def actor_args(port: int, root: Path, steps: int, *extra: str) -> list[str]:
     ]  # fmt: skip
 
 
-def test_an_actor_buffers_while_the_replay_is_down_then_delivers_all(tmp_path: Path) -> None:
+def test_an_actor_buffers_while_the_replay_is_down_reopens_its_session_then_delivers_all(
+    tmp_path: Path,
+) -> None:
+    """Inserts unanswered for 2 x network.timeout_s: the actor reopens its Zenoh session (what
+    mends a session the router no longer routes to) and steps on; once the replay is up it
+    delivers every chunk, none twice."""
     port = free_port()  # the router's: the actor, and later the replay, are its clients
     router = subprocess.Popen(
         harness.tfd_argv("router", "--set", f"network.listen=tcp/127.0.0.1:{port}"),
@@ -56,10 +61,10 @@ def test_an_actor_buffers_while_the_replay_is_down_then_delivers_all(tmp_path: P
     reader = threading.Thread(target=lambda: lines.extend(iter(stderr.readline, b"")))
     reader.start()
     deadline = time.monotonic() + 120  # the actor steps (and buffers) with no replay to talk to
-    while not any(b"replay not answering" in line for line in lines):
-        assert time.monotonic() < deadline and actor.poll() is None, b"".join(lines).decode()
-        time.sleep(0.2)
-    time.sleep(2)
+    for awaited in (b"replay not answering", b"through this session: reopening it"):
+        while not any(awaited in line for line in lines):
+            assert time.monotonic() < deadline and actor.poll() is None, b"".join(lines).decode()
+            time.sleep(0.2)
     service = Service(tmp_path, port)
     service.start("--set", "network.mode=client", "--set", f"network.connect=tcp/127.0.0.1:{port}")
     try:
@@ -70,6 +75,7 @@ def test_an_actor_buffers_while_the_replay_is_down_then_delivers_all(tmp_path: P
         assert actor.returncode == 0, err.decode()
         counters = json.loads(out.decode().strip().splitlines()[-1])
         assert counters["env_steps"] == 150 and counters["resends"] > 0
+        assert counters["sessions_reopened"] >= 1
         conf = session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
         with zenoh.open(conf) as s:
             wait_alive(s)

@@ -31,7 +31,7 @@ from bench.harness import free_port
 from common import config as cfgmod
 from common.bus import session_config
 from common.config import NetworkConfig
-from common.wire import EpisodeEnd, LearnerStatus, Poses
+from common.wire import EpisodeEnd, Frames, LearnerStatus, Poses
 from services.actor.env import MultiRobotEnv
 from services.actor.telemetry import frames_of, poses_of
 from services.viewer.recorder import RunRecorder, mosaic
@@ -128,6 +128,36 @@ def test_an_episode_without_its_end_message_is_closed_by_the_next_one(tmp_path: 
     (closed,) = rows["/world/actor_2/last_episode/robot_0"]
     assert [p[0] for p in closed["Points3D:positions"]] == [0.0, 1.0, 2.0]
     assert rows["/world/actor_2/trajectory/robot_0"][-1]["Points3D:positions"][0][:2] == [0, 1]
+
+
+def test_each_simulator_of_an_actor_is_an_arena_of_its_own(tmp_path: Path) -> None:
+    """actor.envs = 2: actor 3's simulators 0 and 1 are drawn in two arenas side by side, each
+    with its own trajectory, image and finished episode."""
+    world = cfgmod.load("smoke", None, []).world
+    path = tmp_path / "sims.rrd"
+    recorder = RunRecorder.to_file(path, world, "sims")
+    targets, none = np.zeros((1, 2), np.float32), np.zeros((0, 3), np.float32)
+    frames = np.zeros((1, 8, 8), np.uint8)
+    for sim, episode in ((0, 0), (1, 1)):  # one episode numbering across the simulators
+        for step in range(3):
+            pose = np.array([[step + 10 * sim, 0.0, 0.0]], np.float32)
+            recorder.on_poses(Poses(3, episode, step, pose, none, targets, env=sim))
+        recorder.on_frames(Frames(3, episode, 2, frames, frames, env=sim))
+        recorder.on_episode(EpisodeEnd(3, episode, 1, 1.0, True, 0, 2, 3, env=sim))
+    recorder.close()
+    rows = read_recording(path)
+    for name, first_x in (("actor_3", 0.0), ("actor_3_sim_1", 10.0)):
+        (closed,) = rows[f"/world/{name}/last_episode/robot_0"]
+        assert [p[0] for p in closed["Points3D:positions"]] == [first_x, first_x + 1, first_x + 2]
+        assert f"/world/{name}/scene/floor" in rows and len(rows[f"/images/{name}"]) == 1
+    shifts = [
+        rows[f"/world/{n}"][0]["Transform3D:translation"][0] for n in ("actor_3", "actor_3_sim_1")
+    ]
+    assert shifts[0] == 0.0 and shifts[1] > world.arena_side_m  # side by side, not overlapping
+    texts = [r["TextLog:text"] for r in rows["/log"]]
+    assert texts[0].startswith("actor 3 episode 0") and texts[1].startswith(
+        "actor 3 simulator 1 episode 1"
+    )
 
 
 def test_a_taken_port_is_a_clear_error() -> None:

@@ -43,6 +43,7 @@ from common.run_record import RunPaths, new_incarnation
 from common.service import ServiceNode
 from common.wire import (
     MAX_VERSION_JUMP,
+    Ack,
     ActorStatus,
     Chunk,
     EpisodeEnd,
@@ -79,6 +80,7 @@ class ActorCounters:
 
     weights_version: int = -1
     weights_applied_at: float = math.nan  # time.time() when it was applied
+    sessions_reopened: int = 0  # after the replay went unanswered through one (see serve)
     learner_restarts: int = 0  # weights taken below the version held, from a new learner
     stepping_s: float = 0.0
 
@@ -128,7 +130,7 @@ class ActorNode(ServiceNode):
         self.envs = [MultiRobotEnv(config.world, config.reward) for _ in range(ac.envs)]
         for k, env in enumerate(self.envs[1:], 1):  # each simulator its own episode stream
             env.reset(seed=config.world.seed + 7919 * actor_id + SIM_SEED_STRIDE * k)
-        self.env = self.envs[0]  # the one whose robots the viewer draws
+        self.env = self.envs[0]  # the first simulator
         torch.set_num_threads(config.actor.torch_threads)
         device = torch_device(config.actor.device, "actor.device")
         self.net = build_network(config.learner.variant, device).eval()
@@ -146,6 +148,10 @@ class ActorNode(ServiceNode):
         self.counters = ActorCounters()
         self._learners: set[int] = set()  # incarnations of the learners whose weights it took
         self._weights_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]] | None = None
+        self._replay: ReplayClient | None = None  # of the session open now
+        self._telemetry: list[TelemetrySink] = []
+        self._sender: threading.Thread | None = None
+        self._drain_until: float | None = None  # once the stop's drain began
         self._weights_at = self._weights_asked = -math.inf  # monotonic: applied, asked for
         self._was_outage = False
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
@@ -158,7 +164,7 @@ class ActorNode(ServiceNode):
                 Rollout(
                     env, policy, [ChunkSink(self.chunks, self._enqueue, offset=k * robots)],
                     config.replay.codec, actor=actor_id, global_step=lambda: self.global_step,
-                    numbers=lambda: next(numbers),
+                    numbers=lambda: next(numbers), sim=k,
                 )
                 for k, env in enumerate(self.envs)
             ],
@@ -283,56 +289,127 @@ class ActorNode(ServiceNode):
 
     def serve(self, max_env_steps: int | None = None) -> dict[str, float]:
         """Step until ``max_env_steps``, SIGTERM or Ctrl-C; then deliver what is buffered.
-        Returns the final counters (the rollout's and the actor's)."""
-        with self.open_session() as session:
-            self._check_id_free(session)  # before the spool, which is this id's
-            claim = self.keys.claim("actor", self.ident, self.incarnation)
-            claim_token = session.liveliness().declare_token(claim)  # seen by --id auto
-            replay = ReplayClient(
-                session, self.keys, self.config.network.timeout_s, self.rejected.count
-            )
-            outbox, spool, spooled = self._open_outbox(replay)
-            weights_sub = session.declare_subscriber(
-                self.keys.weights, zenoh.handlers.RingChannel(1)
-            )
-            stats_sub = session.declare_subscriber(self.keys.stats, zenoh.handlers.RingChannel(1))
-            publishers = _Publishers(session, self.keys)
-            frames_due = _Every(self.config.actor.image_period_s)
-            telemetry = TelemetrySink(self.env, self.ident, publishers, frames_due)
-            self.rollout.first.sinks.append(telemetry)  # the viewer draws simulator 0
-            self.announce(session)
-            self._weights_sub = weights_sub
-            self._fetch_latest(session)
-            sender = threading.Thread(target=outbox.run, args=(self._halt,), daemon=True)
-            sender.start()
-            for chunk in spooled:  # what an earlier run left undelivered goes first, sent by us
-                outbox.put(dataclasses.replace(chunk, sender=self.incarnation), self.stop, True)
-            self.rollout.begin()
-            log.info(
-                "actor %d (incarnation %#x) of run %r stepping",
-                self.ident, self.incarnation, self.config.run.name,
-            )  # fmt: skip
-            self._loop(session, weights_sub, stats_sub, max_env_steps)
-            conflict = outbox.conflict
-            left = outbox.drain(self.config.actor.drain_s) if conflict is None else len(outbox)
-            if left:
-                log.warning("%d chunks unacknowledged: kept in %s for the next start",
-                            left, spool.path)  # fmt: skip
-            self._halt.set()
-            sender.join(timeout=5)
-            spool.close()
-            self.rollout.first.sinks.remove(telemetry)
-            del weights_sub, stats_sub, telemetry, claim_token
+        Returns the final counters (the rollout's and the actor's).
+
+        A session the replay has not answered through for :attr:`reopen_after_s` (while the
+        actor kept asking) is closed and a new one opened, the outbox, its spool and the
+        simulators going on as they were: after a partition heals, a Zenoh client session can
+        come back with its token seen but no query reaching it or its replies reaching it, and
+        only a new session (a new Zenoh id, fresh routes at the router) mends that."""
+        first, reopen = True, True
+        while reopen:
+            with self.open_session() as session:
+                if first:
+                    self._check_id_free(session)  # before the spool, which is this id's
+                claim = self.keys.claim("actor", self.ident, self.incarnation)
+                claim_token = session.liveliness().declare_token(claim)  # seen by --id auto
+                self._replay = ReplayClient(
+                    session, self.keys, self.config.network.timeout_s, self.rejected.count
+                )
+                weights_sub = session.declare_subscriber(
+                    self.keys.weights, zenoh.handlers.RingChannel(1)
+                )
+                stats_sub = session.declare_subscriber(
+                    self.keys.stats, zenoh.handlers.RingChannel(1)
+                )
+                publishers = _Publishers(session, self.keys)
+                if first:
+                    self._begin(publishers)
+                for sink in self._telemetry:
+                    sink.recorder = publishers
+                self.announce(session)
+                self._weights_sub = weights_sub
+                self._fetch_latest(session)
+                first, opened_at = False, time.monotonic()
+                reopen = self._loop(
+                    session, weights_sub, stats_sub, max_env_steps, opened_at
+                ) or self._drain(opened_at)
+                if not reopen:
+                    self._finish()
+                self._weights_sub = None
+                del weights_sub, stats_sub, publishers, claim_token
+            self.counters.sessions_reopened += reopen
         self.rollout.close()
         for env in self.envs:
             env.close()
-        if conflict is not None:
-            raise ActorIdTakenError(f"actor id {self.ident} is taken: {conflict}")
+        assert self.outbox is not None
+        if self.outbox.conflict is not None:
+            raise ActorIdTakenError(f"actor id {self.ident} is taken: {self.outbox.conflict}")
         return {
             **asdict(self.rollout.counters),
-            **asdict(outbox.counters),
+            **asdict(self.outbox.counters),
             **asdict(self.counters),
         }
+
+    def _begin(self, publishers: _Publishers) -> None:
+        """In the first session: the outbox and its sender (what an earlier run spooled goes
+        first), telemetry for each simulator, the first episodes."""
+        outbox, spooled = self._open_outbox()
+        period = self.config.actor.image_period_s
+        self._telemetry = [  # the viewer draws each simulator as an arena of its own
+            TelemetrySink(r.env, self.ident, publishers, _Every(period), k)
+            for k, r in enumerate(self.rollout.rollouts)
+        ]
+        for r, sink in zip(self.rollout.rollouts, self._telemetry, strict=True):
+            r.sinks.append(sink)
+        self._sender = threading.Thread(target=outbox.run, args=(self._halt,), daemon=True)
+        self._sender.start()
+        for chunk in spooled:
+            outbox.put(dataclasses.replace(chunk, sender=self.incarnation), self.stop, True)
+        self.rollout.begin()
+        log.info(
+            "actor %d (incarnation %#x) of run %r stepping",
+            self.ident, self.incarnation, self.config.run.name,
+        )  # fmt: skip
+        self._started = time.monotonic()  # steps/s counts the stepping only
+
+    def _drain(self, opened_at: float) -> bool:
+        """At the stop: deliver what is buffered, for ``actor.drain_s`` in all (the rest stays
+        in the spool); True if the session is to be reopened first."""
+        outbox = self.outbox
+        assert outbox is not None
+        if self._drain_until is None:
+            self._drain_until = time.monotonic() + self.config.actor.drain_s
+        while outbox.conflict is None and time.monotonic() < self._drain_until:
+            if not outbox.drain(min(1.0, self._drain_until - time.monotonic())):
+                break
+            if self._stuck(opened_at):
+                return True
+        return False
+
+    def _stuck(self, opened_at: float) -> bool:
+        """Every insert through this session unanswered for :attr:`reopen_after_s` (logged)."""
+        assert self.outbox is not None
+        silent = self.outbox.outage_for()
+        if min(silent, time.monotonic() - opened_at) < self.reopen_after_s:
+            return False
+        log.warning(
+            "no answer from the replay for %.0f s through this session: reopening it "
+            "(%d chunks buffered)", silent, len(self.outbox),
+        )  # fmt: skip
+        return True
+
+    def _finish(self) -> None:
+        """At the stop, in the last session: stop the sender, close the spool (what is still
+        unacknowledged stays in it), take the telemetry off."""
+        outbox, spool = self.outbox, self.spool
+        assert outbox is not None and spool is not None
+        left = len(outbox)
+        if left:
+            log.warning("%d chunks unacknowledged: kept in %s for the next start",
+                        left, spool.path)  # fmt: skip
+        self._halt.set()
+        if self._sender is not None:
+            self._sender.join(timeout=5)
+        spool.close()
+        for r, sink in zip(self.rollout.rollouts, self._telemetry, strict=True):
+            r.sinks.remove(sink)
+
+    @property
+    def reopen_after_s(self) -> float:
+        """How long the replay may leave every insert unanswered before the session is
+        reopened: twice ``network.timeout_s``, after the first insert's own timeout."""
+        return 2 * self.config.network.timeout_s
 
     def _loop(
         self,
@@ -340,18 +417,22 @@ class ActorNode(ServiceNode):
         weights_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]],
         stats_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]],
         max_env_steps: int | None,
-    ) -> None:
-        """Step until ``max_env_steps``, :attr:`stop`, or the replay refusing this process."""
+        opened_at: float,
+    ) -> bool:
+        """Step until ``max_env_steps``, :attr:`stop`, or the replay refusing this process
+        (False), or until the session is to be reopened (True)."""
         assert self.outbox is not None
-        self._started = time.monotonic()  # steps/s counts the stepping only
         while not self.stop.is_set() and self.outbox.conflict is None:
             if max_env_steps is not None and self.rollout.counters.env_steps >= max_env_steps:
                 break
+            if self._stuck(opened_at):
+                return True
             self._poll_weights(weights_sub)
             self._refresh_weights(session)
             self._poll_stats(stats_sub)
             self._step()
         self.counters.stepping_s = time.monotonic() - self._started
+        return False
 
     def _check_id_free(self, session: zenoh.Session) -> None:
         """Raise :class:`ActorIdTakenError` if another process holds this id's liveliness token.
@@ -374,9 +455,9 @@ class ActorNode(ServiceNode):
                 )
             time.sleep(POLL_S / 2)
 
-    def _open_outbox(self, replay: ReplayClient) -> tuple[Outbox, Spool, list[Chunk]]:
-        """The outbox, its spool, and the chunks an earlier run spooled and never delivered (to
-        be sent before anything new)."""
+    def _open_outbox(self) -> tuple[Outbox, list[Chunk]]:
+        """The outbox (with its spool), and the chunks an earlier run spooled and never
+        delivered (to be sent before anything new)."""
         path = RunPaths.of(self.config.run).actor_spool(self.ident)
         spooled = recover(path)
         if spooled:
@@ -384,10 +465,15 @@ class ActorNode(ServiceNode):
         self.spool = Spool(path, spooled)
         ac = self.config.actor
         self.outbox = Outbox(
-            replay.insert, ac.max_inflight_chunks, ac.outage_buffer_chunks, ac.outage_buffer_s,
+            self._insert, ac.max_inflight_chunks, ac.outage_buffer_chunks, ac.outage_buffer_s,
             ac.retry_s, spool=self.spool,
         )  # fmt: skip
-        return self.outbox, self.spool, spooled
+        return self.outbox, spooled
+
+    def _insert(self, chunk: Chunk) -> Ack:
+        """The outbox's insert: through the session open now."""
+        assert self._replay is not None, "chunks are sent only while serving"
+        return self._replay.insert(chunk)
 
     def _poll_stats(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
         sample = sub.try_recv()

@@ -187,6 +187,7 @@ class Rollout:
         actor: int = 0,
         global_step: Callable[[], int] | None = None,
         numbers: Callable[[], int] | None = None,
+        sim: int = 0,
     ) -> None:
         self.env = env
         self.policy = policy
@@ -196,6 +197,7 @@ class Rollout:
         self.agents = env.possible_agents
         self.stacks = RobotStacks(self.agents, env.cfg.frame_stack)
         self.actor = actor
+        self.sim = sim  # which of the actor's simulators this is (its episodes say so)
         self.global_step = global_step
         self.counters = RolloutCounters(env_steps=first_env_step, episodes=first_episode)
         self.numbers = numbers
@@ -269,7 +271,7 @@ class Rollout:
         global_step = self.counters.env_steps if self.global_step is None else self.global_step()
         episode = EpisodeEnd(
             self.actor, self.episode, len(self.agents), tally.score, bool(first["success"]),
-            int(first["collisions"]), tally.steps, global_step,
+            int(first["collisions"]), tally.steps, global_step, self.sim,
         )  # fmt: skip
         for sink in self.sinks:
             sink.end(episode)

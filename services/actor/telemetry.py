@@ -31,25 +31,27 @@ class Recorder(Protocol):
     def on_episode(self, msg: EpisodeEnd) -> None: ...
 
 
-def poses_of(env: MultiRobotEnv, actor: int, episode: int, step: int) -> Poses:
-    """Robots, moving obstacles and targets of ``env`` now."""
+def poses_of(env: MultiRobotEnv, actor: int, episode: int, step: int, sim: int = 0) -> Poses:
+    """Robots, moving obstacles and targets of ``env`` (the actor's simulator ``sim``) now."""
     f32 = np.float32
     return Poses(
         actor, episode, step, env.robot_poses.astype(f32),
-        env.moving_obstacle_poses.astype(f32), env.target_positions.astype(f32),
+        env.moving_obstacle_poses.astype(f32), env.target_positions.astype(f32), sim,
     )  # fmt: skip
 
 
-def frames_of(obs: Observations, agents: list[str], actor: int, episode: int, step: int) -> Frames:
+def frames_of(
+    obs: Observations, agents: list[str], actor: int, episode: int, step: int, sim: int = 0
+) -> Frames:
     """Every robot's single top crop and first-person frame of ``obs``."""
     top = np.stack([obs[a]["top"] for a in agents])  # [N, H, W]
     fpv = np.stack([obs[a]["fpv"] for a in agents])
-    return Frames(actor, episode, step, top, fpv)
+    return Frames(actor, episode, step, top, fpv, sim)
 
 
 class TelemetrySink:
     """Poses at every step (and at an episode's start), frames when ``frames_due(env_steps)``,
-    and each episode's :class:`~common.wire.EpisodeEnd`."""
+    and each episode's :class:`~common.wire.EpisodeEnd`, of the actor's simulator ``sim``."""
 
     def __init__(
         self,
@@ -57,17 +59,20 @@ class TelemetrySink:
         actor: int,
         recorder: Recorder,
         frames_due: Callable[[int], bool],
+        sim: int = 0,
     ) -> None:
         self.env = env
         self.actor = actor
+        self.sim = sim
         self.recorder = recorder
         self.frames_due = frames_due
 
     def _draw(self, obs: Observations, episode: int, env_steps: int) -> None:
-        self.recorder.on_poses(poses_of(self.env, self.actor, episode, env_steps))
+        self.recorder.on_poses(poses_of(self.env, self.actor, episode, env_steps, self.sim))
         if self.frames_due(env_steps):
             agents = self.env.possible_agents
-            self.recorder.on_frames(frames_of(obs, agents, self.actor, episode, env_steps))
+            frames = frames_of(obs, agents, self.actor, episode, env_steps, self.sim)
+            self.recorder.on_frames(frames)
 
     def begin(self, start: Start) -> None:
         self._draw(start.obs, start.episode, start.env_steps)

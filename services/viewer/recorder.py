@@ -1,7 +1,7 @@
 """Drawing a run in Rerun from telemetry messages: no sockets, no threads; fed by the viewer
 node (from Zenoh) and by ``tfd eval --record`` (directly).
 
-Entity tree (each actor's arena is shifted along x so that several actors never overlap)::
+Entity tree (each arena is shifted along x so that several never overlap)::
 
     world/actor_<a>/scene/...                floor, walls, rocks, plants, stains (static)
     world/actor_<a>/targets                  white boxes, logged when they move
@@ -10,6 +10,10 @@ Entity tree (each actor's arena is shifted along x so that several actors never 
     world/actor_<a>/trajectory/robot_<i>     points of the current episode, one colour per robot
     world/actor_<a>/last_episode/robot_<i>   every point of the episode that just ended (Fig. 9)
     images/actor_<a>                         top crops (upper row) and first-person views
+
+An actor that steps several simulators (``actor.envs``) has an arena and an image per simulator:
+``world/actor_<a>`` and ``images/actor_<a>`` are its first, ``world/actor_<a>_sim_<k>`` and
+``images/actor_<a>_sim_<k>`` its simulator ``k`` >= 1 (the same subtrees).
     plots/episodes/{score,successes_last_100,length,collisions}
     plots/learner/{loss,mean_q,updates_per_s}
     plots/learner/{lag_versions_mean,lag_versions_p95,lag_s_mean,lag_s_p95}   policy lag
@@ -19,7 +23,7 @@ Entity tree (each actor's arena is shifted along x so that several actors never 
 
 Timelines: ``time`` (wall clock, on everything), ``step`` (the actor's env steps, on world and
 images), ``episode`` (finished episodes of the run, on the episode plots). Poses are drawn at
-most ``pose_hz`` times a second per actor; trajectories still keep every step.
+most ``pose_hz`` times a second per arena; trajectories still keep every step.
 """
 
 from __future__ import annotations
@@ -59,12 +63,17 @@ MOVER_COLOUR = (217, 115, 26)
 ARENA_GAP_M = 2.0
 POINT_Z_M = 0.03
 SUCCESS_WINDOW = 100
-MAX_ACTORS = 64  # arenas drawn side by side; more actors are not drawn (counted as rejected)
+MAX_ACTORS = 64  # arenas drawn side by side; more are not drawn (counted as rejected)
 
 
 class RefusedError(ValueError):
     """A valid message the recorder will not draw: it is beyond the recorder's bounds (e.g. one
-    actor more than :data:`MAX_ACTORS`). The viewer counts it as rejected on the message's key."""
+    arena more than :data:`MAX_ACTORS`). The viewer counts it as rejected on the message's key."""
+
+
+def arena_name(actor: int, sim: int = 0) -> str:
+    """The entity name of a simulator's arena (and image): ``actor_<a>``, ``actor_<a>_sim_<k>``."""
+    return f"actor_{actor}" if sim == 0 else f"actor_{actor}_sim_{sim}"
 
 
 def robot_colour(i: int) -> tuple[int, int, int]:
@@ -83,7 +92,7 @@ def mosaic(top: np.ndarray, fpv: np.ndarray) -> np.ndarray:
 
 @dataclass
 class _Track:
-    """What the recorder keeps of one actor: its episode and the points drawn so far."""
+    """What the recorder keeps of one arena: its episode and the points drawn so far."""
 
     offset_x: float
     episode: int = -1
@@ -115,7 +124,7 @@ class RunRecorder:
         self.pose_period_s = 1.0 / pose_hz
         self.trajectory_every = trajectory_every  # poses between re-logs of a trajectory
         self.max_actors = max_actors
-        self.tracks: dict[int, _Track] = {}
+        self.tracks: dict[tuple[int, int], _Track] = {}  # by (actor, simulator)
         self.episodes = 0
         self.recent: collections.deque[bool] = collections.deque(maxlen=SUCCESS_WINDOW)
         self.learner_version: int | None = None
@@ -127,18 +136,20 @@ class RunRecorder:
         if step is not None:
             self.rec.set_time("step", sequence=step)
 
-    def _track(self, actor: int) -> _Track:
-        track = self.tracks.get(actor)
+    def _track(self, actor: int, sim: int) -> _Track:
+        track = self.tracks.get((actor, sim))
         if track is None:
             if len(self.tracks) >= self.max_actors:
-                raise RefusedError(f"actor {actor}: already drawing {self.max_actors} actors")
+                raise RefusedError(
+                    f"actor {actor} simulator {sim}: already drawing {self.max_actors} arenas"
+                )
             w = self.world
             offset = len(self.tracks) * (w.arena_side_m + 2 * w.wall_thickness_m + ARENA_GAP_M)
-            track = self.tracks[actor] = _Track(offset)
+            track = self.tracks[actor, sim] = _Track(offset)
             if actor not in self.shown:  # e.g. actors added on another machine
                 self.shown = sorted({*self.shown, actor})
                 self.rec.send_blueprint(blueprint(self.shown))
-            base = f"world/actor_{actor}"
+            base = f"world/{arena_name(actor, sim)}"
             self.rec.log(base, rr.Transform3D(translation=(offset, 0.0, 0.0)), static=True)
             for path, archetype in self._arena.items():
                 self.rec.log(f"{base}/scene/{path}", archetype, static=True)
@@ -162,8 +173,8 @@ class RunRecorder:
 
     # ----------------------------------------------------------------- telemetry
     def on_poses(self, msg: Poses) -> None:
-        track = self._track(msg.actor)
-        base = f"world/actor_{msg.actor}"
+        track = self._track(msg.actor, msg.env)
+        base = f"world/{arena_name(msg.actor, msg.env)}"
         self._now(msg.step)
         # A new episode number, a step count that went back or more poses after the end of the
         # episode (the actor restarted), or another number of robots: the trajectory starts anew.
@@ -172,7 +183,7 @@ class RunRecorder:
             or len(msg.poses) != len(track.points)
         )  # fmt: skip
         if new_episode:
-            self._close_episode(msg.actor, track)
+            self._close_episode(base, track)
             for i in range(len(msg.poses), len(track.points)):  # robots this actor no longer has
                 for kind in ("trajectory", "last_episode"):
                     self.rec.log(f"{base}/{kind}/robot_{i}", rr.Clear(recursive=False))
@@ -182,7 +193,7 @@ class RunRecorder:
         for i, (x, y, _) in enumerate(msg.poses):
             track.points[i].append((float(x), float(y), POINT_Z_M))
         if len(track.points[0]) == track.expected:  # the last pose came after the EpisodeEnd
-            self._close_episode(msg.actor, track)
+            self._close_episode(base, track)
         if track.targets is None or not np.array_equal(track.targets, msg.targets):
             track.targets = msg.targets.copy()
             self._log_targets(base, msg.targets)
@@ -241,7 +252,7 @@ class RunRecorder:
                 ),
             )
 
-    def _close_episode(self, actor: int, track: _Track) -> None:
+    def _close_episode(self, base: str, track: _Track) -> None:
         """Log every point of the episode that ended, once: when its ``EpisodeEnd`` and all of
         its poses are in (they travel apart and may cross), or else when the next episode's
         first poses arrive."""
@@ -250,22 +261,22 @@ class RunRecorder:
         track.closed = True
         for i, points in enumerate(track.points):
             self.rec.log(
-                f"world/actor_{actor}/last_episode/robot_{i}",
+                f"{base}/last_episode/robot_{i}",
                 rr.Points3D(points, colors=robot_colour(i), radii=0.03),
             )
 
     def on_frames(self, msg: Frames) -> None:
         self._now(msg.step)
         image = rr.Image(mosaic(msg.top, msg.fpv), color_model="L").compress(jpeg_quality=90)
-        self.rec.log(f"images/actor_{msg.actor}", image)
+        self.rec.log(f"images/{arena_name(msg.actor, msg.env)}", image)
 
     def on_episode(self, msg: EpisodeEnd) -> None:
-        track = self.tracks.get(msg.actor)
+        track = self.tracks.get((msg.actor, msg.env))
         if track is not None and track.episode == msg.episode:
             track.expected = msg.steps + 1
             if track.points and len(track.points[0]) >= track.expected:
                 self._now(track.step)
-                self._close_episode(msg.actor, track)
+                self._close_episode(f"world/{arena_name(msg.actor, msg.env)}", track)
         self.episodes += 1
         self.recent.append(msg.success)
         self._now()
@@ -280,7 +291,8 @@ class RunRecorder:
         self.rec.log(
             "log",
             rr.TextLog(
-                f"actor {msg.actor} episode {msg.episode}: {outcome}, score {msg.score:.2f}, "
+                f"actor {msg.actor}{f' simulator {msg.env}' if msg.env else ''} episode "
+                f"{msg.episode}: {outcome}, score {msg.score:.2f}, "
                 f"{msg.steps} steps, {msg.collisions} collisions",
                 level="INFO" if msg.success else "DEBUG",
             ),

@@ -274,6 +274,7 @@ def account(stack: Stack, ids: set[int]) -> dict[str, Any]:
             "stored_chunks": stored.count, "chunks_sent": p.counters["chunks_sent"],
             "duplicates": p.counters["duplicates"], "dropped": p.counters["dropped"],
             "resends": p.counters["resends"], "outage_s": round(p.counters["outage_s"], 1),
+            "sessions_reopened": p.counters["sessions_reopened"],
         }  # fmt: skip
     # no transition stored twice: what the actors were acknowledged for is what was inserted
     assert sent == snap.inserted, (sent, snap.inserted)
