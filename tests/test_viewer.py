@@ -150,11 +150,12 @@ def test_each_simulator_of_an_actor_is_an_arena_of_its_own(tmp_path: Path) -> No
         (closed,) = rows[f"/world/{name}/last_episode/robot_0"]
         assert [p[0] for p in closed["Points3D:positions"]] == [first_x, first_x + 1, first_x + 2]
         assert f"/world/{name}/scene/floor" in rows and len(rows[f"/images/{name}"]) == 1
-    shifts = [
-        rows[f"/world/{n}"][0]["Transform3D:translation"][0] for n in ("actor_3", "actor_3_sim_1")
+    shifts = [  # x of each arena's translation
+        rows[f"/world/{n}"][0]["Transform3D:translation"][0][0]
+        for n in ("actor_3", "actor_3_sim_1")
     ]
     assert shifts[0] == 0.0 and shifts[1] > world.arena_side_m  # side by side, not overlapping
-    texts = [r["TextLog:text"] for r in rows["/log"]]
+    texts = [r["TextLog:text"][0] for r in rows["/log"]]
     assert texts[0].startswith("actor 3 episode 0") and texts[1].startswith(
         "actor 3 simulator 1 episode 1"
     )
