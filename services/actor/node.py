@@ -34,7 +34,7 @@ import numpy as np
 import torch
 import zenoh
 
-from common.bus import ReplayClient, session_config
+from common.bus import ReplayClient, ReplayError, session_config
 from common.config import Config
 from common.exploration import epsilon
 from common.model import build_network, load_weights
@@ -471,9 +471,13 @@ class ActorNode(ServiceNode):
         return self.outbox, spooled
 
     def _insert(self, chunk: Chunk) -> Ack:
-        """The outbox's insert: through the session open now."""
+        """The outbox's insert: through the session open now. One caught by the session's
+        close (a reopen) is unanswered: the outbox sends it again."""
         assert self._replay is not None, "chunks are sent only while serving"
-        return self._replay.insert(chunk)
+        try:
+            return self._replay.insert(chunk)
+        except zenoh.ZError as exc:
+            raise ReplayError(f"chunk {chunk.seq} not sent: {exc}", timed_out=True) from exc
 
     def _poll_stats(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
         sample = sub.try_recv()

@@ -196,7 +196,11 @@ class Outbox:
                     continue
                 chunk = self._entries[0].chunk
                 final = self._final
-            wait = self._send(dataclasses.replace(chunk, final=True) if final else chunk)
+            try:
+                wait = self._send(dataclasses.replace(chunk, final=True) if final else chunk)
+            except Exception:  # a sender that died would leave the actor stepping into a void
+                log.exception("sending chunk %d failed; sending it again", chunk.seq)
+                wait = self.retry_s
             if wait > 0:
                 halt.wait(wait)
 
