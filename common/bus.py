@@ -46,8 +46,6 @@ ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"  # where the router listens, and the serv
 SECURE_PROTOCOLS = ("tls", "quic")
 OPEN_TIMEOUT_MS = 3000  # one attempt to open a link (TCP, TLS and Zenoh's handshake)
 CONNECT_RETRY = {"period_init_ms": 500, "period_max_ms": 2000, "period_increase_factor": 2}
-LEASE_MS = 3000  # a link silent this long is gone (Zenoh's default 10 s; keep-alives every 1/4)
-BLOCK_CLOSE_US = 1_000_000  # a link that cannot take a blocking message for 1 s is closed
 log = logging.getLogger("tfd.network")
 
 
@@ -146,7 +144,6 @@ def session_config(net: NetworkConfig, role: str = "observer") -> zenoh.Config:
         # in OPEN_TIMEOUT_MS (Zenoh's default 10 s held reconnects ~10 s past a heal)
         conf.insert_json5("transport/unicast/open_timeout", json.dumps(OPEN_TIMEOUT_MS))
         conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
-    conf.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("listen/endpoints", json.dumps(listen))

@@ -41,9 +41,9 @@ RUN = "mh-three"
 ACTORS_PER_HOST = 2
 STARTUP_S = 300  # everything trained from cold on a shared 2-core machine
 CUT_S = 15.0
-# The newest weights after the link is back: 3.7 s on a quiet box, 11.3 s with a core busy
-# (the figures report it against the 5 s target); this bound catches a host that never catches up
-CATCH_UP_S = 15.0
+# The newest weights after the link is back: ~10 s with Zenoh's 10 s link lease (the figures
+# report it against the 5 s target); this bound catches a host that never catches up
+CATCH_UP_S = 25.0
 RECONNECT_S = 60.0
 CHUNK_STEPS = 16  # actor.chunk_steps of the run (cluster.SMALL)
 MAX_INFLIGHT = 1  # actor.max_inflight_chunks (default)
