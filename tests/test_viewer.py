@@ -331,8 +331,9 @@ def children(pid: int) -> list[int]:
 
 
 def start_viewer(root: Path, name: str, web: int, grpc: int) -> tuple[Proc, int]:
-    """`tfd viewer` on 127.0.0.1 (a peer: no router needed) once both its ports listen, and the
-    pid of its Rerun server."""
+    """`tfd viewer` on 127.0.0.1 (a peer: no router needed) once both its ports listen and it
+    has said so (``open <url>``: its own wait for its server is over), and the pid of its Rerun
+    server."""
     viewer = Proc(
         name, root, "viewer", "--set", "run.name=viewer-bind", "--set", f"run.root_dir={root}",
         "--set", "network.mode=peer", "--set", f"network.connect=tcp/127.0.0.1:{free_port()}",
@@ -340,7 +341,9 @@ def start_viewer(root: Path, name: str, web: int, grpc: int) -> tuple[Proc, int]
         "--set", f"viewer.grpc_port={grpc}",
     )  # fmt: skip
     deadline = time.monotonic() + 60
-    while not (listening(web) and listening(grpc)):
+    while not (
+        listening(web) and listening(grpc) and "tfd viewer: open " in viewer.log.read_text()
+    ):
         assert viewer.proc.poll() is None, "the viewer exited"
         assert time.monotonic() < deadline, "the viewer's ports never listened"
         time.sleep(0.2)
