@@ -16,6 +16,7 @@ import json
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -191,6 +192,7 @@ class ReplayClient:
         self.keys = keys
         self.timeout_s = timeout_s
         self.on_bad_reply = on_bad_reply or (lambda key, exc: None)
+        self.answered_at = time.monotonic()  # the last reply of the replay's own (or creation)
         self._priorities = session.declare_publisher(
             keys.priorities, congestion_control=zenoh.CongestionControl.BLOCK
         )
@@ -212,6 +214,7 @@ class ReplayClient:
             try:
                 if reply.ok is not None:
                     msg = decode_message(reply.ok.payload.to_bytes(), expected)
+                    self.answered_at = time.monotonic()
                     if check is not None:
                         check(msg)
                     return msg
@@ -223,8 +226,7 @@ class ReplayClient:
         said = f" ({bad} bad replies skipped)" if bad else ""
         raise ReplayError(f"{key}: no reply within {timeout:g} s{said}", True)
 
-    @staticmethod
-    def _raise_error(key: str, raw: bytes, timeout: float) -> None:
+    def _raise_error(self, key: str, raw: bytes, timeout: float) -> None:
         """Raise what an error reply says; WireError when it is neither the replay's nor Zenoh's
         (a timeout's text)."""
         try:
@@ -232,6 +234,7 @@ class ReplayClient:
         except WireError:
             pass
         else:
+            self.answered_at = time.monotonic()
             wait = held.retry_after_ms / 1000
             raise ThrottledError(f"{key}: throttled, retry after {wait:g} s", wait)
         try:
@@ -241,6 +244,7 @@ class ReplayClient:
                 raise
             text = raw.decode(errors="replace")[:200]
             raise ReplayError(f"{key}: no reply within {timeout:g} s ({text})", True) from None
+        self.answered_at = time.monotonic()
         unanswered = err.reason in ("timeout", "busy")  # nothing wrong with the request: ask again
         raise ReplayError(
             f"{key}: rejected ({err.reason}: {err.message})", unanswered, reason=err.reason

@@ -379,8 +379,9 @@ class ActorConfig(Section):
     retry_s: float = knob(1.0, "Wait before resending after the replay did not answer.")
     torch_threads: int = knob(1, "Torch threads of the actor's policy (one core per actor).")
     envs: int = knob(
-        1, "Simulators one actor steps, its policy acting for all their robots in one forward."
-    )
+        4, "Simulators one actor steps, its policy acting for all their robots in one forward "
+        "(4: 0.73 of the bare simulator's robot steps/s against 0.63 for 1, tfd bench e2e --envs).",
+    )  # fmt: skip
     overlap: Literal["auto", "on", "off"] = knob(
         "off", "Step half the simulators on a second thread while the policy runs for the other "
         "half ('auto': where there are 2+ simulators and 2+ cores). Off by default: measured "

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import zenoh
 
+from bench import harness
 from bench.harness import free_port
 from common.bus import session_config
 from common.config import NetworkConfig
@@ -154,3 +155,47 @@ def wait_for_lag(s: zenoh.Session, keys: Keys) -> LearnerStatus:
     assert 0 <= st.lag_versions_p95 <= st.weights_version
     assert 0 <= st.lag_s_mean < 600 and 0 <= st.lag_s_p95 < 600
     return st
+
+
+def test_a_learner_the_replay_never_answers_reopens_its_session_then_trains(
+    tmp_path: Path,
+) -> None:
+    """No replay behind the router: sample requests go unanswered, and after 2 x
+    network.timeout_s the learner reopens its session (logged); once a replay and an actor come,
+    it trains through the new one."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = subprocess.Popen(
+        harness.tfd_argv("router", "--set", f"network.listen={endpoint}"),
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    logs = tmp_path / "learner.log"
+    replay = Service(tmp_path, port)
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        with open(logs, "ab") as log:
+            args = [*learner_args(port, tmp_path), "--set", "network.timeout_s=1"]
+            procs.append(subprocess.Popen(args, stdout=log, stderr=log))
+        wait_for(
+            lambda: "through this session: reopening it" in logs.read_text(), 120,
+            "the learner never reopened its session",
+        )  # fmt: skip
+        replay.start(
+            *FAST[2:4], *FAST[6:], "--set", "network.mode=client", "--set",
+            f"network.connect={endpoint}",
+        )  # fmt: skip
+        with open(logs, "ab") as log:
+            actor = actor_args(port, tmp_path, 10**6, *FAST)
+            procs.append(subprocess.Popen(actor, stdout=log, stderr=log))
+        conf = session_config(NetworkConfig(mode="peer", connect=endpoint))
+        with zenoh.open(conf) as s:
+            keys = Keys(RUN)
+
+            def trained() -> bool:
+                st = status_of(s, keys.status("learner"), LearnerStatus)
+                return st is not None and st.updates >= 5
+
+            wait_for(trained, 180, "the learner did not train after its session was reopened")
+    finally:
+        stop_all(procs, replay, logs)
+        harness.stop(router)

@@ -23,6 +23,7 @@ learner without a checkpoint, so the last good one stays (:mod:`services.learner
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import math
@@ -39,7 +40,7 @@ from common.model import weights_to_bytes
 from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import EpisodeRow, LearnerRow, RunRecord, new_incarnation
 from common.service import Rejections, ServiceNode
-from common.wire import EpisodeEnd, LearnerStatus, RunConfigText, Weights, encode
+from common.wire import EpisodeEnd, LearnerStatus, RunConfigText, Sample, Weights, encode
 from services.learner import checkpoint
 from services.learner.checkpoint import CheckpointError
 from services.learner.update import BadUpdatesError, Learner, stop_message
@@ -86,6 +87,7 @@ class LearnerNode(ServiceNode):
         self.lag_figures = LagFigures(rows=0, timed=0)  # the latest window that measured any
         self.version = self._resume()
         self.latest = self._weights()
+        self.sessions_reopened = 0  # after the replay went unanswered through one (see _train)
         self._episode_queue: queue.Queue[EpisodeEnd] = queue.Queue(maxsize=EPISODE_QUEUE)
         self._bad_samples = Rejections(log, self.keys.prefix)  # skipped sample replies, by key
         self._started = time.monotonic()
@@ -210,49 +212,60 @@ class LearnerNode(ServiceNode):
         """
         cfg, lc = self.config, self.config.learner
         self._record_start()
-        done = 0
+        done, reopen = 0, True
         failed: BadUpdatesError | None = None
-        with self.open_session() as session:
-            replay = ReplayClient(
-                session, self.keys, cfg.network.timeout_s, on_bad_reply=self._on_bad_sample
-            )
-            # DROP: with BLOCK one cut-off host's full queue at the router holds back every
-            # other host's messages; an actor that missed a publication asks weights/latest
-            weights_pub = session.declare_publisher(
-                self.keys.weights, congestion_control=zenoh.CongestionControl.DROP
-            )
-            latest_q = session.declare_queryable(self.keys.weights_latest, self._on_latest)
-            text = to_toml(cfg, comments=False)
-            digest = hashlib.sha256(text.encode()).hexdigest()
-            self._config_reply = encode(RunConfigText(text, digest))
-            config_q = session.declare_queryable(self.keys.config, self._on_config)
-            episodes_sub = session.declare_subscriber(
-                self.keys.telemetry_episodes, self._on_episode
-            )
-            prefetch = Prefetcher(
-                lambda rows: replay.sample(rows, weights_version=self.version),
-                lc.batch_size, lc.gamma, cfg.world.image_px, cfg.replay.codec,
-                lc.prefetch_depth, lc.batches_per_request,
-                on_bad=lambda exc: self._on_bad_sample(self.keys.sample, exc),
-            )  # fmt: skip
-            self.announce(session)
-            self._publish(weights_pub)
-            log.info("learner of run %r at update %d", cfg.run.name, self.learner.updates)
-            try:
-                done = self._train(prefetch, replay, weights_pub, max_updates)
-            except BadUpdatesError as exc:
-                failed = exc
-            finally:
-                prefetch.close()
-                self._drain_episodes()
-                if failed is None and self.save():
-                    log.info("stopped at update %d; checkpoint written", self.learner.updates)
-            del latest_q, config_q, episodes_sub, weights_pub
+        while reopen:
+            with self.open_session() as session:
+                replay = ReplayClient(
+                    session, self.keys, cfg.network.timeout_s, on_bad_reply=self._on_bad_sample
+                )
+                # DROP: with BLOCK one cut-off host's full queue at the router holds back every
+                # other host's messages; an actor that missed a publication asks weights/latest
+                weights_pub = session.declare_publisher(
+                    self.keys.weights, congestion_control=zenoh.CongestionControl.DROP
+                )
+                latest_q = session.declare_queryable(self.keys.weights_latest, self._on_latest)
+                text = to_toml(cfg, comments=False)
+                digest = hashlib.sha256(text.encode()).hexdigest()
+                self._config_reply = encode(RunConfigText(text, digest))
+                config_q = session.declare_queryable(self.keys.config, self._on_config)
+                episodes_sub = session.declare_subscriber(
+                    self.keys.telemetry_episodes, self._on_episode
+                )
+                prefetch = Prefetcher(
+                    functools.partial(self._sample, replay),
+                    lc.batch_size, lc.gamma, cfg.world.image_px, cfg.replay.codec,
+                    lc.prefetch_depth, lc.batches_per_request,
+                    on_bad=lambda exc: self._on_bad_sample(self.keys.sample, exc),
+                )  # fmt: skip
+                self.announce(session)
+                self._publish(weights_pub)
+                log.info("learner of run %r at update %d", cfg.run.name, self.learner.updates)
+                left = None if max_updates is None else max_updates - done
+                reopen = False
+                try:
+                    applied, reopen = self._train(prefetch, replay, weights_pub, left)
+                    done += applied
+                except BadUpdatesError as exc:
+                    failed = exc
+                finally:
+                    prefetch.close()
+                    if not reopen:
+                        self._drain_episodes()
+                        if failed is None and self.save():
+                            log.info(
+                                "stopped at update %d; checkpoint written", self.learner.updates
+                            )
+                del latest_q, config_q, episodes_sub, weights_pub
+            self.sessions_reopened += reopen
         self.record.close()
         if failed is not None:
             path = self.record.paths.checkpoint
             raise BadUpdatesError(stop_message(failed, path, path.exists())) from failed
         return done
+
+    def _sample(self, replay: ReplayClient, rows: int) -> Sample:
+        return replay.sample(rows, weights_version=self.version)
 
     def _train(
         self,
@@ -260,14 +273,25 @@ class LearnerNode(ServiceNode):
         replay: ReplayClient,
         weights_pub: zenoh.Publisher,
         max_updates: int | None,
-    ) -> int:
-        """The training loop of :meth:`serve`; returns the updates applied."""
+    ) -> tuple[int, bool]:
+        """The training loop of :meth:`serve`; returns the updates applied, and whether the
+        session is to be reopened: the replay has not answered through it (not even to say it
+        holds samples back) for twice ``network.timeout_s``, which a session the router no
+        longer routes to looks like (see :meth:`services.actor.node.ActorNode.serve`)."""
         lc = self.config.learner
         prioritized = self.config.replay.sampler == "prioritized"
         last_checkpoint = time.monotonic()
         losses: list[float] = []
         done = 0
+        reopen_after_s = 2 * self.config.network.timeout_s
         while not self.stop.is_set() and (max_updates is None or done < max_updates):
+            silent = time.monotonic() - replay.answered_at
+            if silent >= reopen_after_s:
+                log.warning(
+                    "no answer from the replay for %.0f s through this session: reopening it",
+                    silent,
+                )
+                return done, True
             self._drain_episodes()
             if time.monotonic() - last_checkpoint >= lc.checkpoint_interval_s:
                 self.save()
@@ -292,7 +316,7 @@ class LearnerNode(ServiceNode):
             if len(losses) >= LOG_EVERY:
                 self._record_losses(losses)
                 losses.clear()
-        return done
+        return done, False
 
     def _record_losses(self, losses: list[float]) -> None:
         """A line of ``learner.jsonl``: the mean loss and the policy lag of the updates since the
