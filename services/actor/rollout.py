@@ -155,7 +155,7 @@ class RolloutCounters:
     env_steps: int = 0
     episodes: int = 0  # finished ones (from ``first_episode``)
     policy_s: float = 0.0  # in the network's forward pass
-    env_s: float = 0.0  # in the simulator's step (physics and rendering)
+    env_s: float = 0.0  # in the simulator: steps and resets (physics and rendering)
 
 
 @dataclass
@@ -212,12 +212,13 @@ class Rollout:
     def begin(self) -> Observations:
         """Reset the env for a new episode (a running one is abandoned) and tell the sinks."""
         self._number = self.numbers() if self.numbers is not None else self.counters.episodes
+        start = time.perf_counter()
         obs, _ = self.env.reset(seed=self.seed_of(self.episode))
+        self.counters.env_s += time.perf_counter() - start
         self.stacks.reset(obs)
         frames = [self._compress(obs[a]) for a in self.agents] if self.codec else []
-        start = Start(self.episode, self.counters.env_steps, obs, frames)
         for sink in self.sinks:
-            sink.begin(start)
+            sink.begin(Start(self.episode, self.counters.env_steps, obs, frames))
         self._tally = _Tally()
         return obs
 
