@@ -45,7 +45,8 @@ SCHEMA_VERSION = 7  # 2: poses carry movers and targets; frames for the viewer
 #    its skipped updates and bad samples; the refusal "range"
 # 6: the learner's and each actor's status say the precision they run and how it was chosen
 # 7: an actor's status says when (its wall clock) it applied the weights it holds; poses,
-#    frames and episode ends say which of the actor's simulators (``env``) they come from
+#    frames and episode ends say which of the actor's simulators (``env``) they come from;
+#    the learner's and each actor's status, how often it reopened its session
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_FRAME_BYTES = 64 * 1024
 MAX_SAMPLE_ROWS = 4096
@@ -270,6 +271,7 @@ class LearnerStatus:
     host: str = ""  # the host name of the service's machine
     address: str = ""  # the address it reaches the router from
     precision: str = ""  # of its forward passes, and how it was chosen
+    sessions_reopened: int = 0  # the replay unanswered through one (docs/operations.md)
 
 
 @dataclass(frozen=True)
@@ -305,6 +307,7 @@ class ActorStatus:
     # when it applied the weights it holds, in seconds since the epoch on its own clock (NaN
     # before any): publish -> applied, measured by a publisher that shares the clock
     weights_applied_at: float = math.nan
+    sessions_reopened: int = 0  # the replay unanswered through one (docs/operations.md)
 
 
 @dataclass(frozen=True)
@@ -718,6 +721,7 @@ def _learner_status(r: _Reader) -> LearnerStatus:
         precision=r.text("precision"), lag_versions_mean=r.number("lag_versions_mean"),
         lag_versions_p95=r.number("lag_versions_p95"),
         lag_s_mean=r.number("lag_s_mean"), lag_s_p95=r.number("lag_s_p95"),
+        sessions_reopened=r.integer("sessions_reopened"),
     )  # fmt: skip
 
 
@@ -745,6 +749,7 @@ def _actor_status(r: _Reader) -> ActorStatus:
         rejected=r.keyed_counts("rejected"), last_delivered_s=r.number("last_delivered_s"),
         host=r.text("host"), address=r.text("address"), precision=r.text("precision"),
         weights_applied_at=r.number("weights_applied_at"),
+        sessions_reopened=r.integer("sessions_reopened"),
     )  # fmt: skip
 
 

@@ -281,6 +281,7 @@ def format_status(s: dict[str, Any]) -> str:
         ln = s["learner"]
         lines.append(
             f"learner: updates {ln['updates']}, weights v{ln['weights_version']}, {policy_lag(ln)}"
+            f"{reopened(ln)}"
         )
     if "viewer" in s:
         v = s["viewer"]
@@ -302,12 +303,19 @@ def format_status(s: dict[str, Any]) -> str:
             f"waited {a['throttled_s']:.0f} s on the limiter and "
             f"{a['outage_s']:.0f} s on outages, {a['dropped']} dropped; replay answered "
             f"{a['duplicates']} duplicates, refused {a['refused']} and {a['stale']} stale"
+            f"{reopened(a)}"
         )
     lines += [f"host {where}: {', '.join(names)}" for where, names in hosts(s).items()]
     if s.get("silent"):
         lines.append(f"alive but sent no status in time: {', '.join(s['silent'])}")
     lines += [f"unreadable status reply {why}" for why in s.get("unreadable", ())]
     return "\n".join(lines)
+
+
+def reopened(figures: dict[str, Any]) -> str:
+    """``; session reopened N times`` where a service reopened its Zenoh session, else ``""``."""
+    n = figures.get("sessions_reopened", 0)
+    return f"; session reopened {n} time{'s' if n != 1 else ''}" if n else ""
 
 
 def delivered(actor: dict[str, Any]) -> str:

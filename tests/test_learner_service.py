@@ -196,6 +196,8 @@ def test_a_learner_the_replay_never_answers_reopens_its_session_then_trains(
                 return st is not None and st.updates >= 5
 
             wait_for(trained, 180, "the learner did not train after its session was reopened")
+            st = status_of(s, keys.status("learner"), LearnerStatus)
+            assert st is not None and st.sessions_reopened >= 1  # its status says so
     finally:
         stop_all(procs, replay, logs)
         harness.stop(router)

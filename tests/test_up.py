@@ -75,6 +75,8 @@ def test_the_learner_line_of_tfd_status_shows_the_policy_lag() -> None:
     assert learner_line(untimed).endswith("policy lag p95 3.0 versions")
     fresh = LearnerStatus(0, 0, 0.0, 0, 0.0, 0.0)
     assert learner_line(fresh) == "learner: updates 0, weights v0, policy lag not measured yet"
+    reopened = dataclasses.replace(fresh, sessions_reopened=1)
+    assert learner_line(reopened).endswith("not measured yet; session reopened 1 time")
 
 
 def test_the_actor_line_of_tfd_status_shows_duplicates_refusals_and_stale_chunks() -> None:
@@ -82,6 +84,9 @@ def test_the_actor_line_of_tfd_status_shows_duplicates_refusals_and_stale_chunks
     line = format_status({"run": "r", "alive": [], "actors": [figures(msg)]}).splitlines()[1]
     assert line.startswith("actor 3: 100 env steps (40.0/s)")
     assert line.endswith("replay answered 4 duplicates, refused 1 and 2 stale")
+    msg = dataclasses.replace(msg, sessions_reopened=3)
+    line = format_status({"run": "r", "alive": [], "actors": [figures(msg)]}).splitlines()[1]
+    assert line.endswith("refused 1 and 2 stale; session reopened 3 times")
 
 
 def test_tfd_status_names_alive_services_that_sent_no_status_and_unreadable_replies(

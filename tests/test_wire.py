@@ -104,10 +104,12 @@ def test_status_messages_round_trip_and_every_field_is_checked() -> None:
         40, 40, 32, 10.5, 8.0, 4096, 44, 1, 0.5, 0.0, 100, {"shape": 2}, 1.0, 2.0, 0.5, 1.5
     )
     learner = LearnerStatus(12, 2, 3.5, 4, 0.25, 1.5, 1.5, 4.0, 0.75, 2.5)  # lag: versions, s
-    learner = replace(learner, precision="bf16 (auto: fp32 9.00 ms, bf16 5.00 ms)")
+    learner = replace(
+        learner, precision="bf16 (auto: fp32 9.00 ms, bf16 5.00 ms)", sessions_reopened=2
+    )
     actor = replace(
         actor_status(3, 100, 2, -1, 50.0), precision="fp32 (as configured)",
-        weights_applied_at=1_797_000_000.25,
+        weights_applied_at=1_797_000_000.25, sessions_reopened=1,
     )  # fmt: skip
     viewer = ViewerStatus(drawn=10, dropped=1, rejected={"telemetry/poses": 2})
     for msg in (replay, learner, actor, viewer):
@@ -128,6 +130,8 @@ def test_status_messages_round_trip_and_every_field_is_checked() -> None:
         (tamper(encode(learner), lag_versions_mean=None), "missing field 'lag_versions_mean'"),
         (tamper(encode(actor), weights_version=-2), "actor_status.weights_version"),
         (tamper(encode(actor), weights_applied_at="now"), "actor_status.weights_applied_at"),
+        (tamper(encode(actor), sessions_reopened=-1), "actor_status.sessions_reopened"),
+        (tamper(encode(learner), sessions_reopened=1.5), "learner_status.sessions_reopened"),
         (tamper(encode(viewer), drawn=None), "viewer_status: missing field 'drawn'"),
     ]:
         with pytest.raises(WireError, match=where) as err:

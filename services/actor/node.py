@@ -283,6 +283,7 @@ class ActorNode(ServiceNode):
             policy_ms_per_step=1e3 * r.policy_s / max(r.env_steps, 1),
             env_ms_per_step=1e3 * r.env_s / max(r.env_steps, 1), rejected=self.rejected.counts(),
             precision=self.precision.describe(), weights_applied_at=c.weights_applied_at,
+            sessions_reopened=c.sessions_reopened,
             last_delivered_s=(self.outbox.clock() if self.outbox is not None else math.nan)
             - o.last_ack_at,
         )  # fmt: skip

@@ -157,6 +157,7 @@ class LearnerNode(ServiceNode):
             lag_s_mean=self.lag_figures.lag_s_mean, lag_s_p95=self.lag_figures.lag_s_p95,
             skipped_updates=self.learner.skipped_updates, bad_samples=self.bad_samples,
             rejected=self.rejected.counts(), precision=self.learner.precision.describe(),
+            sessions_reopened=self.sessions_reopened,
         )  # fmt: skip
 
     def _publish(self, pub: zenoh.Publisher) -> None:
