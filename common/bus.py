@@ -47,6 +47,7 @@ ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"  # where the router listens, and the serv
 SECURE_PROTOCOLS = ("tls", "quic")
 OPEN_TIMEOUT_MS = 3000  # one attempt to open a link (TCP, TLS and Zenoh's handshake)
 CONNECT_RETRY = {"period_init_ms": 500, "period_max_ms": 2000, "period_increase_factor": 2}
+REOPEN_AFTER_TIMEOUTS = 3  # timeouts without a reply of the replay's own: reopen the session
 log = logging.getLogger("tfd.network")
 
 
@@ -249,6 +250,14 @@ class ReplayClient:
         raise ReplayError(
             f"{key}: rejected ({err.reason}: {err.message})", unanswered, reason=err.reason
         )
+
+    def silent_s(self) -> float | None:
+        """Seconds since the replay's own last reply through this client (or its creation) if
+        that is :data:`REOPEN_AFTER_TIMEOUTS` x ``timeout_s`` or more, else None: what a
+        session the router no longer routes to looks like, and a node then reopens it
+        (docs/operations.md)."""
+        silent = time.monotonic() - self.answered_at
+        return silent if silent >= REOPEN_AFTER_TIMEOUTS * self.timeout_s else None
 
     def insert(self, chunk: Chunk, timeout_s: float | None = None) -> Ack:
         def same_chunk(ack: Ack) -> None:

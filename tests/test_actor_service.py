@@ -44,7 +44,7 @@ def actor_args(port: int, root: Path, steps: int, *extra: str) -> list[str]:
 def test_an_actor_buffers_while_the_replay_is_down_reopens_its_session_then_delivers_all(
     tmp_path: Path,
 ) -> None:
-    """Inserts unanswered for 2 x network.timeout_s: the actor reopens its Zenoh session (what
+    """Inserts unanswered for 3 x network.timeout_s: the actor reopens its Zenoh session (what
     mends a session the router no longer routes to) and steps on; once the replay is up it
     delivers every chunk, none twice."""
     port = free_port()  # the router's: the actor, and later the replay, are its clients

@@ -160,7 +160,7 @@ def wait_for_lag(s: zenoh.Session, keys: Keys) -> LearnerStatus:
 def test_a_learner_the_replay_never_answers_reopens_its_session_then_trains(
     tmp_path: Path,
 ) -> None:
-    """No replay behind the router: sample requests go unanswered, and after 2 x
+    """No replay behind the router: sample requests go unanswered, and after 3 x
     network.timeout_s the learner reopens its session (logged); once a replay and an actor come,
     it trains through the new one."""
     port = free_port()

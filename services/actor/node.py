@@ -292,7 +292,7 @@ class ActorNode(ServiceNode):
         """Step until ``max_env_steps``, SIGTERM or Ctrl-C; then deliver what is buffered.
         Returns the final counters (the rollout's and the actor's).
 
-        A session the replay has not answered through for :attr:`reopen_after_s` (while the
+        A session the replay has not answered through for three ``network.timeout_s`` (while the
         actor kept asking) is closed and a new one opened, the outbox, its spool and the
         simulators going on as they were: after a partition heals, a Zenoh client session can
         come back with its token seen but no query reaching it or its replies reaching it, and
@@ -321,10 +321,8 @@ class ActorNode(ServiceNode):
                 self.announce(session)
                 self._weights_sub = weights_sub
                 self._fetch_latest(session)
-                first, opened_at = False, time.monotonic()
-                reopen = self._loop(
-                    session, weights_sub, stats_sub, max_env_steps, opened_at
-                ) or self._drain(opened_at)
+                first = False
+                reopen = self._loop(session, weights_sub, stats_sub, max_env_steps) or self._drain()
                 if not reopen:
                     self._finish()
                 self._weights_sub = None
@@ -364,7 +362,7 @@ class ActorNode(ServiceNode):
         )  # fmt: skip
         self._started = time.monotonic()  # steps/s counts the stepping only
 
-    def _drain(self, opened_at: float) -> bool:
+    def _drain(self) -> bool:
         """At the stop: deliver what is buffered, for ``actor.drain_s`` in all (the rest stays
         in the spool); True if the session is to be reopened first."""
         outbox = self.outbox
@@ -374,15 +372,16 @@ class ActorNode(ServiceNode):
         while outbox.conflict is None and time.monotonic() < self._drain_until:
             if not outbox.drain(min(1.0, self._drain_until - time.monotonic())):
                 break
-            if self._stuck(opened_at):
+            if self._stuck():
                 return True
         return False
 
-    def _stuck(self, opened_at: float) -> bool:
-        """Every insert through this session unanswered for :attr:`reopen_after_s` (logged)."""
-        assert self.outbox is not None
-        silent = self.outbox.outage_for()
-        if min(silent, time.monotonic() - opened_at) < self.reopen_after_s:
+    def _stuck(self) -> bool:
+        """Chunks wait and the replay has not answered through this session for too long
+        (:meth:`ReplayClient.silent_s`; logged)."""
+        assert self.outbox is not None and self._replay is not None
+        silent = self._replay.silent_s() if len(self.outbox) else None
+        if silent is None:
             return False
         log.warning(
             "no answer from the replay for %.0f s through this session: reopening it "
@@ -406,19 +405,12 @@ class ActorNode(ServiceNode):
         for r, sink in zip(self.rollout.rollouts, self._telemetry, strict=True):
             r.sinks.remove(sink)
 
-    @property
-    def reopen_after_s(self) -> float:
-        """How long the replay may leave every insert unanswered before the session is
-        reopened: twice ``network.timeout_s``, after the first insert's own timeout."""
-        return 2 * self.config.network.timeout_s
-
     def _loop(
         self,
         session: zenoh.Session,
         weights_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]],
         stats_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]],
         max_env_steps: int | None,
-        opened_at: float,
     ) -> bool:
         """Step until ``max_env_steps``, :attr:`stop`, or the replay refusing this process
         (False), or until the session is to be reopened (True)."""
@@ -426,7 +418,7 @@ class ActorNode(ServiceNode):
         while not self.stop.is_set() and self.outbox.conflict is None:
             if max_env_steps is not None and self.rollout.counters.env_steps >= max_env_steps:
                 break
-            if self._stuck(opened_at):
+            if self._stuck():
                 return True
             self._poll_weights(weights_sub)
             self._refresh_weights(session)

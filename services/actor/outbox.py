@@ -99,7 +99,6 @@ class Outbox:
         self._cond = threading.Condition()
         self._final = False
         self._since = clock()  # when the state's time was last accounted
-        self._entered = self._since  # when the state last changed
         self._summary = self._since
         self._waiting_since: float | None = None  # the step loop blocked in put since then
 
@@ -169,11 +168,6 @@ class Outbox:
             elif self.state == "outage":
                 c.outage_s += now - self._since
             return c
-
-    def outage_for(self) -> float:
-        """Seconds the sender has been in an outage (every insert unanswered), 0 if it is not."""
-        with self._cond:
-            return self.clock() - self._entered if self.state == "outage" else 0.0
 
     def drain(self, timeout_s: float) -> int:
         """Send what is left as ``final`` for at most ``timeout_s``; returns what is still
@@ -269,8 +263,6 @@ class Outbox:
             elif old == "outage":
                 self.counters.outage_s += elapsed
             self._since = now
-            if state != old:
-                self._entered = now
             self.state = state
             self._cond.notify_all()
         if state != old:

@@ -277,17 +277,16 @@ class LearnerNode(ServiceNode):
     ) -> tuple[int, bool]:
         """The training loop of :meth:`serve`; returns the updates applied, and whether the
         session is to be reopened: the replay has not answered through it (not even to say it
-        holds samples back) for twice ``network.timeout_s``, which a session the router no
-        longer routes to looks like (see :meth:`services.actor.node.ActorNode.serve`)."""
+        holds samples back) for three ``network.timeout_s`` (:meth:`ReplayClient.silent_s`),
+        which a session the router no longer routes to looks like (see
+        :meth:`services.actor.node.ActorNode.serve`)."""
         lc = self.config.learner
         prioritized = self.config.replay.sampler == "prioritized"
         last_checkpoint = time.monotonic()
         losses: list[float] = []
         done = 0
-        reopen_after_s = 2 * self.config.network.timeout_s
         while not self.stop.is_set() and (max_updates is None or done < max_updates):
-            silent = time.monotonic() - replay.answered_at
-            if silent >= reopen_after_s:
+            if (silent := replay.silent_s()) is not None:
                 log.warning(
                     "no answer from the replay for %.0f s through this session: reopening it",
                     silent,
