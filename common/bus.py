@@ -48,6 +48,13 @@ SECURE_PROTOCOLS = ("tls", "quic")
 OPEN_TIMEOUT_MS = 3000  # one attempt to open a link (TCP, TLS and Zenoh's handshake)
 CONNECT_RETRY = {"period_init_ms": 500, "period_max_ms": 2000, "period_increase_factor": 2}
 REOPEN_AFTER_TIMEOUTS = 3  # timeouts without a reply of the replay's own: reopen the session
+# Requests that reach across hosts go with DROP, and so do their replies (Zenoh gives a reply
+# its query's QoS). A router pushes a BLOCK message into a link's full queue by waiting, on the
+# thread that reads the sender's link: one cut-off host whose queue filled would stall all the
+# sender says to everyone (the replay's acks to a cut-off actor held back its samples to the
+# learner, and a status query to it held back the asker's other queries). A dropped request
+# is one unanswered: the actor sends it again, a status poll asks again.
+ACROSS_HOSTS = zenoh.CongestionControl.DROP
 log = logging.getLogger("tfd.network")
 
 
@@ -188,8 +195,13 @@ class ReplayClient:
         keys: Keys,
         timeout_s: float = 10.0,
         on_bad_reply: Callable[[str, Exception], None] | None = None,
+        across_hosts: bool = False,
     ) -> None:
         self.session = session
+        # an actor's: ACROSS_HOSTS, in a priority of their own, so that a dropped-when-full ack
+        # never waits in the replay's queue behind a sample reply of hundreds of kB
+        self.congestion_control = ACROSS_HOSTS if across_hosts else zenoh.CongestionControl.BLOCK
+        self.priority = zenoh.Priority.DATA_HIGH if across_hosts else zenoh.Priority.DATA
         self.keys = keys
         self.timeout_s = timeout_s
         self.on_bad_reply = on_bad_reply or (lambda key, exc: None)
@@ -208,7 +220,12 @@ class ReplayClient:
     ) -> M:
         timeout = timeout_s or self.timeout_s
         replies = self.session.get(
-            key, payload=payload, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout
+            key,
+            payload=payload,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout,
+            congestion_control=self.congestion_control,
+            priority=self.priority,
         )
         bad = 0
         for reply in replies:

@@ -21,7 +21,7 @@ from typing import Any
 import zenoh
 
 from common import config as cfgmod
-from common.bus import session_config
+from common.bus import ACROSS_HOSTS, session_config
 from common.config import Config, ConfigError
 from common.wire import Keys, RunConfigText, WireError, decode
 from services import up
@@ -40,7 +40,8 @@ def fetch(local: Config, run: str, timeout_s: float) -> RunConfigText:
     said = False
     with zenoh.open(session_config(local.network, "actor")) as session:
         while True:
-            for reply in session.get(keys.config, timeout=min(POLL_S * 3, timeout_s)):
+            timeout = min(POLL_S * 3, timeout_s)
+            for reply in session.get(keys.config, timeout=timeout, congestion_control=ACROSS_HOSTS):
                 if reply.ok is None:
                     continue
                 try:

@@ -208,6 +208,7 @@ def status(config: Config, timeout_s: float = 3.0) -> dict[str, Any]:
             target=zenoh.QueryTarget.ALL,
             consolidation=zenoh.ConsolidationMode.NONE,
             timeout=timeout_s,
+            congestion_control=bus.ACROSS_HOSTS,
         )
         for reply in replies:
             if reply.ok is None:

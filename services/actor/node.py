@@ -34,7 +34,7 @@ import numpy as np
 import torch
 import zenoh
 
-from common.bus import ReplayClient, ReplayError, session_config
+from common.bus import ACROSS_HOSTS, ReplayClient, ReplayError, session_config
 from common.config import Config
 from common.exploration import epsilon
 from common.model import build_network, load_weights
@@ -219,7 +219,7 @@ class ActorNode(ServiceNode):
         dropped under congestion, so that one cut-off host never stalls the others)."""
         self._weights_asked = time.monotonic()
         key = self.keys.weights_latest
-        for reply in session.get(key, timeout=2.0):
+        for reply in session.get(key, timeout=2.0, congestion_control=ACROSS_HOSTS):
             if reply.ok is not None:
                 msg = self.decode(key, reply.ok.payload.to_bytes(), Weights)
                 if msg is not None:
@@ -305,8 +305,9 @@ class ActorNode(ServiceNode):
                 claim = self.keys.claim("actor", self.ident, self.incarnation)
                 claim_token = session.liveliness().declare_token(claim)  # seen by --id auto
                 self._replay = ReplayClient(
-                    session, self.keys, self.config.network.timeout_s, self.rejected.count
-                )
+                    session, self.keys, self.config.network.timeout_s, self.rejected.count,
+                    across_hosts=True,
+                )  # fmt: skip
                 weights_sub = session.declare_subscriber(
                     self.keys.weights, zenoh.handlers.RingChannel(1)
                 )

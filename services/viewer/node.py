@@ -38,6 +38,7 @@ from typing import Any
 import rerun as rr
 import zenoh
 
+from common.bus import ACROSS_HOSTS
 from common.config import Config, ViewerConfig
 from common.service import ServiceNode
 from common.wire import (
@@ -297,6 +298,7 @@ class ViewerNode(ServiceNode):
                 target=zenoh.QueryTarget.ALL,
                 consolidation=zenoh.ConsolidationMode.NONE,
                 timeout=self.config.viewer.poll_s,
+                congestion_control=ACROSS_HOSTS,
             )
             for reply in replies:
                 if reply.ok is not None:
