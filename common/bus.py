@@ -206,6 +206,7 @@ class ReplayClient:
         self.timeout_s = timeout_s
         self.on_bad_reply = on_bad_reply or (lambda key, exc: None)
         self.answered_at = time.monotonic()  # the last reply of the replay's own (or creation)
+        self._pending = zenoh.CancellationToken()  # of the request in flight
         self._priorities = session.declare_publisher(
             keys.priorities, congestion_control=zenoh.CongestionControl.BLOCK
         )
@@ -219,6 +220,7 @@ class ReplayClient:
         check: Callable[[M], None] | None = None,
     ) -> M:
         timeout = timeout_s or self.timeout_s
+        self._pending = pending = zenoh.CancellationToken()
         replies = self.session.get(
             key,
             payload=payload,
@@ -226,6 +228,7 @@ class ReplayClient:
             timeout=timeout,
             congestion_control=self.congestion_control,
             priority=self.priority,
+            cancellation_token=pending,
         )
         bad = 0
         for reply in replies:
@@ -242,6 +245,8 @@ class ReplayClient:
                 bad += 1
                 self.on_bad_reply(key, exc)
         said = f" ({bad} bad replies skipped)" if bad else ""
+        if pending.is_cancelled:
+            raise ReplayError(f"{key}: no reply yet, and the request was interrupted{said}", True)
         raise ReplayError(f"{key}: no reply within {timeout:g} s{said}", True)
 
     def _raise_error(self, key: str, raw: bytes, timeout: float) -> None:
@@ -267,6 +272,12 @@ class ReplayClient:
         raise ReplayError(
             f"{key}: rejected ({err.reason}: {err.message})", unanswered, reason=err.reason
         )
+
+    def interrupt(self) -> None:
+        """End the request in flight now, as unanswered (an insert is then sent again): once
+        the replay is seen back after a partition, a request sent into the cut need not wait
+        out its timeout. Any thread."""
+        self._pending.cancel()  # type: ignore[no-untyped-call]  # the stub names no return type
 
     def silent_s(self) -> float | None:
         """Seconds since the replay's own last reply through this client (or its creation) if

@@ -139,6 +139,108 @@ def test_an_actor_applies_weights_and_refuses_another_variant(tmp_path: Path) ->
     assert np.isfinite(version)
 
 
+def test_an_actor_asks_for_the_newest_weights_as_soon_as_a_learner_token_appears(
+    tmp_path: Path,
+) -> None:
+    """What makes a healed partition's actors catch up: the learner's token, seen again, has
+    the actor ask weights/latest at once, not at its next 10 s refresh (WEIGHTS_REFRESH_S)."""
+    port = free_port()
+    service = Service(tmp_path, port)
+    service.start()
+    actor = subprocess.Popen(
+        actor_args(port, tmp_path, 100000), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
+    asked: list[float] = []
+    weights = encode(Weights(5, 50, "tfdueling", weights_to_bytes(build_network("tfdueling"))))
+    keys = Keys(RUN)
+
+    def on_latest(query: zenoh.Query) -> None:  # no learner yet: the first asks go unanswered
+        asked.append(time.monotonic())
+        with query:
+            if token is not None:
+                query.reply(keys.weights_latest, weights)
+
+    token: zenoh.LivelinessToken | None = None
+    try:
+        conf = session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
+        with zenoh.open(conf) as s:
+            wait_alive(s)
+            latest = s.declare_queryable(keys.weights_latest, on_latest)
+            deadline = time.monotonic() + 60
+            while not asked:  # the actor's ask at start, then nothing for 10 s
+                assert time.monotonic() < deadline and actor.poll() is None
+                time.sleep(0.05)
+            time.sleep(1.0)
+            before = len(asked)
+            token = s.liveliness().declare_token(keys.alive("learner", 0))
+            appeared = time.monotonic()
+            while len(asked) == before and time.monotonic() < appeared + 15:
+                time.sleep(0.05)
+            assert len(asked) > before, "the actor never asked again"
+            waited = asked[before] - appeared
+            assert waited < 3.0, f"asked {waited:.1f} s after the learner's token appeared"
+            version, until = -1, time.monotonic() + 10
+            while version != 5 and time.monotonic() < until:
+                status = query_status(s, keys.status("actor", 3), ActorStatus)
+                version = status.weights_version if status else -1
+            assert version == 5, "the weights of that answer were not applied"
+            del latest
+        actor.terminate()
+        _, err = actor.communicate(timeout=60)
+        assert actor.returncode == 0, err.decode()
+    finally:
+        if actor.poll() is None:
+            actor.kill()
+        service.stop()
+
+
+def test_an_insert_sent_into_silence_is_sent_again_as_soon_as_the_replay_token_appears(
+    tmp_path: Path,
+) -> None:
+    """A healed partition: the replay's token, seen again, ends the insert in flight (sent into
+    the cut, its reply never coming) so the chunk goes again at once, not at its timeout."""
+    port = free_port()
+    router = subprocess.Popen(
+        harness.tfd_argv("router", "--set", f"network.listen=tcp/127.0.0.1:{port}"),
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    argv = actor_args(port, tmp_path, 100000, "--set", "network.timeout_s=30")
+    actor = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    asked: list[float] = []
+    held: list[zenoh.Query] = []  # queries kept unanswered: what a cut link looks like
+
+    def on_insert(query: zenoh.Query) -> None:
+        asked.append(time.monotonic())
+        held.append(query)
+
+    try:
+        conf = session_config(NetworkConfig(mode="client", connect=f"tcp/127.0.0.1:{port}"))
+        with zenoh.open(conf) as s:
+            keys = Keys(RUN)
+            insert = s.declare_queryable(keys.insert, on_insert)
+            deadline = time.monotonic() + 60
+            while not asked:
+                assert time.monotonic() < deadline and actor.poll() is None
+                time.sleep(0.05)
+            time.sleep(1.0)
+            assert len(asked) == 1, "the first insert went again before its 30 s timeout"
+            token = s.liveliness().declare_token(keys.alive("replay", 0))
+            appeared = time.monotonic()
+            while len(asked) == 1 and time.monotonic() < appeared + 40:
+                time.sleep(0.05)
+            assert len(asked) > 1, "the insert was never sent again"
+            waited = asked[1] - appeared
+            assert waited < 3.0, f"sent again {waited:.1f} s after the replay's token appeared"
+            del insert, token
+            held.clear()
+        actor.kill()  # nothing to deliver to: no clean stop to wait for
+        actor.wait(timeout=30)
+    finally:
+        if actor.poll() is None:
+            actor.kill()
+        harness.stop(router)
+
+
 def test_under_back_pressure_an_actor_waits_for_the_limiter_and_a_clean_stop_loses_nothing(
     tmp_path: Path,
 ) -> None:

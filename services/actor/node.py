@@ -154,6 +154,7 @@ class ActorNode(ServiceNode):
         self._drain_until: float | None = None  # once the stop's drain began
         self._weights_at = self._weights_asked = -math.inf  # monotonic: applied, asked for
         self._was_outage = False
+        self._learner_back = threading.Event()  # a learner's token appeared: ask its weights
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
         self._steps_then = 0  # ... and this actor's env steps when they arrived
         rng = np.random.default_rng(config.world.seed + 7919 * actor_id)
@@ -225,15 +226,34 @@ class ActorNode(ServiceNode):
                 if msg is not None:
                     self.on_weights(msg, key)
 
+    def _on_learner_token(self, sample: zenoh.Sample) -> None:
+        """A learner's liveliness token appeared (Zenoh's thread): this session reaches a
+        learner again, after a partition healed (a client drops every token it saw when its
+        link goes, and is told them again once it is back) or a learner's restart."""
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._learner_back.set()
+
+    def _on_replay_token(self, sample: zenoh.Sample) -> None:
+        """The replay's token appeared (Zenoh's thread): the insert in flight, sent perhaps
+        into a cut that has healed, is sent again now rather than at its timeout."""
+        replay = self._replay
+        if sample.kind == zenoh.SampleKind.PUT and replay is not None:
+            replay.interrupt()
+
     def _refresh_weights(self, session: zenoh.Session) -> None:
-        """From the step loop: :meth:`_fetch_latest` once an outage is over, or when the
-        weights are :data:`WEIGHTS_REFRESH_S` old."""
+        """From the step loop: :meth:`_fetch_latest` as soon as a learner's token appears
+        again, once an outage is over, or when the weights are :data:`WEIGHTS_REFRESH_S` old
+        (the inserts of an outage may wait out their timeout before the outbox sees the replay
+        back; the token comes within a second of the link)."""
         assert self.outbox is not None
         state = self.outbox.state
         recovered = self._was_outage and state != "outage"
         self._was_outage = state == "outage"
         stale = time.monotonic() - max(self._weights_at, self._weights_asked) > WEIGHTS_REFRESH_S
-        if recovered or stale:
+        back = self._learner_back.is_set()
+        if back:
+            self._learner_back.clear()
+        if recovered or stale or back:
             self._fetch_latest(session)
 
     def _poll_weights(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
@@ -314,6 +334,12 @@ class ActorNode(ServiceNode):
                 stats_sub = session.declare_subscriber(
                     self.keys.stats, zenoh.handlers.RingChannel(1)
                 )
+                learner_sub = session.liveliness().declare_subscriber(
+                    self.keys.alive("learner", "*"), self._on_learner_token
+                )
+                replay_sub = session.liveliness().declare_subscriber(
+                    self.keys.alive("replay", "*"), self._on_replay_token
+                )
                 publishers = _Publishers(session, self.keys)
                 if first:
                     self._begin(publishers)
@@ -327,7 +353,7 @@ class ActorNode(ServiceNode):
                 if not reopen:
                     self._finish()
                 self._weights_sub = None
-                del weights_sub, stats_sub, publishers, claim_token
+                del weights_sub, stats_sub, learner_sub, replay_sub, publishers, claim_token
             self.counters.sessions_reopened += reopen
         self.rollout.close()
         for env in self.envs:
