@@ -143,7 +143,8 @@ def test_an_actor_asks_for_the_newest_weights_as_soon_as_a_learner_token_appears
     tmp_path: Path,
 ) -> None:
     """What makes a healed partition's actors catch up: the learner's token, seen again, has
-    the actor ask weights/latest at once, not at its next 10 s refresh (WEIGHTS_REFRESH_S)."""
+    the actor ask weights/latest at once, not at its next 10 s refresh (WEIGHTS_REFRESH_S), and
+    ask again a second later when that ask got nothing (a reply dropped under congestion)."""
     port = free_port()
     service = Service(tmp_path, port)
     service.start()
@@ -157,10 +158,11 @@ def test_an_actor_asks_for_the_newest_weights_as_soon_as_a_learner_token_appears
     def on_latest(query: zenoh.Query) -> None:  # no learner yet: the first asks go unanswered
         asked.append(time.monotonic())
         with query:
-            if token is not None:
+            if token is not None and len(asked) > before + 1:  # and the first after the token
                 query.reply(keys.weights_latest, weights)
 
     token: zenoh.LivelinessToken | None = None
+    before = 10**9
     try:
         conf = session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
         with zenoh.open(conf) as s:
@@ -183,7 +185,10 @@ def test_an_actor_asks_for_the_newest_weights_as_soon_as_a_learner_token_appears
             while version != 5 and time.monotonic() < until:
                 status = query_status(s, keys.status("actor", 3), ActorStatus)
                 version = status.weights_version if status else -1
-            assert version == 5, "the weights of that answer were not applied"
+            assert version == 5, "the weights of the second answer were not applied"
+            assert len(asked) >= before + 2
+            again = asked[before + 1] - asked[before]
+            assert again < 3.0, f"asked again {again:.1f} s after an unanswered ask"
             del latest
         actor.terminate()
         _, err = actor.communicate(timeout=60)

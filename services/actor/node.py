@@ -68,6 +68,9 @@ POLL_S = 0.1
 ID_CHECK_S = 1.0  # how long a starting actor looks for its id's token once connected
 CLAIM_SETTLE_S = 0.5  # a claimer waits this long for rival claims of the same id
 WEIGHTS_REFRESH_S = 10.0  # with no publication for this long, an actor asks weights/latest
+# after a heal, an ask that got no answer (the reply of megabytes goes with DROP) is repeated
+# this often, this many times, before the 10 s refresh takes over
+LATEST_RETRY_S, LATEST_RETRIES = 1.0, 5
 
 
 class ActorIdTakenError(RuntimeError):
@@ -155,6 +158,7 @@ class ActorNode(ServiceNode):
         self._weights_at = self._weights_asked = -math.inf  # monotonic: applied, asked for
         self._was_outage = False
         self._learner_back = threading.Event()  # a learner's token appeared: ask its weights
+        self._latest_tries = 0  # asks of weights/latest still to make until one is answered
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
         self._steps_then = 0  # ... and this actor's env steps when they arrived
         rng = np.random.default_rng(config.world.seed + 7919 * actor_id)
@@ -214,17 +218,20 @@ class ActorNode(ServiceNode):
         self.counters.weights_applied_at = time.time()
         self._weights_at = time.monotonic()
 
-    def _fetch_latest(self, session: zenoh.Session) -> None:
+    def _fetch_latest(self, session: zenoh.Session) -> bool:
         """Ask the learner for its newest weights (``weights/latest``): at start, after an
         outage, and when no publication came for :data:`WEIGHTS_REFRESH_S` (publications are
-        dropped under congestion, so that one cut-off host never stalls the others)."""
+        dropped under congestion, so that one cut-off host never stalls the others). True
+        when weights came back (applied or not: they may be the ones held)."""
         self._weights_asked = time.monotonic()
-        key = self.keys.weights_latest
+        key, answered = self.keys.weights_latest, False
         for reply in session.get(key, timeout=2.0, congestion_control=ACROSS_HOSTS):
             if reply.ok is not None:
                 msg = self.decode(key, reply.ok.payload.to_bytes(), Weights)
                 if msg is not None:
+                    answered = True
                     self.on_weights(msg, key)
+        return answered
 
     def _on_learner_token(self, sample: zenoh.Sample) -> None:
         """A learner's liveliness token appeared (Zenoh's thread): this session reaches a
@@ -244,17 +251,25 @@ class ActorNode(ServiceNode):
         """From the step loop: :meth:`_fetch_latest` as soon as a learner's token appears
         again, once an outage is over, or when the weights are :data:`WEIGHTS_REFRESH_S` old
         (the inserts of an outage may wait out their timeout before the outbox sees the replay
-        back; the token comes within a second of the link)."""
+        back; the token comes within a second of the link). After the first two, an ask that
+        got no weights is made again every :data:`LATEST_RETRY_S`, :data:`LATEST_RETRIES`
+        times, unless a publication comes first."""
         assert self.outbox is not None
-        state = self.outbox.state
+        state, now = self.outbox.state, time.monotonic()
         recovered = self._was_outage and state != "outage"
         self._was_outage = state == "outage"
-        stale = time.monotonic() - max(self._weights_at, self._weights_asked) > WEIGHTS_REFRESH_S
+        stale = now - max(self._weights_at, self._weights_asked) > WEIGHTS_REFRESH_S
         back = self._learner_back.is_set()
         if back:
             self._learner_back.clear()
-        if recovered or stale or back:
-            self._fetch_latest(session)
+        if recovered or back:
+            self._latest_tries = LATEST_RETRIES
+        elif self._weights_at >= self._weights_asked:
+            self._latest_tries = 0  # a publication came since the last ask
+        due = self._latest_tries > 0 and now - self._weights_asked >= LATEST_RETRY_S
+        if recovered or back or due or stale:
+            answered = self._fetch_latest(session)
+            self._latest_tries = 0 if answered else max(self._latest_tries - 1, 0)
 
     def _poll_weights(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
         sample = sub.try_recv()

@@ -41,8 +41,9 @@ RUN = "mh-three"
 ACTORS_PER_HOST = 2
 STARTUP_S = 300  # everything trained from cold on a shared 2-core machine
 CUT_S = 15.0
-# The newest weights after the link is back: ~10 s with Zenoh's 10 s link lease (the figures
-# report it against the 5 s target); this bound catches a host that never catches up
+# The newest weights after the link is back, by the actors' own clocks (weights_applied_at:
+# the namespaces share this machine's clock): 3-5 s on a loaded box (the figures report it
+# against the 5 s target); this bound catches a host that never catches up
 CATCH_UP_S = 25.0
 RECONNECT_S = 60.0
 CHUNK_STEPS = 16  # actor.chunk_steps of the run (cluster.SMALL)
@@ -160,13 +161,13 @@ def test_a_cut_off_host_steps_on_and_delivers_everything_once_and_all_reconnect(
         last = [*during, (time.monotonic(), cluster.status())]
         newest = max(learner(s).get("weights_version", -1) for _, s in last)
         stack.b.heal()
-        healed_at = time.monotonic()
+        healed_at, healed_wall = time.monotonic(), time.time()
         back = wait_for(
             cluster.status, lambda s: ids_b <= set(actors_by_id(s)), RECONNECT_S,
             "B's actors did not come back after the link did",
         )  # fmt: skip
         figures["b_back_after_heal_s"] = round(time.monotonic() - healed_at, 2)
-        wait_for(
+        caught = wait_for(
             cluster.status,
             lambda s: all(
                 actors_by_id(s).get(i, {}).get("weights_version", -1) >= newest for i in ids_b
@@ -174,7 +175,11 @@ def test_a_cut_off_host_steps_on_and_delivers_everything_once_and_all_reconnect(
             RECONNECT_S,
             f"B's actors never took the newest weights (v{newest}) after the link came back",
         )  # fmt: skip
-        catch_up = time.monotonic() - healed_at
+        figures["b_weights_seen_after_heal_s"] = round(time.monotonic() - healed_at, 2)
+        # when each applied what it held at that reading (v>=newest; a later version would only
+        # make this later): an upper bound on the catch-up, free of the status polls' pace
+        applied = [actors_by_id(caught)[i]["weights_applied_at"] for i in ids_b]
+        catch_up = max(max(applied) - healed_wall, 0.0)  # 0: B held them through the cut
         figures["b_weights_catch_up_s"] = round(catch_up, 2)
         expect.check(
             catch_up <= CATCH_UP_S,
