@@ -127,6 +127,31 @@ def test_an_outage_drops_chunks_older_than_the_age_bound() -> None:
     assert [e.chunk.seq for e in outbox._entries] == [0, 3, 4]
 
 
+def test_the_end_of_an_outage_is_logged_with_its_whole_length(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """Four unanswered sends, then an ack, each answer 5 s after the last: the outage runs from
+    the first timeout (5 s) to the ack (25 s), and the log says 20 s, not the 5 s since the
+    last resend."""
+    caplog.set_level(logging.INFO, logger="tfd.actor")
+    now, answers = [0.0], ["timeout"] * 4 + ["ok"]
+
+    def answer(c: Chunk) -> str:
+        now[0] += 5.0
+        return answers.pop(0) if answers else "ok"
+
+    replay = Replay(answer)
+    outbox = Outbox(replay.insert, max_inflight=1, outage_chunks=10, outage_s=600, retry_s=0.01,
+                    clock=lambda: now[0])  # fmt: skip
+    halt, sender = running(outbox)
+    outbox.put(chunk(0), threading.Event())
+    wait_for(lambda: len(outbox) == 0)
+    halt.set()
+    sender.join(timeout=5)
+    assert "replay accepting again after 20.0 s outage" in caplog.text
+    assert outbox.counters.outage_s == 20.0
+
+
 def test_refused_and_stale_chunks_are_dropped_not_resent_and_each_answer_is_counted(
     caplog: pytest.LogCaptureFixture,
 ) -> None:

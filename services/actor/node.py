@@ -245,6 +245,8 @@ class ActorNode(ServiceNode):
         into a cut that has healed, is sent again now rather than at its timeout."""
         replay = self._replay
         if sample.kind == zenoh.SampleKind.PUT and replay is not None:
+            if self.outbox is not None and self.outbox.state == "outage":
+                log.info("the replay is in view again: sending the chunk in flight again now")
             replay.interrupt()
 
     def _refresh_weights(self, session: zenoh.Session) -> None:
@@ -270,6 +272,12 @@ class ActorNode(ServiceNode):
         if recovered or back or due or stale:
             answered = self._fetch_latest(session)
             self._latest_tries = 0 if answered else max(self._latest_tries - 1, 0)
+            if back or (due and not answered):
+                log.info(
+                    "a learner is in view%s: asked weights/latest, %s",
+                    " again" if back else "", f"holding v{self.counters.weights_version}"
+                    if answered else f"no answer ({self._latest_tries} more tries)",
+                )  # fmt: skip
 
     def _poll_weights(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
         sample = sub.try_recv()

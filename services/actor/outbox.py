@@ -100,6 +100,7 @@ class Outbox:
         self._final = False
         self._since = clock()  # when the state's time was last accounted
         self._summary = self._since
+        self._entered = self._since  # when the state began
         self._waiting_since: float | None = None  # the step loop blocked in put since then
 
     def __len__(self) -> int:
@@ -266,9 +267,10 @@ class Outbox:
             self.state = state
             self._cond.notify_all()
         if state != old:
-            self._summary = now
+            lasted, self._summary = now - self._entered, now
+            self._entered = now
             if old != "ok" and state == "ok":
-                log.info("replay accepting again after %.1f s %s", elapsed, old)
+                log.info("replay accepting again after %.1f s %s", lasted, old)
             elif state == "throttled":
                 log.info("replay throttling inserts: waiting for the learner")
             return True
