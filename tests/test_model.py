@@ -2,10 +2,21 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
+import safetensors.torch
 import torch
 
-from common.model import VARIANTS, QNetwork, build_network, dueling_combine, fpv_stream, top_stream
+from common.model import (
+    VARIANTS,
+    QNetwork,
+    build_network,
+    dueling_combine,
+    fpv_stream,
+    load_weights,
+    top_stream,
+)
 
 
 def frames(batch: int = 2, value: int | None = None, seed: int = 0) -> torch.Tensor:
@@ -87,3 +98,28 @@ def test_inputs_are_scaled_to_unit_range() -> None:
 def test_unknown_variant() -> None:
     with pytest.raises(ValueError, match="unknown variant 'dueling'"):
         build_network("dueling")
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_loaded_weights_with_one_non_finite_value_are_refused_and_the_net_unchanged(
+    bad: float,
+) -> None:
+    net, source = build_network("tdueling"), build_network("tdueling")
+    state = {
+        k: v.clone(memory_format=torch.contiguous_format) for k, v in source.state_dict().items()
+    }
+    state["head.value.0.weight"].view(-1)[7] = bad
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    with pytest.raises(ValueError, match=r"head\.value\.0\.weight: holds NaN or infinite"):
+        load_weights(net, safetensors.torch.save(state))
+    assert all(torch.equal(before[k], v) for k, v in net.state_dict().items())
+
+
+def test_loaded_weights_whose_sum_overflows_but_every_value_is_finite_are_taken() -> None:
+    net, source = build_network("tdueling"), build_network("tdueling")
+    state = {
+        k: v.clone(memory_format=torch.contiguous_format) for k, v in source.state_dict().items()
+    }
+    state["head.value.0.weight"].fill_(3e38)  # each finite, their float32 sum infinite
+    load_weights(net, safetensors.torch.save(state))
+    assert torch.equal(net.state_dict()["head.value.0.weight"], state["head.value.0.weight"])
