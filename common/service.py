@@ -179,7 +179,7 @@ class ServiceNode(abc.ABC):
         Zenoh's thread: a node whose callbacks only enqueue passes its queue's ``put``), by
         default with :meth:`reply_status` on a thread of its own. The token and the status
         queryable go when the block ends."""
-        with self.connect() as session:
+        with self._connect() as session:
             key = self.keys.status(self.service, self.ident)
             status_q: object  # the queryable: undeclared when the session closes
             if on_status is not None:
@@ -198,11 +198,9 @@ class ServiceNode(abc.ABC):
                 self._token = None  # a dropped token is undeclared
                 del status_q
 
-    def connect(self) -> zenoh.Session:
-        """Open a session of this node's role, with no token and no status queryable (those
-        are :meth:`open_session`'s, which opens its session here; a node may open a second
-        one). While the router cannot be reached (not started yet, restarting), try again
-        every :data:`CONNECT_RETRY_S` until :attr:`stop`, saying so once a minute."""
+    def _connect(self) -> zenoh.Session:
+        """Open the session; while the router cannot be reached (not started yet, restarting),
+        try again every :data:`CONNECT_RETRY_S` until :attr:`stop`, saying so once a minute."""
         conf = session_config(self.config.network, self.service)
         last_log = -LOG_EVERY_S
         while True:

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 import zenoh
 
-from common.bus import ReplayClient, ReplayError, session_config
+from common.bus import ACROSS_HOSTS, ReplayClient, ReplayError, session_config
 from common.config import Config
 from common.exploration import epsilon
 from common.model import build_network, load_weights
@@ -225,10 +225,7 @@ class ActorNode(ServiceNode):
         when weights came back (applied or not: they may be the ones held)."""
         self._weights_asked = time.monotonic()
         key, answered = self.keys.weights_latest, False
-        # BLOCK, unlike the actor's other requests, so that the reply of megabytes is not lost
-        # whole under congestion: the learner answers on a session of its own for this
-        block = zenoh.CongestionControl.BLOCK
-        for reply in session.get(key, timeout=2.0, congestion_control=block):
+        for reply in session.get(key, timeout=2.0, congestion_control=ACROSS_HOSTS):
             if reply.ok is not None:
                 msg = self.decode(key, reply.ok.payload.to_bytes(), Weights)
                 if msg is not None:

@@ -3,8 +3,7 @@
 Batches come from the replay through a :class:`~common.bus.Prefetcher` (queries in flight,
 decompression on its threads); each update's TD errors go back as priorities when the replay is
 prioritised; weights are published every ``publish_every_updates`` (safetensors bytes with a
-version) and answered on ``weights/latest`` for late joiners, both through a session and a
-thread of their own (:mod:`services.learner.weights_server`); the target syncs every
+version) and answered on ``weights/latest`` for late joiners; the target syncs every
 ``target_sync_updates``; a checkpoint is written every ``checkpoint_interval_s`` and on SIGTERM
 and resumed at start (the newest that verifies, else the one before). Versions never go back
 across restarts (:func:`first_version`) and every message carries this process's
@@ -45,7 +44,6 @@ from common.wire import EpisodeEnd, LearnerStatus, RunConfigText, Sample, Weight
 from services.learner import checkpoint
 from services.learner.checkpoint import CheckpointError
 from services.learner.update import BadUpdatesError, Learner, stop_message
-from services.learner.weights_server import WeightsServer
 
 log = logging.getLogger("tfd.learner")
 LOG_EVERY = 100
@@ -162,10 +160,9 @@ class LearnerNode(ServiceNode):
             sessions_reopened=self.sessions_reopened,
         )  # fmt: skip
 
-    def _publish(self, weights: WeightsServer) -> None:
-        """Hand the latest weights to be put on ``weights``, remembering when (for the lag in
-        seconds)."""
-        weights.publish(self.latest)
+    def _publish(self, pub: zenoh.Publisher) -> None:
+        """Put the latest weights on ``weights``, remembering when (for the lag in seconds)."""
+        pub.put(self.latest)
         self.lag.published(self.version, time.monotonic())
 
     def _record_start(self) -> None:
@@ -173,6 +170,10 @@ class LearnerNode(ServiceNode):
         it, so that the next learner numbers above it even if this one dies before its first
         window (:func:`first_version`)."""
         self.record.learner(LearnerRow(self.learner.updates, weights_version=self.version))
+
+    def _on_latest(self, query: zenoh.Query) -> None:
+        with query:
+            query.reply(self.keys.weights_latest, self.latest)
 
     def _on_config(self, query: zenoh.Query) -> None:
         """The run's resolved configuration, for a host that joins (``tfd join``)."""
@@ -215,12 +216,16 @@ class LearnerNode(ServiceNode):
         done, reopen = 0, True
         failed: BadUpdatesError | None = None
         while reopen:
-            # the weights on a session of their own (services/learner/weights_server.py)
-            with self.open_session() as session, self.connect() as weights_session:
+            with self.open_session() as session:
                 replay = ReplayClient(
                     session, self.keys, cfg.network.timeout_s, on_bad_reply=self._on_bad_sample
                 )
-                weights = WeightsServer(weights_session, self.keys, self.latest)
+                # DROP: with BLOCK one cut-off host's full queue at the router holds back every
+                # other host's messages; an actor that missed a publication asks weights/latest
+                weights_pub = session.declare_publisher(
+                    self.keys.weights, congestion_control=zenoh.CongestionControl.DROP
+                )
+                latest_q = session.declare_queryable(self.keys.weights_latest, self._on_latest)
                 text = to_toml(cfg, comments=False)
                 digest = hashlib.sha256(text.encode()).hexdigest()
                 self._config_reply = encode(RunConfigText(text, digest))
@@ -235,25 +240,24 @@ class LearnerNode(ServiceNode):
                     on_bad=lambda exc: self._on_bad_sample(self.keys.sample, exc),
                 )  # fmt: skip
                 self.announce(session)
-                self._publish(weights)
+                self._publish(weights_pub)
                 log.info("learner of run %r at update %d", cfg.run.name, self.learner.updates)
                 left = None if max_updates is None else max_updates - done
                 reopen = False
                 try:
-                    applied, reopen = self._train(prefetch, replay, weights, left)
+                    applied, reopen = self._train(prefetch, replay, weights_pub, left)
                     done += applied
                 except BadUpdatesError as exc:
                     failed = exc
                 finally:
                     prefetch.close()
-                    weights.close()
                     if not reopen:
                         self._drain_episodes()
                         if failed is None and self.save():
                             log.info(
                                 "stopped at update %d; checkpoint written", self.learner.updates
                             )
-                del config_q, episodes_sub
+                del latest_q, config_q, episodes_sub, weights_pub
             self.sessions_reopened += reopen
         self.record.close()
         if failed is not None:
@@ -268,7 +272,7 @@ class LearnerNode(ServiceNode):
         self,
         prefetch: Prefetcher,
         replay: ReplayClient,
-        weights: WeightsServer,
+        weights_pub: zenoh.Publisher,
         max_updates: int | None,
     ) -> tuple[int, bool]:
         """The training loop of :meth:`serve`; returns the updates applied, and whether the
@@ -308,7 +312,7 @@ class LearnerNode(ServiceNode):
             if self.learner.updates % lc.publish_every_updates == 0:
                 self.version += 1
                 self.latest = self._weights()
-                self._publish(weights)
+                self._publish(weights_pub)
             if len(losses) >= LOG_EVERY:
                 self._record_losses(losses)
                 losses.clear()
