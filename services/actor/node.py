@@ -68,9 +68,10 @@ POLL_S = 0.1
 ID_CHECK_S = 1.0  # how long a starting actor looks for its id's token once connected
 CLAIM_SETTLE_S = 0.5  # a claimer waits this long for rival claims of the same id
 WEIGHTS_REFRESH_S = 10.0  # with no publication for this long, an actor asks weights/latest
-# after a heal, an ask that got no answer (the reply of megabytes goes with DROP) is repeated
-# this often, this many times, before the 10 s refresh takes over
-LATEST_RETRY_S, LATEST_RETRIES = 1.0, 5
+LATEST_TIMEOUT_S = 2.0  # an ask of weights/latest waits this long for its reply
+# after a heal (or an outage), an ask that got no answer (the reply of megabytes goes with
+# DROP) is made again, this many times, at least this far apart, before the 10 s refresh
+LATEST_RETRIES, LATEST_RETRY_S = 5, 1.0
 
 
 class ActorIdTakenError(RuntimeError):
@@ -159,6 +160,7 @@ class ActorNode(ServiceNode):
         self._was_outage = False
         self._learner_back = threading.Event()  # a learner's token appeared: ask its weights
         self._latest_tries = 0  # asks of weights/latest still to make until one is answered
+        self._latest: zenoh.handlers.Handler[zenoh.Reply] | None = None  # the ask in flight
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
         self._steps_then = 0  # ... and this actor's env steps when they arrived
         rng = np.random.default_rng(config.world.seed + 7919 * actor_id)
@@ -224,14 +226,21 @@ class ActorNode(ServiceNode):
         dropped under congestion, so that one cut-off host never stalls the others). True
         when weights came back (applied or not: they may be the ones held)."""
         self._weights_asked = time.monotonic()
-        key, answered = self.keys.weights_latest, False
-        for reply in session.get(key, timeout=2.0, congestion_control=ACROSS_HOSTS):
-            if reply.ok is not None:
-                msg = self.decode(key, reply.ok.payload.to_bytes(), Weights)
-                if msg is not None:
-                    answered = True
-                    self.on_weights(msg, key)
-        return answered
+        timeout = LATEST_TIMEOUT_S
+        replies = session.get(
+            self.keys.weights_latest, timeout=timeout, congestion_control=ACROSS_HOSTS
+        )
+        return any(self._take_latest(reply) for reply in replies)
+
+    def _take_latest(self, reply: zenoh.Reply) -> bool:
+        """Apply the weights of a ``weights/latest`` reply; True if it held weights."""
+        if reply.ok is None:
+            return False
+        key = self.keys.weights_latest
+        msg = self.decode(key, reply.ok.payload.to_bytes(), Weights)
+        if msg is not None:
+            self.on_weights(msg, key)
+        return msg is not None
 
     def _on_learner_token(self, sample: zenoh.Sample) -> None:
         """A learner's liveliness token appeared (Zenoh's thread): this session reaches a
@@ -250,34 +259,45 @@ class ActorNode(ServiceNode):
             replay.interrupt()
 
     def _refresh_weights(self, session: zenoh.Session) -> None:
-        """From the step loop: :meth:`_fetch_latest` as soon as a learner's token appears
-        again, once an outage is over, or when the weights are :data:`WEIGHTS_REFRESH_S` old
-        (the inserts of an outage may wait out their timeout before the outbox sees the replay
-        back; the token comes within a second of the link). After the first two, an ask that
-        got no weights is made again every :data:`LATEST_RETRY_S`, :data:`LATEST_RETRIES`
-        times, unless a publication comes first."""
+        """From the step loop, never waiting: ask ``weights/latest`` as soon as a learner's
+        token appears again, once an outage is over, or when the weights are
+        :data:`WEIGHTS_REFRESH_S` old (the inserts of an outage may wait out their timeout
+        before the outbox sees the replay back; the token comes within a second of the link),
+        and take its reply when it has come. After the first two, an ask that ends or times
+        out (:data:`LATEST_TIMEOUT_S`) with no weights is made again, :data:`LATEST_RETRIES`
+        times and :data:`LATEST_RETRY_S` apart at least, unless a publication comes first."""
         assert self.outbox is not None
         state, now = self.outbox.state, time.monotonic()
         recovered = self._was_outage and state != "outage"
         self._was_outage = state == "outage"
-        stale = now - max(self._weights_at, self._weights_asked) > WEIGHTS_REFRESH_S
         back = self._learner_back.is_set()
         if back:
             self._learner_back.clear()
+            log.info("a learner is in view: asking for its newest weights")
+        if self._latest is not None:  # an ask in flight: its reply, its end or its timeout
+            try:
+                reply, ended = self._latest.try_recv(), False
+            except zenoh.ZError:  # "empty and closed": the query is over, no weights came
+                reply, ended = None, True
+            if reply is not None and self._take_latest(reply):
+                self._latest, self._latest_tries = None, 0
+            elif ended or now - self._weights_asked >= LATEST_TIMEOUT_S:
+                self._latest = None
+                if self._latest_tries == 1:
+                    log.warning("weights/latest unanswered %d times: asking again in %g s",
+                                LATEST_RETRIES, WEIGHTS_REFRESH_S)  # fmt: skip
+                self._latest_tries = max(self._latest_tries - 1, 0)
+        if self._weights_at >= self._weights_asked:
+            self._latest_tries = 0  # a publication came since the last ask
         if recovered or back:
             self._latest_tries = LATEST_RETRIES
-        elif self._weights_at >= self._weights_asked:
-            self._latest_tries = 0  # a publication came since the last ask
+        stale = now - max(self._weights_at, self._weights_asked) > WEIGHTS_REFRESH_S
         due = self._latest_tries > 0 and now - self._weights_asked >= LATEST_RETRY_S
-        if recovered or back or due or stale:
-            answered = self._fetch_latest(session)
-            self._latest_tries = 0 if answered else max(self._latest_tries - 1, 0)
-            if back or (due and not answered):
-                log.info(
-                    "a learner is in view%s: asked weights/latest, %s",
-                    " again" if back else "", f"holding v{self.counters.weights_version}"
-                    if answered else f"no answer ({self._latest_tries} more tries)",
-                )  # fmt: skip
+        if self._latest is None and (recovered or back or due or stale):
+            self._weights_asked = now
+            self._latest = session.get(
+                self.keys.weights_latest, timeout=LATEST_TIMEOUT_S, congestion_control=ACROSS_HOSTS
+            )
 
     def _poll_weights(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
         sample = sub.try_recv()
