@@ -280,6 +280,10 @@ class ActorNode(ServiceNode):
             except zenoh.ZError:  # "empty and closed": the query is over, no weights came
                 reply, ended = None, True
             if reply is not None and self._take_latest(reply):
+                if self._latest_tries:
+                    log.info("weights/latest answered in %.2f s (ask %d of a catch-up): v%d",
+                             now - self._weights_asked, LATEST_RETRIES + 1 - self._latest_tries,
+                             self.counters.weights_version)  # fmt: skip
                 self._latest, self._latest_tries = None, 0
             elif ended or now - self._weights_asked >= LATEST_TIMEOUT_S:
                 self._latest = None
