@@ -33,9 +33,11 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from bench.harness import tfd_argv
+from bench.harness import query_status, tfd_argv
 from bench.netns import Host
 from common import config as cfgmod
+from common.bus import session_config
+from common.wire import ActorStatus, Keys
 from services.replay import snapshot
 from services.up import status
 
@@ -267,6 +269,27 @@ class Cluster:
             return status(self.observer, timeout_s=STATUS_TIMEOUT_S)
         except zenoh.ZError as exc:
             return {"run": self.run, "alive": [], "actors": [], "error": str(exc)}
+
+    def applied(self, ids: set[int], version: int, timeout_s: float) -> dict[int, float]:
+        """For each actor of ``ids``, when (its wall clock, ``weights_applied_at``) it applied
+        the weights it held when first seen at ``version`` or above: each actor asked every
+        0.2 s through one session (``status`` opens one per call, and takes seconds), so a
+        later publication rarely comes between the catch-up and the reading that sees it.
+        AssertionError naming the actors still below ``version`` after ``timeout_s``."""
+        keys = Keys(self.run)
+        out: dict[int, float] = {}
+        deadline = time.monotonic() + timeout_s
+        with zenoh.open(session_config(self.observer.network)) as session:
+            while set(out) != ids:
+                assert time.monotonic() < deadline, (
+                    f"actors {sorted(ids - set(out))} never took weights v{version}"
+                )
+                for i in sorted(ids - set(out)):
+                    st = query_status(session, keys.status("actor", i), ActorStatus, 1.0)
+                    if st is not None and st.weights_version >= version:
+                        out[i] = st.weights_applied_at
+                time.sleep(0.2)
+        return out
 
     def status_from(self, host: Host) -> dict[str, Any]:
         """``tfd status --json`` run inside ``host`` with that host's credentials."""

@@ -167,20 +167,13 @@ def test_a_cut_off_host_steps_on_and_delivers_everything_once_and_all_reconnect(
             "B's actors did not come back after the link did",
         )  # fmt: skip
         figures["b_back_after_heal_s"] = round(time.monotonic() - healed_at, 2)
-        caught = wait_for(
-            cluster.status,
-            lambda s: all(
-                actors_by_id(s).get(i, {}).get("weights_version", -1) >= newest for i in ids_b
-            ),
-            RECONNECT_S,
-            f"B's actors never took the newest weights (v{newest}) after the link came back",
-        )  # fmt: skip
+        # when each applied what it held when first seen at v>=newest (a later version would
+        # only make this later): an upper bound on the catch-up, by the actors' own clocks
+        applied = cluster.applied(ids_b, newest, RECONNECT_S)
         figures["b_weights_seen_after_heal_s"] = round(time.monotonic() - healed_at, 2)
-        # when each applied what it held at that reading (v>=newest; a later version would only
-        # make this later): an upper bound on the catch-up, free of the status polls' pace
-        applied = [actors_by_id(caught)[i]["weights_applied_at"] for i in ids_b]
-        catch_up = max(max(applied) - healed_wall, 0.0)  # 0: B held them through the cut
+        catch_up = max(max(applied.values()) - healed_wall, 0.0)  # 0: held through the cut
         figures["b_weights_catch_up_s"] = round(catch_up, 2)
+        figures["b_weights_newest_at_heal"] = newest
         expect.check(
             catch_up <= CATCH_UP_S,
             f"B's actors took the newest weights (v{newest}) {catch_up:.1f} s after the link "
