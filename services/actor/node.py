@@ -221,16 +221,16 @@ class ActorNode(ServiceNode):
         self._weights_at = time.monotonic()
 
     def _fetch_latest(self, session: zenoh.Session) -> bool:
-        """Ask the learner for its newest weights (``weights/latest``): at start, after an
-        outage, and when no publication came for :data:`WEIGHTS_REFRESH_S` (publications are
-        dropped under congestion, so that one cut-off host never stalls the others). True
-        when weights came back (applied or not: they may be the ones held)."""
+        """Ask the learner for its newest weights (``weights/latest``) and wait for them: when
+        a session opens, before the first steps (the later asks, which never wait, are
+        :meth:`_refresh_weights`'). True when weights came back (applied or not: they may be
+        the ones held)."""
+        return any(self._take_latest(reply) for reply in self._ask_latest(session))
+
+    def _ask_latest(self, session: zenoh.Session) -> zenoh.handlers.Handler[zenoh.Reply]:
         self._weights_asked = time.monotonic()
-        timeout = LATEST_TIMEOUT_S
-        replies = session.get(
-            self.keys.weights_latest, timeout=timeout, congestion_control=ACROSS_HOSTS
-        )
-        return any(self._take_latest(reply) for reply in replies)
+        key = self.keys.weights_latest
+        return session.get(key, timeout=LATEST_TIMEOUT_S, congestion_control=ACROSS_HOSTS)
 
     def _take_latest(self, reply: zenoh.Reply) -> bool:
         """Apply the weights of a ``weights/latest`` reply; True if it held weights."""
@@ -274,23 +274,8 @@ class ActorNode(ServiceNode):
         if back:
             self._learner_back.clear()
             log.info("a learner is in view: asking for its newest weights")
-        if self._latest is not None:  # an ask in flight: its reply, its end or its timeout
-            try:
-                reply, ended = self._latest.try_recv(), False
-            except zenoh.ZError:  # "empty and closed": the query is over, no weights came
-                reply, ended = None, True
-            if reply is not None and self._take_latest(reply):
-                if self._latest_tries:
-                    log.info("weights/latest answered in %.2f s (ask %d of a catch-up): v%d",
-                             now - self._weights_asked, LATEST_RETRIES + 1 - self._latest_tries,
-                             self.counters.weights_version)  # fmt: skip
-                self._latest, self._latest_tries = None, 0
-            elif ended or now - self._weights_asked >= LATEST_TIMEOUT_S:
-                self._latest = None
-                if self._latest_tries == 1:
-                    log.warning("weights/latest unanswered %d times: asking again in %g s",
-                                LATEST_RETRIES, WEIGHTS_REFRESH_S)  # fmt: skip
-                self._latest_tries = max(self._latest_tries - 1, 0)
+        if self._latest is not None:
+            self._poll_latest(self._latest, now)
         if self._weights_at >= self._weights_asked:
             self._latest_tries = 0  # a publication came since the last ask
         if recovered or back:
@@ -298,10 +283,26 @@ class ActorNode(ServiceNode):
         stale = now - max(self._weights_at, self._weights_asked) > WEIGHTS_REFRESH_S
         due = self._latest_tries > 0 and now - self._weights_asked >= LATEST_RETRY_S
         if self._latest is None and (recovered or back or due or stale):
-            self._weights_asked = now
-            self._latest = session.get(
-                self.keys.weights_latest, timeout=LATEST_TIMEOUT_S, congestion_control=ACROSS_HOSTS
-            )
+            self._latest = self._ask_latest(session)
+
+    def _poll_latest(self, replies: zenoh.handlers.Handler[zenoh.Reply], now: float) -> None:
+        """The ask in flight: its weights taken, or its end or timeout with none (a try)."""
+        try:
+            reply, ended = replies.try_recv(), False
+        except zenoh.ZError:  # "empty and closed": the query is over, no weights came
+            reply, ended = None, True
+        if reply is not None and self._take_latest(reply):
+            if self._latest_tries:
+                log.info("weights/latest answered in %.2f s (ask %d of a catch-up): v%d",
+                         now - self._weights_asked, LATEST_RETRIES + 1 - self._latest_tries,
+                         self.counters.weights_version)  # fmt: skip
+            self._latest, self._latest_tries = None, 0
+        elif ended or now - self._weights_asked >= LATEST_TIMEOUT_S:
+            self._latest = None
+            if self._latest_tries == 1:
+                log.warning("weights/latest unanswered %d times: asking again in %g s",
+                            LATEST_RETRIES, WEIGHTS_REFRESH_S)  # fmt: skip
+            self._latest_tries = max(self._latest_tries - 1, 0)
 
     def _poll_weights(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
         sample = sub.try_recv()
