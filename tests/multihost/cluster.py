@@ -190,6 +190,11 @@ class Supervised:
             self.proc.send_signal(signal.SIGTERM)
         return self.proc.wait(timeout=timeout_s)
 
+    def stopped(self, timeout_s: float = 120) -> int:
+        """The exit status, once a SIGTERM already sent has stopped it: one SIGTERM only, for a
+        second that lands in supervisord's last moments kills it by the signal (status -15)."""
+        return self.proc.wait(timeout=timeout_s)
+
     def dump_stacks(self) -> None:
         """SIGUSR1 to every running service: each writes its threads' stacks to its log."""
         for pid in self.pids().values():

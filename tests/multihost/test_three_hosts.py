@@ -239,7 +239,7 @@ def test_a_cut_off_host_steps_on_and_delivers_everything_once_and_all_reconnect(
         for name in ("b", "c"):
             stack.joined[name].proc.send_signal(signal.SIGTERM)
         for name in ("b", "c"):
-            assert stack.joined[name].stop() == 0, stack.joined[name].said()
+            assert stack.joined[name].stopped() == 0, stack.joined[name].said()
         assert stack.top.stop() == 0, stack.top.said()
         assert "stopped: snapshot of" in stack.top.log("replay")
         figures |= account(stack, ids_b | ids_c)
