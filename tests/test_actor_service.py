@@ -11,6 +11,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 
 from bench import harness
@@ -139,15 +140,17 @@ def test_an_actor_applies_weights_and_refuses_another_variant(tmp_path: Path) ->
     assert np.isfinite(version)
 
 
+@pytest.mark.parametrize("held", [False, True], ids=["stepping", "held-back"])
 def test_an_actor_asks_for_the_newest_weights_as_soon_as_a_learner_token_appears(
-    tmp_path: Path,
+    tmp_path: Path, held: bool
 ) -> None:
     """What makes a healed partition's actors catch up: the learner's token, seen again, has
     the actor ask weights/latest at once, not at its next 10 s refresh (WEIGHTS_REFRESH_S), and
-    ask again a second later when that ask got nothing (a reply dropped under congestion)."""
+    ask again a second later when that ask got nothing (a reply dropped under congestion);
+    also while its step loop waits on back-pressure, as it does draining after a heal."""
     port = free_port()
     service = Service(tmp_path, port)
-    service.start()
+    service.start(*(HOLDING if held else ()))
     actor = subprocess.Popen(
         actor_args(port, tmp_path, 100000), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )
@@ -173,6 +176,11 @@ def test_an_actor_asks_for_the_newest_weights_as_soon_as_a_learner_token_appears
                 assert time.monotonic() < deadline and actor.poll() is None
                 time.sleep(0.05)
             time.sleep(1.0)
+            while held:  # until the replay's limiter holds its step loop in the outbox's put
+                assert time.monotonic() < deadline and actor.poll() is None
+                status = query_status(s, keys.status("actor", 3), ActorStatus)
+                if status is not None and status.state == "throttled":
+                    break
             before = len(asked)
             token = s.liveliness().declare_token(keys.alive("learner", 0))
             appeared = time.monotonic()
@@ -189,6 +197,9 @@ def test_an_actor_asks_for_the_newest_weights_as_soon_as_a_learner_token_appears
             assert len(asked) >= before + 2
             again = asked[before + 1] - asked[before]
             assert again < 3.0, f"asked again {again:.1f} s after an unanswered ask"
+            if held:
+                status = query_status(s, keys.status("actor", 3), ActorStatus)
+                assert status is not None and status.state == "throttled", status
             del latest
         actor.terminate()
         _, err = actor.communicate(timeout=60)

@@ -152,6 +152,7 @@ class ActorNode(ServiceNode):
         self.counters = ActorCounters()
         self._learners: set[int] = set()  # incarnations of the learners whose weights it took
         self._weights_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]] | None = None
+        self._session: zenoh.Session | None = None  # of the loop now, for _idle's asks
         self._replay: ReplayClient | None = None  # of the session open now
         self._telemetry: list[TelemetrySink] = []
         self._sender: threading.Thread | None = None
@@ -320,9 +321,11 @@ class ActorNode(ServiceNode):
         )
 
     def _idle(self) -> None:
-        """While the step loop waits for the replay: new weights are still taken."""
-        if self._weights_sub is not None:
+        """While the step loop waits for the replay (back-pressure, or a drain after an
+        outage): new weights are still taken, published or asked for."""
+        if self._weights_sub is not None and self._session is not None:
             self._poll_weights(self._weights_sub)
+            self._refresh_weights(self._session)
 
     @property
     def global_step(self) -> int:
@@ -394,13 +397,13 @@ class ActorNode(ServiceNode):
                 for sink in self._telemetry:
                     sink.recorder = publishers
                 self.announce(session)
-                self._weights_sub = weights_sub
+                self._weights_sub, self._session = weights_sub, session
                 self._fetch_latest(session)
                 first = False
                 reopen = self._loop(session, weights_sub, stats_sub, max_env_steps) or self._drain()
                 if not reopen:
                     self._finish()
-                self._weights_sub = None
+                self._weights_sub = self._session = None
                 del weights_sub, stats_sub, learner_sub, replay_sub, publishers, claim_token
             self.counters.sessions_reopened += reopen
         self.rollout.close()
