@@ -33,11 +33,11 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from bench.harness import query_status, tfd_argv
+from bench.harness import tfd_argv
 from bench.netns import Host
 from common import config as cfgmod
-from common.bus import session_config
-from common.wire import ActorStatus, Keys
+from common.bus import ACROSS_HOSTS, session_config
+from common.wire import ActorStatus, Keys, decode
 from services.replay import snapshot
 from services.up import status
 
@@ -275,25 +275,34 @@ class Cluster:
         except zenoh.ZError as exc:
             return {"run": self.run, "alive": [], "actors": [], "error": str(exc)}
 
-    def applied(self, ids: set[int], version: int, timeout_s: float) -> dict[int, float]:
+    def observing(self) -> zenoh.Session:
+        """A session of this process (the bridge's host) that stays open, for :meth:`applied`."""
+        return zenoh.open(session_config(self.observer.network))
+
+    def applied(
+        self, session: zenoh.Session, ids: set[int], version: int, timeout_s: float
+    ) -> dict[int, float]:
         """For each actor of ``ids``, when (its wall clock, ``weights_applied_at``) it applied
-        the weights it held when first seen at ``version`` or above: each actor asked every
-        0.2 s through one session (``status`` opens one per call, and takes seconds), so a
+        the weights it held when first seen at ``version`` or above: the actors asked every
+        0.2 s through ``session`` (``status`` opens one per call, and takes seconds), so a
         later publication rarely comes between the catch-up and the reading that sees it.
         AssertionError naming the actors still below ``version`` after ``timeout_s``."""
-        keys = Keys(self.run)
+        key = f"{Keys(self.run).prefix}/status/actor/*"
         out: dict[int, float] = {}
         deadline = time.monotonic() + timeout_s
-        with zenoh.open(session_config(self.observer.network)) as session:
-            while set(out) != ids:
-                assert time.monotonic() < deadline, (
-                    f"actors {sorted(ids - set(out))} never took weights v{version}"
-                )
-                for i in sorted(ids - set(out)):
-                    st = query_status(session, keys.status("actor", i), ActorStatus, 1.0)
-                    if st is not None and st.weights_version >= version:
-                        out[i] = st.weights_applied_at
-                time.sleep(0.2)
+        while set(out) != ids:
+            assert time.monotonic() < deadline, (
+                f"actors {sorted(ids - set(out))} never took weights v{version}"
+            )
+            for reply in session.get(key, target=zenoh.QueryTarget.ALL, timeout=1.0,
+                                     consolidation=zenoh.ConsolidationMode.NONE,
+                                     congestion_control=ACROSS_HOSTS):  # fmt: skip
+                if reply.ok is None:
+                    continue
+                st = decode(reply.ok.payload.to_bytes(), ActorStatus)
+                if st.actor in ids and st.actor not in out and st.weights_version >= version:
+                    out[st.actor] = st.weights_applied_at
+            time.sleep(0.2)
         return out
 
     def status_from(self, host: Host) -> dict[str, Any]:

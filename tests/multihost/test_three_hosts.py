@@ -14,6 +14,7 @@ import math
 import signal
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -160,16 +161,18 @@ def test_a_cut_off_host_steps_on_and_delivers_everything_once_and_all_reconnect(
         )
         last = [*during, (time.monotonic(), cluster.status())]
         newest = max(learner(s).get("weights_version", -1) for _, s in last)
-        stack.b.heal()
-        healed_at, healed_wall = time.monotonic(), time.time()
-        back = wait_for(
-            cluster.status, lambda s: ids_b <= set(actors_by_id(s)), RECONNECT_S,
-            "B's actors did not come back after the link did",
-        )  # fmt: skip
-        figures["b_back_after_heal_s"] = round(time.monotonic() - healed_at, 2)
-        # when each applied what it held when first seen at v>=newest (a later version would
-        # only make this later): an upper bound on the catch-up, by the actors' own clocks
-        applied = cluster.applied(ids_b, newest, RECONNECT_S)
+        with cluster.observing() as observer, ThreadPoolExecutor(1) as pool:
+            stack.b.heal()
+            healed_at, healed_wall = time.monotonic(), time.time()
+            # when each applied what it held when first seen at v>=newest (a later version
+            # would only make this later): an upper bound on the catch-up, by their clocks
+            applying = pool.submit(cluster.applied, observer, ids_b, newest, RECONNECT_S)
+            back = wait_for(
+                cluster.status, lambda s: ids_b <= set(actors_by_id(s)), RECONNECT_S,
+                "B's actors did not come back after the link did",
+            )  # fmt: skip
+            figures["b_back_after_heal_s"] = round(time.monotonic() - healed_at, 2)
+            applied = applying.result()
         figures["b_weights_seen_after_heal_s"] = round(time.monotonic() - healed_at, 2)
         catch_up = max(max(applied.values()) - healed_wall, 0.0)  # 0: held through the cut
         figures["b_weights_catch_up_s"] = round(catch_up, 2)
