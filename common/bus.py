@@ -198,10 +198,12 @@ class ReplayClient:
         across_hosts: bool = False,
     ) -> None:
         self.session = session
-        # an actor's: ACROSS_HOSTS, in a priority of their own, so that a dropped-when-full ack
-        # never waits in the replay's queue behind a sample reply of hundreds of kB
+        # an actor's: ACROSS_HOSTS. The others' (the learner's samples) go at DATA_LOW, so that
+        # a dropped-when-full ack never waits in the replay's queue behind a sample reply of
+        # hundreds of kB; inserts at DATA_HIGH instead starved an actor's status replies for
+        # the whole drain after a heal
         self.congestion_control = ACROSS_HOSTS if across_hosts else zenoh.CongestionControl.BLOCK
-        self.priority = zenoh.Priority.DATA_HIGH if across_hosts else zenoh.Priority.DATA
+        self.priority = zenoh.Priority.DATA if across_hosts else zenoh.Priority.DATA_LOW
         self.keys = keys
         self.timeout_s = timeout_s
         self.on_bad_reply = on_bad_reply or (lambda key, exc: None)
