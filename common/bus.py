@@ -55,6 +55,10 @@ REOPEN_AFTER_TIMEOUTS = 3  # timeouts without a reply of the replay's own: reope
 # learner, and a status query to it held back the asker's other queries). A dropped request
 # is one unanswered: the actor sends it again, a status poll asks again.
 ACROSS_HOSTS = zenoh.CongestionControl.DROP
+# Status queries, and so their replies, go ahead of experience: an actor draining its buffer
+# after a heal keeps its DATA queue full of inserts, and a status reply (DROP) behind them was
+# lost, for the whole drain
+STATUS_PRIORITY = zenoh.Priority.INTERACTIVE_LOW
 log = logging.getLogger("tfd.network")
 
 

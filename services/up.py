@@ -209,6 +209,7 @@ def status(config: Config, timeout_s: float = 3.0) -> dict[str, Any]:
             consolidation=zenoh.ConsolidationMode.NONE,
             timeout=timeout_s,
             congestion_control=bus.ACROSS_HOSTS,
+            priority=bus.STATUS_PRIORITY,
         )
         for reply in replies:
             if reply.ok is None:

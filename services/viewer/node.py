@@ -38,7 +38,7 @@ from typing import Any
 import rerun as rr
 import zenoh
 
-from common.bus import ACROSS_HOSTS
+from common.bus import ACROSS_HOSTS, STATUS_PRIORITY
 from common.config import Config, ViewerConfig
 from common.service import ServiceNode
 from common.wire import (
@@ -299,6 +299,7 @@ class ViewerNode(ServiceNode):
                 consolidation=zenoh.ConsolidationMode.NONE,
                 timeout=self.config.viewer.poll_s,
                 congestion_control=ACROSS_HOSTS,
+                priority=STATUS_PRIORITY,
             )
             for reply in replies:
                 if reply.ok is not None:

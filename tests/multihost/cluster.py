@@ -36,7 +36,7 @@ import zenoh
 from bench.harness import tfd_argv
 from bench.netns import Host
 from common import config as cfgmod
-from common.bus import ACROSS_HOSTS, session_config
+from common.bus import ACROSS_HOSTS, STATUS_PRIORITY, session_config
 from common.wire import ActorStatus, Keys, decode
 from services.replay import snapshot
 from services.up import status
@@ -296,7 +296,8 @@ class Cluster:
             )
             for reply in session.get(key, target=zenoh.QueryTarget.ALL, timeout=1.0,
                                      consolidation=zenoh.ConsolidationMode.NONE,
-                                     congestion_control=ACROSS_HOSTS):  # fmt: skip
+                                     congestion_control=ACROSS_HOSTS,
+                                     priority=STATUS_PRIORITY):  # fmt: skip
                 if reply.ok is None:
                     continue
                 st = decode(reply.ok.payload.to_bytes(), ActorStatus)
