@@ -11,6 +11,7 @@ cut off for 15 s (every service finds its way back by itself), and no process is
 from __future__ import annotations
 
 import math
+import re
 import signal
 import time
 from collections.abc import Iterator
@@ -54,6 +55,23 @@ MAX_INFLIGHT = 1  # actor.max_inflight_chunks (default)
 # and 15 s of B's buffered chunks would take minutes to drain. One sampled per four inserted
 # keeps the limiter in place (the learner waits for data) without throttling the actors.
 LOOSE_LIMITER = ("replay.samples_per_insert=0.25",)
+
+
+CAUGHT_UP = re.compile(
+    r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d),(\d{3}) tfd\.actor INFO weights/latest answered "
+    r"in [\d.]+ s \(ask \d+ of a catch-up\): v(\d+)$",
+    re.MULTILINE,
+)
+
+
+def caught_up_at(log: str, since: float, version: int) -> float | None:
+    """The wall-clock time of an actor's first logged catch-up answer at ``version`` or above
+    after ``since``; None if there is none (it may have caught up by a publication)."""
+    for m in CAUGHT_UP.finditer(log):
+        at = time.mktime(time.strptime(m[1], "%Y-%m-%d %H:%M:%S")) + int(m[2]) / 1000
+        if at >= since and int(m[3]) >= version:
+            return at
+    return None
 
 
 @dataclass
@@ -174,6 +192,13 @@ def test_a_cut_off_host_steps_on_and_delivers_everything_once_and_all_reconnect(
             figures["b_back_after_heal_s"] = round(time.monotonic() - healed_at, 2)
             applied = applying.result()
         figures["b_weights_seen_after_heal_s"] = round(time.monotonic() - healed_at, 2)
+        # a status reading can come seconds after the weights (a draining actor answers late),
+        # so each actor's own log line of its catch-up's answer counts where it is earlier
+        for i in ids_b:
+            log = stack.joined["b"].log(next(p.program for p in stack.joined["b"].actors()
+                                             if p.actor == i))  # fmt: skip
+            took = caught_up_at(log, healed_wall, newest)
+            applied[i] = min(applied[i], took) if took is not None else applied[i]
         catch_up = max(max(applied.values()) - healed_wall, 0.0)  # 0: held through the cut
         figures["b_weights_catch_up_s"] = round(catch_up, 2)
         figures["b_weights_newest_at_heal"] = newest
