@@ -19,7 +19,7 @@ import numpy as np
 import numpy.typing as npt
 import zenoh
 
-from common.bus import ACROSS_HOSTS, STATUS_PRIORITY, session_config
+from common.bus import ask_status, session_config
 from common.codec import Codec, compress
 from common.config import Config, NetworkConfig
 from common.wire import Chunk, M, decode
@@ -66,10 +66,7 @@ def query_status(
 ) -> M | None:
     """A service's status reply (an ``expected`` message), or None when it does not answer in
     time. Asked as ``tfd status`` asks (DROP, ahead of experience: common/bus.py)."""
-    replies = session.get(
-        key, timeout=timeout_s, congestion_control=ACROSS_HOSTS, priority=STATUS_PRIORITY
-    )
-    for reply in replies:
+    for reply in ask_status(session, key, timeout_s):
         if reply.ok is not None:
             return decode(reply.ok.payload.to_bytes(), expected)
     return None

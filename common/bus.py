@@ -62,6 +62,22 @@ STATUS_PRIORITY = zenoh.Priority.INTERACTIVE_LOW
 log = logging.getLogger("tfd.network")
 
 
+def ask_status(
+    session: zenoh.Session, key: str, timeout_s: float
+) -> zenoh.handlers.Handler[zenoh.Reply]:
+    """The status replies of every service matching ``key`` (``status/**``, ``status/actor/3``):
+    every replier's, unconsolidated, asked with :data:`ACROSS_HOSTS` at
+    :data:`STATUS_PRIORITY`."""
+    return session.get(
+        key,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=timeout_s,
+        congestion_control=ACROSS_HOSTS,
+        priority=STATUS_PRIORITY,
+    )
+
+
 def _endpoints(value: str) -> list[str]:
     return [e.strip() for e in value.split(",") if e.strip()]
 

@@ -203,15 +203,7 @@ def status(config: Config, timeout_s: float = 3.0) -> dict[str, Any]:
             read_alive()
             if not alive:
                 time.sleep(0.2)
-        replies = session.get(
-            f"{keys.prefix}/status/**",
-            target=zenoh.QueryTarget.ALL,
-            consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=timeout_s,
-            congestion_control=bus.ACROSS_HOSTS,
-            priority=bus.STATUS_PRIORITY,
-        )
-        for reply in replies:
+        for reply in bus.ask_status(session, f"{keys.prefix}/status/**", timeout_s):
             if reply.ok is None:
                 continue
             key = str(reply.ok.key_expr)

@@ -221,12 +221,12 @@ class ActorNode(ServiceNode):
         self.counters.weights_applied_at = time.time()
         self._weights_at = time.monotonic()
 
-    def _fetch_latest(self, session: zenoh.Session) -> bool:
+    def _fetch_latest(self, session: zenoh.Session) -> None:
         """Ask the learner for its newest weights (``weights/latest``) and wait for them: when
         a session opens, before the first steps (the later asks, which never wait, are
-        :meth:`_refresh_weights`'). True when weights came back (applied or not: they may be
-        the ones held)."""
-        return any(self._take_latest(reply) for reply in self._ask_latest(session))
+        :meth:`_refresh_weights`')."""
+        for reply in self._ask_latest(session):
+            self._take_latest(reply)
 
     def _ask_latest(self, session: zenoh.Session) -> zenoh.handlers.Handler[zenoh.Reply]:
         self._weights_asked = time.monotonic()

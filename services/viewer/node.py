@@ -38,7 +38,7 @@ from typing import Any
 import rerun as rr
 import zenoh
 
-from common.bus import ACROSS_HOSTS, STATUS_PRIORITY
+from common.bus import ask_status
 from common.config import Config, ViewerConfig
 from common.service import ServiceNode
 from common.wire import (
@@ -293,15 +293,8 @@ class ViewerNode(ServiceNode):
     def _poll(self, session: zenoh.Session) -> None:
         """Every ``poll_s``: each service's status reply, for the learner and actor plots."""
         while not self.stop.wait(self.config.viewer.poll_s):
-            replies = session.get(
-                f"{self.keys.prefix}/status/**",
-                target=zenoh.QueryTarget.ALL,
-                consolidation=zenoh.ConsolidationMode.NONE,
-                timeout=self.config.viewer.poll_s,
-                congestion_control=ACROSS_HOSTS,
-                priority=STATUS_PRIORITY,
-            )
-            for reply in replies:
+            key = f"{self.keys.prefix}/status/**"
+            for reply in ask_status(session, key, self.config.viewer.poll_s):
                 if reply.ok is not None:
                     key = self.status_key(str(reply.ok.key_expr))
                     self.inbox.put("status", reply.ok.payload.to_bytes(), key)

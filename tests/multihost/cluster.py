@@ -36,7 +36,7 @@ import zenoh
 from bench.harness import tfd_argv
 from bench.netns import Host
 from common import config as cfgmod
-from common.bus import ACROSS_HOSTS, STATUS_PRIORITY, session_config
+from common.bus import ask_status, session_config
 from common.wire import ActorStatus, Keys, decode
 from services.replay import snapshot
 from services.up import status
@@ -173,6 +173,10 @@ class Supervised:
         path = self.run_dir / "logs" / f"{program}.log"
         return path.read_text(errors="replace") if path.exists() else ""
 
+    def actor_log(self, actor: int) -> str:
+        """The log of the program that runs actor id ``actor`` here."""
+        return self.log(next(p.program for p in self.actors() if p.actor == actor))
+
     def programs(self) -> list[str]:
         logs = self.run_dir / "logs"
         return sorted(p.stem for p in logs.glob("*.log")) if logs.is_dir() else []
@@ -294,10 +298,7 @@ class Cluster:
             assert time.monotonic() < deadline, (
                 f"actors {sorted(ids - set(out))} never took weights v{version}"
             )
-            for reply in session.get(key, target=zenoh.QueryTarget.ALL, timeout=1.0,
-                                     consolidation=zenoh.ConsolidationMode.NONE,
-                                     congestion_control=ACROSS_HOSTS,
-                                     priority=STATUS_PRIORITY):  # fmt: skip
+            for reply in ask_status(session, key, 1.0):
                 if reply.ok is None:
                     continue
                 st = decode(reply.ok.payload.to_bytes(), ActorStatus)

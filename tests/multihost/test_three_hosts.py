@@ -195,9 +195,7 @@ def test_a_cut_off_host_steps_on_and_delivers_everything_once_and_all_reconnect(
         # a status reading can come seconds after the weights (a draining actor answers late),
         # so each actor's own log line of its catch-up's answer counts where it is earlier
         for i in ids_b:
-            log = stack.joined["b"].log(next(p.program for p in stack.joined["b"].actors()
-                                             if p.actor == i))  # fmt: skip
-            took = caught_up_at(log, healed_wall, newest)
+            took = caught_up_at(stack.joined["b"].actor_log(i), healed_wall, newest)
             applied[i] = min(applied[i], took) if took is not None else applied[i]
         catch_up = max(max(applied.values()) - healed_wall, 0.0)  # 0: held through the cut
         figures["b_weights_catch_up_s"] = round(catch_up, 2)
@@ -229,8 +227,7 @@ def test_a_cut_off_host_steps_on_and_delivers_everything_once_and_all_reconnect(
                 actors_by_id(drained)[i]["chunks_sent"] - before[i]["chunks_sent"]
             )
         for i in ids_b:
-            log = stack.joined["b"].log(next(p.program for p in stack.joined["b"].actors()
-                                             if p.actor == i))  # fmt: skip
+            log = stack.joined["b"].actor_log(i)
             held = [line for line in log.splitlines() if "replay not answering" in line]
             figures[f"b_actor_{i}_outage_log"] = held[-1].split(";")[-1].strip() if held else ""
 
