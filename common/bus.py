@@ -59,6 +59,10 @@ ACROSS_HOSTS = zenoh.CongestionControl.DROP
 # after a heal keeps its DATA queue full of inserts, and a status reply (DROP) behind them was
 # lost, for the whole drain
 STATUS_PRIORITY = zenoh.Priority.INTERACTIVE_LOW
+# The weights (publications, and weights/latest asks and so their replies) go behind the
+# rest: 6 MB of fragments filled the DATA queue towards an actor, and an ack behind them
+# (DROP) was lost; the actor then waited out the insert's timeout
+WEIGHTS_PRIORITY = zenoh.Priority.DATA_LOW
 log = logging.getLogger("tfd.network")
 
 

@@ -34,7 +34,13 @@ import numpy as np
 import torch
 import zenoh
 
-from common.bus import ACROSS_HOSTS, ReplayClient, ReplayError, session_config
+from common.bus import (
+    ACROSS_HOSTS,
+    WEIGHTS_PRIORITY,
+    ReplayClient,
+    ReplayError,
+    session_config,
+)
 from common.config import Config
 from common.exploration import epsilon
 from common.model import build_network, load_weights
@@ -231,7 +237,10 @@ class ActorNode(ServiceNode):
     def _ask_latest(self, session: zenoh.Session) -> zenoh.handlers.Handler[zenoh.Reply]:
         self._weights_asked = time.monotonic()
         key = self.keys.weights_latest
-        return session.get(key, timeout=LATEST_TIMEOUT_S, congestion_control=ACROSS_HOSTS)
+        return session.get(
+            key, timeout=LATEST_TIMEOUT_S, congestion_control=ACROSS_HOSTS,
+            priority=WEIGHTS_PRIORITY,
+        )  # fmt: skip
 
     def _take_latest(self, reply: zenoh.Reply) -> bool:
         """Apply the weights of a ``weights/latest`` reply; True if it held weights."""

@@ -34,7 +34,7 @@ import time
 import numpy as np
 import zenoh
 
-from common.bus import Prefetcher, ReplayClient
+from common.bus import WEIGHTS_PRIORITY, Prefetcher, ReplayClient
 from common.config import Config, to_toml
 from common.model import weights_to_bytes
 from common.policy_lag import LagFigures, PolicyLag
@@ -223,7 +223,9 @@ class LearnerNode(ServiceNode):
                 # DROP: with BLOCK one cut-off host's full queue at the router holds back every
                 # other host's messages; an actor that missed a publication asks weights/latest
                 weights_pub = session.declare_publisher(
-                    self.keys.weights, congestion_control=zenoh.CongestionControl.DROP
+                    self.keys.weights,
+                    congestion_control=zenoh.CongestionControl.DROP,
+                    priority=WEIGHTS_PRIORITY,
                 )
                 latest_q = session.declare_queryable(self.keys.weights_latest, self._on_latest)
                 text = to_toml(cfg, comments=False)

@@ -22,6 +22,7 @@ from typing import Any
 import pytest
 
 from bench.netns import Host, Network
+from services.actor.spool import recover
 from tests.multihost.cluster import (
     Cluster,
     Expectations,
@@ -274,22 +275,29 @@ def test_a_cut_off_host_steps_on_and_delivers_everything_once_and_all_reconnect(
 
 def account(stack: Stack, ids: set[int]) -> dict[str, Any]:
     """Every actor process of B and C stopped cleanly; the replay holds each one's chunks
-    0..k exactly once, as many as its final counters say were acknowledged, and none were
-    dropped."""
+    0..k exactly once: those its final counters say were acknowledged, and any stored whose
+    ack was lost (acks go with DROP) still in its spool, to be sent again at its next start;
+    none were dropped."""
     snap = read_snapshot(stack.top.run_dir)
     procs = [p for s in stack.joined.values() for p in s.actors()]
+    spools = {
+        p.actor: recover(s.run_dir / f"{p.program}.spool")
+        for s in stack.joined.values() for p in s.actors()
+    }  # fmt: skip
     assert {p.actor for p in procs} == ids
     assert all(p.counters is not None for p in procs), "an actor printed no final counters"
     assert set(snap.stored) == {(p.actor, p.incarnation) for p in procs}, snap.stored
     out: dict[str, Any] = {}
-    sent = duplicates = 0
+    sent = duplicates = unacked = 0
     for p in procs:
         assert p.counters is not None
         stored = snap.stored[(p.actor, p.incarnation)]
         assert stored.contiguous, (p, stored)
+        kept = [c for c in spools[p.actor] if c.seq < stored.high]  # stored, never acked
         # an actor counts a chunk once, at the first ack it receives: a resend after a lost ack
         # is answered "duplicate" and counted then
-        assert p.counters["chunks_sent"] == stored.count, (p, stored)
+        assert p.counters["chunks_sent"] + len(kept) == stored.count, (p, stored, kept)
+        unacked += sum(c.steps for c in kept)
         assert p.counters["dropped"] == 0, p
         sent += p.counters["transitions_sent"]
         duplicates += p.counters["duplicates"]
@@ -297,9 +305,13 @@ def account(stack: Stack, ids: set[int]) -> dict[str, Any]:
             "stored_chunks": stored.count, "chunks_sent": p.counters["chunks_sent"],
             "duplicates": p.counters["duplicates"], "dropped": p.counters["dropped"],
             "resends": p.counters["resends"], "outage_s": round(p.counters["outage_s"], 1),
-            "sessions_reopened": p.counters["sessions_reopened"],
+            "sessions_reopened": p.counters["sessions_reopened"], "stored_unacked": len(kept),
         }  # fmt: skip
-    # no transition stored twice: what the actors were acknowledged for is what was inserted
-    assert sent == snap.inserted, (sent, snap.inserted)
-    out["transitions"] = {"acked": sent, "inserted": snap.inserted, "duplicate_acks": duplicates}
+    # no transition stored twice: what the actors were acknowledged for (and what is stored
+    # but still spooled, its ack lost) is what was inserted
+    assert sent + unacked == snap.inserted, (sent, unacked, snap.inserted)
+    out["transitions"] = {
+        "acked": sent, "stored_unacked": unacked, "inserted": snap.inserted,
+        "duplicate_acks": duplicates,
+    }  # fmt: skip
     return out
