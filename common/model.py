@@ -11,6 +11,11 @@ Example::
     q = net(top, fpv)          # [B, 3] float32
     net.spec.double_q          # True: train it with the double-DQN target (eq. 5)
 
+The first block of each stream is written Conv -> MaxPool -> ReLU, the paper's Conv -> ReLU ->
+MaxPool with the two swapped: ReLU is monotone, so ``max(relu(x)) == relu(max(x))`` value for value
+and gradient for gradient, and the ReLU then runs on a quarter of the values. ReLUs work in place.
+Neither layer holds parameters, so checkpoints and weights are unchanged by it.
+
 On CPU the model and its inputs use ``torch.channels_last``, which wins there (``tfd bench learner``
 measures both layouts); :meth:`QNetwork.prepare` moves inputs to the network's device and layout.
 """
@@ -53,13 +58,25 @@ VARIANTS: dict[str, VariantSpec] = {
 }
 
 
+def scaled(frames: torch.Tensor) -> torch.Tensor:
+    """Frames in [0, 1], ``frames / 255``, divided in place in a new tensor (the caller's is
+    untouched). Under bf16 autocast, uint8 frames go straight to bf16: every 0..255 is exact
+    there and PyTorch divides bf16 in float32, so the values are those of the float32 quotient
+    cast to bf16, which the first convolution would otherwise make, without the float32 copy."""
+    dtype = torch.float32
+    kind = frames.device.type
+    if frames.dtype == torch.uint8 and torch.is_autocast_enabled(kind):
+        dtype = torch.get_autocast_dtype(kind)
+    return frames.to(dtype, copy=True).div_(255.0)
+
+
 def top_stream(frame_stack: int = FRAME_STACK) -> nn.Sequential:
     """64 -> 30 -> 15 -> 7 -> 3 -> 1: 128 features."""
     return nn.Sequential(
-        nn.Conv2d(frame_stack, 64, 5, stride=2), nn.ReLU(), nn.MaxPool2d(2),
-        nn.Conv2d(64, 128, 3, stride=2), nn.ReLU(),
-        nn.Conv2d(128, 256, 3, stride=2), nn.ReLU(),
-        nn.Conv2d(256, 128, 3, stride=2), nn.ReLU(),
+        nn.Conv2d(frame_stack, 64, 5, stride=2), nn.MaxPool2d(2), nn.ReLU(inplace=True),
+        nn.Conv2d(64, 128, 3, stride=2), nn.ReLU(inplace=True),
+        nn.Conv2d(128, 256, 3, stride=2), nn.ReLU(inplace=True),
+        nn.Conv2d(256, 128, 3, stride=2), nn.ReLU(inplace=True),
         nn.Flatten(),
     )  # fmt: skip
 
@@ -67,9 +84,9 @@ def top_stream(frame_stack: int = FRAME_STACK) -> nn.Sequential:
 def fpv_stream(frame_stack: int = FRAME_STACK) -> nn.Sequential:
     """64 -> 30 -> 15 -> 7 -> 3, 64 channels: 576 features."""
     return nn.Sequential(
-        nn.Conv2d(frame_stack, 64, 5, stride=2), nn.ReLU(), nn.MaxPool2d(2),
-        nn.Conv2d(64, 128, 3, stride=2), nn.ReLU(),
-        nn.Conv2d(128, 64, 3, stride=2), nn.ReLU(),
+        nn.Conv2d(frame_stack, 64, 5, stride=2), nn.MaxPool2d(2), nn.ReLU(inplace=True),
+        nn.Conv2d(64, 128, 3, stride=2), nn.ReLU(inplace=True),
+        nn.Conv2d(128, 64, 3, stride=2), nn.ReLU(inplace=True),
         nn.Flatten(),
     )  # fmt: skip
 
@@ -131,9 +148,9 @@ class QNetwork(nn.Module):
         """The joined feature vector: ``[B, 704]`` for two streams, 128 or 576 for one."""
         parts = []
         if self.top is not None:
-            parts.append(self.top(top.float() / 255.0))  # [B, 128]
+            parts.append(self.top(scaled(top)))  # [B, 128]
         if self.fpv is not None:
-            parts.append(self.fpv(fpv.float() / 255.0))  # [B, 576]
+            parts.append(self.fpv(scaled(fpv)))  # [B, 576]
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
     def forward(self, top: torch.Tensor, fpv: torch.Tensor) -> torch.Tensor:

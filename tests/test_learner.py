@@ -70,6 +70,27 @@ def test_checkpoint_round_trip_resumes_exactly(tmp_path: Path) -> None:
     assert path.read_bytes()[8:9] == b"{"  # a safetensors header, not a pickle
 
 
+def test_a_checkpoint_of_the_other_adam_kernel_resumes_exactly_on_this_ones(
+    tmp_path: Path,
+) -> None:
+    """A checkpoint written with Adam's multi-tensor kernel (as before fused Adam, or on a
+    build without it) resumes with the same next step, and the learner keeps its own kernel."""
+    path = tmp_path / "ckpt.safetensors"
+    a = Learner(CFG)
+    a.optimizer = torch.optim.Adam(list(a.online.parameters()), lr=CFG.learning_rate)
+    batch = resident_batch(4)
+    a.update(batch)
+    checkpoint.save(path, a, {}, "")
+    b = Learner(CFG)
+    fused = b.optimizer.param_groups[0]["fused"]
+    checkpoint.load(path, b)
+    assert b.optimizer.param_groups[0]["fused"] == fused and fused  # this build has it on CPU
+    a.update(batch)
+    b.update(batch)
+    for x, y in zip(params(a.online), params(b.online), strict=True):
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-7)
+
+
 def test_unreadable_and_mismatched_checkpoints(tmp_path: Path) -> None:
     learner = Learner(CFG)
     good = tmp_path / "good.safetensors"

@@ -15,6 +15,7 @@ from common.model import (
     dueling_combine,
     fpv_stream,
     load_weights,
+    scaled,
     top_stream,
 )
 
@@ -43,6 +44,45 @@ def test_top_stream_shapes() -> None:
 def test_first_person_stream_shapes() -> None:
     got = shapes(fpv_stream(), frames().float())
     assert got == [(64, 30, 30), (64, 15, 15), (128, 7, 7), (64, 3, 3), (576,)]
+
+
+def test_pool_then_relu_is_the_papers_relu_then_pool_value_and_gradient() -> None:
+    """The first block is Conv -> MaxPool -> ReLU: the paper's ReLU -> MaxPool swapped, the
+    same values and the same gradients (ReLU is monotone; both send a window's gradient to its
+    largest input, or nowhere when that is not positive)."""
+    for stream in (top_stream(), fpv_stream()):
+        conv = stream[0]
+        assert isinstance(conv, torch.nn.Conv2d)
+        assert isinstance(stream[1], torch.nn.MaxPool2d) and isinstance(stream[2], torch.nn.ReLU)
+        paper = torch.nn.Sequential(conv, torch.nn.ReLU(), torch.nn.MaxPool2d(2))
+        x = frames(4).float() / 255.0
+        grads = []
+        for block in (paper, stream[:3]):
+            conv.zero_grad()
+            out: torch.Tensor = block(x)
+            (out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()  # type: ignore[no-untyped-call]
+            assert conv.weight.grad is not None
+            grads.append((out.detach().clone(), conv.weight.grad.clone()))
+        assert torch.equal(grads[0][0], grads[1][0])
+        assert torch.equal(grads[0][1], grads[1][1])
+
+
+def test_frames_scaled_under_bf16_autocast_are_the_float32_quotient_cast() -> None:
+    every = torch.arange(256, dtype=torch.uint8).view(1, 1, 16, 16)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = scaled(every)
+    assert got.dtype == torch.bfloat16
+    assert torch.equal(got, (every.float() / 255.0).to(torch.bfloat16))
+    assert torch.equal(scaled(every), every.float() / 255.0)  # float32 outside autocast
+
+
+def test_scaling_leaves_the_callers_tensor_alone() -> None:
+    x = frames(2).float()
+    before = x.clone()
+    net = build_network("tfdueling", channels_last=False)
+    with torch.no_grad():
+        net(x, x)
+    assert torch.equal(x, before)
 
 
 @pytest.mark.parametrize(

@@ -244,18 +244,38 @@ def load(path: Path, learner: Learner) -> dict[str, Any]:
         if key.startswith("optim."):
             _, index, name = key.split(".", 2)
             state.setdefault(int(index), {})[name] = value
+    _like_params(learner.optimizer, state)
     groups = json.loads(metadata["param_groups"])
     for group in groups:
         if "betas" in group:
             group["betas"] = tuple(group["betas"])
+    kernels = [(g.get("fused"), g.get("foreach")) for g in learner.optimizer.param_groups]
     try:
         learner.optimizer.load_state_dict({"state": state, "param_groups": groups})
     except (ValueError, KeyError) as exc:
         raise CheckpointError(f"{path}: optimiser state does not fit this network ({exc})") from exc
-    for group in learner.optimizer.param_groups:  # the configured rate wins over the saved one
-        group["lr"] = learner.cfg.learning_rate
+    for group, (fused, foreach) in zip(learner.optimizer.param_groups, kernels, strict=True):
+        group["lr"] = learner.cfg.learning_rate  # the configured rate wins over the saved one
+        group["fused"], group["foreach"] = fused, foreach  # and so does this build's Adam kernel
     learner.updates = int(info.counters.get("updates", 0))
     return info.counters
+
+
+def _like_params(
+    optimizer: torch.optim.Optimizer, state: dict[int, dict[str, torch.Tensor]]
+) -> None:
+    """Give each moment tensor its parameter's memory layout: they are saved contiguous, the
+    parameters of a CPU network are channels_last, and fused Adam walks a parameter and its
+    moments in memory order, so a moment in the other layout would be paired with the wrong
+    values."""
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    for index, entries in state.items():
+        if not 0 <= index < len(params):
+            continue  # load_state_dict names the mismatch
+        param = params[index]
+        for name, value in entries.items():
+            if value.shape == param.shape:
+                entries[name] = torch.empty_like(param, dtype=value.dtype).copy_(value)
 
 
 def resume(paths: Sequence[Path], learner: Learner) -> Resumed | None:

@@ -98,6 +98,17 @@ def choose_precision(cfg: LearnerConfig, device: torch.device) -> Choice:
     return choose(key, timer, candidates_on(device))
 
 
+def make_optimizer(net: QNetwork, learning_rate: float) -> torch.optim.Adam:
+    """Adam over ``net``'s parameters, fused (one kernel over all of them, on the CPU as on a GPU)
+    where this PyTorch build has it for the device, else its multi-tensor form: ``tfd bench
+    learner`` measured fused Adam faster on the CPU (docs/architecture.md, "Learning")."""
+    params = list(net.parameters())
+    try:
+        return torch.optim.Adam(params, lr=learning_rate, fused=True)
+    except (RuntimeError, TypeError, ValueError):  # no fused kernel for this device or build
+        return torch.optim.Adam(params, lr=learning_rate)
+
+
 class Learner:
     """Networks, optimiser and counters of one learner. With ``precision = "auto"`` the
     precision is chosen by :func:`choose_precision` (:attr:`precision` says which, and what
@@ -121,7 +132,7 @@ class Learner:
         )
         sync_target(self.online, self.target)
         self.target.requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.learning_rate)
+        self.optimizer = make_optimizer(self.online, cfg.learning_rate)
         self.updates = 0
         self.skipped_updates = 0  # by this process: a non-finite loss or gradient
         self.bad_streak = 0  # skipped updates since the last applied one
