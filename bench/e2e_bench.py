@@ -60,6 +60,7 @@ class E2EBench:
     # one actor with K simulators: "K/overlap" -> robot steps/s over the bare simulator's
     envs_ratio: dict[str, float] = field(default_factory=dict)
     envs_robot_steps_per_s: dict[str, float] = field(default_factory=dict)
+    envs_bare_steps_per_s: dict[str, float] = field(default_factory=dict)  # each one's baseline
 
     def as_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -144,17 +145,22 @@ def say(msg: str) -> None:
 
 
 def envs_figures(
-    config_args: list[str], root: str, port: int, steps: int, envs: tuple[int, ...]
-) -> dict[str, float]:
-    """One actor's robot steps/s with K simulators, overlap off and on (``"K/off"``,
-    ``"K/on"``; K = 1 only off), ``steps`` env steps per simulator, through the replay."""
-    out: dict[str, float] = {}
+    config: Config, config_args: list[str], root: str, port: int, steps: int,
+    envs: tuple[int, ...],
+) -> dict[str, tuple[float, float]]:  # fmt: skip
+    """One actor's env steps/s with K simulators, overlap off and on (``"K/off"``, ``"K/on"``;
+    K = 1 only off), ``steps`` env steps per simulator, through the replay; each with its own
+    baseline, the bare simulator's steps/s measured just before and just after it (their
+    mean), so that a shared machine's drift over the phase does not land in the ratio."""
+    out: dict[str, tuple[float, float]] = {}
     for k in envs:
         for overlap in ("off", "on") if k > 1 else ("off",):
             say(f"1 actor, {k} simulator(s), overlap {overlap}: {steps} steps each")
             extra = ["--set", f"actor.envs={k}", "--set", f"actor.overlap={overlap}"]
+            before = bare_rate(config, steps)
             counters = actors_rates([*config_args, *extra], root, port, 1, steps * k)[0]
-            out[f"{k}/{overlap}"] = counters["env_steps"] / counters["stepping_s"]
+            bare = (before + bare_rate(config, steps)) / 2
+            out[f"{k}/{overlap}"] = (counters["env_steps"] / counters["stepping_s"], bare)
     return out
 
 
@@ -182,7 +188,7 @@ def measure(
             keys = Keys(RUN)
             harness.wait_alive(s, keys.alive("replay"))
             rates, step_ms = _actor_figures(config_args, root, port, steps)
-            by_envs = envs_figures(config_args, root, port, steps, envs) if envs else {}
+            by_envs = envs_figures(config, config_args, root, port, steps, envs) if envs else {}
             say("the policy forward alone, per robot, by batch size and precision")
             forward = policy_ms_per_sample(config.learner.variant)
             say("learner: batches from the replay vs resident tensors")
@@ -196,8 +202,9 @@ def measure(
         bare, rates, {k: min(v) / bare for k, v in rates.items()}, step_ms,
         step_ms["env"] / (step_ms["env"] + step_ms["policy"]),
         updates / fed_s, updates / bare_s, bare_s / fed_s, weights_ms, size, forward, lag,
-        {k: v / bare for k, v in by_envs.items()},
-        {k: v * config.world.num_robots for k, v in by_envs.items()},
+        {k: rate / base for k, (rate, base) in by_envs.items()},
+        {k: rate * config.world.num_robots for k, (rate, _) in by_envs.items()},
+        {k: base for k, (_, base) in by_envs.items()},
     )  # fmt: skip
 
 
@@ -274,7 +281,8 @@ def format_report(r: E2EBench) -> str:
         k, overlap = key.split("/")
         lines.append(
             f"1 actor, {k} simulator(s), overlap {overlap}: {r.envs_robot_steps_per_s[key]:.1f} "
-            f"robot steps/s, {ratio:.3f} of the bare simulator (targets >= 0.80 batched, >= 0.95 "
+            f"robot steps/s, {ratio:.3f} of the bare simulator measured around it "
+            f"({r.envs_bare_steps_per_s[key]:.1f} steps/s; targets >= 0.80 batched, >= 0.95 "
             "with overlap on a second core)"
         )
     lines += e2e_lag.format_lines(r.lag)

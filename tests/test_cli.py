@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from common.config import load as load_config
 from services.cli import build_parser
 from tests.conftest import tfd
 
@@ -164,3 +165,9 @@ def test_bench_e2e_json_shape() -> None:
     assert set(forward) == {"contiguous_fp32", "channels_last_fp32", "channels_last_bf16"}
     assert all(set(v) == {"1", "2", "4", "8"} and min(v.values()) > 0 for v in forward.values())
     assert data["lag"] == {}  # --lag-seconds 0 skips the fresh-experience phase
+    keys = {"1/off", "2/off", "2/on", "4/off", "4/on", "8/off", "8/on"}
+    assert set(data["envs_ratio"]) == set(data["envs_bare_steps_per_s"]) == keys
+    robots = load_config(preset="smoke").world.num_robots
+    for key, ratio in data["envs_ratio"].items():  # against the baseline measured around it
+        robot_steps = data["envs_robot_steps_per_s"][key]
+        assert ratio == pytest.approx(robot_steps / robots / data["envs_bare_steps_per_s"][key])
