@@ -11,6 +11,7 @@ latency during snapshots, restore memory). It also reports each codec's bytes pe
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -114,33 +115,45 @@ def store_bytes(store: FrameStore) -> int:
     return store.frame_bytes + 2 * store.frames_held * per_object + 8 * len(store._count) + arrays
 
 
-def baseline_sampling(frames: list[FramePair], capacity: int, seconds: float) -> tuple[float, int]:
-    """A plain replay: stacked ``s`` and ``s'`` of both views as uint8; returns (rate, bytes)."""
-    px = frames[0][0].shape[0]
-    shape = (capacity, 4, px, px)
-    states = {k: np.empty(shape, np.uint8) for k in ("top", "fpv", "next_top", "next_fpv")}
-    for i in range(capacity):
-        t, f = frames[i % len(frames)]
-        for k in ("top", "next_top"):
-            states[k][i] = t
-        for k in ("fpv", "next_fpv"):
-            states[k][i] = f
-    held = sum(a.nbytes for a in states.values()) // capacity
-    rng = np.random.default_rng(0)
-    count, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        idx = rng.integers(capacity, size=32)
-        _ = [a[idx] for a in states.values()]
-        count += 32
-    return count / (time.perf_counter() - start), held
+ROUNDS = 4  # sampling: baseline and ours alternate this many times...
+ROUND_S = 1.25  # ... for this long each, so drift on a shared machine hits both alike
+
+
+class StackedBaseline:
+    """A plain replay: stacked ``s`` and ``s'`` of both views as uint8, sampled in-process by
+    fancy indexing (batches of 32)."""
+
+    def __init__(self, frames: list[FramePair], capacity: int) -> None:
+        px = frames[0][0].shape[0]
+        shape = (capacity, 4, px, px)
+        self.states = {k: np.empty(shape, np.uint8) for k in ("top", "fpv", "next_top", "next_fpv")}
+        for i in range(capacity):
+            t, f = frames[i % len(frames)]
+            for k in ("top", "next_top"):
+                self.states[k][i] = t
+            for k in ("fpv", "next_fpv"):
+                self.states[k][i] = f
+        self.capacity = capacity
+        self.bytes_per_transition = sum(a.nbytes for a in self.states.values()) // capacity
+        self.rng = np.random.default_rng(0)
+
+    def sample_for(self, seconds: float) -> int:
+        """Sample for ``seconds``; returns the transitions sampled."""
+        count, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            idx = self.rng.integers(self.capacity, size=32)
+            _ = [a[idx] for a in self.states.values()]
+            count += 32
+        return count
 
 
 def zenoh_rates(
-    config: Config, blobs: list[tuple[bytes, bytes]], transitions: int, seconds: float
-) -> tuple[float, float]:
+    config: Config, blobs: list[tuple[bytes, bytes]], transitions: int, base: StackedBaseline
+) -> tuple[float, float, float]:
     """Insert (ACTORS clients in parallel, chunks of 32), then sample the way the learner does
-    (``prefetch_depth`` queries in flight of ``batches_per_request`` x 32), through a real
-    `tfd replay` process on loopback."""
+    (``prefetch_depth`` queries in flight of ``batches_per_request`` x 32) through a real
+    `tfd replay` process on loopback, in :data:`ROUNDS` rounds that alternate with the in-process
+    ``base``; returns (inserted/s, sampled/s, the baseline's sampled/s)."""
     lc = config.learner
     with tempfile.TemporaryDirectory() as tmp, served(config, Path(tmp), transitions) as s:
         insert_rate = insert_parallel(s.client, blobs, transitions)
@@ -152,9 +165,12 @@ def zenoh_rates(
                 count += len(s.client.sample(rows).ids)
             return count
 
-        limit = time.perf_counter() + seconds
-        sample_rate = parallel([lambda: sample_for(limit)] * lc.prefetch_depth)
-    return insert_rate, sample_rate
+        ours = theirs = 0.0
+        for _ in range(ROUNDS):
+            theirs += base.sample_for(ROUND_S) / ROUND_S
+            limit = time.perf_counter() + ROUND_S
+            ours += parallel([functools.partial(sample_for, limit)] * lc.prefetch_depth)
+    return insert_rate, ours / ROUNDS, theirs / ROUNDS
 
 
 def measure(config: Config, transitions: int, progress: bool = True) -> ReplayBench:
@@ -183,9 +199,11 @@ def measure(config: Config, transitions: int, progress: bool = True) -> ReplayBe
         snapshot.read(path, transitions)
         t2 = time.perf_counter()
     say("baseline: stacked uint8 arrays, 10000 transitions")
-    base_rate, base_bytes = baseline_sampling(frames, 10_000, seconds=3.0)
-    say("inserting and sampling through Zenoh on loopback")
-    insert_rate, sample_rate = zenoh_rates(config, blobs, min(64_000, transitions), seconds=5.0)
+    base = StackedBaseline(frames, 10_000)
+    base_bytes = base.bytes_per_transition
+    say(f"inserting, then sampling through Zenoh on loopback, {ROUNDS} rounds against the baseline")
+    insert_rate, sample_rate, base_rate = zenoh_rates(config, blobs, min(64_000, transitions), base)
+    del base
     durability = replay_durability.measure(config, blobs, transitions, say)
     return ReplayBench(
         frames_rendered=len(frames), codec=codec, frame_pair_bytes=sizes, compress_us=comp,

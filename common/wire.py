@@ -518,9 +518,10 @@ class _Reader:
 
     def blobs(self, name: str) -> list[bytes]:
         value = self._get(name)
-        if not isinstance(value, list) or not all(isinstance(b, bytes) for b in value):
+        if not isinstance(value, list) or not set(map(type, value)) <= {bytes}:
             raise WireError("field", f"{self.kind}.{name}: expected a list of byte strings")
-        if any(len(b) > MAX_FRAME_BYTES or not b for b in value):
+        sizes = list(map(len, value))  # one pass in C: a sample holds ~1,000 blobs
+        if sizes and (min(sizes) == 0 or max(sizes) > MAX_FRAME_BYTES):
             raise WireError("field", f"{self.kind}.{name}: a frame blob is empty or too large")
         return value
 

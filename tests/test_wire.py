@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from common.wire import (
+    MAX_FRAME_BYTES,
     MAX_MESSAGE_BYTES,
     Ack,
     Chunk,
@@ -208,6 +209,10 @@ GOOD = encode(chunk())
         (tamper(GOOD, top=[b"x"] * 3), "shape", "frames, expected 4"),
         (tamper(GOOD, top="frames"), "field", "chunk.top"),
         (tamper(GOOD, top=[b""] * 4), "field", "empty"),
+        (tamper(GOOD, top=[b"x", b"", b"x", b"x"]), "field", "empty"),
+        (tamper(GOOD, top=[b"x", b"x", "x", b"x"]), "field", "list of byte strings"),
+        (tamper(GOOD, top=[b"x", b"x", b"x", 7]), "field", "list of byte strings"),
+        (tamper(GOOD, top=[b"x"] * 3 + [bytes(MAX_FRAME_BYTES + 1)]), "field", "too large"),
         (
             tamper(GOOD, actions={"dtype": "<f8", "shape": [3], "data": bytes(24)}),
             "dtype",
