@@ -13,7 +13,8 @@ Example::
 
 The first block of each stream is written Conv -> MaxPool -> ReLU, the paper's Conv -> ReLU ->
 MaxPool with the two swapped: ReLU is monotone, so ``max(relu(x)) == relu(max(x))`` value for value
-and gradient for gradient, and the ReLU then runs on a quarter of the values. ReLUs work in place.
+and gradient for gradient, and the ReLU then runs on a quarter of the values. Without a gradient
+that MaxPool is :class:`MaxPool2x2`'s max of four strided quarters. ReLUs work in place.
 Neither layer holds parameters, so checkpoints and weights are unchanged by it.
 
 On CPU the model and its inputs use ``torch.channels_last``, which wins there (``tfd bench learner``
@@ -70,10 +71,30 @@ def scaled(frames: torch.Tensor) -> torch.Tensor:
     return frames.to(dtype, copy=True).div_(255.0)
 
 
+class MaxPool2x2(nn.MaxPool2d):
+    """``MaxPool2d(2)``. Where no gradient is wanted (the target net, the double-DQN argmax, an
+    actor's forward) it takes the max of the four strided quarters instead: the same values,
+    at about half the cost of a whole no-grad forward on CPU, where PyTorch's pooling kernel
+    also computes the indices a backward would need (measured: a batch-32 bf16 forward of
+    tfdueling 8.5-10 ms with the pooling kernel, 4.4 ms with this). With a gradient it is the
+    pooling kernel itself, so training's gradients are PyTorch's."""
+
+    def __init__(self) -> None:
+        super().__init__(2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled() and x.requires_grad:
+            out: torch.Tensor = super().forward(x)
+            return out
+        h, w = x.shape[-2] // 2 * 2, x.shape[-1] // 2 * 2  # floor, as MaxPool2d does
+        rows = torch.maximum(x[..., 0:h:2, :w], x[..., 1:h:2, :w])
+        return torch.maximum(rows[..., 0::2], rows[..., 1::2])
+
+
 def top_stream(frame_stack: int = FRAME_STACK) -> nn.Sequential:
     """64 -> 30 -> 15 -> 7 -> 3 -> 1: 128 features."""
     return nn.Sequential(
-        nn.Conv2d(frame_stack, 64, 5, stride=2), nn.MaxPool2d(2), nn.ReLU(inplace=True),
+        nn.Conv2d(frame_stack, 64, 5, stride=2), MaxPool2x2(), nn.ReLU(inplace=True),
         nn.Conv2d(64, 128, 3, stride=2), nn.ReLU(inplace=True),
         nn.Conv2d(128, 256, 3, stride=2), nn.ReLU(inplace=True),
         nn.Conv2d(256, 128, 3, stride=2), nn.ReLU(inplace=True),
@@ -84,7 +105,7 @@ def top_stream(frame_stack: int = FRAME_STACK) -> nn.Sequential:
 def fpv_stream(frame_stack: int = FRAME_STACK) -> nn.Sequential:
     """64 -> 30 -> 15 -> 7 -> 3, 64 channels: 576 features."""
     return nn.Sequential(
-        nn.Conv2d(frame_stack, 64, 5, stride=2), nn.MaxPool2d(2), nn.ReLU(inplace=True),
+        nn.Conv2d(frame_stack, 64, 5, stride=2), MaxPool2x2(), nn.ReLU(inplace=True),
         nn.Conv2d(64, 128, 3, stride=2), nn.ReLU(inplace=True),
         nn.Conv2d(128, 64, 3, stride=2), nn.ReLU(inplace=True),
         nn.Flatten(),

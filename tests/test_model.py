@@ -10,6 +10,7 @@ import torch
 
 from common.model import (
     VARIANTS,
+    MaxPool2x2,
     QNetwork,
     build_network,
     dueling_combine,
@@ -65,6 +66,23 @@ def test_pool_then_relu_is_the_papers_relu_then_pool_value_and_gradient() -> Non
             grads.append((out.detach().clone(), conv.weight.grad.clone()))
         assert torch.equal(grads[0][0], grads[1][0])
         assert torch.equal(grads[0][1], grads[1][1])
+
+
+@pytest.mark.parametrize("size", [(30, 30), (15, 15), (7, 8)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_the_no_grad_pooling_is_max_pool_2d(size: tuple[int, int], dtype: torch.dtype) -> None:
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(3, 5, *size, generator=g).round(decimals=1).to(dtype)  # ties included
+    pool = MaxPool2x2()
+    for layout in (torch.contiguous_format, torch.channels_last):
+        y = x.contiguous(memory_format=layout)
+        with torch.no_grad():
+            assert torch.equal(pool(y), torch.nn.functional.max_pool2d(y, 2))
+    leaf = x.clone().requires_grad_(True)  # with a gradient: PyTorch's own kernel and backward
+    pool(leaf).sum().backward()  # type: ignore[no-untyped-call]
+    ref = x.clone().requires_grad_(True)
+    torch.nn.functional.max_pool2d(ref, 2).sum().backward()  # type: ignore[no-untyped-call]
+    assert leaf.grad is not None and ref.grad is not None and torch.equal(leaf.grad, ref.grad)
 
 
 def test_frames_scaled_under_bf16_autocast_are_the_float32_quotient_cast() -> None:
