@@ -79,7 +79,7 @@ def test_the_no_grad_pooling_is_max_pool_2d(size: tuple[int, int], dtype: torch.
         with torch.no_grad():
             assert torch.equal(pool(y), torch.nn.functional.max_pool2d(y, 2))
     leaf = x.clone().requires_grad_(True)  # with a gradient: PyTorch's own kernel and backward
-    pool(leaf).sum().backward()  # type: ignore[no-untyped-call]
+    pool(leaf).sum().backward()
     ref = x.clone().requires_grad_(True)
     torch.nn.functional.max_pool2d(ref, 2).sum().backward()  # type: ignore[no-untyped-call]
     assert leaf.grad is not None and ref.grad is not None and torch.equal(leaf.grad, ref.grad)
