@@ -18,8 +18,10 @@ from bench import harness
 from bench.harness import free_port, query_status
 from common.bus import ReplayClient, session_config
 from common.config import NetworkConfig
+from common.config import load as load_config
 from common.model import build_network, weights_to_bytes
 from common.wire import ActorStatus, Keys, Weights, decode, encode
+from services.actor.node import ActorNode
 from services.actor.spool import recover
 from services.replay import snapshot
 from tests.test_replay_service import RUN, Service, wait_alive
@@ -480,3 +482,47 @@ def test_an_actor_with_two_simulators_streams_each_robot_of_each_and_the_replay_
         if service.proc is not None and service.proc.poll() is None:
             service.stop()
         print(service.log.read_text(errors="replace"))
+
+
+def test_a_publication_is_applied_while_a_step_is_under_way(tmp_path: Path) -> None:
+    """Weights are taken on their own thread as they arrive, not at the step loop's next turn:
+    with the loop held inside a step, a publication is still applied (the real node, its
+    step made to wait until the test lets it go)."""
+    port = free_port()
+    service = Service(tmp_path, port)
+    service.start()
+    overrides = [
+        f"run.name={RUN}", f"run.root_dir={tmp_path}", f"network.connect=tcp/127.0.0.1:{port}",
+        "network.timeout_s=2", "actor.chunk_steps=16", "actor.drain_s=10",
+    ]  # fmt: skip
+    node = ActorNode(load_config(preset="smoke", overrides=overrides), 3)
+    inside, release = threading.Event(), threading.Event()
+    step = node._step
+
+    def held_step() -> None:
+        step()
+        if node.rollout.counters.env_steps >= 5:  # a few steps first, then wait in one
+            inside.set()
+            release.wait(30)
+
+    node._step = held_step  # type: ignore[method-assign]
+    serving = threading.Thread(target=node.serve, daemon=True)
+    serving.start()
+    try:
+        conf = session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
+        with zenoh.open(conf) as s:
+            assert inside.wait(60), "the actor never stepped"
+            pub = s.declare_publisher(Keys(RUN).weights)
+            weights = Weights(7, 70, "tfdueling", weights_to_bytes(build_network("tfdueling")))
+            deadline = time.monotonic() + 10
+            while node.counters.weights_version != 7 and time.monotonic() < deadline:
+                pub.put(encode(weights))
+                time.sleep(0.5)
+            assert node.counters.weights_version == 7, "not applied while the step went on"
+            assert not release.is_set() and serving.is_alive()
+    finally:
+        release.set()
+        node.stop.set()
+        serving.join(timeout=60)
+        service.stop()
+    assert not serving.is_alive()

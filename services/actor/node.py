@@ -157,7 +157,7 @@ class ActorNode(ServiceNode):
         self._halt = threading.Event()  # ends the sender, after the outbox is drained
         self.counters = ActorCounters()
         self._learners: set[int] = set()  # incarnations of the learners whose weights it took
-        self._weights_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]] | None = None
+        self._net_lock = threading.RLock()  # the policy's forward, or weights being loaded
         self._session: zenoh.Session | None = None  # of the loop now, for _idle's asks
         self._replay: ReplayClient | None = None  # of the session open now
         self._telemetry: list[TelemetrySink] = []
@@ -171,7 +171,7 @@ class ActorNode(ServiceNode):
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
         self._steps_then = 0  # ... and this actor's env steps when they arrived
         rng = np.random.default_rng(config.world.seed + 7919 * actor_id)
-        policy = Policy(self.net, rng, self.precision.precision)
+        policy = Policy(self.net, rng, self.precision.precision, lock=self._net_lock)
         numbers = itertools.count()  # one episode numbering across the simulators
         self.rollout = Rollouts(
             [
@@ -199,6 +199,10 @@ class ActorNode(ServiceNode):
         variant, other names or shapes, a dtype other than float32, a NaN or infinite value,
         or a version more than :data:`~common.wire.MAX_VERSION_JUMP` ahead of the held one
         (which would make every later publication look old)."""
+        with self._net_lock:  # the weights thread and the step loop (weights/latest) both apply
+            self._apply(msg, key)
+
+    def _apply(self, msg: Weights, key: str) -> None:
         held = self.counters.weights_version
         new_learner = msg.incarnation not in self._learners
         if msg.version <= held and not new_learner:
@@ -314,12 +318,20 @@ class ActorNode(ServiceNode):
                             LATEST_RETRIES, WEIGHTS_REFRESH_S)  # fmt: skip
             self._latest_tries = max(self._latest_tries - 1, 0)
 
-    def _poll_weights(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
-        sample = sub.try_recv()
-        if sample is not None:
-            msg = self.decode(sample.key_expr, sample.payload.to_bytes(), Weights)
-            if msg is not None:
-                self.on_weights(msg)
+    def _take_weights(self, inbox: Newest, closed: threading.Event) -> None:
+        """The weights thread of one session: each publication is decoded and applied as it
+        arrives, not at the step loop's next turn (a step of K simulators is tens of
+        milliseconds); the forward waits for the load, never the other way round."""
+        while not closed.is_set():
+            sample = inbox.take(POLL_S)
+            if sample is None:
+                continue
+            try:
+                msg = self.decode(sample.key_expr, sample.payload.to_bytes(), Weights)
+                if msg is not None:
+                    self.on_weights(msg)
+            except Exception:  # a bug here must not end the thread: the loop asks as well
+                log.exception("applying a weights publication failed")
 
     # ----------------------------------------------------------------- sending
     def _enqueue(self, chunk: Chunk) -> None:
@@ -332,8 +344,7 @@ class ActorNode(ServiceNode):
     def _idle(self) -> None:
         """While the step loop waits for the replay (back-pressure, or a drain after an
         outage): new weights are still taken, published or asked for."""
-        if self._weights_sub is not None and self._session is not None:
-            self._poll_weights(self._weights_sub)
+        if self._session is not None:
             self._refresh_weights(self._session)
 
     @property
@@ -388,9 +399,12 @@ class ActorNode(ServiceNode):
                     session, self.keys, self.config.network.timeout_s, self.rejected.count,
                     across_hosts=True,
                 )  # fmt: skip
-                weights_sub = session.declare_subscriber(
-                    self.keys.weights, zenoh.handlers.RingChannel(1)
+                inbox, closed = Newest(), threading.Event()
+                weights_sub = session.declare_subscriber(self.keys.weights, inbox.put)
+                taker = threading.Thread(
+                    target=self._take_weights, args=(inbox, closed), name="weights", daemon=True
                 )
+                taker.start()
                 stats_sub = session.declare_subscriber(
                     self.keys.stats, zenoh.handlers.RingChannel(1)
                 )
@@ -406,13 +420,15 @@ class ActorNode(ServiceNode):
                 for sink in self._telemetry:
                     sink.recorder = publishers
                 self.announce(session)
-                self._weights_sub, self._session = weights_sub, session
+                self._session = session
                 self._fetch_latest(session)
                 first = False
-                reopen = self._loop(session, weights_sub, stats_sub, max_env_steps) or self._drain()
+                reopen = self._loop(session, stats_sub, max_env_steps) or self._drain()
                 if not reopen:
                     self._finish()
-                self._weights_sub = self._session = None
+                self._session = None
+                closed.set()
+                taker.join(timeout=5)
                 del weights_sub, stats_sub, learner_sub, replay_sub, publishers, claim_token
             self.counters.sessions_reopened += reopen
         self.rollout.close()
@@ -495,7 +511,6 @@ class ActorNode(ServiceNode):
     def _loop(
         self,
         session: zenoh.Session,
-        weights_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]],
         stats_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]],
         max_env_steps: int | None,
     ) -> bool:
@@ -507,7 +522,6 @@ class ActorNode(ServiceNode):
                 break
             if self._stuck():
                 return True
-            self._poll_weights(weights_sub)
             self._refresh_weights(session)
             self._poll_stats(stats_sub)
             self._step()
@@ -566,6 +580,30 @@ class ActorNode(ServiceNode):
             if msg is not None:
                 self._replay_steps = msg.inserted // self.config.world.num_robots
                 self._steps_then = self.rollout.counters.env_steps
+
+
+class Newest:
+    """The newest sample a subscriber delivered: :meth:`put` on Zenoh's thread (a publication
+    not yet taken is replaced, as weights supersede each other), :meth:`take` on one other."""
+
+    def __init__(self) -> None:
+        self._sample: zenoh.Sample | None = None
+        self._lock = threading.Lock()
+        self._arrived = threading.Event()
+
+    def put(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self._sample = sample
+            self._arrived.set()
+
+    def take(self, timeout_s: float) -> zenoh.Sample | None:
+        """The newest sample, waiting up to ``timeout_s`` for one; None if none came."""
+        if not self._arrived.wait(timeout_s):
+            return None
+        with self._lock:
+            sample, self._sample = self._sample, None
+            self._arrived.clear()
+        return sample
 
 
 def _ids(session: zenoh.Session, key: str, position: int) -> list[tuple[int, str]]:

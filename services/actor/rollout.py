@@ -20,8 +20,10 @@ An episode begins at the first :meth:`Rollout.step` after the previous one ended
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -44,14 +46,20 @@ Infos = dict[str, dict[str, Any]]
 
 class Policy:
     """Epsilon-greedy on a network's Q values; ``net=None`` is the uniform-random policy.
-    ``precision="bf16"`` runs the forward under bf16 autocast (as the learner trains)."""
+    ``precision="bf16"`` runs the forward under bf16 autocast (as the learner trains); ``lock``,
+    if given, is held over each forward (an actor loads new weights under it)."""
 
     def __init__(
-        self, net: QNetwork | None, rng: np.random.Generator, precision: str = "fp32"
+        self,
+        net: QNetwork | None,
+        rng: np.random.Generator,
+        precision: str = "fp32",
+        lock: AbstractContextManager[Any] | None = None,
     ) -> None:
         self.net = net
         self.rng = rng
         self.precision = precision
+        self.lock = lock or contextlib.nullcontext()  # held over each forward
 
     @torch.no_grad()
     def q_values(
@@ -65,7 +73,8 @@ class Policy:
         t = net.prepare(torch.from_numpy(np.ascontiguousarray(top)))
         f = net.prepare(torch.from_numpy(np.ascontiguousarray(fpv)))
         device = t.device.type
-        with torch.autocast(device, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+        bf16 = self.precision == "bf16"
+        with self.lock, torch.autocast(device, dtype=torch.bfloat16, enabled=bf16):
             q: npt.NDArray[np.float32] = net(t, f).float().cpu().numpy()
         return q
 
