@@ -7,10 +7,11 @@ acknowledged queries and keeps each (spooled) until it is acknowledged. Under ba
 step loop runs at most ``actor.max_inflight_chunks`` ahead of the replay; while the replay does
 not answer it buffers up to ``actor.outage_buffer_chunks`` / ``outage_buffer_s`` and then drops
 the oldest unsent chunks, counted. New weights (``tfd/<run>/weights``, or the learner's
-``weights/latest`` at start) are applied between steps; every payload from a peer is decoded
-through :meth:`~common.service.ServiceNode.decode`, and weights that are not float32, not
-finite, of another variant or shape, or too far ahead in version are refused and counted
-(``rejected``): the actor keeps the last good ones.
+``weights/latest`` at start) are applied as they arrive, on a thread of their own and never
+during a forward; every payload from a peer is decoded through
+:meth:`~common.service.ServiceNode.decode`, and weights that are not float32, not finite, of
+another variant or shape, or too far ahead in version are refused and counted (``rejected``):
+the actor keeps the last good ones.
 
 One process per actor id: at start the actor draws its incarnation (a random 63-bit id; its
 chunks are named ``(actor, incarnation, seq)`` with ``seq`` from 0) and, before it touches its
