@@ -252,7 +252,13 @@ class ActorNode(ServiceNode):
         if reply.ok is None:
             return False
         key = self.keys.weights_latest
-        msg = self.decode(key, reply.ok.payload.to_bytes(), Weights)
+        return self._take(key, reply.ok.payload.to_bytes(), key)
+
+    def _take(self, received_on: object, payload: bytes, key: str = "weights") -> bool:
+        """Decode ``payload`` (received on ``received_on``) as weights and apply them (a refusal
+        counted under ``key``); True if it held weights (applied, or old news), False if it
+        did not decode."""
+        msg = self.decode(received_on, payload, Weights)
         if msg is not None:
             self.on_weights(msg, key)
         return msg is not None
@@ -328,9 +334,7 @@ class ActorNode(ServiceNode):
             if sample is None:
                 continue
             try:
-                msg = self.decode(sample.key_expr, sample.payload.to_bytes(), Weights)
-                if msg is not None:
-                    self.on_weights(msg)
+                self._take(sample.key_expr, sample.payload.to_bytes())
             except Exception:  # a bug here must not end the thread: the loop asks as well
                 log.exception("applying a weights publication failed")
 
