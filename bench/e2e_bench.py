@@ -31,7 +31,7 @@ import numpy as np
 import zenoh
 
 from bench import e2e_lag, harness
-from bench.e2e_parts import learner_seconds, weights_applied
+from bench.e2e_parts import describe_sizes, learner_seconds, weights_applied
 from common.bus import ReplayClient
 from common.cliargs import add_config_args, config_flags, resolve
 from common.config import Config
@@ -53,7 +53,7 @@ class E2EBench:
     learner_resident_updates_per_s: float
     learner_ratio: float
     weights_ms: list[float]  # publish -> applied by every actor, per trial
-    weights_bytes: int
+    weights_bytes: dict[str, int]  # the payload by the dtype the actors took
     # the actor's forward alone, one thread, per robot: setting -> {batch: ms per sample}
     policy_ms_per_sample: dict[str, dict[str, float]]
     lag: dict[str, e2e_lag.LagRun] = field(default_factory=dict)  # "1" / "2" actors; {}: skipped
@@ -235,7 +235,7 @@ def _weights_latency(
     root: str,
     port: int,
     trials: int = 5,
-) -> tuple[list[float], int]:
+) -> tuple[list[float], dict[str, int]]:
     procs = [
         subprocess.Popen(
             harness.tfd_argv("actor", "--id", str(10 + k), *config_args, *_common(root, port)),
@@ -274,7 +274,7 @@ def format_report(r: E2EBench) -> str:
     )
     ms = ", ".join(f"{x:.0f}" for x in r.weights_ms)
     lines.append(
-        f"weights ({r.weights_bytes / 1e6:.1f} MB) publish -> applied by both actors: {ms} ms "
+        f"weights ({describe_sizes(r.weights_bytes)}) publish -> applied by both actors: {ms} ms "
         "(target <= 100)"
     )
     for key, ratio in r.envs_ratio.items():

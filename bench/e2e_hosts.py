@@ -34,7 +34,7 @@ from typing import Any
 import zenoh
 
 from bench import harness
-from bench.e2e_parts import learner_seconds, weights_applied
+from bench.e2e_parts import describe_sizes, learner_seconds, weights_applied
 from bench.netns import Host, Network
 from common import auth
 from common.bus import ReplayClient, session_config
@@ -70,7 +70,7 @@ class HostsBench:
     actors_per_host: int
     one: LayoutFigures
     many: LayoutFigures
-    weights_bytes: int
+    weights_bytes: dict[str, int]  # the payload by the dtype the actors took
 
     def ratios(self) -> dict[str, float]:
         return {
@@ -145,7 +145,7 @@ def _final_counters(text: str) -> dict[str, float]:
 
 def run_layout(
     lay: Layout, config: Config, auth_dir: Path, steps: int, updates: int, per_host: int
-) -> tuple[LayoutFigures, int]:
+) -> tuple[LayoutFigures, dict[str, int]]:
     """Router, replay, then the stepping actors, the learner phase and the weights phase."""
     net = ["--set", f"network.auth_dir={auth_dir}"]
     lay.start(lay.router_host, "router", "router", *lay.flags, *net,
@@ -230,7 +230,7 @@ def format_report(r: HostsBench) -> str:
             f"{f.layout}: actors {each} env steps/s (mean {f.actors_mean:.1f}); learner "
             f"{f.learner_fed_updates_per_s:.2f} updates/s fed vs "
             f"{f.learner_resident_updates_per_s:.2f} resident (ratio {f.learner_ratio:.3f}); "
-            f"weights ({r.weights_bytes / 1e6:.1f} MB) publish -> applied by {f.actors} actors: "
+            f"weights ({describe_sizes(r.weights_bytes)}) publish -> applied by {f.actors} actors: "
             f"{ms} ms",
         ]
     q = r.ratios()

@@ -4,17 +4,21 @@ publication until every actor reports it applied."""
 
 from __future__ import annotations
 
+import functools
 import time
 
+import torch
 import zenoh
 
 from bench import harness
 from bench.learner_bench import resident_batch
-from common.bus import Prefetcher, ReplayClient
+from common.bus import Prefetcher, ReplayClient, WeightsOut
 from common.config import Config
 from common.model import build_network, weights_to_bytes
 from common.wire import ActorStatus, Keys, Weights, encode
 from services.learner.update import Learner
+
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
 def learner_seconds(
@@ -48,33 +52,49 @@ def learner_seconds(
     return fed_s, bare_s
 
 
+POLL_S = 0.02  # between rounds of status asks (each goes through the router and the actor)
+
+
 def weights_applied(
     s: zenoh.Session, keys: Keys, config: Config, actors: list[int], trials: int = 5
-) -> tuple[list[float], int]:
-    """Publish a full-size network on ``weights`` ``trials`` times; for each, the ms from the put
-    until the last of ``actors`` applied it (each actor's status says when, on its wall clock:
-    this process shares that clock, on one machine or in its network namespaces), and the
-    payload's size. Statuses are polled only to read that time, so their round trips are not
-    counted."""
+) -> tuple[list[float], dict[str, int]]:
+    """Publish a full-size network ``trials`` times as the learner does
+    (:class:`~common.bus.WeightsOut`: float32, and bfloat16 for actors acting in bf16), with
+    BLOCK so that no trial is lost; for each, the ms from the put until the last of ``actors``
+    applied it (each actor's status says when, on its wall clock: this process shares that
+    clock, on one machine or in its network namespaces). Also the payload's bytes by the dtype
+    the actors took. Statuses are polled only to read that time, every :data:`POLL_S`, so
+    their round trips are not counted and the polling loads the host little."""
     for k in actors:
         harness.wait_alive(s, keys.alive("actor", k))
-    pub = s.declare_publisher(keys.weights, congestion_control=zenoh.CongestionControl.BLOCK)
-    tensors = weights_to_bytes(build_network(config.learner.variant))
-    out = []
+    out = WeightsOut(s, keys, zenoh.CongestionControl.BLOCK)
+    net = build_network(config.learner.variant)
+    tensors = {t: weights_to_bytes(net, dtype) for t, dtype in DTYPES.items()}
+    ms, took = [], {}
     for version in range(1, trials + 1):
-        payload = encode(Weights(1000 + version, 0, config.learner.variant, tensors))
+        payloads = {t: encode(Weights(1000 + version, 0, config.learner.variant, data))
+                    for t, data in tensors.items()}  # fmt: skip
         start = time.time()
-        pub.put(payload)
+        out.put(payloads["float32"], functools.partial(payloads.__getitem__, "bfloat16"))
         applied: dict[int, float] = {}
         while len(applied) < len(actors) and time.time() - start < 30:
             for k in set(actors) - set(applied):
                 st = harness.query_status(s, keys.status("actor", k), ActorStatus)
                 if st is not None and st.weights_version >= 1000 + version:
                     applied[k] = st.weights_applied_at
+                    dtype = "bfloat16" if st.precision.startswith("bf16") else "float32"
+                    took[dtype] = len(payloads[dtype])
+            time.sleep(POLL_S)
         if len(applied) < len(actors):
             raise RuntimeError(
                 f"actors {sorted(set(actors) - set(applied))} never applied v{1000 + version}"
             )
-        out.append(1000 * (max(applied.values()) - start))
+        ms.append(1000 * (max(applied.values()) - start))
         time.sleep(0.5)
-    return out, len(payload)
+    del out
+    return ms, took
+
+
+def describe_sizes(sizes: dict[str, int]) -> str:
+    """``weights_applied``'s payload sizes, for a bench's text."""
+    return ", ".join(f"{t} {n / 1e6:.1f} MB" for t, n in sorted(sizes.items()))

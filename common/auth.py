@@ -114,6 +114,7 @@ GRANTS: dict[str, tuple[tuple[str, str], ...]] = {
     ),
     "learner": (
         ("publish", "weights"),
+        ("publish", "weights/bf16"),
         ("serve", "weights/latest"),
         ("query", "replay/sample"),
         ("publish", "replay/priorities"),
@@ -127,6 +128,7 @@ GRANTS: dict[str, tuple[tuple[str, str], ...]] = {
         ("query", "replay/insert"),
         ("query", "weights/latest"),
         ("subscribe", "weights"),
+        ("subscribe", "weights/bf16"),
         ("subscribe", "replay/stats"),
         ("publish", "telemetry/poses"),
         ("publish", "telemetry/frames"),

@@ -18,6 +18,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -184,6 +185,42 @@ def session_config(net: NetworkConfig, role: str = "observer") -> zenoh.Config:
     conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("transport/shared_memory/enabled", "false")
     return conf
+
+
+class WeightsOut:
+    """Where a learner puts its weights: float32 on ``weights``, and bfloat16 on
+    ``weights/bf16`` for the actors whose forward runs under bf16 autocast (they act exactly as
+    on float32 weights, :func:`common.model.load_weights`, from half the bytes). Each is
+    encoded and put only while a subscriber matches its key, so a run whose actors all act in
+    one precision pays for one."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        congestion_control: zenoh.CongestionControl = ACROSS_HOSTS,
+    ) -> None:
+        self._float32, self._bf16 = (
+            session.declare_publisher(
+                key, congestion_control=congestion_control, priority=WEIGHTS_PRIORITY
+            )
+            for key in (keys.weights, keys.weights_bf16)
+        )
+
+    def put(self, float32: bytes, bf16: Callable[[], bytes]) -> None:
+        """Put ``float32`` (an encoded :class:`~common.wire.Weights`), and ``bf16()`` (the same
+        in bfloat16), each where it is subscribed to; the smaller goes first."""
+        if _matched(self._bf16):
+            self._bf16.put(bf16())
+        if _matched(self._float32):
+            self._float32.put(float32)
+
+
+def _matched(pub: zenoh.Publisher) -> bool:
+    """Whether a subscriber matches ``pub`` (Zenoh's stubs type ``matching_status`` as a bool;
+    it is a ``MatchingStatus``)."""
+    status: Any = pub.matching_status
+    return bool(status.matching)
 
 
 class ReplayError(RuntimeError):

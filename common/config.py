@@ -378,6 +378,11 @@ class ActorConfig(Section):
     )
     retry_s: float = knob(1.0, "Wait before resending after the replay did not answer.")
     torch_threads: int = knob(1, "Torch threads of the actor's policy (one core per actor).")
+    step_nice: int = knob(
+        10, "How much lower the step loop's CPU priority (its nice value) is than the rest of "
+        "the actor's: on a busy host, applying weights, sending chunks, and the learner and "
+        "the replay if they share it, go first (0: the same priority).",
+    )  # fmt: skip
     envs: int = knob(
         4, "Simulators one actor steps, its policy acting for all their robots in one forward "
         "(4: 0.73 of the bare simulator's robot steps/s against 0.63 for 1, tfd bench e2e --envs).",
@@ -406,6 +411,7 @@ class ActorConfig(Section):
         self._require(self.outage_buffer_s > 0, "outage_buffer_s", "> 0")
         self._require(self.retry_s > 0, "retry_s", "> 0")
         self._require(self.torch_threads >= 1, "torch_threads", ">= 1")
+        self._require(0 <= self.step_nice <= 19, "step_nice", "between 0 and 19")
         self._require(1 <= self.envs <= 64, "envs", "between 1 and 64")
         self._require(self.device.split(":")[0] in ("cpu", "cuda"), "device", "'cpu' or 'cuda[:N]'")
         self._require(self.drain_s >= 0, "drain_s", ">= 0")

@@ -180,15 +180,24 @@ class QNetwork(nn.Module):
         return out
 
 
-def weights_to_bytes(net: QNetwork) -> bytes:
-    """The network's tensors as safetensors bytes (contiguous, on the CPU): no pickle."""
-    tensors = {k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}
+def weights_to_bytes(net: QNetwork, dtype: torch.dtype = torch.float32) -> bytes:
+    """The network's tensors as safetensors bytes (contiguous, on the CPU, in ``dtype``: float32,
+    or bfloat16 for actors whose forward runs under bf16 autocast, :func:`load_weights`): no
+    pickle."""
+    tensors = {k: v.detach().to("cpu", dtype).contiguous() for k, v in net.state_dict().items()}
     return bytes(safetensors.torch.save(tensors))
 
 
-def load_weights(net: QNetwork, data: bytes) -> None:
-    """Load safetensors bytes into ``net``: the same names and shapes, float32 only, every value
-    finite; ``ValueError`` naming the first mismatch (``net`` is then unchanged)."""
+def load_weights(net: QNetwork, data: bytes, bf16: bool = False) -> None:
+    """Load safetensors bytes into ``net``: the same names and shapes, float32 (or bfloat16 where
+    ``bf16``), every value finite; ``ValueError`` naming the first mismatch (``net`` is then
+    unchanged).
+
+    ``bf16`` is for a network whose forward runs under bf16 autocast: autocast rounds every
+    weight to bf16 before its convolution or matrix product, so bf16 weights, widened exactly
+    into the float32 parameters, give the very Q-values the float32 ones would, from half the
+    bytes (``tests/test_model.py`` compares them)."""
+    dtypes = (torch.float32, torch.bfloat16) if bf16 else (torch.float32,)
     try:
         given = safetensors.torch.load(data)
     except Exception as exc:  # safetensors raises its own error types
@@ -203,8 +212,9 @@ def load_weights(net: QNetwork, data: bytes) -> None:
             raise ValueError(
                 f"{key}: shape {tuple(value.shape)}, expected {tuple(expected[key].shape)}"
             )
-        if value.dtype != torch.float32:
-            raise ValueError(f"{key}: dtype {value.dtype}, expected torch.float32")
+        if value.dtype not in dtypes:
+            expected_dtypes = " or ".join(str(d) for d in dtypes)
+            raise ValueError(f"{key}: dtype {value.dtype}, expected {expected_dtypes}")
         # a NaN or an infinity makes the sum non-finite; a finite sum is proof enough, and a
         # non-finite one (also an overflow of finite values) is settled value by value. A
         # tenth of the time of isfinite().all(), which weights on arrival at every actor pay

@@ -104,7 +104,8 @@ class Keys:
     sample = _Key("replay/sample")
     priorities = _Key("replay/priorities")
     stats = _Key("replay/stats")
-    weights = _Key("weights")
+    weights = _Key("weights")  # float32
+    weights_bf16 = _Key("weights/bf16")  # the same, in bfloat16, for actors acting in bf16
     weights_latest = _Key("weights/latest")
     telemetry_poses = _Key("telemetry/poses")
     telemetry_episodes = _Key("telemetry/episodes")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import threading
@@ -12,11 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import zenoh
 
 from bench import harness
 from bench.harness import free_port, query_status
-from common.bus import ReplayClient, session_config
+from common.bus import ReplayClient, WeightsOut, session_config
 from common.config import NetworkConfig
 from common.config import load as load_config
 from common.model import build_network, weights_to_bytes
@@ -484,39 +486,56 @@ def test_an_actor_with_two_simulators_streams_each_robot_of_each_and_the_replay_
         print(service.log.read_text(errors="replace"))
 
 
-def test_a_publication_is_applied_while_a_step_is_under_way(tmp_path: Path) -> None:
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_a_publication_is_applied_while_a_step_is_under_way(tmp_path: Path, precision: str) -> None:
     """Weights are taken on their own thread as they arrive, not at the step loop's next turn:
     with the loop held inside a step, a publication is still applied (the real node, its
-    step made to wait until the test lets it go)."""
+    step made to wait until the test lets it go). Published as the learner does
+    (:class:`WeightsOut`), a bf16 policy takes the bfloat16 payload and a float32 one the
+    float32 payload; the step loop runs actor.step_nice below the weights thread."""
     port = free_port()
     service = Service(tmp_path, port)
     service.start()
     overrides = [
         f"run.name={RUN}", f"run.root_dir={tmp_path}", f"network.connect=tcp/127.0.0.1:{port}",
         "network.timeout_s=2", "actor.chunk_steps=16", "actor.drain_s=10",
+        f"actor.precision={precision}", "actor.step_nice=3",
     ]  # fmt: skip
     node = ActorNode(load_config(preset="smoke", overrides=overrides), 3)
     inside, release = threading.Event(), threading.Event()
-    step = node._step
+    step, nice = node._step, {}
 
     def held_step() -> None:
         step()
         if node.rollout.counters.env_steps >= 5:  # a few steps first, then wait in one
+            weights = next(t for t in threading.enumerate() if t.name == "weights").native_id
+            for name, tid in (("step", threading.get_native_id()), ("weights", weights)):
+                nice[name] = os.getpriority(os.PRIO_PROCESS, tid or 0)
             inside.set()
             release.wait(30)
 
     node._step = held_step  # type: ignore[method-assign]
     serving = threading.Thread(target=node.serve, daemon=True)
     serving.start()
+    source = build_network("tfdueling")
+    made = {
+        dtype: encode(Weights(7, 70, "tfdueling", weights_to_bytes(source, dtype)))
+        for dtype in (torch.float32, torch.bfloat16)
+    }
+    asked: list[torch.dtype] = []
+
+    def bf16() -> bytes:  # the learner's bfloat16 payload, made only when subscribed
+        asked.append(torch.bfloat16)
+        return made[torch.bfloat16]
+
     try:
         conf = session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
         with zenoh.open(conf) as s:
             assert inside.wait(60), "the actor never stepped"
-            pub = s.declare_publisher(Keys(RUN).weights)
-            weights = Weights(7, 70, "tfdueling", weights_to_bytes(build_network("tfdueling")))
+            out = WeightsOut(s, Keys(RUN))
             deadline = time.monotonic() + 10
             while node.counters.weights_version != 7 and time.monotonic() < deadline:
-                pub.put(encode(weights))
+                out.put(made[torch.float32], bf16)
                 time.sleep(0.5)
             assert node.counters.weights_version == 7, "not applied while the step went on"
             assert not release.is_set() and serving.is_alive()
@@ -526,3 +545,8 @@ def test_a_publication_is_applied_while_a_step_is_under_way(tmp_path: Path) -> N
         serving.join(timeout=60)
         service.stop()
     assert not serving.is_alive()
+    assert nice["step"] == nice["weights"] + 3
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+    assert bool(asked) == (precision == "bf16")
+    for key, value in source.state_dict().items():  # exactly the payload of its precision
+        assert torch.equal(node.net.state_dict()[key], value.to(dtype).float()), key

@@ -23,7 +23,7 @@ from cryptography import x509
 from bench.harness import free_port, query_status, tfd_argv
 from common import auth
 from common import config as cfgmod
-from common.bus import session_config
+from common.bus import WeightsOut, session_config
 from common.config import ConfigError, NetworkConfig
 from common.wire import ActorStatus, Keys, LearnerStatus
 from tests.conftest import tfd
@@ -160,7 +160,7 @@ def test_each_write_of_a_run_is_granted_to_one_role_and_the_rest_is_denied() -> 
     for role in ("viewer", "observer"):  # readers only: no put, no handlers, no replies
         for message in ("put", "delete", "declare_queryable", "reply"):
             assert not any(role in holders("ingress", message, f"{run}/{k}") for k in (
-                "weights", "weights/latest", "replay/insert", "replay/sample",
+                "weights", "weights/bf16", "weights/latest", "replay/insert", "replay/sample",
                 "replay/priorities", "replay/stats", "telemetry/poses",
             ))  # fmt: skip
 
@@ -250,8 +250,12 @@ def test_the_router_may_listen_beyond_loopback_only_with_tls_and_passwords(
 
 
 # ------------------------------------------------------------------ a real router
-def test_only_the_learner_may_publish_weights(auth_dir: Path, router: str) -> None:
-    key = f"{PREFIX}/weights"
+@pytest.mark.parametrize("which", ["weights", "weights/bf16"])
+def test_only_the_learner_may_publish_weights(auth_dir: Path, router: str, which: str) -> None:
+    """Either precision's key: the learner's :class:`WeightsOut` reaches an actor subscribed to
+    it (through the router's access control, which tells the learner it is matched), a rogue
+    actor's puts never do."""
+    key = f"{PREFIX}/{which}"
     got: list[bytes] = []
     with (
         login(auth_dir, router, "actor") as receiver,
@@ -260,10 +264,10 @@ def test_only_the_learner_may_publish_weights(auth_dir: Path, router: str) -> No
     ):
         sub = receiver.declare_subscriber(key, lambda s: got.append(s.payload.to_bytes()))
         rogue_pub = rogue.declare_publisher(key)
-        learner_pub = learner.declare_publisher(key)
+        learner_out = WeightsOut(learner, Keys(RUN))
 
         def learner_put_arrives(payload: bytes) -> bool:
-            learner_pub.put(payload)
+            learner_out.put(payload, lambda: payload)
             time.sleep(0.1)
             return payload in got
 

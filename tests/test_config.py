@@ -133,6 +133,7 @@ def test_set_parses_toml_values_and_bare_strings() -> None:
         ("world.redraw_targets_each_episode=1", ["redraw_targets_each_episode", "true or false"]),
         ("learner.variant=dueling", ["learner.variant", "'tfdueling'"]),
         ("world.arena_side_m=-1", ["world.arena_side_m", "> 0"]),
+        ("actor.step_nice=20", ["actor.step_nice", "between 0 and 19"]),
         ("num_robots=3", ["section.key=value"]),
         ("world.num_robots", ["section.key=value"]),
     ],

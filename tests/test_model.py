@@ -18,6 +18,7 @@ from common.model import (
     load_weights,
     scaled,
     top_stream,
+    weights_to_bytes,
 )
 
 
@@ -181,3 +182,30 @@ def test_loaded_weights_whose_sum_overflows_but_every_value_is_finite_are_taken(
     state["head.value.0.weight"].fill_(3e38)  # each finite, their float32 sum infinite
     load_weights(net, safetensors.torch.save(state))
     assert torch.equal(net.state_dict()["head.value.0.weight"], state["head.value.0.weight"])
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_bf16_weights_give_a_bf16_forward_the_very_q_values_of_float32_ones(variant: str) -> None:
+    """An actor acting in bf16 takes the learner's bfloat16 publication: under bf16 autocast
+    every weight is rounded to bf16 before use, so the Q-values are equal, bit for bit."""
+    full, half = build_network(variant).eval(), build_network(variant).eval()
+    load_weights(half, weights_to_bytes(full, torch.bfloat16), bf16=True)
+    pairs = zip(full.parameters(), half.parameters(), strict=True)
+    assert not all(torch.equal(a, b) for a, b in pairs)  # rounded
+    top, fpv = frames(8, seed=1), frames(8, seed=2)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        q_full, q_half = full(top, fpv), half(top, fpv)
+    assert q_full.dtype == torch.bfloat16 and torch.equal(q_full, q_half)
+    with torch.no_grad():  # in float32 they differ: a float32 actor takes float32 weights
+        assert not torch.equal(full(top, fpv), half(top, fpv))
+
+
+def test_bf16_weights_are_refused_where_the_forward_is_float32() -> None:
+    net, source = build_network("tdueling"), build_network("tdueling")
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    with pytest.raises(ValueError, match=r"dtype torch\.bfloat16, expected torch\.float32$"):
+        load_weights(net, weights_to_bytes(source, torch.bfloat16))
+    assert all(torch.equal(before[k], v) for k, v in net.state_dict().items())
+    half = safetensors.torch.load(weights_to_bytes(source, torch.float16))
+    with pytest.raises(ValueError, match="float16, expected torch.float32 or torch.bfloat16"):
+        load_weights(net, safetensors.torch.save(half), bf16=True)

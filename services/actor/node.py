@@ -6,12 +6,13 @@ the outbox (:mod:`services.actor.outbox`); a sender thread inserts them one by o
 acknowledged queries and keeps each (spooled) until it is acknowledged. Under back-pressure the
 step loop runs at most ``actor.max_inflight_chunks`` ahead of the replay; while the replay does
 not answer it buffers up to ``actor.outage_buffer_chunks`` / ``outage_buffer_s`` and then drops
-the oldest unsent chunks, counted. New weights (``tfd/<run>/weights``, or the learner's
-``weights/latest`` at start) are applied as they arrive, on a thread of their own and never
-during a forward; every payload from a peer is decoded through
-:meth:`~common.service.ServiceNode.decode`, and weights that are not float32, not finite, of
-another variant or shape, or too far ahead in version are refused and counted (``rejected``):
-the actor keeps the last good ones.
+the oldest unsent chunks, counted. New weights (``tfd/<run>/weights``, or ``weights/bf16``
+where the policy runs in bf16; the learner's ``weights/latest`` at start) are applied as they
+arrive, on a thread of their own and never during a forward; the step loop runs at a lower CPU
+priority than that thread (``actor.step_nice``). Every payload from a peer is decoded through
+:meth:`~common.service.ServiceNode.decode`, and weights that are not float32 (or bfloat16, for
+a bf16 policy), not finite, of another variant or shape, or too far ahead in version are
+refused and counted (``rejected``): the actor keeps the last good ones.
 
 One process per actor id: at start the actor draws its incarnation (a random 63-bit id; its
 chunks are named ``(actor, incarnation, seq)`` with ``seq`` from 0) and, before it touches its
@@ -27,6 +28,7 @@ import itertools
 import json
 import logging
 import math
+import os
 import threading
 import time
 from dataclasses import asdict, dataclass
@@ -151,6 +153,10 @@ class ActorNode(ServiceNode):
             self.precision = Choice(config.actor.precision)
         log.info("actor %d policy on %s, precision %s", actor_id, device,
                  self.precision.describe())  # fmt: skip
+        # a forward under bf16 autocast rounds each weight to bf16: the same actions from the
+        # learner's bfloat16 publication, half the bytes (common.model.load_weights)
+        self._bf16 = self.precision.precision == "bf16"
+        self._weights_key = self.keys.weights_bf16 if self._bf16 else self.keys.weights
         self.incarnation = new_incarnation()  # names this process's chunks, and sends them
         self.chunks = ChunkBuilder(actor_id, robots * ac.envs, ac.chunk_steps, self.incarnation)
         self.outbox: Outbox | None = None  # made with the session's replay client
@@ -163,6 +169,8 @@ class ActorNode(ServiceNode):
         self._replay: ReplayClient | None = None  # of the session open now
         self._telemetry: list[TelemetrySink] = []
         self._sender: threading.Thread | None = None
+        self._nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())  # the step
+        # loop's goes actor.step_nice above it, the weights and sender threads' stays
         self._drain_until: float | None = None  # once the stop's drain began
         self._weights_at = self._weights_asked = -math.inf  # monotonic: applied, asked for
         self._was_outage = False
@@ -217,7 +225,7 @@ class ActorNode(ServiceNode):
             self.rejected.count(key, f"weights v{msg.version}: {why}")
             return
         try:
-            load_weights(self.net, msg.tensors)
+            load_weights(self.net, msg.tensors, bf16=self._bf16)
         except ValueError as exc:
             self.rejected.count(key, f"weights v{msg.version}: {exc}")
             return
@@ -325,11 +333,12 @@ class ActorNode(ServiceNode):
                             LATEST_RETRIES, WEIGHTS_REFRESH_S)  # fmt: skip
             self._latest_tries = max(self._latest_tries - 1, 0)
 
-    def _take_weights(self, inbox: Newest, closed: threading.Event) -> None:
-        """The weights thread of one session: each publication is decoded and applied as it
-        arrives, not at the step loop's next turn (a step of K simulators is tens of
-        milliseconds); the forward waits for the load, never the other way round."""
-        while not closed.is_set():
+    def _take_weights(self, inbox: Newest, done: threading.Event) -> None:
+        """The weights thread: each publication is decoded and applied as it arrives, not at
+        the step loop's next turn (a step of K simulators is tens of milliseconds), and at
+        the process's own priority, above the step loop's (``actor.step_nice``); the forward
+        waits for the load, never the other way round."""
+        while not done.is_set():
             sample = inbox.take(POLL_S)
             if sample is None:
                 continue
@@ -394,6 +403,11 @@ class ActorNode(ServiceNode):
         come back with its token seen but no query reaching it or its replies reaching it, and
         only a new session (a new Zenoh id, fresh routes at the router) mends that."""
         first, reopen = True, True
+        inbox, done = Newest(), threading.Event()  # one weights thread for every session
+        taker = threading.Thread(
+            target=self._take_weights, args=(inbox, done), name="weights", daemon=True
+        )
+        taker.start()  # before the step loop lowers its own priority, which threads inherit
         while reopen:
             with self.open_session() as session:
                 if first:
@@ -404,12 +418,7 @@ class ActorNode(ServiceNode):
                     session, self.keys, self.config.network.timeout_s, self.rejected.count,
                     across_hosts=True,
                 )  # fmt: skip
-                inbox, closed = Newest(), threading.Event()
-                weights_sub = session.declare_subscriber(self.keys.weights, inbox.put)
-                taker = threading.Thread(
-                    target=self._take_weights, args=(inbox, closed), name="weights", daemon=True
-                )
-                taker.start()
+                weights_sub = session.declare_subscriber(self._weights_key, inbox.put)
                 stats_sub = session.declare_subscriber(
                     self.keys.stats, zenoh.handlers.RingChannel(1)
                 )
@@ -432,10 +441,10 @@ class ActorNode(ServiceNode):
                 if not reopen:
                     self._finish()
                 self._session = None
-                closed.set()
-                taker.join(timeout=5)
                 del weights_sub, stats_sub, learner_sub, replay_sub, publishers, claim_token
             self.counters.sessions_reopened += reopen
+        done.set()
+        taker.join(timeout=5)
         self.rollout.close()
         for env in self.envs:
             env.close()
@@ -522,6 +531,7 @@ class ActorNode(ServiceNode):
         """Step until ``max_env_steps``, :attr:`stop`, or the replay refusing this process
         (False), or until the session is to be reopened (True)."""
         assert self.outbox is not None
+        lower_priority(self._nice, self.config.actor.step_nice)
         while not self.stop.is_set() and self.outbox.conflict is None:
             if max_env_steps is not None and self.rollout.counters.env_steps >= max_env_steps:
                 break
@@ -609,6 +619,28 @@ class Newest:
             sample, self._sample = self._sample, None
             self._arrived.clear()
         return sample
+
+
+def lower_priority(base: int, by: int) -> None:
+    """Make the calling thread's nice value ``base`` + ``by`` (at most 19), ``base`` being the
+    actor's at start. The step loop calls this, so that on a busy host the actor's other
+    threads (applying weights, sending chunks), and the learner and the replay where they share
+    the host, take the CPU first, and the simulators and the forward fill what is left.
+
+    Linux keeps a nice value per thread, and a new thread inherits its creator's: the weights
+    and sender threads are started before, and so is the first session's status thread (a
+    reopened session's, and the overlap's simulator thread, come after and share the step
+    loop's). An unprivileged process can raise a nice value but not lower it, so the step loop
+    keeps it; a failure is logged and stepping goes on."""
+    nice, me = min(base + by, 19), threading.get_native_id()
+    if by <= 0 or os.getpriority(os.PRIO_PROCESS, me) >= nice:
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, me, nice)
+    except OSError as exc:
+        log.warning("the step loop keeps its priority: nice %d refused (%s)", nice, exc)
+    else:
+        log.info("step loop at nice %d, below the actor's other threads", nice)
 
 
 def _ids(session: zenoh.Session, key: str, position: int) -> list[tuple[int, str]]:

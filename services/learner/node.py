@@ -3,7 +3,9 @@
 Batches come from the replay through a :class:`~common.bus.Prefetcher` (queries in flight,
 decompression on its threads); each update's TD errors go back as priorities when the replay is
 prioritised; weights are published every ``publish_every_updates`` (safetensors bytes with a
-version) and answered on ``weights/latest`` for late joiners; the target syncs every
+version; float32 on ``weights``, bfloat16 on ``weights/bf16`` for actors acting in bf16, each
+while subscribed, :class:`~common.bus.WeightsOut`) and answered in float32 on
+``weights/latest`` for late joiners; the target syncs every
 ``target_sync_updates``; a checkpoint is written every ``checkpoint_interval_s`` and on SIGTERM
 and resumed at start (the newest that verifies, else the one before). Versions never go back
 across restarts (:func:`first_version`) and every message carries this process's
@@ -32,9 +34,10 @@ import threading
 import time
 
 import numpy as np
+import torch
 import zenoh
 
-from common.bus import WEIGHTS_PRIORITY, Prefetcher, ReplayClient
+from common.bus import Prefetcher, ReplayClient, WeightsOut
 from common.config import Config, to_toml
 from common.model import weights_to_bytes
 from common.policy_lag import LagFigures, PolicyLag
@@ -114,11 +117,11 @@ class LearnerNode(ServiceNode):
         )  # fmt: skip
         return version
 
-    def _weights(self) -> bytes:
+    def _weights(self, dtype: torch.dtype = torch.float32) -> bytes:
         lc = self.config.learner
         msg = Weights(
             self.version, self.learner.updates, lc.variant,
-            weights_to_bytes(self.learner.online), self.incarnation,
+            weights_to_bytes(self.learner.online, dtype), self.incarnation,
         )  # fmt: skip
         return encode(msg)
 
@@ -160,9 +163,10 @@ class LearnerNode(ServiceNode):
             sessions_reopened=self.sessions_reopened,
         )  # fmt: skip
 
-    def _publish(self, pub: zenoh.Publisher) -> None:
-        """Put the latest weights on ``weights``, remembering when (for the lag in seconds)."""
-        pub.put(self.latest)
+    def _publish(self, pub: WeightsOut) -> None:
+        """Put the latest weights, in float32 and, for actors acting in bf16, in bfloat16,
+        remembering when (for the lag in seconds)."""
+        pub.put(self.latest, lambda: self._weights(torch.bfloat16))
         self.lag.published(self.version, time.monotonic())
 
     def _record_start(self) -> None:
@@ -222,11 +226,7 @@ class LearnerNode(ServiceNode):
                 )
                 # DROP: with BLOCK one cut-off host's full queue at the router holds back every
                 # other host's messages; an actor that missed a publication asks weights/latest
-                weights_pub = session.declare_publisher(
-                    self.keys.weights,
-                    congestion_control=zenoh.CongestionControl.DROP,
-                    priority=WEIGHTS_PRIORITY,
-                )
+                weights_pub = WeightsOut(session, self.keys)
                 latest_q = session.declare_queryable(self.keys.weights_latest, self._on_latest)
                 text = to_toml(cfg, comments=False)
                 digest = hashlib.sha256(text.encode()).hexdigest()
@@ -274,7 +274,7 @@ class LearnerNode(ServiceNode):
         self,
         prefetch: Prefetcher,
         replay: ReplayClient,
-        weights_pub: zenoh.Publisher,
+        weights_pub: WeightsOut,
         max_updates: int | None,
     ) -> tuple[int, bool]:
         """The training loop of :meth:`serve`; returns the updates applied, and whether the

@@ -33,7 +33,7 @@ def test_hosts_bench_reports_both_layouts_and_their_ratios() -> None:
         assert len(figures["weights_ms"]) == 5 and max(figures["weights_ms"]) < 30_000
     assert data["hosts_run"]["layout"] == "3 hosts" and data["one_host"]["layout"] == "one host"
     assert all(math.isfinite(v) and v > 0 for v in data["ratios"].values())
-    assert data["weights_bytes"] > 1_000_000  # the full-size network
+    assert max(data["weights_bytes"].values()) > 1_000_000  # the full-size network
 
 
 def test_hosts_bench_refuses_fewer_than_two_hosts() -> None:
