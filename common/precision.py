@@ -16,6 +16,7 @@ the same choice without timing).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
@@ -31,7 +32,8 @@ ROUNDS_WITHIN_S = 2.0  # a second round only if the first took less (a loaded ma
 
 @dataclass(frozen=True)
 class Choice:
-    """The precision kept and what each candidate measured (ms per call, the better round)."""
+    """The precision kept and what each candidate measured (ms per call: the better round's,
+    :func:`time_calls`)."""
 
     precision: str
     ms: dict[str, float] = field(default_factory=dict)  # empty: not timed (a fixed setting)
@@ -73,17 +75,26 @@ def candidates_on(device: torch.device) -> tuple[str, ...]:
 
 
 def time_calls(call: Callable[[], object], warmup: int, seconds: float, sync: bool) -> float:
-    """Seconds per ``call()`` after ``warmup`` calls, over at least ``seconds`` (and 1 call)."""
+    """Seconds per ``call()`` after ``warmup`` calls, calling for at least ``seconds`` (and at
+    least once). On a CPU, the fastest call: one the scheduler paused for another process says
+    nothing of the precision, and on a loaded host most windows hold such a pause (four actors
+    timing at once on two cores chose fp32 or bf16 at random by the mean). On a GPU
+    (``sync``), the mean over the window: its calls run asynchronously."""
     for _ in range(warmup):
         call()
-    if sync:
-        torch.cuda.synchronize()
+    if not sync:
+        fastest, start = math.inf, time.perf_counter()
+        while fastest == math.inf or time.perf_counter() - start < seconds:
+            began = time.perf_counter()
+            call()
+            fastest = min(fastest, time.perf_counter() - began)
+        return fastest
+    torch.cuda.synchronize()
     n, start = 0, time.perf_counter()
     while n < 1 or time.perf_counter() - start < seconds:
         call()
         n += 1
-    if sync:
-        torch.cuda.synchronize()
+    torch.cuda.synchronize()
     return (time.perf_counter() - start) / n
 
 

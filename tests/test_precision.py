@@ -4,6 +4,7 @@ timer, is remembered per process, and the learner and the actor report what they
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import pytest
 import torch
@@ -46,6 +47,19 @@ def test_a_slow_first_round_is_the_only_one(monkeypatch: pytest.MonkeyPatch) -> 
 
     choice = precision.choose(("test", 3), timer)
     assert timed == ["fp32", "bf16"] and choice.precision == "fp32"
+
+
+def test_a_cpu_call_paused_by_the_scheduler_does_not_count() -> None:
+    """On a CPU each candidate counts by its fastest call: one call held up (as by another
+    process taking the core) leaves the figure that of the rest."""
+    calls: list[float] = []
+
+    def call() -> None:
+        calls.append(time.perf_counter())
+        time.sleep(0.2 if len(calls) == 3 else 0.001)
+
+    seconds = precision.time_calls(call, 1, 0.05, sync=False)  # the 3rd call ends the window
+    assert len(calls) == 3 and 0.001 <= seconds < 0.01  # the mean of the two timed is 0.1
 
 
 def test_learner_auto_times_both_on_the_device_and_trains_in_the_chosen_one() -> None:
