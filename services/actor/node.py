@@ -23,6 +23,7 @@ check; the replay then refuses the second one's chunks (``incarnation``) and it 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import json
@@ -31,6 +32,7 @@ import math
 import os
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -333,6 +335,21 @@ class ActorNode(ServiceNode):
                             LATEST_RETRIES, WEIGHTS_REFRESH_S)  # fmt: skip
             self._latest_tries = max(self._latest_tries - 1, 0)
 
+    @contextlib.contextmanager
+    def _weights_thread(self, inbox: Newest) -> Iterator[None]:
+        """The weights thread (:meth:`_take_weights`) taking from ``inbox`` while the block
+        runs; started before the step loop lowers its own priority, which threads inherit."""
+        done = threading.Event()
+        taker = threading.Thread(
+            target=self._take_weights, args=(inbox, done), name="weights", daemon=True
+        )
+        taker.start()
+        try:
+            yield
+        finally:
+            done.set()
+            taker.join(timeout=5)
+
     def _take_weights(self, inbox: Newest, done: threading.Event) -> None:
         """The weights thread: each publication is decoded and applied as it arrives, not at
         the step loop's next turn (a step of K simulators is tens of milliseconds), and at
@@ -402,49 +419,43 @@ class ActorNode(ServiceNode):
         simulators going on as they were: after a partition heals, a Zenoh client session can
         come back with its token seen but no query reaching it or its replies reaching it, and
         only a new session (a new Zenoh id, fresh routes at the router) mends that."""
-        first, reopen = True, True
-        inbox, done = Newest(), threading.Event()  # one weights thread for every session
-        taker = threading.Thread(
-            target=self._take_weights, args=(inbox, done), name="weights", daemon=True
-        )
-        taker.start()  # before the step loop lowers its own priority, which threads inherit
-        while reopen:
-            with self.open_session() as session:
-                if first:
-                    self._check_id_free(session)  # before the spool, which is this id's
-                claim = self.keys.claim("actor", self.ident, self.incarnation)
-                claim_token = session.liveliness().declare_token(claim)  # seen by --id auto
-                self._replay = ReplayClient(
-                    session, self.keys, self.config.network.timeout_s, self.rejected.count,
-                    across_hosts=True,
-                )  # fmt: skip
-                weights_sub = session.declare_subscriber(self._weights_key, inbox.put)
-                stats_sub = session.declare_subscriber(
-                    self.keys.stats, zenoh.handlers.RingChannel(1)
-                )
-                learner_sub = session.liveliness().declare_subscriber(
-                    self.keys.alive("learner", "*"), self._on_learner_token
-                )
-                replay_sub = session.liveliness().declare_subscriber(
-                    self.keys.alive("replay", "*"), self._on_replay_token
-                )
-                publishers = _Publishers(session, self.keys)
-                if first:
-                    self._begin(publishers)
-                for sink in self._telemetry:
-                    sink.recorder = publishers
-                self.announce(session)
-                self._session = session
-                self._fetch_latest(session)
-                first = False
-                reopen = self._loop(session, stats_sub, max_env_steps) or self._drain()
-                if not reopen:
-                    self._finish()
-                self._session = None
-                del weights_sub, stats_sub, learner_sub, replay_sub, publishers, claim_token
-            self.counters.sessions_reopened += reopen
-        done.set()
-        taker.join(timeout=5)
+        first, reopen, inbox = True, True, Newest()
+        with self._weights_thread(inbox):  # one for every session
+            while reopen:
+                with self.open_session() as session:
+                    if first:
+                        self._check_id_free(session)  # before the spool, which is this id's
+                    claim = self.keys.claim("actor", self.ident, self.incarnation)
+                    claim_token = session.liveliness().declare_token(claim)  # seen by --id auto
+                    self._replay = ReplayClient(
+                        session, self.keys, self.config.network.timeout_s, self.rejected.count,
+                        across_hosts=True,
+                    )  # fmt: skip
+                    weights_sub = session.declare_subscriber(self._weights_key, inbox.put)
+                    stats_sub = session.declare_subscriber(
+                        self.keys.stats, zenoh.handlers.RingChannel(1)
+                    )
+                    learner_sub = session.liveliness().declare_subscriber(
+                        self.keys.alive("learner", "*"), self._on_learner_token
+                    )
+                    replay_sub = session.liveliness().declare_subscriber(
+                        self.keys.alive("replay", "*"), self._on_replay_token
+                    )
+                    publishers = _Publishers(session, self.keys)
+                    if first:
+                        self._begin(publishers)
+                    for sink in self._telemetry:
+                        sink.recorder = publishers
+                    self.announce(session)
+                    self._session = session
+                    self._fetch_latest(session)
+                    first = False
+                    reopen = self._loop(session, stats_sub, max_env_steps) or self._drain()
+                    if not reopen:
+                        self._finish()
+                    self._session = None
+                    del weights_sub, stats_sub, learner_sub, replay_sub, publishers, claim_token
+                self.counters.sessions_reopened += reopen
         self.rollout.close()
         for env in self.envs:
             env.close()
