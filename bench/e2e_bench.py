@@ -7,9 +7,10 @@
   with the forward alone timed by batch size and precision.
 - Learner: updates/s on batches prefetched from the replay service against updates on resident
   tensors, alternating one update at a time.
-- Weights: a full-size network published on ``tfd/<run>/weights`` until every actor's status
-  reports it applied; the time is the actor's own (its status says when, on the wall clock this
-  process shares), so polling the statuses is not counted.
+- Weights: a full-size network published as the learner publishes it (float32 on
+  ``tfd/<run>/weights``, bfloat16 on ``weights/bf16`` for actors acting in bf16) until every
+  actor's status reports it applied; the time is the actor's own (its status says when, on the
+  wall clock this process shares), so polling the statuses is not counted.
 - Fresh experience under back-pressure (--lag-seconds each; 0 skips it): a real replay with the
   rate limiter on, a real learner and 1, then 2 actors, each for a fixed wall time: the
   learner's policy lag, each actor's resends, duplicates, drops and time held back, the

@@ -10,8 +10,9 @@ Two layouts of the same run, one after the other in one invocation, TLS and pass
 
 In each: the actors' env steps/s (every actor stepping ``--steps`` at once through the replay,
 rate limiter off), the learner's updates/s on batches sampled from the replay against resident
-tensors (fed/resident, alternating), and a full-size network published on ``weights`` until
-every actor's status reports it applied. Reported: each figure on N hosts over its figure on one
+tensors (fed/resident, alternating), and a full-size network published as the learner
+publishes it (float32, and bfloat16 for actors acting in bf16) until every actor's status
+reports it applied. Reported: each figure on N hosts over its figure on one
 host (target >= 0.95 for the actors' steps/s and the learner's fed/resident ratio) and the
 publish-to-applied milliseconds (target <= 100, moonshot <= 50).
 

@@ -34,7 +34,7 @@ def learner_seconds(
     learner = Learner(lc)
     prefetch = Prefetcher(
         client.sample, lc.batch_size, lc.gamma, config.world.image_px, config.replay.codec,
-        lc.prefetch_depth, lc.batches_per_request,
+        lc.prefetch_depth, lc.batches_per_request, nice=lc.prefetch_nice,
     )  # fmt: skip
     resident = resident_batch(lc.batch_size)
     fed_s = bare_s = 0.0

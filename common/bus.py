@@ -28,6 +28,7 @@ from common.auth import authenticates, check_credentials, role_file
 from common.batch import Batch, split, to_batch
 from common.codec import Codec
 from common.config import ConfigError, NetworkConfig
+from common.cpu import lower_priority, nice_now
 from common.wire import (
     Ack,
     Chunk,
@@ -381,7 +382,9 @@ class ReplayClient:
 class Prefetcher:
     """Keeps ``depth`` sample queries in flight, each for ``batches_per_request`` mini-batches,
     and decodes replies into tensors on its own threads, so the training loop only takes ready
-    batches: ``batch = prefetcher.next()``.
+    batches: ``batch = prefetcher.next()``. The threads run ``nice`` below the creating thread
+    (``learner.prefetch_nice``): on a busy host they take what the update leaves of the cores,
+    and pause the update's threads less.
 
     A reply the replay holds back (a timeout) is asked again. A bad one is skipped and the
     thread fetches on: an error reply of the replay, a sample that fails to decode or holds a
@@ -402,8 +405,10 @@ class Prefetcher:
         depth: int = 2,
         batches_per_request: int = 1,
         on_bad: Callable[[Exception], None] | None = None,
+        nice: int = 0,
     ) -> None:
         self._fetch = fetch
+        self._nice = (nice_now(), nice)  # the threads' own: this thread's + nice (common.cpu)
         self._batch, self._per_request = batch, batches_per_request
         self._gamma, self._px, self._codec = gamma, px, codec
         self._on_bad = on_bad or (lambda exc: None)
@@ -435,6 +440,7 @@ class Prefetcher:
             log.exception("the prefetcher's on_bad callback failed")
 
     def _run(self) -> None:
+        lower_priority(*self._nice, "a prefetch thread")
         while not self._stop.is_set():
             items: list[Batch | BaseException]
             try:

@@ -315,6 +315,11 @@ class LearnerConfig(Section):
     checkpoint_interval_s: float = knob(300.0, "Seconds between checkpoints (and one at the end).")
     publish_every_updates: int = knob(100, "Updates between weight publications to the actors.")
     prefetch_depth: int = knob(2, "Sample queries the learner keeps in flight.")
+    prefetch_nice: int = knob(
+        10, "How much lower the CPU priority (nice value) of the threads that decode samples "
+        "into tensors is than the update's: on a busy host they take what the update leaves "
+        "(0: the same priority).",
+    )  # fmt: skip
     batches_per_request: int = knob(
         4, "Mini-batches fetched by one sample query (fewer round trips through Zenoh)."
     )
@@ -333,6 +338,7 @@ class LearnerConfig(Section):
         self._require(self.max_grad_norm >= 0, "max_grad_norm", ">= 0")
         self._require(self.checkpoint_interval_s > 0, "checkpoint_interval_s", "> 0")
         self._require(self.prefetch_depth >= 1, "prefetch_depth", ">= 1")
+        self._require(0 <= self.prefetch_nice <= 19, "prefetch_nice", "between 0 and 19")
         self._require(self.publish_every_updates >= 1, "publish_every_updates", ">= 1")
         self._require(self.batches_per_request >= 1, "batches_per_request", ">= 1")
         self._require(self.max_bad_updates >= 1, "max_bad_updates", ">= 1")

@@ -9,10 +9,10 @@ not answer it buffers up to ``actor.outage_buffer_chunks`` / ``outage_buffer_s``
 the oldest unsent chunks, counted. New weights (``tfd/<run>/weights``, or ``weights/bf16``
 where the policy runs in bf16; the learner's ``weights/latest`` at start) are applied as they
 arrive, on a thread of their own and never during a forward; the step loop runs at a lower CPU
-priority than that thread (``actor.step_nice``). Every payload from a peer is decoded through
-:meth:`~common.service.ServiceNode.decode`, and weights that are not float32 (or bfloat16, for
-a bf16 policy), not finite, of another variant or shape, or too far ahead in version are
-refused and counted (``rejected``): the actor keeps the last good ones.
+priority than that thread (``actor.step_nice``, :mod:`common.cpu`). Every payload from a peer
+is decoded through :meth:`~common.service.ServiceNode.decode`, and weights that are not
+float32 (or bfloat16, for a bf16 policy), not finite, of another variant or shape, or too far
+ahead in version are refused and counted (``rejected``): the actor keeps the last good ones.
 
 One process per actor id: at start the actor draws its incarnation (a random 63-bit id; its
 chunks are named ``(actor, incarnation, seq)`` with ``seq`` from 0) and, before it touches its
@@ -29,7 +29,6 @@ import itertools
 import json
 import logging
 import math
-import os
 import threading
 import time
 from collections.abc import Iterator
@@ -47,6 +46,7 @@ from common.bus import (
     session_config,
 )
 from common.config import Config
+from common.cpu import lower_priority, nice_now
 from common.exploration import epsilon
 from common.model import build_network, load_weights
 from common.precision import Choice, torch_device
@@ -171,8 +171,7 @@ class ActorNode(ServiceNode):
         self._replay: ReplayClient | None = None  # of the session open now
         self._telemetry: list[TelemetrySink] = []
         self._sender: threading.Thread | None = None
-        self._nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())  # the step
-        # loop's goes actor.step_nice above it, the weights and sender threads' stays
+        self._nice = nice_now()  # the step loop's goes actor.step_nice above it (common.cpu)
         self._drain_until: float | None = None  # once the stop's drain began
         self._weights_at = self._weights_asked = -math.inf  # monotonic: applied, asked for
         self._was_outage = False
@@ -542,7 +541,7 @@ class ActorNode(ServiceNode):
         """Step until ``max_env_steps``, :attr:`stop`, or the replay refusing this process
         (False), or until the session is to be reopened (True)."""
         assert self.outbox is not None
-        lower_priority(self._nice, self.config.actor.step_nice)
+        lower_priority(self._nice, self.config.actor.step_nice, "the step loop")
         while not self.stop.is_set() and self.outbox.conflict is None:
             if max_env_steps is not None and self.rollout.counters.env_steps >= max_env_steps:
                 break
@@ -630,28 +629,6 @@ class Newest:
             sample, self._sample = self._sample, None
             self._arrived.clear()
         return sample
-
-
-def lower_priority(base: int, by: int) -> None:
-    """Make the calling thread's nice value ``base`` + ``by`` (at most 19), ``base`` being the
-    actor's at start. The step loop calls this, so that on a busy host the actor's other
-    threads (applying weights, sending chunks), and the learner and the replay where they share
-    the host, take the CPU first, and the simulators and the forward fill what is left.
-
-    Linux keeps a nice value per thread, and a new thread inherits its creator's: the weights
-    and sender threads are started before, and so is the first session's status thread (a
-    reopened session's, and the overlap's simulator thread, come after and share the step
-    loop's). An unprivileged process can raise a nice value but not lower it, so the step loop
-    keeps it; a failure is logged and stepping goes on."""
-    nice, me = min(base + by, 19), threading.get_native_id()
-    if by <= 0 or os.getpriority(os.PRIO_PROCESS, me) >= nice:
-        return
-    try:
-        os.setpriority(os.PRIO_PROCESS, me, nice)
-    except OSError as exc:
-        log.warning("the step loop keeps its priority: nice %d refused (%s)", nice, exc)
-    else:
-        log.info("step loop at nice %d, below the actor's other threads", nice)
 
 
 def _ids(session: zenoh.Session, key: str, position: int) -> list[tuple[int, str]]:

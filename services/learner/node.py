@@ -240,6 +240,7 @@ class LearnerNode(ServiceNode):
                     lc.batch_size, lc.gamma, cfg.world.image_px, cfg.replay.codec,
                     lc.prefetch_depth, lc.batches_per_request,
                     on_bad=lambda exc: self._on_bad_sample(self.keys.sample, exc),
+                    nice=lc.prefetch_nice,
                 )  # fmt: skip
                 self.announce(session)
                 self._publish(weights_pub)
