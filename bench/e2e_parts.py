@@ -91,7 +91,6 @@ def weights_applied(
             )
         ms.append(1000 * (max(applied.values()) - start))
         time.sleep(0.5)
-    del out
     return ms, took
 
 

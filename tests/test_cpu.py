@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 
 import pytest
@@ -59,9 +60,9 @@ def test_prefetch_threads_fetch_at_nice_below_their_creator() -> None:
 
     prefetch = Prefetcher(fetch, 8, 0.99, 64, "zstd", depth=2, nice=4)
     try:
-        deadline = threading.Event()
-        while len(seen) < 2 and not deadline.wait(0.05):
-            pass
+        deadline = time.monotonic() + 10
+        while len(seen) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
     finally:
         prefetch.close()
     assert seen and set(seen) == {base + 4}
