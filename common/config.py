@@ -321,8 +321,9 @@ class LearnerConfig(Section):
         "(0: the same priority).",
     )  # fmt: skip
     batches_per_request: int = knob(
-        4, "Mini-batches fetched by one sample query (fewer round trips through Zenoh)."
-    )
+        8, "Mini-batches fetched by one sample query: Zenoh's cost per query (thread hand-offs, "
+        "system calls) outweighs its cost per byte, so fewer, larger replies sample faster.",
+    )  # fmt: skip
     max_bad_updates: int = knob(
         100, "Consecutive updates with a non-finite loss or gradient (each skipped, weights "
         "unchanged) after which the learner stops, keeping its last good checkpoint.",
