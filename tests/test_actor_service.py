@@ -548,5 +548,6 @@ def test_a_publication_is_applied_while_a_step_is_under_way(tmp_path: Path, prec
     assert nice["step"] == nice["weights"] + 3
     dtype = torch.bfloat16 if precision == "bf16" else torch.float32
     assert bool(asked) == (precision == "bf16")
-    for key, value in source.state_dict().items():  # exactly the payload of its precision
-        assert torch.equal(node.net.state_dict()[key], value.to(dtype).float()), key
+    for key, value in source.state_dict().items():  # exactly the payload of its precision,
+        held = node.net.state_dict()[key]  # held in it: a bf16 policy's network is kept in bf16
+        assert held.dtype == dtype and torch.equal(held, value.to(dtype)), key

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -17,6 +18,7 @@ from common.model import (
     fpv_stream,
     load_weights,
     scaled,
+    to_bf16,
     top_stream,
     weights_to_bytes,
 )
@@ -198,6 +200,24 @@ def test_bf16_weights_give_a_bf16_forward_the_very_q_values_of_float32_ones(vari
     assert q_full.dtype == torch.bfloat16 and torch.equal(q_full, q_half)
     with torch.no_grad():  # in float32 they differ: a float32 actor takes float32 weights
         assert not torch.equal(full(top, fpv), half(top, fpv))
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_a_network_kept_in_bf16_gives_the_q_values_of_float32_under_autocast(variant: str) -> None:
+    """A bf16 actor keeps its network in bf16 (``to_bf16``), so no forward casts the weights
+    again: under bf16 autocast its Q-values are those of the float32 network, bit for bit,
+    whether it was converted or took the learner's float32 or bfloat16 publication."""
+    full = build_network(variant).eval()
+    converted = to_bf16(copy.deepcopy(full))
+    loaded = [to_bf16(build_network(variant).eval()) for _ in range(2)]
+    load_weights(loaded[0], weights_to_bytes(full), bf16=True)  # float32, rounded on load
+    load_weights(loaded[1], weights_to_bytes(full, torch.bfloat16), bf16=True)
+    assert all(p.dtype == torch.bfloat16 for p in converted.parameters())
+    top, fpv = frames(8, seed=3), frames(8, seed=4)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        expected = full(top, fpv)
+        for net in (converted, *loaded):
+            assert torch.equal(net(top, fpv), expected)
 
 
 def test_bf16_weights_are_refused_where_the_forward_is_float32() -> None:

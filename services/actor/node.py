@@ -48,7 +48,7 @@ from common.bus import (
 from common.config import Config
 from common.cpu import lower_priority, nice_now
 from common.exploration import epsilon
-from common.model import build_network, load_weights
+from common.model import build_network, load_weights, to_bf16
 from common.precision import Choice, torch_device
 from common.run_record import RunPaths, new_incarnation
 from common.service import ServiceNode
@@ -156,8 +156,11 @@ class ActorNode(ServiceNode):
         log.info("actor %d policy on %s, precision %s", actor_id, device,
                  self.precision.describe())  # fmt: skip
         # a forward under bf16 autocast rounds each weight to bf16: the same actions from the
-        # learner's bfloat16 publication, half the bytes (common.model.load_weights)
+        # learner's bfloat16 publication, half the bytes, held in a network kept in bf16 so
+        # that no forward casts them again (common.model.load_weights, to_bf16)
         self._bf16 = self.precision.precision == "bf16"
+        if self._bf16:
+            self.net = to_bf16(self.net)
         self._weights_key = self.keys.weights_bf16 if self._bf16 else self.keys.weights
         self.incarnation = new_incarnation()  # names this process's chunks, and sends them
         self.chunks = ChunkBuilder(actor_id, robots * ac.envs, ac.chunk_steps, self.incarnation)

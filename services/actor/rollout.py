@@ -21,6 +21,7 @@ An episode begins at the first :meth:`Rollout.step` after the previous one ended
 from __future__ import annotations
 
 import contextlib
+import copy
 import time
 from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager
@@ -34,7 +35,7 @@ import torch
 from common.codec import Codec, compress
 from common.exploration import epsilon_greedy
 from common.framestack import FRAME_STACK, RobotStacks
-from common.model import NUM_ACTIONS, QNetwork
+from common.model import NUM_ACTIONS, QNetwork, to_bf16
 from common.precision import Choice, candidates_on, choose, time_calls
 from common.transition import RobotStep
 from common.wire import EpisodeEnd
@@ -101,13 +102,15 @@ TIMING_S = 0.1  # each candidate precision, each round, at start (actor.precisio
 
 def choose_policy_precision(net: QNetwork, batch: int) -> Choice:
     """``actor.precision = "auto"``: time the forward of ``batch`` stacks (one per robot) in
-    each candidate precision on the network's device and keep the faster."""
+    each candidate precision on the network's device and keep the faster; bf16 is timed as an
+    actor runs it, on a copy of the network kept in bf16 (:func:`~common.model.to_bf16`)."""
     device = next(net.parameters()).device
     frames = np.zeros((batch, FRAME_STACK, 64, 64), dtype=np.uint8)
     rng = np.random.default_rng(0)
+    nets = {"fp32": net, "bf16": to_bf16(copy.deepcopy(net))}
 
     def timer(precision: str) -> float:
-        policy = Policy(net, rng, precision)
+        policy = Policy(nets[precision], rng, precision)
         return time_calls(
             lambda: policy.q_values(frames, frames), 3, TIMING_S, device.type == "cuda"
         )
