@@ -401,8 +401,9 @@ class ActorConfig(Section):
     )  # fmt: skip
     device: str = knob("cpu", "Torch device of the actor's policy forward: 'cpu' or 'cuda[:N]'.")
     precision: Literal["auto", "fp32", "bf16"] = knob(
-        "auto", "The policy forward's precision; 'auto': time each at start, keep the faster."
-    )
+        "auto", "The policy forward's precision; 'auto': time each at start, keep the faster "
+        "(bf16 while within 1.25x of fp32: a bf16 actor takes weights of half the bytes).",
+    )  # fmt: skip
     drain_s: float = knob(
         5.0, "On stop, how long the actor still tries to deliver its buffered chunks."
     )

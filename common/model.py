@@ -216,12 +216,20 @@ def load_weights(net: QNetwork, data: bytes, bf16: bool = False) -> None:
         if value.dtype not in dtypes:
             expected_dtypes = " or ".join(str(d) for d in dtypes)
             raise ValueError(f"{key}: dtype {value.dtype}, expected {expected_dtypes}")
-        # a NaN or an infinity makes the sum non-finite; a finite sum is proof enough, and a
-        # non-finite one (also an overflow of finite values) is settled value by value. A
-        # tenth of the time of isfinite().all(), which weights on arrival at every actor pay
-        if not math.isfinite(float(value.sum())) and not bool(torch.isfinite(value).all()):
-            raise ValueError(f"{key}: holds NaN or infinite values")
-    net.load_state_dict(given)
+    names = list(expected)
+    values = [given[k] for k in names]
+    # Few calls into torch, each over every tensor: an actor applies weights on its own thread
+    # while the step loop holds the GIL, and each call gives the GIL up and must win it back
+    # (~40 calls took 0.1-1 s against a thread stepping a simulator, against ~10 ms for these).
+    # A NaN or an infinity makes a tensor's norm non-finite; finite norms are proof enough, and
+    # a non-finite one (also an overflow of finite values) is settled value by value.
+    norms = torch.stack(torch._foreach_norm(values, 2, dtype=torch.float32))
+    if not bool(torch.isfinite(norms).all()):
+        for key, value, norm in zip(names, values, norms.tolist(), strict=True):
+            if not math.isfinite(norm) and not bool(torch.isfinite(value).all()):
+                raise ValueError(f"{key}: holds NaN or infinite values")
+    with torch.no_grad():  # load_state_dict's checks are made above; one copy for all
+        torch._foreach_copy_([expected[k] for k in names], values)
 
 
 def to_bf16(net: QNetwork) -> QNetwork:

@@ -28,6 +28,12 @@ from common.config import ConfigError
 CANDIDATES = ("fp32", "bf16")
 ROUNDS = 2
 ROUNDS_WITHIN_S = 2.0  # a second round only if the first took less (a loaded machine: one)
+# An actor keeps bf16 while its forward is at most this much slower than fp32's: it then
+# takes the learner's bfloat16 weights, half the bytes of every publication to carry and
+# apply. At a batch of 1-2 robots the two forwards are within a few percent of each other on
+# a CPU with AMX (so an even choice would split a run's actors between both payloads), and
+# the forward is a small part of a step; where bf16 is ~2x slower (AVX-512 only) fp32 wins.
+ACTOR_BF16_ALLOWANCE = 1.25
 
 
 @dataclass(frozen=True)
@@ -49,10 +55,15 @@ _chosen: dict[Hashable, Choice] = {}
 
 
 def choose(
-    key: Hashable, timer: Callable[[str], float], candidates: tuple[str, ...] = CANDIDATES
+    key: Hashable,
+    timer: Callable[[str], float],
+    candidates: tuple[str, ...] = CANDIDATES,
+    allowance: dict[str, float] | None = None,
 ) -> Choice:
     """The fastest of ``candidates`` by ``timer(precision)`` (seconds per call, warmed up by
-    the timer itself); remembered under ``key`` for this process."""
+    the timer itself); remembered under ``key`` for this process. ``allowance`` lets a
+    candidate that saves elsewhere be that much slower and still be kept: its time is divided
+    by it before the comparison (an actor's bf16, :data:`ACTOR_BF16_ALLOWANCE`)."""
     if key in _chosen:
         return _chosen[key]
     best: dict[str, float] = {}
@@ -62,7 +73,9 @@ def choose(
             best[p] = min(best.get(p, float("inf")), timer(p))
         if time.perf_counter() - start > ROUNDS_WITHIN_S:
             break
-    choice = Choice(min(best, key=lambda p: best[p]), {p: 1e3 * s for p, s in best.items()})
+    allow = allowance or {}
+    kept = min(best, key=lambda p: best[p] / allow.get(p, 1.0))
+    choice = Choice(kept, {p: 1e3 * s for p, s in best.items()})
     _chosen[key] = choice
     return choice
 

@@ -100,9 +100,10 @@ def test_an_actor_applies_weights_and_refuses_another_variant(tmp_path: Path) ->
     port = free_port()
     service = Service(tmp_path, port)
     service.start()
-    actor = subprocess.Popen(
-        actor_args(port, tmp_path, 100000), stdout=subprocess.PIPE, stderr=subprocess.PIPE
-    )
+    actor = subprocess.Popen(  # a float32 policy: it takes the float32 key this test puts on
+        actor_args(port, tmp_path, 100000, "--set", "actor.precision=fp32"),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
     try:
         conf = session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
         with zenoh.open(conf) as s:

@@ -37,6 +37,20 @@ def test_the_faster_candidate_wins_and_the_choice_is_kept_for_the_process() -> N
     assert precision.Choice("bf16").describe() == "bf16 (as configured)"
 
 
+def test_an_allowance_keeps_a_candidate_that_is_slower_by_less() -> None:
+    """An actor keeps bf16 while its forward is within ACTOR_BF16_ALLOWANCE of fp32's (it then
+    takes weights of half the bytes), and drops it beyond."""
+    allow = {"bf16": precision.ACTOR_BF16_ALLOWANCE}
+    within = precision.ACTOR_BF16_ALLOWANCE * 0.95
+    beyond = precision.ACTOR_BF16_ALLOWANCE * 1.05
+    for n, (slower, kept) in enumerate(((within, "bf16"), (beyond, "fp32"))):
+        times = {"fp32": 0.001, "bf16": 0.001 * slower}
+        assert precision.choose(("allow", n), times.__getitem__, allowance=allow).precision == kept
+        unallowed = precision.choose(("unallowed", n), times.__getitem__)
+        assert unallowed.precision == "fp32"  # without it the faster wins
+        assert unallowed.ms == pytest.approx({"fp32": 1.0, "bf16": slower})
+
+
 def test_a_slow_first_round_is_the_only_one(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(precision, "ROUNDS_WITHIN_S", 0.0)  # any first round is "slow"
     timed: list[str] = []

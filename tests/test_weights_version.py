@@ -48,9 +48,10 @@ def weights(version: int, incarnation: int, net: QNetwork) -> Weights:
 
 
 def holds(actor: ActorNode, net: torch.nn.Module) -> bool:
-    """The actor's network has ``net``'s weights."""
+    """The actor's network has ``net``'s weights, in its own precision (a bf16 policy keeps
+    them rounded to bf16, as its forward would use them)."""
     pairs = zip(net.parameters(), actor.net.parameters(), strict=True)
-    return all(torch.equal(x, y) for x, y in pairs)
+    return all(torch.equal(x.to(y.dtype), y) for x, y in pairs)
 
 
 @pytest.fixture

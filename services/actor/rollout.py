@@ -36,7 +36,7 @@ from common.codec import Codec, compress
 from common.exploration import epsilon_greedy
 from common.framestack import FRAME_STACK, RobotStacks
 from common.model import NUM_ACTIONS, QNetwork, to_bf16
-from common.precision import Choice, candidates_on, choose, time_calls
+from common.precision import ACTOR_BF16_ALLOWANCE, Choice, candidates_on, choose, time_calls
 from common.transition import RobotStep
 from common.wire import EpisodeEnd
 from services.actor.env import MultiRobotEnv, Obs
@@ -102,8 +102,10 @@ TIMING_S = 0.1  # each candidate precision, each round, at start (actor.precisio
 
 def choose_policy_precision(net: QNetwork, batch: int) -> Choice:
     """``actor.precision = "auto"``: time the forward of ``batch`` stacks (one per robot) in
-    each candidate precision on the network's device and keep the faster; bf16 is timed as an
-    actor runs it, on a copy of the network kept in bf16 (:func:`~common.model.to_bf16`)."""
+    each candidate precision on the network's device and keep the faster, bf16 while within
+    :data:`~common.precision.ACTOR_BF16_ALLOWANCE` of fp32 (it halves the weights an actor
+    takes); bf16 is timed as an actor runs it, on a copy of the network kept in bf16
+    (:func:`~common.model.to_bf16`)."""
     device = next(net.parameters()).device
     frames = np.zeros((batch, FRAME_STACK, 64, 64), dtype=np.uint8)
     rng = np.random.default_rng(0)
@@ -117,7 +119,7 @@ def choose_policy_precision(net: QNetwork, batch: int) -> Choice:
 
     layout = str(net.input_format)
     key = ("policy", net.variant, layout, batch, str(device), torch.get_num_threads())
-    return choose(key, timer, candidates_on(device))
+    return choose(key, timer, candidates_on(device), {"bf16": ACTOR_BF16_ALLOWANCE})
 
 
 @dataclass(frozen=True)
