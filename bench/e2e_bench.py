@@ -54,6 +54,7 @@ class E2EBench:
     learner_resident_updates_per_s: float
     learner_ratio: float
     weights_ms: list[float]  # publish -> applied by every actor, per trial
+    weights_first_ms: float  # the same for the first publication, as the actors start
     weights_bytes: dict[str, int]  # the payload by the dtype the actors took
     # the actor's forward alone, one thread, per robot: setting -> {batch: ms per sample}
     policy_ms_per_sample: dict[str, dict[str, float]]
@@ -195,14 +196,15 @@ def measure(
             say("learner: batches from the replay vs resident tensors")
             fed_s, bare_s = learner_seconds(ReplayClient(s, keys, timeout_s=30), config, updates)
             say("weights: publish -> applied by every actor")
-            weights_ms, size = _weights_latency(s, keys, config, config_args, root, port)
+            first_ms, weights_ms, size = _weights_latency(s, keys, config, config_args, root, port)
     finally:
         harness.stop(replay)
     lag = e2e_lag.measure(config_args, lag_seconds) if lag_seconds > 0 else {}
     return E2EBench(
         bare, rates, {k: min(v) / bare for k, v in rates.items()}, step_ms,
         step_ms["env"] / (step_ms["env"] + step_ms["policy"]),
-        updates / fed_s, updates / bare_s, bare_s / fed_s, weights_ms, size, forward, lag,
+        updates / fed_s, updates / bare_s, bare_s / fed_s, weights_ms, first_ms, size, forward,
+        lag,
         {k: rate / base for k, (rate, base) in by_envs.items()},
         {k: rate * config.world.num_robots for k, (rate, _) in by_envs.items()},
         {k: base for k, (_, base) in by_envs.items()},
@@ -236,7 +238,7 @@ def _weights_latency(
     root: str,
     port: int,
     trials: int = 5,
-) -> tuple[list[float], dict[str, int]]:
+) -> tuple[float, list[float], dict[str, int]]:
     procs = [
         subprocess.Popen(
             harness.tfd_argv("actor", "--id", str(10 + k), *config_args, *_common(root, port)),
@@ -276,7 +278,7 @@ def format_report(r: E2EBench) -> str:
     ms = ", ".join(f"{x:.0f}" for x in r.weights_ms)
     lines.append(
         f"weights ({describe_sizes(r.weights_bytes)}) publish -> applied by both actors: {ms} ms "
-        "(target <= 100)"
+        f"(target <= 100; the first, as the actors start: {r.weights_first_ms:.0f} ms)"
     )
     for key, ratio in r.envs_ratio.items():
         k, overlap = key.split("/")

@@ -55,6 +55,7 @@ class LayoutFigures:
     learner_fed_updates_per_s: float
     learner_resident_updates_per_s: float
     weights_ms: list[float]  # publish -> applied by every actor, per trial
+    weights_first_ms: float  # the same for the first publication, as the actors start
 
     @property
     def learner_ratio(self) -> float:
@@ -186,9 +187,9 @@ def run_layout(
         idle = [(h, WEIGHTS_ID0 + i) for h, i in ids]
         for h, i in idle:
             lay.start(h, f"actor-{i}", "actor", "--id", str(i), *lay.flags, *connect)
-        weights_ms, size = weights_applied(s, keys, config, [i for _, i in idle])
+        first_ms, weights_ms, size = weights_applied(s, keys, config, [i for _, i in idle])
     figures = LayoutFigures(
-        lay.name, len(ids), rates, updates / fed_s, updates / bare_s, weights_ms
+        lay.name, len(ids), rates, updates / fed_s, updates / bare_s, weights_ms, first_ms
     )  # fmt: skip
     return figures, size
 
@@ -232,7 +233,7 @@ def format_report(r: HostsBench) -> str:
             f"{f.learner_fed_updates_per_s:.2f} updates/s fed vs "
             f"{f.learner_resident_updates_per_s:.2f} resident (ratio {f.learner_ratio:.3f}); "
             f"weights ({describe_sizes(r.weights_bytes)}) publish -> applied by {f.actors} actors: "
-            f"{ms} ms",
+            f"{ms} ms (the first, as the actors start: {f.weights_first_ms:.0f} ms)",
         ]
     q = r.ratios()
     lines.append(

@@ -57,21 +57,25 @@ POLL_S = 0.02  # between rounds of status asks (each goes through the router and
 
 def weights_applied(
     s: zenoh.Session, keys: Keys, config: Config, actors: list[int], trials: int = 5
-) -> tuple[list[float], dict[str, int]]:
-    """Publish a full-size network ``trials`` times as the learner does
+) -> tuple[float, list[float], dict[str, int]]:
+    """Publish a full-size network ``1 + trials`` times as the learner does
     (:class:`~common.bus.WeightsOut`: float32, and bfloat16 for actors acting in bf16), with
     BLOCK so that no trial is lost; for each, the ms from the put until the last of ``actors``
     applied it (each actor's status says when, on its wall clock: this process shares that
-    clock, on one machine or in its network namespaces). Also the payload's bytes by the dtype
-    the actors took. Statuses are polled only to read that time, every :data:`POLL_S`, so
-    their round trips are not counted and the polling loads the host little."""
+    clock, on one machine or in its network namespaces). The first, put as soon as every
+    actor is alive, is returned apart: it meets actors still starting (their first steps and
+    inserts, the other actors' start-up), as a learner's first publication of a run does, and
+    was the slowest in most runs (105-176 ms against 36-109 after). Also the payload's bytes
+    by the dtype the actors took. Statuses are polled only to read that time, every
+    :data:`POLL_S`, so their round trips are not counted and the polling loads the host
+    little. Returns (the first's ms, each later one's ms, the bytes)."""
     for k in actors:
         harness.wait_alive(s, keys.alive("actor", k))
     out = WeightsOut(s, keys, zenoh.CongestionControl.BLOCK)
     net = build_network(config.learner.variant)
     tensors = {t: weights_to_bytes(net, dtype) for t, dtype in DTYPES.items()}
     ms, took = [], {}
-    for version in range(1, trials + 1):
+    for version in range(1, trials + 2):
         payloads = {t: encode(Weights(1000 + version, 0, config.learner.variant, data))
                     for t, data in tensors.items()}  # fmt: skip
         start = time.time()
@@ -91,7 +95,7 @@ def weights_applied(
             )
         ms.append(1000 * (max(applied.values()) - start))
         time.sleep(0.5)
-    return ms, took
+    return ms[0], ms[1:], took
 
 
 def describe_sizes(sizes: dict[str, int]) -> str:

@@ -160,7 +160,8 @@ def test_bench_e2e_json_shape() -> None:
     assert len(data["actor_steps_per_s"]["2"]) == 2 and data["actor_ratio"]["1"] > 0
     step = data["actor_step_ms"]
     assert step["env"] > 0 and step["policy"] > 0 and 0 < data["actor_ratio_bound"] < 1
-    assert data["learner_ratio"] > 0 and len(data["weights_ms"]) >= 1
+    assert data["learner_ratio"] > 0 and len(data["weights_ms"]) == 5
+    assert 0 < data["weights_first_ms"] < 30_000  # reported apart, not dropped
     forward = data["policy_ms_per_sample"]
     assert set(forward) == {"contiguous_fp32", "channels_last_fp32", "channels_last_bf16"}
     assert all(set(v) == {"1", "2", "4", "8"} and min(v.values()) > 0 for v in forward.values())

@@ -3,6 +3,7 @@ and reproducible episodes from their seeds."""
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator
 
 import numpy as np
@@ -15,7 +16,7 @@ from common.model import build_network
 from common.transition import RobotStep
 from common.wire import EpisodeEnd
 from services.actor.env import MultiRobotEnv
-from services.actor.rollout import Policy, Rollout, Start, Step
+from services.actor.rollout import Policy, Rollout, Start, Step, SwappedNetwork
 
 WORLD = WorldConfig(num_robots=2, max_steps=12)
 
@@ -113,3 +114,52 @@ def test_the_policy_is_greedy_at_zero_and_uniform_without_a_network() -> None:
     uniform = Policy(None, np.random.default_rng(0))
     draws = np.concatenate([uniform.act(Stacks(), 0.0) for _ in range(200)])  # type: ignore[arg-type]
     assert set(np.bincount(draws, minlength=3).tolist()) != {0} and len(set(draws.tolist())) == 3
+
+
+def test_a_swapped_network_loads_without_waiting_for_a_forward_and_acts_on_whole_ones() -> None:
+    """An actor's weights go into the copy no forward uses, which then becomes current: a load
+    made while a forward holds the network (paused, say, by the scheduler) neither waits for
+    it nor changes what it computes with; the next forward acts on the new weights; a load
+    that fails changes nothing."""
+    old, new = build_network("tdueling").eval(), build_network("tdueling").eval()
+    nets = SwappedNetwork(old)
+    policy = Policy(nets, np.random.default_rng(0))
+    stacks = np.random.default_rng(1).integers(0, 255, (3, 4, 64, 64), dtype=np.uint8)
+    before = policy.q_values(stacks, stacks)
+    entered, leave, loaded = threading.Event(), threading.Event(), threading.Event()
+    seen: list[np.ndarray] = []
+
+    def paused_forward() -> None:
+        with nets.forward() as net:
+            entered.set()
+            leave.wait(30)
+            with torch.no_grad():
+                top = net.prepare(torch.from_numpy(stacks))
+                seen.append(net(top, top).numpy())
+
+    forward = threading.Thread(target=paused_forward)
+    forward.start()
+    assert entered.wait(30)
+
+    def load_new() -> None:
+        nets.load(lambda net: net.load_state_dict(new.state_dict()))
+        loaded.set()
+
+    load = threading.Thread(target=load_new)
+    load.start()
+    assert loaded.wait(10), "the load waited for the forward"
+    leave.set()
+    forward.join(30)
+    load.join(30)
+    assert np.array_equal(seen[0], before)  # the paused forward kept the weights it began with
+    after = policy.q_values(stacks, stacks)
+    with torch.no_grad():
+        top = new.prepare(torch.from_numpy(stacks))
+        assert np.array_equal(after, new(top, top).numpy()) and not np.array_equal(after, before)
+
+    def refused(net: torch.nn.Module) -> None:
+        raise ValueError("bad weights")
+
+    with pytest.raises(ValueError, match="bad weights"):
+        nets.load(refused)
+    assert np.array_equal(policy.q_values(stacks, stacks), after)

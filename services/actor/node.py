@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import itertools
 import json
 import logging
@@ -48,7 +49,7 @@ from common.bus import (
 from common.config import Config
 from common.cpu import lower_priority, nice_now
 from common.exploration import epsilon
-from common.model import build_network, load_weights, to_bf16
+from common.model import QNetwork, build_network, load_weights, to_bf16
 from common.precision import Choice, torch_device
 from common.run_record import RunPaths, new_incarnation
 from common.service import ServiceNode
@@ -68,7 +69,7 @@ from common.wire import (
 from services.actor.chunker import ChunkBuilder, ChunkSink
 from services.actor.env import MultiRobotEnv
 from services.actor.outbox import Outbox, OutboxCounters
-from services.actor.rollout import Policy, Rollout, choose_policy_precision
+from services.actor.rollout import Policy, Rollout, SwappedNetwork, choose_policy_precision
 from services.actor.spool import Spool, recover
 from services.actor.telemetry import TelemetrySink
 from services.actor.vector import Rollouts, overlap_on
@@ -148,9 +149,9 @@ class ActorNode(ServiceNode):
         self.env = self.envs[0]  # the first simulator
         torch.set_num_threads(config.actor.torch_threads)
         device = torch_device(config.actor.device, "actor.device")
-        self.net = build_network(config.learner.variant, device).eval()
+        net = build_network(config.learner.variant, device).eval()
         if config.actor.precision == "auto":
-            self.precision = choose_policy_precision(self.net, robots * ac.envs)
+            self.precision = choose_policy_precision(net, robots * ac.envs)
         else:
             self.precision = Choice(config.actor.precision)
         log.info("actor %d policy on %s, precision %s", actor_id, device,
@@ -159,8 +160,8 @@ class ActorNode(ServiceNode):
         # learner's bfloat16 publication, half the bytes, held in a network kept in bf16 so
         # that no forward casts them again (common.model.load_weights, to_bf16)
         self._bf16 = self.precision.precision == "bf16"
-        if self._bf16:
-            self.net = to_bf16(self.net)
+        # weights are loaded into a spare copy while the policy acts on the other
+        self.nets = SwappedNetwork(to_bf16(net) if self._bf16 else net)
         self._weights_key = self.keys.weights_bf16 if self._bf16 else self.keys.weights
         self.incarnation = new_incarnation()  # names this process's chunks, and sends them
         self.chunks = ChunkBuilder(actor_id, robots * ac.envs, ac.chunk_steps, self.incarnation)
@@ -169,7 +170,7 @@ class ActorNode(ServiceNode):
         self._halt = threading.Event()  # ends the sender, after the outbox is drained
         self.counters = ActorCounters()
         self._learners: set[int] = set()  # incarnations of the learners whose weights it took
-        self._net_lock = threading.RLock()  # the policy's forward, or weights being loaded
+        self._applying = threading.RLock()  # the weights thread or the step loop (weights/latest)
         self._session: zenoh.Session | None = None  # of the loop now, for _idle's asks
         self._replay: ReplayClient | None = None  # of the session open now
         self._telemetry: list[TelemetrySink] = []
@@ -184,7 +185,7 @@ class ActorNode(ServiceNode):
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
         self._steps_then = 0  # ... and this actor's env steps when they arrived
         rng = np.random.default_rng(config.world.seed + 7919 * actor_id)
-        policy = Policy(self.net, rng, self.precision.precision, lock=self._net_lock)
+        policy = Policy(self.nets, rng, self.precision.precision)
         numbers = itertools.count()  # one episode numbering across the simulators
         self.rollout = Rollouts(
             [
@@ -212,7 +213,7 @@ class ActorNode(ServiceNode):
         variant, other names or shapes, a dtype other than float32, a NaN or infinite value,
         or a version more than :data:`~common.wire.MAX_VERSION_JUMP` ahead of the held one
         (which would make every later publication look old)."""
-        with self._net_lock:  # the weights thread and the step loop (weights/latest) both apply
+        with self._applying:  # the weights thread and the step loop (weights/latest) both apply
             self._apply(msg, key)
 
     def _apply(self, msg: Weights, key: str) -> None:
@@ -229,7 +230,7 @@ class ActorNode(ServiceNode):
             self.rejected.count(key, f"weights v{msg.version}: {why}")
             return
         try:
-            load_weights(self.net, msg.tensors, bf16=self._bf16)
+            self.nets.load(functools.partial(load_weights, data=msg.tensors, bf16=self._bf16))
         except ValueError as exc:
             self.rejected.count(key, f"weights v{msg.version}: {exc}")
             return
@@ -379,6 +380,11 @@ class ActorNode(ServiceNode):
         outage): new weights are still taken, published or asked for."""
         if self._session is not None:
             self._refresh_weights(self._session)
+
+    @property
+    def net(self) -> QNetwork:
+        """The policy's network now (of :attr:`nets`)."""
+        return self.nets.current
 
     @property
     def global_step(self) -> int:

@@ -22,8 +22,9 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -45,22 +46,65 @@ Observations = dict[str, Obs]
 Infos = dict[str, dict[str, Any]]
 
 
+class SwappedNetwork:
+    """Two copies of a policy's network, so that new weights never wait for a forward: they
+    are loaded into the copy no forward is using, which then takes the other's place. An
+    actor's step loop runs at a lower CPU priority than its weights thread
+    (``actor.step_nice``); with one network, the load waited on a lock held by a forward the
+    scheduler had paused (up to 45 ms seen at 4 actors on 2 cores).
+
+    :meth:`forward` gives the current network, locked for the forward; :meth:`load` runs
+    ``fill(spare)`` under the spare's lock and then makes it current, so a forward sees one
+    publication whole, never part of one. Loads are serialised with each other."""
+
+    def __init__(self, net: QNetwork) -> None:
+        self._nets = (net, copy.deepcopy(net))
+        self._locks = (threading.Lock(), threading.Lock())
+        self._loading = threading.Lock()
+        self._current = 0
+
+    @property
+    def current(self) -> QNetwork:
+        return self._nets[self._current]
+
+    @contextlib.contextmanager
+    def forward(self) -> Iterator[QNetwork]:
+        k = self._current
+        with self._locks[k]:  # a load into it (a later one) finishes first, then it is whole
+            yield self._nets[k]
+
+    def load(self, fill: Callable[[QNetwork], None]) -> None:
+        """``fill`` the spare copy and make it current; if ``fill`` raises, nothing changes
+        (``fill`` must leave the network as it was then, as :func:`load_weights` does)."""
+        with self._loading:
+            spare = 1 - self._current
+            with self._locks[spare]:
+                fill(self._nets[spare])
+            self._current = spare
+
+
 class Policy:
     """Epsilon-greedy on a network's Q values; ``net=None`` is the uniform-random policy.
-    ``precision="bf16"`` runs the forward under bf16 autocast (as the learner trains); ``lock``,
-    if given, is held over each forward (an actor loads new weights under it)."""
+    ``precision="bf16"`` runs the forward under bf16 autocast (as the learner trains). ``net``
+    may be a :class:`SwappedNetwork` (an actor's, which loads new weights while it acts)."""
 
     def __init__(
         self,
-        net: QNetwork | None,
+        net: QNetwork | SwappedNetwork | None,
         rng: np.random.Generator,
         precision: str = "fp32",
-        lock: AbstractContextManager[Any] | None = None,
     ) -> None:
-        self.net = net
+        self.net = net.current if isinstance(net, SwappedNetwork) else net
+        self._use: Callable[[], AbstractContextManager[QNetwork]] = (
+            net.forward if isinstance(net, SwappedNetwork) else self._the_one
+        )
         self.rng = rng
         self.precision = precision
-        self.lock = lock or contextlib.nullcontext()  # held over each forward
+
+    @contextlib.contextmanager
+    def _the_one(self) -> Iterator[QNetwork]:
+        assert self.net is not None
+        yield self.net
 
     @torch.no_grad()
     def q_values(
@@ -68,15 +112,14 @@ class Policy:
     ) -> npt.NDArray[np.float32]:
         """Q ``[R, 3]`` of stacks ``[R, 4, 64, 64]``: one forward for all rows (zeros without a
         network)."""
-        net = self.net
-        if net is None:
+        if self.net is None:
             return np.zeros((len(top), NUM_ACTIONS), dtype=np.float32)
-        t = net.prepare(torch.from_numpy(np.ascontiguousarray(top)))
-        f = net.prepare(torch.from_numpy(np.ascontiguousarray(fpv)))
-        device = t.device.type
-        bf16 = self.precision == "bf16"
-        with self.lock, torch.autocast(device, dtype=torch.bfloat16, enabled=bf16):
-            q: npt.NDArray[np.float32] = net(t, f).float().cpu().numpy()
+        with self._use() as net:
+            t = net.prepare(torch.from_numpy(np.ascontiguousarray(top)))
+            f = net.prepare(torch.from_numpy(np.ascontiguousarray(fpv)))
+            bf16 = self.precision == "bf16"
+            with torch.autocast(t.device.type, dtype=torch.bfloat16, enabled=bf16):
+                q: npt.NDArray[np.float32] = net(t, f).float().cpu().numpy()
         return q
 
     def act(self, stacks: RobotStacks, eps: float) -> npt.NDArray[np.int64]:
