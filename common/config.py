@@ -391,8 +391,9 @@ class ActorConfig(Section):
         "the replay if they share it, go first (0: the same priority).",
     )  # fmt: skip
     envs: int = knob(
-        4, "Simulators one actor steps, its policy acting for all their robots in one forward "
-        "(4: 0.73 of the bare simulator's robot steps/s against 0.63 for 1, tfd bench e2e --envs).",
+        8, "Simulators one actor steps, its policy acting for all their robots in one forward "
+        "(8: 0.74-0.86 of the bare simulator's robot steps/s, 4: 0.68-0.80, 1: 0.63-0.66 on a "
+        "2-core box, tfd bench e2e --envs; ~31 MB each).",
     )  # fmt: skip
     overlap: Literal["auto", "on", "off"] = knob(
         "off", "Step half the simulators on a second thread while the policy runs for the other "
