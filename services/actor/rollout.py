@@ -94,6 +94,7 @@ class Policy:
         rng: np.random.Generator,
         precision: str = "fp32",
     ) -> None:
+        # whether there is a network (a SwappedNetwork's first copy: which one acts is _use's)
         self.net = net.current if isinstance(net, SwappedNetwork) else net
         self._use: Callable[[], AbstractContextManager[QNetwork]] = (
             net.forward if isinstance(net, SwappedNetwork) else self._the_one
