@@ -264,10 +264,14 @@ def test_corrupt_snapshot_stops_the_start_unless_told(tmp_path: Path) -> None:
 def test_samples_wait_for_the_minimum_size_and_prefetch(session: zenoh.Session) -> None:
     client = ReplayClient(session, Keys(RUN), timeout_s=10)
     client.insert(chunk(0, 0, 0, 10, base=0))
-    with pytest.raises(ReplayError, match="no reply") as err:
-        client.sample(4, timeout_s=1.0)  # 10 < min size 20: the reply is held back
-    assert err.value.timed_out
-    client.insert(chunk(0, 1, 10, 10, base=0))  # now 20: the given-up request is not served
+    started, answered = time.monotonic(), client.answered_at
+    with pytest.raises(ReplayError, match=r"rejected \(timeout") as err:
+        client.sample(4, timeout_s=1.0)  # 10 < min size 20: the reply is held back...
+    held_s = time.monotonic() - started
+    assert err.value.timed_out and err.value.reason == "timeout"  # ... and says so: ask again
+    assert 0.4 <= held_s < 1.0  # within the asker's timeout, so it hears the replay is there
+    assert client.answered_at > answered and client.silent_s() is None
+    client.insert(chunk(0, 1, 10, 10, base=0))  # now 20: the held-back request is not served
     assert client.status().sampled == 0
 
     def fetch(rows: int) -> Sample:

@@ -69,6 +69,13 @@ from services.replay.sampler import draw
 log = logging.getLogger("tfd.replay")
 POLL_S = 0.1
 IDLE_CHECK_S = 1.0
+# A sample request held back by the rate limiter or the minimum size is answered "timeout"
+# (held back: ask again) after this share of its own timeout, so the asker hears the replay
+# before it gives up on it. Held for the whole timeout, the answer came after the asker's
+# Zenoh query had ended: during the warm-up to min_size_transitions (50,000 transitions,
+# about two minutes with two actors on 2 cores) a learner heard nothing, took the replay for
+# unreachable and reopened its session every 30 s.
+SAMPLE_HOLD_FRACTION = 0.5
 
 
 @dataclass
@@ -329,7 +336,9 @@ class ReplayNode(ServiceNode):
             request = self._decode(query, SampleRequest)
             if request is None:
                 return
-            deadline = arrived + request.timeout_ms / 1000
+            # answered before the asker gives up, held back or not: a learner that hears
+            # nothing for long (the warm-up to min_size_transitions) reopens its session
+            deadline = arrived + SAMPLE_HOLD_FRACTION * request.timeout_ms / 1000
             with self.lock:
                 self.freshness.learner_at(request.weights_version, arrived)
                 waited = self._wait(
@@ -346,7 +355,7 @@ class ReplayNode(ServiceNode):
                 self.counters.sample_blocked_s += waited
                 if self.stop.is_set():
                     return
-                if time.monotonic() >= deadline:  # the asker has given up: sample nothing
+                if time.monotonic() >= deadline:  # held back: "ask again", nothing sampled
                     query.reply_err(encode(ErrorReply("timeout", "no sample before the deadline")))
                     return
                 learner = self.config.learner
