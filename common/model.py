@@ -220,7 +220,8 @@ def load_weights(net: QNetwork, data: bytes, bf16: bool = False) -> None:
     values = [given[k] for k in names]
     # Few calls into torch, each over every tensor: an actor applies weights on its own thread
     # while the step loop holds the GIL, and each call gives the GIL up and must win it back
-    # (~40 calls took 0.1-1 s against a thread stepping a simulator, against ~10 ms for these).
+    # (against a thread stepping a simulator, a median 0.4-0.7 s for the ~40 calls of a
+    # per-tensor load, ~80 ms for these; alone, ~4 ms either way).
     # A NaN or an infinity makes a tensor's norm non-finite; finite norms are proof enough, and
     # a non-finite one (also an overflow of finite values) is settled value by value.
     norms = torch.stack(torch._foreach_norm(values, 2, dtype=torch.float32))
@@ -233,10 +234,11 @@ def load_weights(net: QNetwork, data: bytes, bf16: bool = False) -> None:
 
 
 def to_bf16(net: QNetwork) -> QNetwork:
-    """``net`` with its parameters in bfloat16, for a forward under bf16 autocast (an actor's):
-    the same Q-values, bit for bit, as the float32 network under autocast, which rounds each
-    weight to bf16 on every call; kept in bf16, the weights are not cast again at each
-    forward (a batch-8 forward of tfdueling on one CPU core: ~4.4 -> 3.0 ms)."""
+    """``net``, converted in place, with its parameters in bfloat16, for a forward under bf16
+    autocast (an actor's): the same Q-values, bit for bit, as the float32 network under
+    autocast, which rounds each weight to bf16 on every call; kept in bf16, the weights are not
+    cast again at each forward (a batch-8 forward of tfdueling on one CPU core: ~4.4 -> 3.0
+    ms)."""
     converted: QNetwork = net.to(torch.bfloat16)
     return converted
 

@@ -30,8 +30,8 @@ ROUNDS = 2
 ROUNDS_WITHIN_S = 2.0  # a second round only if the first took less (a loaded machine: one)
 # An actor keeps bf16 while its forward is at most this much slower than fp32's: it then
 # takes the learner's bfloat16 weights, half the bytes of every publication to carry and
-# apply. At a batch of 1-2 robots the two forwards are within a few percent of each other on
-# a CPU with AMX (so an even choice would split a run's actors between both payloads), and
+# apply. At a batch of 1-2 robots the two forwards came within 15 % of each other on a CPU
+# with AMX (so an even choice would split a run's actors between both payloads), and
 # the forward is a small part of a step; where bf16 is ~2x slower (AVX-512 only) fp32 wins.
 ACTOR_BF16_ALLOWANCE = 1.25
 

@@ -210,9 +210,10 @@ class ActorNode(ServiceNode):
         below what this actor holds (say, one resumed from an older checkpoint), and it is
         the learner now. Anything else at or below the held version is old news and ignored.
         Refused (counted in ``rejected`` under ``key``, the last good weights kept): another
-        variant, other names or shapes, a dtype other than float32, a NaN or infinite value,
-        or a version more than :data:`~common.wire.MAX_VERSION_JUMP` ahead of the held one
-        (which would make every later publication look old)."""
+        variant, other names or shapes, a dtype other than float32 (or bfloat16, for a bf16
+        policy), a NaN or infinite value, or a version more than
+        :data:`~common.wire.MAX_VERSION_JUMP` ahead of the held one (which would make every
+        later publication look old)."""
         with self._applying:  # the weights thread and the step loop (weights/latest) both apply
             self._apply(msg, key)
 
