@@ -48,8 +48,10 @@ class E2EBench:
     bare_steps_per_s: float
     actor_steps_per_s: dict[str, list[float]]  # "1" / "2" actors -> each actor's rate
     actor_ratio: dict[str, float]  # the slowest actor / bare
-    actor_step_ms: dict[str, float]  # one actor alone: env / policy / other ms per step
-    actor_ratio_bound: float  # env / (env + policy): the best ratio a CPU forward allows
+    # one actor alone: env / policy / other ms per step; "overlap" 1.0 where they ran at once
+    # (then "other" is the time the simulators waited, beyond their own)
+    actor_step_ms: dict[str, float]
+    actor_ratio_bound: float  # env / (env + policy): the best a CPU forward allows (1: overlap)
     learner_fed_updates_per_s: float
     learner_resident_updates_per_s: float
     learner_ratio: float
@@ -202,7 +204,7 @@ def measure(
     lag = e2e_lag.measure(config_args, lag_seconds) if lag_seconds > 0 else {}
     return E2EBench(
         bare, rates, {k: min(v) / bare for k, v in rates.items()}, step_ms,
-        step_ms["env"] / (step_ms["env"] + step_ms["policy"]),
+        1.0 if step_ms["overlap"] else step_ms["env"] / (step_ms["env"] + step_ms["policy"]),
         updates / fed_s, updates / bare_s, bare_s / fed_s, weights_ms, first_ms, size, forward,
         lag,
         {k: rate / base for k, (rate, base) in by_envs.items()},
@@ -223,9 +225,11 @@ def _actor_figures(
     alone = every[1][0]
     per = 1e3 / alone["env_steps"]
     env_ms, policy_ms = alone["env_s"] * per, alone["policy_s"] * per
+    overlapped = bool(alone.get("overlap", False))  # then the two do not add up
     step_ms = {
         "env": env_ms, "policy": policy_ms,
-        "other": alone["stepping_s"] * per - env_ms - policy_ms,
+        "other": alone["stepping_s"] * per - env_ms - (0.0 if overlapped else policy_ms),
+        "overlap": float(overlapped),
     }  # fmt: skip
     return rates, step_ms
 
@@ -262,11 +266,18 @@ def format_report(r: E2EBench) -> str:
             "(target >= 0.85)"
         )
     step = r.actor_step_ms
-    lines.append(
-        f"one actor, per env step: {step['env']:.2f} ms simulator, {step['policy']:.2f} ms "
-        f"policy forward, {step['other']:.2f} ms the rest; best ratio a CPU forward allows "
-        f"{r.actor_ratio_bound:.3f}"
-    )
+    if step.get("overlap"):
+        lines.append(
+            f"one actor, per env step: {step['env']:.2f} ms simulator and, meanwhile, "
+            f"{step['policy']:.2f} ms policy forward (overlap on); {step['other']:.2f} ms "
+            "the simulators waited"
+        )
+    else:
+        lines.append(
+            f"one actor, per env step: {step['env']:.2f} ms simulator, {step['policy']:.2f} ms "
+            f"policy forward, {step['other']:.2f} ms the rest; best ratio a CPU forward allows "
+            f"{r.actor_ratio_bound:.3f}"
+        )
     for name, by_batch in r.policy_ms_per_sample.items():
         each = ", ".join(f"batch {b}: {ms:.2f}" for b, ms in by_batch.items())
         lines.append(f"policy forward, ms per robot, {name}: {each}")

@@ -386,9 +386,10 @@ class ActorConfig(Section):
     retry_s: float = knob(1.0, "Wait before resending after the replay did not answer.")
     torch_threads: int = knob(1, "Torch threads of the actor's policy (one core per actor).")
     step_nice: int = knob(
-        10, "How much lower the step loop's CPU priority (its nice value) is than the rest of "
-        "the actor's: on a busy host, applying weights, sending chunks, and the learner and "
-        "the replay if they share it, go first (0: the same priority).",
+        10, "How much lower the step loop's CPU priority (its nice value, and that of the "
+        "simulators' process with overlap) is than the rest of the actor's: on a busy host, "
+        "applying weights, sending chunks, and the learner and the replay if they share it, "
+        "go first (0: the same priority).",
     )  # fmt: skip
     envs: int = knob(
         8, "Simulators one actor steps, its policy acting for all their robots in one forward "
@@ -396,9 +397,10 @@ class ActorConfig(Section):
         "2-core box, tfd bench e2e --envs; ~31 MB each).",
     )  # fmt: skip
     overlap: Literal["auto", "on", "off"] = knob(
-        "off", "Step half the simulators on a second thread while the policy runs for the other "
-        "half ('auto': where there are 2+ simulators and 2+ cores). Off by default: measured "
-        "slower on a 2-core box (tfd bench e2e --envs), the simulator holding the GIL.",
+        "auto", "Step the simulators in a process of their own, half of them while the policy "
+        "runs for the other half ('auto': where the actor may use 2+ cores; never with one "
+        "simulator). 8 simulators: 0.96-1.03 of the bare simulator on, 0.74-0.86 off, on a "
+        "2-core box (tfd bench e2e --envs).",
     )  # fmt: skip
     device: str = knob("cpu", "Torch device of the actor's policy forward: 'cpu' or 'cuda[:N]'.")
     precision: Literal["auto", "fp32", "bf16"] = knob(

@@ -29,7 +29,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any, ClassVar
+from dataclasses import dataclass
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -44,6 +45,42 @@ from services.actor.scene import draw_layout
 from services.actor.world import ACTION_NAMES, World
 
 Obs = dict[str, Image]
+Observations = dict[str, Obs]
+Infos = dict[str, dict[str, Any]]
+StepResult = tuple[Observations, dict[str, float], dict[str, bool], dict[str, bool], Infos]
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What one simulator step returned (PettingZoo's five dicts) and how long it took."""
+
+    obs: Observations
+    rewards: dict[str, float]
+    terms: dict[str, bool]
+    truncs: dict[str, bool]
+    infos: Infos
+    seconds: float
+
+
+class Simulator(Protocol):
+    """What rollouts and telemetry use of a simulator: a :class:`MultiRobotEnv`, or one in a
+    process of its own (:class:`~services.actor.simproc.SimEnv`)."""
+
+    cfg: WorldConfig
+    possible_agents: list[str]
+    agents: list[str]
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Observations, Infos]: ...
+    def step(self, actions: dict[str, int]) -> StepResult: ...
+    def close(self) -> None: ...
+    @property
+    def robot_poses(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def moving_obstacle_poses(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def target_positions(self) -> npt.NDArray[np.float64]: ...
 
 
 class _WorldCopy:

@@ -67,9 +67,10 @@ from common.wire import (
     encode,
 )
 from services.actor.chunker import ChunkBuilder, ChunkSink
-from services.actor.env import MultiRobotEnv
+from services.actor.env import MultiRobotEnv, Simulator
 from services.actor.outbox import Outbox, OutboxCounters
 from services.actor.rollout import Policy, Rollout, SwappedNetwork, choose_policy_precision
+from services.actor.simproc import SimProcess
 from services.actor.spool import Spool, recover
 from services.actor.telemetry import TelemetrySink
 from services.actor.vector import Rollouts, overlap_on
@@ -143,7 +144,14 @@ class ActorNode(ServiceNode):
     def __init__(self, config: Config, actor_id: int, stop: threading.Event | None = None) -> None:
         super().__init__(config, "actor", actor_id, stop)
         ac, robots = config.actor, config.world.num_robots
-        self.envs = [MultiRobotEnv(config.world, config.reward) for _ in range(ac.envs)]
+        self.sims = (  # with overlap, the simulators live in a process of their own
+            SimProcess(config.world, config.reward, ac.envs, ac.step_nice)
+            if overlap_on(ac.overlap, ac.envs) else None
+        )  # fmt: skip
+        self.envs: list[Simulator] = (
+            list(self.sims.envs) if self.sims is not None
+            else [MultiRobotEnv(config.world, config.reward) for _ in range(ac.envs)]
+        )  # fmt: skip
         for k, env in enumerate(self.envs[1:], 1):  # each simulator its own episode stream
             env.reset(seed=config.world.seed + 7919 * actor_id + SIM_SEED_STRIDE * k)
         self.env = self.envs[0]  # the first simulator
@@ -196,11 +204,12 @@ class ActorNode(ServiceNode):
                 )
                 for k, env in enumerate(self.envs)
             ],
-            policy, overlap=overlap_on(ac.overlap, ac.envs),
+            policy, self.sims,
         )  # fmt: skip
         if ac.envs > 1:
+            where = f"on (simulators in process {self.sims.pid})" if self.sims else "off"
             log.info("actor %d steps %d simulators (%d robots), overlap %s", actor_id, ac.envs,
-                     robots * ac.envs, "on" if self.rollout.overlap else "off")  # fmt: skip
+                     robots * ac.envs, where)  # fmt: skip
         self._started = time.monotonic()
 
     # ----------------------------------------------------------------- weights
@@ -475,6 +484,7 @@ class ActorNode(ServiceNode):
             **asdict(self.rollout.counters),
             **asdict(self.outbox.counters),
             **asdict(self.counters),
+            "overlap": self.rollout.overlap,  # the simulators stepped while the policy ran
         }
 
     def _begin(self, publishers: _Publishers) -> None:

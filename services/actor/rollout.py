@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -40,10 +40,7 @@ from common.model import NUM_ACTIONS, QNetwork, to_bf16
 from common.precision import ACTOR_BF16_ALLOWANCE, Choice, candidates_on, choose, time_calls
 from common.transition import RobotStep
 from common.wire import EpisodeEnd
-from services.actor.env import MultiRobotEnv, Obs
-
-Observations = dict[str, Obs]
-Infos = dict[str, dict[str, Any]]
+from services.actor.env import Infos, Obs, Observations, Outcome, Simulator
 
 
 class SwappedNetwork:
@@ -188,18 +185,6 @@ class Step:
     infos: Infos
 
 
-@dataclass(frozen=True)
-class Outcome:
-    """What one simulator step returned (PettingZoo's five dicts) and how long it took."""
-
-    obs: Observations
-    rewards: dict[str, float]
-    terms: dict[str, bool]
-    truncs: dict[str, bool]
-    infos: Infos
-    seconds: float
-
-
 class Sink(Protocol):
     """What takes a rollout's records: the actor's chunker, the local store, a recorder."""
 
@@ -235,7 +220,7 @@ class Rollout:
 
     def __init__(
         self,
-        env: MultiRobotEnv,
+        env: Simulator,
         policy: Policy,
         sinks: Sequence[Sink] = (),
         codec: Codec | None = None,

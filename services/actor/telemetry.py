@@ -15,7 +15,7 @@ import numpy as np
 import numpy.typing as npt
 
 from common.wire import EpisodeEnd, Frames, Poses
-from services.actor.env import MultiRobotEnv
+from services.actor.env import Simulator
 
 if TYPE_CHECKING:
     from services.actor.rollout import Start, Step
@@ -31,7 +31,7 @@ class Recorder(Protocol):
     def on_episode(self, msg: EpisodeEnd) -> None: ...
 
 
-def poses_of(env: MultiRobotEnv, actor: int, episode: int, step: int, sim: int = 0) -> Poses:
+def poses_of(env: Simulator, actor: int, episode: int, step: int, sim: int = 0) -> Poses:
     """Robots, moving obstacles and targets of ``env`` (the actor's simulator ``sim``) now."""
     f32 = np.float32
     return Poses(
@@ -55,7 +55,7 @@ class TelemetrySink:
 
     def __init__(
         self,
-        env: MultiRobotEnv,
+        env: Simulator,
         actor: int,
         recorder: Recorder,
         frames_due: Callable[[int], bool],

@@ -7,14 +7,17 @@ episodes) are exactly those of an actor with one simulator; the actor numbers it
 The policy acts for all K x N robots in one forward: a batch of 8 costs half as much per robot
 as a batch of 1-2 on a CPU.
 
-With overlap (``actor.overlap``), the K simulators are split into two groups and a second
-thread steps one group's simulators while the main thread runs the other group's forward, as
-Sample Factory's double-buffered sampling and EnvPool's async mode do: torch releases the GIL
-in its kernels, so on two cores a step costs about max(simulator, forward) instead of their
-sum. Only the simulators' ``step`` runs on that thread; the records, the sinks (chunks, the
-outbox, telemetry) and the weights stay on the main thread. The actions of a group are chosen
-from its newest observation, as without overlap; they may come from weights one publication
-older, as with any actor.
+With overlap (``actor.overlap``), the K simulators live in a process of their own
+(:class:`~services.actor.simproc.SimProcess`) and are split into two groups: the actor sends one
+group's actions and runs the other group's forward while they step, as Sample Factory's
+double-buffered sampling and EnvPool's async mode do, so on two cores a step costs about
+max(simulator, forward) instead of their sum. A thread in the actor's own process cannot do
+this: PyBullet keeps the GIL while it steps and renders (measured slower than no overlap).
+Group 0's next step is asked for as soon as its actions are chosen, before group 1's results
+are read, so the simulators always have a step queued. The actions of a group are chosen from
+its newest observation, as without overlap; they may come from weights one publication older,
+as with any actor. The records, the sinks (chunks, the outbox, telemetry) and the weights stay
+in the actor's process.
 """
 
 from __future__ import annotations
@@ -22,39 +25,47 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import numpy.typing as npt
 
 from common.wire import EpisodeEnd
-from services.actor.rollout import Outcome, Policy, Rollout, RolloutCounters
+from services.actor.env import Outcome
+from services.actor.rollout import Policy, Rollout, RolloutCounters
+from services.actor.simproc import SimProcess
 
 Actions = list[npt.NDArray[np.int64]]
 
 
 def overlap_on(setting: str, envs: int) -> bool:
-    """``actor.overlap``: "on", "off", or "auto" (on where there are two simulators or more
-    and this process may run on two cores or more)."""
+    """``actor.overlap``: "on", "off", or "auto" (on where this process may run on two cores
+    or more); never with one simulator."""
+    if envs < 2:
+        return False
     if setting != "auto":
         return setting == "on"
-    return envs >= 2 and len(os.sched_getaffinity(0)) >= 2
+    return len(os.sched_getaffinity(0)) >= 2
 
 
 class Rollouts:
-    """K rollouts stepped together by one policy; ``overlap`` as the module says (needs K >= 2;
-    with K = 1 it is ignored)."""
+    """K rollouts stepped together by one policy; with ``sims`` (the process whose simulators
+    the rollouts' envs are, in order), overlapped as the module says (needs K >= 2)."""
 
-    def __init__(self, rollouts: Sequence[Rollout], policy: Policy, overlap: bool) -> None:
+    def __init__(
+        self, rollouts: Sequence[Rollout], policy: Policy, sims: SimProcess | None = None
+    ) -> None:
         if not rollouts:
             raise ValueError("Rollouts needs at least one rollout")
         self.rollouts = list(rollouts)
         self.policy = policy
-        self.overlap = overlap and len(self.rollouts) >= 2
+        if sims is not None and [r.env for r in self.rollouts] != sims.envs:
+            raise ValueError("Rollouts: the rollouts' envs must be the process's, in order")
+        self.sims = sims if len(self.rollouts) >= 2 else None
+        self.overlap = self.sims is not None
         half = (len(self.rollouts) + 1) // 2
         self.groups = (self.rollouts[:half], self.rollouts[half:])
-        self._pool = ThreadPoolExecutor(1, "sim-step") if self.overlap else None
-        self._pending: Actions | None = None  # group 0's next actions (overlap)
+        self._ks = (list(range(half)), list(range(half, len(self.rollouts))))
+        self._asked: tuple[Actions, int] | None = None  # group 0's next step: actions, ticket
         self.policy_s = 0.0
 
     @property
@@ -72,30 +83,36 @@ class Rollouts:
         return total
 
     def begin(self) -> None:
+        if self._asked is not None and self.sims is not None:
+            self.sims.wait(self._asked[1])  # stepped, and abandoned with its episode
+        self._asked = None
         for r in self.rollouts:
             r.begin()
-        self._pending = None
 
     def step(self, eps: float) -> list[EpisodeEnd]:
         """One step of every simulator; the episodes that ended."""
-        if not self.overlap:
+        if self.sims is None:
             actions = self._act(self.rollouts, eps)
             return self._record(self.rollouts, actions, _advance(self.rollouts, actions))
-        assert self._pool is not None
-        g0, g1 = self.groups
-        a0 = self._pending if self._pending is not None else self._act(g0, eps)
-        stepping = self._pool.submit(_advance, g0, a0)
+        sims, (g0, g1), (k0, k1) = self.sims, self.groups, self._ks
+        if self._asked is None:
+            a0 = self._act(g0, eps)
+            asked0 = sims.send_step(k0, a0)
+        else:
+            a0, asked0 = self._asked
         a1 = self._act(g1, eps)  # while group 0's simulators step
-        out0 = stepping.result()
-        stepping = self._pool.submit(_advance, g1, a1)
-        ended = self._record(g0, a0, out0)
-        self._pending = self._act(g0, eps)  # while group 1's simulators step
-        ended += self._record(g1, a1, stepping.result())
+        asked1 = sims.send_step(k1, a1)
+        ended = self._record(g0, a0, sims.wait(asked0))
+        self._asked = None
+        a0 = self._act(g0, eps)  # while group 1's simulators step
+        self._asked = (a0, sims.send_step(k0, a0))
+        ended += self._record(g1, a1, sims.wait(asked1))
         return ended
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
+        """Close the simulators' process (with overlap; the envs are the caller's otherwise)."""
+        if self.sims is not None:
+            self.sims.close()
 
     def _act(self, group: Sequence[Rollout], eps: float) -> Actions:
         """One forward for every robot of ``group`` (each begins an episode if it must)."""
