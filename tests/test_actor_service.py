@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import signal
 import subprocess
 import sys
 import threading
@@ -485,6 +487,52 @@ def test_an_actor_with_two_simulators_streams_each_robot_of_each_and_the_replay_
         if service.proc is not None and service.proc.poll() is None:
             service.stop()
         print(service.log.read_text(errors="replace"))
+
+
+def test_an_overlapped_actor_stops_cleanly_on_sigterm_to_its_group_and_its_simulators_end(
+    tmp_path: Path,
+) -> None:
+    """supervisord stops an actor's whole process group (stopasgroup): the simulators' process
+    ignores the SIGTERM, the actor drains and closes it, exits 0, and every chunk it counted as
+    sent is in the store."""
+    port = free_port()
+    service = Service(tmp_path, port)
+    service.start("--set", "actor.envs=2")
+    log = tmp_path / "actor.log"
+    two = ("--set", "actor.envs=2", "--set", "actor.overlap=on")
+    with log.open("wb") as err:
+        actor = subprocess.Popen(
+            actor_args(port, tmp_path, 1_000_000, *two), stdout=subprocess.PIPE, stderr=err,
+            start_new_session=True,
+        )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while b"stepping" not in log.read_bytes() and time.monotonic() < deadline:
+            assert actor.poll() is None, log.read_text(errors="replace")
+            time.sleep(0.2)
+        found = re.search(rb"simulators in process (\d+)", log.read_bytes())
+        assert found is not None, log.read_text(errors="replace")
+        child = int(found.group(1))
+        time.sleep(3)  # some chunks sent
+        os.killpg(actor.pid, signal.SIGTERM)
+        out, _ = actor.communicate(timeout=120)
+        assert actor.returncode == 0, log.read_text(errors="replace")
+        counters = json.loads(out.decode().strip().splitlines()[-1])
+        assert counters["overlap"] is True and counters["env_steps"] > 0
+        assert (counters["dropped"], counters["duplicates"]) == (0, 0)
+        with pytest.raises(ProcessLookupError):
+            os.kill(child, 0)  # reaped by the actor, not left behind
+        with zenoh.open(
+            session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
+        ) as s:
+            wait_alive(s)
+            status = ReplayClient(s, Keys(RUN)).status()
+        assert status.inserted == counters["transitions_sent"] > 0
+    finally:
+        if actor.poll() is None:
+            os.killpg(actor.pid, signal.SIGKILL)
+        service.stop()
+        print(log.read_text(errors="replace"), service.log.read_text(errors="replace"))
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])

@@ -165,6 +165,7 @@ class SimProcess:
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "services.actor.simproc", str(theirs.fileno())],
             pass_fds=(theirs.fileno(),),
+            stdout=2,  # PyBullet prints to stdout: keep the actor's stdout its own (its counters)
             env={**os.environ, "PYTHONPATH": _here_on_path()},
         )
         theirs.close()
@@ -199,7 +200,11 @@ class SimProcess:
         return [self.envs[k]._take(r) for k, r in zip(ks, steps, strict=True)]
 
     def call(self, msg: dict[str, Any]) -> dict[str, Any]:
-        """Send ``msg`` and wait for its reply (after those of the requests before it)."""
+        """Send ``msg`` and wait for its reply. The replies of the requests before it are read
+        first (kept for their :meth:`wait`), so the time a caller measures around a call (a
+        rollout's reset) is that call's own, not that of the steps queued before it."""
+        if self._next > self._done:
+            self._reply(self._next - 1, keep=True)
         return self._reply(self._send(msg))
 
     def close(self) -> None:
@@ -222,18 +227,20 @@ class SimProcess:
         self._next += 1
         return self._next - 1
 
-    def _reply(self, ticket: int) -> dict[str, Any]:
+    def _reply(self, ticket: int, keep: bool = False) -> dict[str, Any]:
         while ticket not in self._replies:
             try:
                 msg = _receive(self._sock)
+            except ConnectionResetError:
+                msg = None
             except (OSError, ValueError, msgpack.UnpackException) as exc:
                 raise self._died(f"sent what could not be read ({exc})") from exc
             if msg is None:
                 raise self._died("closed its end")
             self._replies[self._done] = msg
             self._done += 1
-        reply = self._replies.pop(ticket)
-        if "error" in reply:
+        reply = self._replies[ticket] if keep else self._replies.pop(ticket)
+        if "error" in reply and not keep:
             raise SimProcessError(f"simulator process (pid {self.pid}): {reply['error']}")
         return reply
 
