@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from collections.abc import Iterator
 
@@ -14,7 +15,7 @@ import torch
 from common import config as cfgmod
 from common.model import QNetwork, build_network, weights_to_bytes
 from common.wire import Weights, decode, encode
-from services.actor.node import ActorNode
+from services.actor.node import ActorNode, Newest
 from services.learner.node import LOG_EVERY, first_version
 
 
@@ -85,3 +86,57 @@ def test_an_actor_takes_a_lower_version_only_from_a_new_learner(
     assert actor.counters.weights_version == 40 and holds(actor, a)  # 40 > 3: taken
     actor.on_weights(weights(7, incarnation=222, net=b))  # known, not above 40: ignored
     assert actor.counters.weights_version == 40 and actor.counters.learner_restarts == 1
+
+
+class _Payload:
+    def __init__(self, data: bytes) -> None:
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+class _Delivered:
+    """What the weights thread reads of a Zenoh sample: its key and its payload's bytes."""
+
+    def __init__(self, key: str, data: bytes) -> None:
+        self.key_expr = key
+        self.payload = _Payload(data)
+
+
+def test_the_step_loop_gives_way_to_a_publication_being_applied(
+    actor: ActorNode, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """While the weights thread applies a publication, the step loop's next simulator step
+    waits for it (PyBullet would keep the GIL from the load); once applied, the step runs."""
+    net = build_network("tfdueling")
+    data = encode(Weights(7, 0, "tfdueling", weights_to_bytes(net), 1))
+    inside, release = threading.Event(), threading.Event()
+    take = actor._take
+
+    def held_take(received_on: object, payload: bytes, key: str = "weights") -> bool:
+        inside.set()
+        release.wait(10)
+        return take(received_on, payload, key)
+
+    monkeypatch.setattr(actor, "_take", held_take)
+    actor.rollout.begin()
+    inbox = Newest()
+    stepped = threading.Event()
+    with actor._weights_thread(inbox):
+        inbox.put(_Delivered("tfd/test/weights", data))  # type: ignore[arg-type]
+        assert inside.wait(10), "the weights thread never took the publication"
+
+        def step() -> None:
+            actor.rollout.step(1.0)
+            stepped.set()
+
+        stepper = threading.Thread(target=step)
+        stepper.start()
+        assert not stepped.wait(0.3), "the step ran while a publication was being applied"
+        steps = actor.rollout.counters.env_steps
+        release.set()
+        assert stepped.wait(10), "the step loop never went on after the load"
+        stepper.join()
+    assert actor.counters.weights_version == 7 and holds(actor, net)
+    assert actor.rollout.counters.env_steps == steps + 1

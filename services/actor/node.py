@@ -30,6 +30,7 @@ import itertools
 import json
 import logging
 import math
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -82,6 +83,15 @@ ID_CHECK_S = 1.0  # how long a starting actor looks for its id's token once conn
 CLAIM_SETTLE_S = 0.5  # a claimer waits this long for rival claims of the same id
 WEIGHTS_REFRESH_S = 10.0  # with no publication for this long, an actor asks weights/latest
 LATEST_TIMEOUT_S = 2.0  # an ask of weights/latest waits this long for its reply
+# A publication's load waits at most this long for the step loop to give way (a load alone
+# is ~5 ms); past it the two share the GIL as before.
+GIVE_WAY_S = 0.5
+# The actor process's GIL switch interval (Python's default is 5 ms): a thread that wants the
+# GIL asks the holder to let go after this long, so Zenoh's callbacks and the weights thread
+# wait less behind the step loop. Against a thread stepping a simulator, decoding and loading
+# the bf16 payload took a median 31 / 30 ms at 0.5 ms against 65 / 79 ms at 5 ms (p90 42-51
+# against 146-166 ms; /tmp script, four alternating runs of 25 loads).
+SWITCH_INTERVAL_S = 0.0005
 # after a heal (or an outage), an ask that got no answer (the reply of megabytes goes with
 # DROP) is made again, this many times, at least this far apart, before the 10 s refresh
 LATEST_RETRIES, LATEST_RETRY_S = 5, 1.0
@@ -188,6 +198,8 @@ class ActorNode(ServiceNode):
         self._weights_at = self._weights_asked = -math.inf  # monotonic: applied, asked for
         self._was_outage = False
         self._learner_back = threading.Event()  # a learner's token appeared: ask its weights
+        # set while the weights thread applies a publication: the step loop gives way
+        self._loading, self._loaded = threading.Event(), threading.Event()
         self._latest_tries = 0  # asks of weights/latest still to make until one is answered
         self._latest: zenoh.handlers.Handler[zenoh.Reply] | None = None  # the ask in flight
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
@@ -204,7 +216,7 @@ class ActorNode(ServiceNode):
                 )
                 for k, env in enumerate(self.envs)
             ],
-            policy, self.sims,
+            policy, self.sims, pause=self._give_way,
         )  # fmt: skip
         if ac.envs > 1:
             where = f"on (simulators in process {self.sims.pid})" if self.sims else "off"
@@ -372,10 +384,26 @@ class ActorNode(ServiceNode):
             sample = inbox.take(POLL_S)
             if sample is None:
                 continue
+            self._loaded.clear()
+            self._loading.set()  # the step loop waits at its next simulator step
             try:
                 self._take(sample.key_expr, sample.payload.to_bytes())
             except Exception:  # a bug here must not end the thread: the loop asks as well
                 log.exception("applying a weights publication failed")
+            finally:
+                self._loading.clear()
+                self._loaded.set()
+
+    def _give_way(self) -> None:
+        """The step loop, before each simulator step in this process: while the weights thread
+        applies a publication, wait for it (at most :data:`GIVE_WAY_S`). PyBullet keeps the GIL
+        for the whole of each step and render, and every call into torch the load makes gives
+        the GIL up and must win it back; standing aside, the loop lets the load run alone.
+        Against a thread stepping a simulator, decoding and loading the bf16 payload took a
+        median 7 ms this way (p90 9-15 ms) against 34 ms sharing the GIL (p90 43-45 ms; /tmp
+        script, 25 loads per run)."""
+        if self._loading.is_set():
+            self._loaded.wait(GIVE_WAY_S)
 
     # ----------------------------------------------------------------- sending
     def _enqueue(self, chunk: Chunk) -> None:
@@ -733,6 +761,7 @@ def main_auto(config: Config, slot: int | None, max_env_steps: int | None = None
 
 def main(config: Config, actor_id: int, max_env_steps: int | None = None) -> int:
     """``tfd actor``: step until SIGTERM or Ctrl-C; prints its final counters as JSON."""
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     node = ActorNode(config, actor_id, ServiceNode.stop_on_signals())  # before its slow start
     node.handle_signals()
     try:

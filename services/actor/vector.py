@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -52,7 +52,11 @@ class Rollouts:
     the rollouts' envs are, in order), overlapped as the module says (needs K >= 2)."""
 
     def __init__(
-        self, rollouts: Sequence[Rollout], policy: Policy, sims: SimProcess | None = None
+        self,
+        rollouts: Sequence[Rollout],
+        policy: Policy,
+        sims: SimProcess | None = None,
+        pause: Callable[[], None] = lambda: None,
     ) -> None:
         if not rollouts:
             raise ValueError("Rollouts needs at least one rollout")
@@ -67,6 +71,7 @@ class Rollouts:
         self._ks = (list(range(half)), list(range(half, len(self.rollouts))))
         self._asked: tuple[Actions, int] | None = None  # group 0's next step: actions, ticket
         self.policy_s = 0.0
+        self.pause = pause  # called before each simulator step in this process
 
     @property
     def first(self) -> Rollout:
@@ -93,7 +98,7 @@ class Rollouts:
         """One step of every simulator; the episodes that ended."""
         if self.sims is None:
             actions = self._act(self.rollouts, eps)
-            return self._record(self.rollouts, actions, _advance(self.rollouts, actions))
+            return self._record(self.rollouts, actions, self._advance(self.rollouts, actions))
         sims, (g0, g1), (k0, k1) = self.sims, self.groups, self._ks
         if self._asked is None:
             a0 = self._act(g0, eps)
@@ -138,6 +143,9 @@ class Rollouts:
                 ended.append(episode)
         return ended
 
-
-def _advance(group: Sequence[Rollout], actions: Actions) -> list[Outcome]:
-    return [r.advance(a) for r, a in zip(group, actions, strict=True)]
+    def _advance(self, group: Sequence[Rollout], actions: Actions) -> list[Outcome]:
+        outs = []
+        for r, a in zip(group, actions, strict=True):
+            self.pause()
+            outs.append(r.advance(a))
+        return outs
