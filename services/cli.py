@@ -29,7 +29,7 @@ auth     services.auth_command     TLS, a password per role and access control, 
 status   services.status_command   who is alive in a run and each service's figures
 replay   services.replay.command   the replay service: stores experience, answers sample queries
                                    over Zenoh
-actor    services.actor.command    an actor service: one simulator sending experience to the replay
+actor    services.actor.command    an actor service: its simulators sending experience to the replay
 learner  services.learner.command  the learner service: trains on batches from the replay,
                                    publishes weights
 viewer   services.viewer.command   the live view: the run's telemetry drawn in Rerun's web viewer

@@ -1,7 +1,8 @@
-"""``tfd actor``: step one simulator with epsilon-greedy actions from a CPU copy of the network,
-send each robot's steps to the replay as acknowledged chunks (kept, spooled and resent until
-acknowledged; under back-pressure the actor waits), apply the learner's weights as they arrive,
-publish robot poses. Prints its counters as JSON at exit. ``--id auto`` claims a free id.
+"""``tfd actor``: step ``actor.envs`` simulators (with overlap, in a process of their own) with
+epsilon-greedy actions from a copy of the network, send each robot's steps to the replay as
+acknowledged chunks (kept, spooled and resent until acknowledged; under back-pressure the actor
+waits), apply the learner's weights as they arrive, publish robot poses. Prints its counters as
+JSON at exit. ``--id auto`` claims a free id.
 """
 
 from __future__ import annotations

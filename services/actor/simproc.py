@@ -47,6 +47,8 @@ from services.actor.env import Infos, MultiRobotEnv, Observations, Outcome, Step
 START_TIMEOUT_S = 120.0  # building K simulators (each ~0.3 s) on a busy host
 CLOSE_TIMEOUT_S = 5.0
 _LENGTH = struct.Struct("<I")
+# the poses a result carries (telemetry draws them), by their columns: x, y (and heading)
+POSES = {"robot_poses": 3, "moving_obstacle_poses": 3, "target_positions": 2}
 
 
 class SimProcessError(RuntimeError):
@@ -150,9 +152,6 @@ class SimEnv:
         self.agents = agents
         self._poses = poses
         return out
-
-
-POSES = {"robot_poses": 3, "moving_obstacle_poses": 3, "target_positions": 2}
 
 
 class SimProcess:
