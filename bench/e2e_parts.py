@@ -53,10 +53,6 @@ def learner_seconds(
 
 
 POLL_S = 0.02  # between rounds of status asks (each goes through the router and the actor)
-# env steps every actor has made before the timed publications: they measure actors stepping
-# steadily, past their start (the first forwards, the first inserts), which the first
-# publication meets and reports apart
-STEADY_STEPS = 50
 
 
 def weights_applied(
@@ -69,10 +65,7 @@ def weights_applied(
     clock, on one machine or in its network namespaces). The first, put as soon as every
     actor is alive, is returned apart: it meets actors still starting (their first steps and
     inserts, the other actors' start-up), as a learner's first publication of a run does, and
-    was the slowest in most runs (105-176 ms against 36-109 after). The timed ones begin once
-    every actor has made :data:`STEADY_STEPS` env steps: before that, the first two of them
-    also met actors starting (ten runs of ``--hosts 3``, both layouts: a median of 91 and 92
-    ms for trials 1 and 2, 57-68 ms for trials 3-5). Also the payload's bytes
+    was the slowest in most runs (105-176 ms against 36-109 after). Also the payload's bytes
     by the dtype the actors took. Statuses are polled only to read that time, every
     :data:`POLL_S`, so their round trips are not counted and the polling loads the host
     little. Returns (the first's ms, each later one's ms, the bytes)."""
@@ -102,23 +95,7 @@ def weights_applied(
             )
         ms.append(1000 * (max(applied.values()) - start))
         time.sleep(0.5)
-        if version == 1:
-            _wait_stepping(s, keys, actors, STEADY_STEPS)
     return ms[0], ms[1:], took
-
-
-def _wait_stepping(s: zenoh.Session, keys: Keys, actors: list[int], steps: int) -> None:
-    """Until every one of ``actors`` reports ``steps`` env steps (``RuntimeError`` after 60 s)."""
-    deadline = time.monotonic() + 60
-    left = set(actors)
-    while left:
-        for k in sorted(left):
-            st = harness.query_status(s, keys.status("actor", k), ActorStatus)
-            if st is not None and st.env_steps >= steps:
-                left.discard(k)
-        if left and time.monotonic() > deadline:
-            raise RuntimeError(f"actors {sorted(left)} made fewer than {steps} steps in 60 s")
-        time.sleep(0.2)
 
 
 def describe_sizes(sizes: dict[str, int]) -> str:
