@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import sys
@@ -185,17 +186,23 @@ def test_idle_streams_are_closed_and_their_frames_freed(tmp_path: Path) -> None:
             client.insert(chunk(1, 0, 0, 16, base=0))
             client.insert(chunk(2, 0, 0, 16, base=100))  # evicts every transition of actor 1
             held = client.status().frames_held  # actor 2's, and actor 1's last four frames
-            deadline = time.monotonic() + 20
-            while client.status().frames_held > held - 4 and time.monotonic() < deadline:
+            deadline = time.monotonic() + 20  # both streams closed, in one sweep or in two
+            while _streams_closed(svc) < 2 and time.monotonic() < deadline:
                 time.sleep(0.2)
-            assert client.status().frames_held == held - 4
+            assert _streams_closed(svc) == 2
+            assert client.status().frames_held == held - 4  # actor 2's are still sampled
             assert client.insert(chunk(1, 1, 16, 8, base=0)).stored == 8  # reopened from context
         assert svc.stop() == 0
     finally:
         if svc.proc is not None and svc.proc.poll() is None:
             svc.proc.kill()
         print(svc.log.read_text(errors="replace"))
-    assert "closed 2 streams idle for over 1 s" in svc.log.read_text()
+
+
+def _streams_closed(svc: Service) -> int:
+    """The streams the replay's log says it closed as idle, over all its sweeps."""
+    found = re.findall(r"closed (\d+) streams idle for over", svc.log.read_text(errors="replace"))
+    return sum(int(n) for n in found)
 
 
 def test_a_second_process_under_a_live_actor_id_is_refused_and_so_is_a_stale_chunk(
