@@ -393,12 +393,12 @@ class ActorConfig(Section):
     )  # fmt: skip
     envs: int = knob(
         8, "Simulators one actor steps, its policy acting for all their robots in one forward "
-        "(8: 0.74-0.86 of the bare simulator's robot steps/s, 4: 0.68-0.80, 1: 0.63-0.66 on a "
-        "2-core box, tfd bench e2e --envs; ~31 MB each).",
+        "(without overlap, 8: 0.74-0.86 of the bare simulator's robot steps/s, 4: 0.68-0.80, "
+        "1: 0.63-0.66 on a 2-core box, tfd bench e2e --envs; ~31 MB each).",
     )  # fmt: skip
     overlap: Literal["auto", "on", "off"] = knob(
         "auto", "Step the simulators in a process of their own, half of them while the policy "
-        "runs for the other half ('auto': where the actor may use 2+ cores; never with one "
+        "runs for the other half ('auto': where its CPU affinity has 2+ cores; never with one "
         "simulator). 8 simulators: 0.96-1.03 of the bare simulator on, 0.74-0.86 off, on a "
         "2-core box (tfd bench e2e --envs).",
     )  # fmt: skip
