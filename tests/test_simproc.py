@@ -159,3 +159,18 @@ def test_the_simulator_process_ends_with_its_parent_even_on_sigkill(tmp_path: Pa
         assert not _alive(child), f"simulator process {child} outlived its parent"
     finally:
         parent.kill()
+
+
+def test_one_simulator_in_the_process_steps_unoverlapped_and_close_ends_the_process() -> None:
+    process = SimProcess(WORLD, RewardConfig(), envs=1)
+    policy = Policy(None, np.random.default_rng(0))
+    record = Record()
+    rollouts = Rollouts([Rollout(process.envs[0], policy, [record])], policy, process)
+    assert not rollouts.overlap
+    rollouts.begin()
+    for _ in range(5):
+        rollouts.step(1.0)
+    assert rollouts.counters.env_steps == 5 and record.starts == 1
+    pid = process.pid
+    rollouts.close()
+    assert not _alive(pid)

@@ -49,7 +49,9 @@ def overlap_on(setting: str, envs: int) -> bool:
 
 class Rollouts:
     """K rollouts stepped together by one policy; with ``sims`` (the process whose simulators
-    the rollouts' envs are, in order), overlapped as the module says (needs K >= 2)."""
+    the rollouts' envs are, in order), overlapped as the module says (needs K >= 2). ``pause``
+    is called before each simulator step made in this process (the actor gives way there to a
+    weights load, :meth:`~services.actor.node.ActorNode._give_way`)."""
 
     def __init__(
         self,
@@ -64,6 +66,7 @@ class Rollouts:
         self.policy = policy
         if sims is not None and [r.env for r in self.rollouts] != sims.envs:
             raise ValueError("Rollouts: the rollouts' envs must be the process's, in order")
+        self._process = sims  # closed by close(), even where it cannot overlap (K = 1)
         self.sims = sims if len(self.rollouts) >= 2 else None
         self.overlap = self.sims is not None
         half = (len(self.rollouts) + 1) // 2
@@ -115,9 +118,9 @@ class Rollouts:
         return ended
 
     def close(self) -> None:
-        """Close the simulators' process (with overlap; the envs are the caller's otherwise)."""
-        if self.sims is not None:
-            self.sims.close()
+        """Close the simulators' process, if given one (the envs are the caller's otherwise)."""
+        if self._process is not None:
+            self._process.close()
 
     def _act(self, group: Sequence[Rollout], eps: float) -> Actions:
         """One forward for every robot of ``group`` (each begins an episode if it must)."""
