@@ -198,8 +198,9 @@ class ActorNode(ServiceNode):
         self._weights_at = self._weights_asked = -math.inf  # monotonic: applied, asked for
         self._was_outage = False
         self._learner_back = threading.Event()  # a learner's token appeared: ask its weights
-        # set while the weights thread applies a publication: the step loop gives way
-        self._loading, self._loaded = threading.Event(), threading.Event()
+        # cleared while the weights thread applies a publication: the step loop gives way
+        self._no_load = threading.Event()
+        self._no_load.set()
         self._latest_tries = 0  # asks of weights/latest still to make until one is answered
         self._latest: zenoh.handlers.Handler[zenoh.Reply] | None = None  # the ask in flight
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
@@ -384,15 +385,13 @@ class ActorNode(ServiceNode):
             sample = inbox.take(POLL_S)
             if sample is None:
                 continue
-            self._loaded.clear()
-            self._loading.set()  # the step loop waits at its next simulator step
+            self._no_load.clear()  # the step loop waits at its next simulator step
             try:
                 self._take(sample.key_expr, sample.payload.to_bytes())
             except Exception:  # a bug here must not end the thread: the loop asks as well
                 log.exception("applying a weights publication failed")
             finally:
-                self._loading.clear()
-                self._loaded.set()
+                self._no_load.set()
 
     def _give_way(self) -> None:
         """The step loop, before each simulator step in this process: while the weights thread
@@ -402,8 +401,8 @@ class ActorNode(ServiceNode):
         Against a thread stepping a simulator, decoding and loading the bf16 payload took a
         median 7 ms this way (p90 9-15 ms) against 34 ms sharing the GIL (p90 43-45 ms; /tmp
         script, 25 loads per run)."""
-        if self._loading.is_set():
-            self._loaded.wait(GIVE_WAY_S)
+        if not self._no_load.is_set():
+            self._no_load.wait(GIVE_WAY_S)
 
     # ----------------------------------------------------------------- sending
     def _enqueue(self, chunk: Chunk) -> None:

@@ -66,9 +66,8 @@ class Rollouts:
         self.policy = policy
         if sims is not None and [r.env for r in self.rollouts] != sims.envs:
             raise ValueError("Rollouts: the rollouts' envs must be the process's, in order")
-        self._process = sims  # closed by close(), even where it cannot overlap (K = 1)
-        self.sims = sims if len(self.rollouts) >= 2 else None
-        self.overlap = self.sims is not None
+        self.sims = sims  # closed by close(), even where it cannot overlap (K = 1)
+        self.overlap = sims is not None and len(self.rollouts) >= 2
         half = (len(self.rollouts) + 1) // 2
         self.groups = (self.rollouts[:half], self.rollouts[half:])
         self._ks = (list(range(half)), list(range(half, len(self.rollouts))))
@@ -99,7 +98,7 @@ class Rollouts:
 
     def step(self, eps: float) -> list[EpisodeEnd]:
         """One step of every simulator; the episodes that ended."""
-        if self.sims is None:
+        if self.sims is None or not self.overlap:
             actions = self._act(self.rollouts, eps)
             return self._record(self.rollouts, actions, self._advance(self.rollouts, actions))
         sims, (g0, g1), (k0, k1) = self.sims, self.groups, self._ks
@@ -119,8 +118,8 @@ class Rollouts:
 
     def close(self) -> None:
         """Close the simulators' process, if given one (the envs are the caller's otherwise)."""
-        if self._process is not None:
-            self._process.close()
+        if self.sims is not None:
+            self.sims.close()
 
     def _act(self, group: Sequence[Rollout], eps: float) -> Actions:
         """One forward for every robot of ``group`` (each begins an episode if it must)."""
