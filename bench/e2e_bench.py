@@ -5,6 +5,11 @@
   (``MultiRobotEnv.step`` with random actions, no policy, no network) measured in this process;
   and where one actor's step goes (simulator, policy forward, the rest), from its counters,
   with the forward alone timed by batch size and precision.
+- Simulators per actor (--envs): one actor with K simulators, overlap off and on. Off, where
+  this process may use two cores, the actor (with its threads) is held to one core and the
+  bare simulator steps on another at the same time, at the step loop's priority: both see the
+  same moment of a shared machine, so its drift does not land in the ratio. On (the actor needs
+  both cores) and on a one-core machine, the bare simulator is timed just before and after it.
 - Learner: updates/s on batches prefetched from the replay service against updates on resident
   tensors, alternating one update at a time.
 - Weights: a full-size network published as the learner publishes it (float32 on
@@ -21,9 +26,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -36,11 +43,16 @@ from bench.e2e_parts import describe_sizes, learner_seconds, weights_applied
 from common.bus import ReplayClient
 from common.cliargs import add_config_args, config_flags, resolve
 from common.config import Config
+from common.cpu import lower_priority, nice_now
 from common.model import build_network
 from common.wire import Keys
 from services.actor.env import MultiRobotEnv
 
 RUN = "bench-e2e"
+BASELINES = {  # how envs_figures timed a baseline, for the report
+    "beside": "stepping on another core meanwhile (the actor held to one)",
+    "around": "measured just before and after it",
+}
 
 
 @dataclass
@@ -65,6 +77,9 @@ class E2EBench:
     envs_ratio: dict[str, float] = field(default_factory=dict)
     envs_robot_steps_per_s: dict[str, float] = field(default_factory=dict)
     envs_bare_steps_per_s: dict[str, float] = field(default_factory=dict)  # each one's baseline
+    # how each baseline was timed: "beside" (at the same time, on another core; the actor held
+    # to one) or "around" (just before and just after the actor)
+    envs_baseline: dict[str, str] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -92,19 +107,79 @@ def bare_rate(config: Config, steps: int) -> float:
         env.close()
 
 
+class BareBeside:
+    """The bare simulator loop on a thread of its own, held to ``cpu`` and at ``nice`` above
+    this process's priority (an actor's step loop runs there, ``actor.step_nice``), stepping
+    from :meth:`start` until :meth:`stop`, which returns its steps/s."""
+
+    def __init__(self, config: Config, cpu: int, nice: int) -> None:
+        self._config, self._cpu, self._nice = config, cpu, nice
+        self._halt = threading.Event()
+        self._rate = 0.0
+        self._failed: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="bare-simulator", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> float:
+        self._halt.set()
+        self._thread.join()
+        if self._failed is not None:
+            raise RuntimeError("the bare simulator loop failed") from self._failed
+        return self._rate
+
+    def _run(self) -> None:
+        try:
+            os.sched_setaffinity(0, {self._cpu})  # this thread only
+            lower_priority(nice_now(), self._nice, "the bare simulator loop")
+            env = MultiRobotEnv(self._config.world, self._config.reward)
+            rng = np.random.default_rng(0)
+            try:
+                env.reset(seed=0)
+                steps, start = 0, time.perf_counter()
+                while not self._halt.is_set():
+                    if not env.agents:
+                        env.reset()
+                    env.step({a: int(rng.integers(3)) for a in env.agents})
+                    steps += 1
+                self._rate = steps / (time.perf_counter() - start)
+            finally:
+                env.close()
+        except BaseException as exc:  # stop() raises it in the measuring thread
+            self._failed = exc
+
+
+def pinned(argv: list[str], cpu: int) -> list[str]:
+    """``argv`` (a Python command line) run held to ``cpu``: its threads and processes inherit
+    the affinity, set before the interpreter starts any of them."""
+    assert argv[0] == sys.executable
+    hold = (
+        f"import os, sys; os.sched_setaffinity(0, {{{cpu}}}); "
+        "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])"
+    )
+    return [sys.executable, "-c", hold, *argv[1:]]
+
+
 def actors_rates(
-    config_args: list[str], root: str, port: int, actors: int, steps: int
-) -> list[dict[str, float]]:
-    """Each actor's final counters (``tfd actor`` prints them as JSON at exit)."""
+    config_args: list[str], root: str, port: int, actors: int, steps: int,
+    cpu: int | None = None,
+) -> list[dict[str, float]]:  # fmt: skip
+    """Each actor's final counters (``tfd actor`` prints them as JSON at exit); held to ``cpu``
+    if given."""
+    argvs = [
+        harness.tfd_argv(
+            "actor", "--id", str(k), "--steps", str(steps), *config_args, *_common(root, port)
+        )
+        for k in range(actors)
+    ]
     procs = [
         subprocess.Popen(
-            harness.tfd_argv(
-                "actor", "--id", str(k), "--steps", str(steps), *config_args, *_common(root, port)
-            ),
+            argv if cpu is None else pinned(argv, cpu),
             stdout=subprocess.PIPE,
             stderr=subprocess.DEVNULL,
         )
-        for k in range(actors)
+        for argv in argvs
     ]
     every = []
     for p in procs:
@@ -151,20 +226,34 @@ def say(msg: str) -> None:
 def envs_figures(
     config: Config, config_args: list[str], root: str, port: int, steps: int,
     envs: tuple[int, ...],
-) -> dict[str, tuple[float, float]]:  # fmt: skip
+) -> dict[str, tuple[float, float, str]]:  # fmt: skip
     """One actor's env steps/s with K simulators, overlap off and on (``"K/off"``, ``"K/on"``;
     K = 1 only off), ``steps`` env steps per simulator, through the replay; each with its own
-    baseline, the bare simulator's steps/s measured just before and just after it (their
-    mean), so that a shared machine's drift over the phase does not land in the ratio."""
-    out: dict[str, tuple[float, float]] = {}
+    baseline, so that a shared machine's drift over the phase does not land in the ratio:
+    overlap off where this process may use two cores, the bare simulator's steps/s on another
+    core while the actor, held to one, steps ("beside"); else the mean of those measured just
+    before and just after it ("around"). Returns (the actor's, the bare's, which baseline)."""
+    cores = sorted(os.sched_getaffinity(0))
+    out: dict[str, tuple[float, float, str]] = {}
     for k in envs:
         for overlap in ("off", "on") if k > 1 else ("off",):
-            say(f"1 actor, {k} simulator(s), overlap {overlap}: {steps} steps each")
-            extra = ["--set", f"actor.envs={k}", "--set", f"actor.overlap={overlap}"]
-            before = bare_rate(config, steps)
-            counters = actors_rates([*config_args, *extra], root, port, 1, steps * k)[0]
-            bare = (before + bare_rate(config, steps)) / 2
-            out[f"{k}/{overlap}"] = (counters["env_steps"] / counters["stepping_s"], bare)
+            args = [*config_args, "--set", f"actor.envs={k}", "--set", f"actor.overlap={overlap}"]
+            if overlap == "off" and len(cores) >= 2:
+                say(f"1 actor, {k} simulator(s), overlap off, on core {cores[0]}: {steps} steps "
+                    f"each; the bare simulator meanwhile on core {cores[1]}")  # fmt: skip
+                beside = BareBeside(config, cores[1], config.actor.step_nice)
+                beside.start()
+                try:
+                    counters = actors_rates(args, root, port, 1, steps * k, cores[0])[0]
+                finally:
+                    bare = beside.stop()
+                how = "beside"
+            else:
+                say(f"1 actor, {k} simulator(s), overlap {overlap}: {steps} steps each")
+                before = bare_rate(config, steps)
+                counters = actors_rates(args, root, port, 1, steps * k)[0]
+                bare, how = (before + bare_rate(config, steps)) / 2, "around"
+            out[f"{k}/{overlap}"] = (counters["env_steps"] / counters["stepping_s"], bare, how)
     return out
 
 
@@ -207,9 +296,10 @@ def measure(
         1.0 if step_ms["overlap"] else step_ms["env"] / (step_ms["env"] + step_ms["policy"]),
         updates / fed_s, updates / bare_s, bare_s / fed_s, weights_ms, first_ms, size, forward,
         lag,
-        {k: rate / base for k, (rate, base) in by_envs.items()},
-        {k: rate * config.world.num_robots for k, (rate, _) in by_envs.items()},
-        {k: base for k, (_, base) in by_envs.items()},
+        {k: rate / base for k, (rate, base, _) in by_envs.items()},
+        {k: rate * config.world.num_robots for k, (rate, _, _) in by_envs.items()},
+        {k: base for k, (_, base, _) in by_envs.items()},
+        {k: how for k, (_, _, how) in by_envs.items()},
     )  # fmt: skip
 
 
@@ -295,9 +385,9 @@ def format_report(r: E2EBench) -> str:
         k, overlap = key.split("/")
         lines.append(
             f"1 actor, {k} simulator(s), overlap {overlap}: {r.envs_robot_steps_per_s[key]:.1f} "
-            f"robot steps/s, {ratio:.3f} of the bare simulator measured around it "
-            f"({r.envs_bare_steps_per_s[key]:.1f} steps/s; targets >= 0.80 batched, >= 0.95 "
-            "with overlap on a second core)"
+            f"robot steps/s, {ratio:.3f} of the bare simulator {BASELINES[r.envs_baseline[key]]} "
+            f"({r.envs_bare_steps_per_s[key]:.1f} steps/s; targets >= 0.80 on one core, batched, "
+            ">= 0.95 with overlap on a second core)"
         )
     lines += e2e_lag.format_lines(r.lag)
     return "\n".join(lines)

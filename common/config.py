@@ -407,6 +407,12 @@ class ActorConfig(Section):
         "auto", "The policy forward's precision; 'auto': time each at start, keep the faster "
         "(bf16 while within 1.25x of fp32: a bf16 actor takes weights of half the bytes).",
     )  # fmt: skip
+    compile: Literal["auto", "on", "off"] = knob(
+        "auto", "Compile the policy forward with torch.compile (inductor) at start, seconds "
+        "per batch size ('auto': then time it against the eager forward and keep the faster; "
+        "eager, with a warning, where it cannot compile). Batch 16 in bf16: 3.5 ms against "
+        "6.4 eager on a 2-core AMX box (tfd bench e2e).",
+    )  # fmt: skip
     drain_s: float = knob(
         5.0, "On stop, how long the actor still tries to deliver its buffered chunks."
     )

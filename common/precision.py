@@ -38,13 +38,16 @@ ACTOR_BF16_ALLOWANCE = 1.25
 
 @dataclass(frozen=True)
 class Choice:
-    """The precision kept and what each candidate measured (ms per call: the better round's,
-    :func:`time_calls`)."""
+    """The precision (or other setting) kept and what each candidate measured (ms per call:
+    the better round's, :func:`time_calls`)."""
 
     precision: str
     ms: dict[str, float] = field(default_factory=dict)  # empty: not timed (a fixed setting)
+    why: str = ""  # where it was not timed and not configured either: why it is this one
 
     def describe(self) -> str:
+        if self.why:
+            return f"{self.precision} ({self.why})"
         if not self.ms:
             return f"{self.precision} (as configured)"
         each = ", ".join(f"{p} {ms:.2f} ms" for p, ms in self.ms.items())

@@ -452,20 +452,23 @@ def test_a_second_actor_under_a_live_id_exits_2_at_start_or_once_the_replay_refu
 def test_an_actor_with_two_simulators_streams_each_robot_of_each_and_the_replay_checks_the_range(
     tmp_path: Path,
 ) -> None:
-    """actor.envs = 2 (smoke: 1 robot each), overlap on: robots 0 and 1 are two streams, every
-    chunk is stored once; a replay whose run has one simulator per actor refuses robot 1."""
+    """actor.envs = 2 (smoke: 1 robot each), overlap on, the forward compiled: robots 0 and 1
+    are two streams, every chunk is stored once; a replay whose run has one simulator per
+    actor refuses robot 1."""
     port = free_port()
     service = Service(tmp_path, port)
     service.start("--set", "actor.envs=2")
     two = ("--set", "actor.envs=2", "--set", "actor.overlap=on")
     try:
         done = subprocess.run(
-            actor_args(port, tmp_path, 80, *two), capture_output=True, timeout=180, check=False
-        )
+            actor_args(port, tmp_path, 80, *two, "--set", "actor.compile=on"),
+            capture_output=True, timeout=300, check=False,
+        )  # fmt: skip
         assert done.returncode == 0, done.stderr.decode()
         assert b"steps 2 simulators (2 robots), overlap on" in done.stderr
+        assert b"policy forward compiled (as configured)" in done.stderr
         counters = json.loads(done.stdout.decode().strip().splitlines()[-1])
-        assert counters["env_steps"] >= 80 and counters["policy_s"] > 0
+        assert counters["env_steps"] >= 80 and counters["policy_s"] > 0 and counters["compiled"]
         assert (counters["duplicates"], counters["refused"], counters["dropped"]) == (0, 0, 0)
         with zenoh.open(
             session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))

@@ -3,8 +3,12 @@ and reproducible episodes from their seeds."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import threading
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,11 +16,20 @@ import torch
 
 from common.codec import decompress
 from common.config import WorldConfig
-from common.model import build_network
+from common.model import build_network, load_weights, weights_to_bytes
 from common.transition import RobotStep
 from common.wire import EpisodeEnd
 from services.actor.env import MultiRobotEnv
-from services.actor.rollout import Policy, Rollout, Start, Step, SwappedNetwork
+from services.actor.rollout import (
+    Policy,
+    Rollout,
+    Start,
+    Step,
+    SwappedNetwork,
+    choose_policy_compile,
+    compiled_forward,
+    eager_forward,
+)
 
 WORLD = WorldConfig(num_robots=2, max_steps=12)
 
@@ -163,3 +176,64 @@ def test_a_swapped_network_loads_without_waiting_for_a_forward_and_acts_on_whole
     with pytest.raises(ValueError, match="bad weights"):
         nets.load(refused)
     assert np.array_equal(policy.q_values(stacks, stacks), after)
+
+
+def test_a_compiled_policy_acts_as_the_eager_one_and_on_weights_loaded_after_it_compiled() -> None:
+    """``actor.compile``: the compiled forward gives the eager forward's Q values (to float
+    rounding) and actions; both copies of a swapped network run it, and weights loaded into
+    them after it compiled are the ones it computes with."""
+    nets = SwappedNetwork(build_network("tdueling").eval())
+    forward, choice = choose_policy_compile(nets.current, {3}, "fp32", "on")
+    assert forward is compiled_forward() and choice.describe() == "compiled (as configured)"
+    compiled = Policy(nets, np.random.default_rng(0), forward=forward)
+    eager = Policy(nets, np.random.default_rng(0))
+    stacks = np.random.default_rng(1).integers(0, 255, (3, 4, 64, 64), dtype=np.uint8)
+    before = compiled.q_values(stacks, stacks)
+    assert np.allclose(before, eager.q_values(stacks, stacks), atol=1e-5)
+    for _ in range(2):  # into the spare copy, then into the first one again
+        data = weights_to_bytes(build_network("tdueling"))
+        nets.load(lambda net, data=data: load_weights(net, data))  # type: ignore[misc]
+        after = compiled.q_values(stacks, stacks)
+        assert np.allclose(after, eager.q_values(stacks, stacks), atol=1e-5)
+        assert not np.allclose(after, before, atol=1e-3)
+        assert compiled.act_on(stacks, stacks, 0.0).tolist() == np.argmax(after, 1).tolist()
+        before = after
+    auto_forward, auto = choose_policy_compile(nets.current, {3}, "fp32", "auto")
+    assert set(auto.ms) == {"eager", "compiled"} and min(auto.ms.values()) > 0
+    assert auto_forward is {"eager": eager_forward, "compiled": forward}[auto.precision]
+    assert choose_policy_compile(nets.current, {3}, "fp32", "off")[0] is eager_forward
+
+
+COMPILE_WITHOUT_A_COMPILER = """
+from common.config import ConfigError
+from common.model import build_network
+from services.actor.rollout import choose_policy_compile, eager_forward
+net = build_network("tdueling").eval()
+forward, choice = choose_policy_compile(net, {2}, "fp32", "auto")
+assert forward is eager_forward, choice
+print(choice.describe())
+try:
+    choose_policy_compile(net, {2}, "fp32", "on")
+except ConfigError as exc:
+    print(exc.key, exc)
+"""
+
+
+def test_where_torch_compile_cannot_compile_auto_acts_eagerly_and_on_says_why(
+    tmp_path: Path,
+) -> None:
+    """No C++ compiler (``CXX`` names none, and inductor's cache is empty, so it must build):
+    "auto" keeps the eager forward and says so; "on" is a configuration error naming the key
+    and the compiler."""
+    env = {**os.environ, "CXX": str(tmp_path / "no-such-g++"),
+           "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "inductor")}  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", COMPILE_WITHOUT_A_COMPILER],
+        capture_output=True, text=True, env=env, timeout=300, check=False,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    auto, on = out.stdout.strip().splitlines()
+    assert auto == "eager (auto: torch.compile failed)"
+    assert on.startswith("actor.compile actor.compile = 'on', but torch.compile failed")
+    assert "no-such-g++" in on and "set actor.compile = 'auto' or 'off'" in on
+    assert "the policy runs eagerly" in out.stderr  # auto's warning

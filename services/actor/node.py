@@ -70,7 +70,13 @@ from common.wire import (
 from services.actor.chunker import ChunkBuilder, ChunkSink
 from services.actor.env import MultiRobotEnv, Simulator
 from services.actor.outbox import Outbox, OutboxCounters
-from services.actor.rollout import Policy, Rollout, SwappedNetwork, choose_policy_precision
+from services.actor.rollout import (
+    Policy,
+    Rollout,
+    SwappedNetwork,
+    choose_policy_compile,
+    choose_policy_precision,
+)
 from services.actor.simproc import SimProcess
 from services.actor.spool import Spool, recover
 from services.actor.telemetry import TelemetrySink
@@ -219,6 +225,10 @@ class ActorNode(ServiceNode):
             ],
             policy, self.sims, pause=self._give_way,
         )  # fmt: skip
+        policy.forward, self.compiled = choose_policy_compile(
+            self.nets.current, self.rollout.batches, self.precision.precision, ac.compile
+        )
+        log.info("actor %d policy forward %s", actor_id, self.compiled.describe())
         if ac.envs > 1:
             where = f"on (simulators in process {self.sims.pid})" if self.sims else "off"
             log.info("actor %d steps %d simulators (%d robots), overlap %s", actor_id, ac.envs,
@@ -449,7 +459,8 @@ class ActorNode(ServiceNode):
             dropped=o.dropped, duplicates=o.duplicates, refused=o.refused, stale=o.stale,
             policy_ms_per_step=1e3 * r.policy_s / max(r.env_steps, 1),
             env_ms_per_step=1e3 * r.env_s / max(r.env_steps, 1), rejected=self.rejected.counts(),
-            precision=self.precision.describe(), weights_applied_at=c.weights_applied_at,
+            precision=f"{self.precision.describe()}; forward {self.compiled.describe()}",
+            weights_applied_at=c.weights_applied_at,
             sessions_reopened=c.sessions_reopened,
             last_delivered_s=(self.outbox.clock() if self.outbox is not None else math.nan)
             - o.last_ack_at,
@@ -512,6 +523,7 @@ class ActorNode(ServiceNode):
             **asdict(self.outbox.counters),
             **asdict(self.counters),
             "overlap": self.rollout.overlap,  # the simulators stepped while the policy ran
+            "compiled": self.compiled.precision == "compiled",  # the policy's forward
         }
 
     def _begin(self, publishers: _Publishers) -> None:

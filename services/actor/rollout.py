@@ -22,18 +22,21 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
+import logging
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterator, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, cast
 
 import numpy as np
 import numpy.typing as npt
 import torch
 
 from common.codec import Codec, compress
+from common.config import ConfigError
 from common.exploration import epsilon_greedy
 from common.framestack import FRAME_STACK, RobotStacks
 from common.model import NUM_ACTIONS, QNetwork, to_bf16
@@ -41,6 +44,8 @@ from common.precision import ACTOR_BF16_ALLOWANCE, Choice, candidates_on, choose
 from common.transition import RobotStep
 from common.wire import EpisodeEnd
 from services.actor.env import Infos, Obs, Observations, Outcome, Simulator
+
+log = logging.getLogger("tfd.actor")
 
 
 class SwappedNetwork:
@@ -80,16 +85,40 @@ class SwappedNetwork:
             self._current = spare
 
 
+Forward = Callable[[QNetwork, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def eager_forward(net: QNetwork, top: torch.Tensor, fpv: torch.Tensor) -> torch.Tensor:
+    """``net(top, fpv)``: a policy's forward, as PyTorch runs it op by op."""
+    q: torch.Tensor = net(top, fpv)
+    return q
+
+
+@functools.cache
+def compiled_forward() -> Forward:
+    """:func:`eager_forward` through ``torch.compile`` (inductor), one per process: it takes
+    the network as an argument, so both copies of a :class:`SwappedNetwork` run the one
+    compiled graph, and weights loaded in place are the ones it computes with (no recompile).
+    Each batch size gets a graph of its own (``dynamic=False``), compiled at its first call;
+    inductor compiles in this process (no pool of compile workers left behind)."""
+    import torch._inductor.config as inductor
+
+    inductor.compile_threads = 1
+    return cast(Forward, torch.compile(eager_forward, dynamic=False))
+
+
 class Policy:
     """Epsilon-greedy on a network's Q values; ``net=None`` is the uniform-random policy.
     ``precision="bf16"`` runs the forward under bf16 autocast (as the learner trains). ``net``
-    may be a :class:`SwappedNetwork` (an actor's, which loads new weights while it acts)."""
+    may be a :class:`SwappedNetwork` (an actor's, which loads new weights while it acts).
+    ``forward`` runs the network (:func:`eager_forward`, or :func:`compiled_forward`'s)."""
 
     def __init__(
         self,
         net: QNetwork | SwappedNetwork | None,
         rng: np.random.Generator,
         precision: str = "fp32",
+        forward: Forward = eager_forward,
     ) -> None:
         # whether there is a network (a SwappedNetwork's first copy: which one acts is _use's)
         self.net = net.current if isinstance(net, SwappedNetwork) else net
@@ -98,6 +127,7 @@ class Policy:
         )
         self.rng = rng
         self.precision = precision
+        self.forward = forward
 
     @contextlib.contextmanager
     def _the_one(self) -> Iterator[QNetwork]:
@@ -117,7 +147,7 @@ class Policy:
             f = net.prepare(torch.from_numpy(np.ascontiguousarray(fpv)))
             bf16 = self.precision == "bf16"
             with torch.autocast(t.device.type, dtype=torch.bfloat16, enabled=bf16):
-                q: npt.NDArray[np.float32] = net(t, f).float().cpu().numpy()
+                q: npt.NDArray[np.float32] = self.forward(net, t, f).float().cpu().numpy()
         return q
 
     def act(self, stacks: RobotStacks, eps: float) -> npt.NDArray[np.int64]:
@@ -161,6 +191,54 @@ def choose_policy_precision(net: QNetwork, batch: int) -> Choice:
     layout = str(net.input_format)
     key = ("policy", net.variant, layout, batch, str(device), torch.get_num_threads())
     return choose(key, timer, candidates_on(device), {"bf16": ACTOR_BF16_ALLOWANCE})
+
+
+def choose_policy_compile(
+    net: QNetwork, batches: Collection[int], precision: str, setting: str
+) -> tuple[Forward, Choice]:
+    """``actor.compile``: the forward a policy of ``net`` (as it will act: in bf16 where
+    ``precision`` is) runs at each of ``batches``, and how it was chosen. "off": the eager
+    one. "on" and "auto" compile it for each batch first (seconds each; inductor's cache
+    makes later starts faster); "auto" then times both at the largest batch, in
+    alternation, and keeps the faster (:func:`~common.precision.choose`). Where compiling
+    fails (no C++ compiler, say), "auto" warns and keeps the eager forward, and "on" raises
+    :class:`~common.config.ConfigError` saying why."""
+    if setting == "off":
+        return eager_forward, Choice("eager")
+    device = next(net.parameters()).device
+    rng = np.random.default_rng(0)
+    compiled = compiled_forward()
+    stacks = {b: np.zeros((b, FRAME_STACK, 64, 64), dtype=np.uint8) for b in sorted(batches)}
+    start = time.perf_counter()
+    try:
+        for frames in stacks.values():
+            Policy(net, rng, precision, compiled).q_values(frames, frames)
+    except Exception as exc:  # dynamo and inductor raise errors of many types
+        first = (str(exc).strip().splitlines() or [""])[0][:300]  # the rest: dynamo's advice
+        why = f"torch.compile failed: {exc.__class__.__name__}: {first}"
+        if setting == "on":
+            raise ConfigError(
+                f"actor.compile = 'on', but {why}; set actor.compile = 'auto' or 'off'",
+                "actor.compile",
+            ) from exc
+        log.warning("actor.compile = 'auto': %s; the policy runs eagerly", why)
+        return eager_forward, Choice("eager", why="auto: torch.compile failed")
+    log.info("policy forward compiled for batch %s in %.1f s",
+             ", ".join(map(str, stacks)), time.perf_counter() - start)  # fmt: skip
+    if setting == "on":
+        return compiled, Choice("compiled")
+    frames = stacks[max(stacks)]
+    forwards = {"eager": eager_forward, "compiled": compiled}
+
+    def timer(kind: str) -> float:
+        policy = Policy(net, rng, precision, forwards[kind])
+        return time_calls(
+            lambda: policy.q_values(frames, frames), 3, TIMING_S, device.type == "cuda"
+        )
+
+    key = ("compile", net.variant, precision, max(stacks), str(device), torch.get_num_threads())
+    choice = choose(key, timer, tuple(forwards))
+    return forwards[choice.precision], choice
 
 
 @dataclass(frozen=True)

@@ -80,6 +80,12 @@ class Rollouts:
         return self.rollouts[0]
 
     @property
+    def batches(self) -> set[int]:
+        """The batch sizes of the policy's forwards: one per group with overlap, else one."""
+        groups = [g for g in self.groups if g] if self.overlap else [self.rollouts]
+        return {sum(len(r.agents) for r in g) for g in groups}
+
+    @property
     def counters(self) -> RolloutCounters:
         """The K rollouts' counters summed; ``policy_s`` is that of the shared forward."""
         total = RolloutCounters(policy_s=self.policy_s)
