@@ -49,6 +49,7 @@ from common.wire import Keys
 from services.actor.env import MultiRobotEnv
 
 RUN = "bench-e2e"
+COMPILED = {0.0: "", 1.0: " (compiled)"}
 BASELINES = {  # how envs_figures timed a baseline, for the report
     "beside": "stepping on another core meanwhile (the actor held to one)",
     "around": "measured just before and after it",
@@ -61,7 +62,8 @@ class E2EBench:
     actor_steps_per_s: dict[str, list[float]]  # "1" / "2" actors -> each actor's rate
     actor_ratio: dict[str, float]  # the slowest actor / bare
     # one actor alone: env / policy / other ms per step; "overlap" 1.0 where they ran at once
-    # (then "other" is the time the simulators waited, beyond their own)
+    # (then "other" is the time the simulators waited, beyond their own); "compiled" 1.0 where
+    # its forward was (actor.compile)
     actor_step_ms: dict[str, float]
     actor_ratio_bound: float  # env / (env + policy): the best a CPU forward allows (1: overlap)
     learner_fed_updates_per_s: float
@@ -189,30 +191,42 @@ def actors_rates(
 
 
 def policy_ms_per_sample(
-    variant: str, batches: tuple[int, ...] = (1, 2, 4, 8), reps: int = 30
-) -> dict[str, dict[str, float]]:
+    variant: str, compiled: bool = False, batches: tuple[int, ...] = (1, 2, 4, 8, 16),
+    reps: int = 30,
+) -> dict[str, dict[str, float]]:  # fmt: skip
     """What a forward pass costs an actor (one torch thread), per robot, in three settings:
-    whether batching more robots, channels_last or bf16 could close the gap to the simulator."""
+    whether batching more robots, channels_last or bf16 could close the gap to the simulator;
+    with ``compiled`` (``actor.compile`` not "off"), also both channels_last precisions through
+    ``torch.compile`` (a graph per batch size, compiled before it is timed). bf16 runs as an
+    actor runs it: under autocast, on a network kept in bf16 (16: the default actor's batch,
+    8 simulators of 2 robots)."""
     import torch
 
+    from common.model import to_bf16
+    from services.actor.rollout import Forward, compiled_forward, eager_forward
+
+    settings: list[tuple[str, bool, bool, Forward]] = [("contiguous_fp32", False, False, eager_forward),
+                ("channels_last_fp32", True, False, eager_forward),
+                ("channels_last_bf16", True, True, eager_forward)]  # fmt: skip
+    if compiled:
+        settings += [("channels_last_fp32_compiled", True, False, compiled_forward()),
+                     ("channels_last_bf16_compiled", True, True, compiled_forward())]  # fmt: skip
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     out: dict[str, dict[str, float]] = {}
     try:
-        for name, channels_last, bf16 in (
-            ("contiguous_fp32", False, False),
-            ("channels_last_fp32", True, False),
-            ("channels_last_bf16", True, True),
-        ):
+        for name, channels_last, bf16, forward in settings:
             net = build_network(variant, "cpu", channels_last=channels_last).eval()
+            net = to_bf16(net) if bf16 else net
             out[name] = {}
             for b in batches:
                 frames = torch.randint(0, 256, (b, 4, 64, 64), dtype=torch.uint8)
                 with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=bf16):
-                    net(net.prepare(frames), net.prepare(frames))  # warm-up
+                    for _ in range(2):  # warm-up (and the compile, where compiled)
+                        forward(net, net.prepare(frames), net.prepare(frames))
                     start = time.perf_counter()
                     for _ in range(reps):
-                        net(net.prepare(frames), net.prepare(frames))
+                        forward(net, net.prepare(frames), net.prepare(frames))
                     out[name][str(b)] = (time.perf_counter() - start) / reps / b * 1e3
     finally:
         torch.set_num_threads(threads)
@@ -283,7 +297,7 @@ def measure(
             rates, step_ms = _actor_figures(config_args, root, port, steps)
             by_envs = envs_figures(config, config_args, root, port, steps, envs) if envs else {}
             say("the policy forward alone, per robot, by batch size and precision")
-            forward = policy_ms_per_sample(config.learner.variant)
+            forward = policy_ms_per_sample(config.learner.variant, config.actor.compile != "off")
             say("learner: batches from the replay vs resident tensors")
             fed_s, bare_s = learner_seconds(ReplayClient(s, keys, timeout_s=30), config, updates)
             say("weights: publish -> applied by every actor")
@@ -320,6 +334,7 @@ def _actor_figures(
         "env": env_ms, "policy": policy_ms,
         "other": alone["stepping_s"] * per - env_ms - (0.0 if overlapped else policy_ms),
         "overlap": float(overlapped),
+        "compiled": float(bool(alone.get("compiled", False))),  # its forward (actor.compile)
     }  # fmt: skip
     return rates, step_ms
 
@@ -359,14 +374,14 @@ def format_report(r: E2EBench) -> str:
     if step.get("overlap"):
         lines.append(
             f"one actor, per env step: {step['env']:.2f} ms simulator and, meanwhile, "
-            f"{step['policy']:.2f} ms policy forward (overlap on); {step['other']:.2f} ms "
-            "the simulators waited"
+            f"{step['policy']:.2f} ms policy forward{COMPILED[step['compiled']]} (overlap on); "
+            f"{step['other']:.2f} ms the simulators waited"
         )
     else:
         lines.append(
             f"one actor, per env step: {step['env']:.2f} ms simulator, {step['policy']:.2f} ms "
-            f"policy forward, {step['other']:.2f} ms the rest; best ratio a CPU forward allows "
-            f"{r.actor_ratio_bound:.3f}"
+            f"policy forward{COMPILED[step['compiled']]}, {step['other']:.2f} ms the rest; best "
+            f"ratio a CPU forward allows {r.actor_ratio_bound:.3f}"
         )
     for name, by_batch in r.policy_ms_per_sample.items():
         each = ", ".join(f"batch {b}: {ms:.2f}" for b, ms in by_batch.items())

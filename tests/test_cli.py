@@ -164,7 +164,8 @@ def test_bench_e2e_json_shape() -> None:
     assert 0 < data["weights_first_ms"] < 30_000  # reported apart, not dropped
     forward = data["policy_ms_per_sample"]
     assert set(forward) == {"contiguous_fp32", "channels_last_fp32", "channels_last_bf16"}
-    assert all(set(v) == {"1", "2", "4", "8"} and min(v.values()) > 0 for v in forward.values())
+    batches = {"1", "2", "4", "8", "16"}  # smoke: actor.compile off, no compiled settings
+    assert all(set(v) == batches and min(v.values()) > 0 for v in forward.values())
     assert data["lag"] == {}  # --lag-seconds 0 skips the fresh-experience phase
     keys = {"1/off", "2/off", "2/on", "4/off", "4/on", "8/off", "8/on"}
     assert set(data["envs_ratio"]) == set(data["envs_bare_steps_per_s"]) == keys
