@@ -205,9 +205,11 @@ def policy_ms_per_sample(
     from common.model import to_bf16
     from services.actor.rollout import Forward, compiled_forward, eager_forward
 
-    settings: list[tuple[str, bool, bool, Forward]] = [("contiguous_fp32", False, False, eager_forward),
-                ("channels_last_fp32", True, False, eager_forward),
-                ("channels_last_bf16", True, True, eager_forward)]  # fmt: skip
+    settings: list[tuple[str, bool, bool, Forward]] = [
+        ("contiguous_fp32", False, False, eager_forward),
+        ("channels_last_fp32", True, False, eager_forward),
+        ("channels_last_bf16", True, True, eager_forward),
+    ]
     if compiled:
         settings += [("channels_last_fp32_compiled", True, False, compiled_forward()),
                      ("channels_last_bf16_compiled", True, True, compiled_forward())]  # fmt: skip
