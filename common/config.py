@@ -393,14 +393,15 @@ class ActorConfig(Section):
     )  # fmt: skip
     envs: int = knob(
         8, "Simulators one actor steps, its policy acting for all their robots in one forward "
-        "(without overlap, 8: 0.74-0.86 of the bare simulator's robot steps/s, 4: 0.68-0.80, "
-        "1: 0.63-0.66 on a 2-core box, tfd bench e2e --envs; ~31 MB each).",
+        "(on one core, without overlap: 8: 0.79-0.83 of the bare simulator's robot steps/s, "
+        "4: 0.76, 1: 0.70, measured beside it on a 2-core box, tfd bench e2e --envs; ~31 MB "
+        "each).",
     )  # fmt: skip
     overlap: Literal["auto", "on", "off"] = knob(
         "auto", "Step the simulators in a process of their own, half of them while the policy "
         "runs for the other half ('auto': where its CPU affinity has 2+ cores; never with one "
-        "simulator). 8 simulators: 0.96-1.03 of the bare simulator on, 0.74-0.86 off, on a "
-        "2-core box (tfd bench e2e --envs).",
+        "simulator). 8 simulators: 0.96-1.03 of the bare simulator on (2 cores), 0.79-0.83 off "
+        "(one core) on a 2-core box (tfd bench e2e --envs).",
     )  # fmt: skip
     device: str = knob("cpu", "Torch device of the actor's policy forward: 'cpu' or 'cuda[:N]'.")
     precision: Literal["auto", "fp32", "bf16"] = knob(
