@@ -9,12 +9,16 @@ import threading
 import time
 from collections.abc import Iterator
 
+import numpy as np
+import numpy.typing as npt
 import pytest
 import torch
 
 from common import config as cfgmod
 from common.model import QNetwork, build_network, weights_to_bytes
 from common.wire import Weights, decode, encode
+from services.actor.camera import Image
+from services.actor.env import MultiRobotEnv
 from services.actor.node import ActorNode, Newest
 from services.learner.node import LOG_EVERY, first_version
 
@@ -102,6 +106,47 @@ class _Delivered:
     def __init__(self, key: str, data: bytes) -> None:
         self.key_expr = key
         self.payload = _Payload(data)
+
+
+def test_a_publication_arriving_mid_step_holds_the_step_loop_before_its_next_render(
+    actor: ActorNode, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """From the moment a publication arrives (the subscriber's put), the step loop renders no
+    more until the weights thread has applied it: a step under way stops before its next
+    camera render (PyBullet would keep the GIL from the load for each), then goes on."""
+    net = build_network("tfdueling")
+    data = encode(Weights(9, 0, "tfdueling", weights_to_bytes(net), 1))
+    inbox = Newest(actor._no_load.clear)  # as ActorNode.serve makes it
+    env = actor.envs[0]
+    assert isinstance(env, MultiRobotEnv)  # smoke: one simulator, in the actor's process
+    world_step, render = env.world.step, env.fpv_camera.render
+    renders: list[float] = []
+
+    def arrives_after_the_move(actions: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+        moved = world_step(actions)
+        inbox.put(_Delivered("tfd/test/weights", data))  # type: ignore[arg-type]
+        return moved
+
+    def counted(client: int, x: float, y: float, heading: float) -> Image:
+        renders.append(time.monotonic())
+        return render(client, x, y, heading)
+
+    actor.rollout.begin()
+    monkeypatch.setattr(env.world, "step", arrives_after_the_move)
+    monkeypatch.setattr(env.fpv_camera, "render", counted)
+    stepped = threading.Event()
+
+    def step() -> None:
+        actor.rollout.step(1.0)
+        stepped.set()
+
+    stepper = threading.Thread(target=step)
+    stepper.start()
+    assert not stepped.wait(0.3) and renders == [], "a render ran before the weights were taken"
+    with actor._weights_thread(inbox):
+        assert stepped.wait(10), "the step loop never went on after the load"
+    stepper.join()
+    assert actor.counters.weights_version == 9 and holds(actor, net) and renders
 
 
 def test_the_step_loop_gives_way_to_a_publication_being_applied(

@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol
 
@@ -83,6 +84,10 @@ class Simulator(Protocol):
     def target_positions(self) -> npt.NDArray[np.float64]: ...
 
 
+def _nothing() -> None:
+    pass
+
+
 class _WorldCopy:
     """A read-only attribute of the env: a copy of one of its world's arrays."""
 
@@ -124,6 +129,9 @@ class MultiRobotEnv(ParallelEnv[str, Obs, int]):
         self.possible_agents = [f"robot_{i}" for i in range(self.cfg.num_robots)]
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        # called before each camera render: where the caller must let other work run first
+        # (an actor's step loop gives way there to a weights load, services/actor/node.py)
+        self.between_renders: Callable[[], None] = _nothing
         self.client = int(p.connect(p.DIRECT))
         self.world = World(self.client, self.cfg, draw_layout(self.cfg))
         self.top_camera = TopCamera(self.cfg)
@@ -207,12 +215,14 @@ class MultiRobotEnv(ParallelEnv[str, Obs, int]):
     def observe(self) -> dict[str, Obs]:
         """Render every robot's frames of the scene as it is now."""
         self._require_started("observe")
+        self.between_renders()
         small = self.top_camera.shrink(to_gray(self.top_camera.render(self.client)))
         obs: dict[str, Obs] = {}
         for agent, (x, y, heading) in zip(
             self.possible_agents, self.world.robot_poses, strict=True
         ):
             top = self.top_camera.crop(small, float(x), float(y))
+            self.between_renders()
             fpv = to_gray(self.fpv_camera.render(self.client, float(x), float(y), float(heading)))
             obs[agent] = {"top": top, "fpv": fpv}
         return obs

@@ -33,7 +33,7 @@ import math
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -204,36 +204,47 @@ class ActorNode(ServiceNode):
         self._weights_at = self._weights_asked = -math.inf  # monotonic: applied, asked for
         self._was_outage = False
         self._learner_back = threading.Event()  # a learner's token appeared: ask its weights
-        # cleared while the weights thread applies a publication: the step loop gives way
+        # cleared from a publication's arrival until it is applied: the step loop gives way
         self._no_load = threading.Event()
         self._no_load.set()
         self._latest_tries = 0  # asks of weights/latest still to make until one is answered
         self._latest: zenoh.handlers.Handler[zenoh.Reply] | None = None  # the ask in flight
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
         self._steps_then = 0  # ... and this actor's env steps when they arrived
-        rng = np.random.default_rng(config.world.seed + 7919 * actor_id)
-        policy = Policy(self.nets, rng, self.precision.precision)
-        numbers = itertools.count()  # one episode numbering across the simulators
-        self.rollout = Rollouts(
-            [
-                Rollout(
-                    env, policy, [ChunkSink(self.chunks, self._enqueue, offset=k * robots)],
-                    config.replay.codec, actor=actor_id, global_step=lambda: self.global_step,
-                    numbers=lambda: next(numbers), sim=k,
-                )
-                for k, env in enumerate(self.envs)
-            ],
-            policy, self.sims, pause=self._give_way,
-        )  # fmt: skip
-        policy.forward, self.compiled = choose_policy_compile(
-            self.nets.current, self.rollout.batches, self.precision.precision, ac.compile
-        )
+        self.rollout = self._rollouts()
         log.info("actor %d policy forward %s", actor_id, self.compiled.describe())
         if ac.envs > 1:
             where = f"on (simulators in process {self.sims.pid})" if self.sims else "off"
             log.info("actor %d steps %d simulators (%d robots), overlap %s", actor_id, ac.envs,
                      robots * ac.envs, where)  # fmt: skip
         self._started = time.monotonic()
+
+    def _rollouts(self) -> Rollouts:
+        """The simulators' rollouts under one policy, its forward compiled or not
+        (:attr:`compiled`); each step in this process gives way to a weights load before each
+        simulator step and each render (:meth:`_give_way`)."""
+        config, ident, robots = self.config, self.ident, self.config.world.num_robots
+        rng = np.random.default_rng(config.world.seed + 7919 * ident)
+        policy = Policy(self.nets, rng, self.precision.precision)
+        numbers = itertools.count()  # one episode numbering across the simulators
+        rollouts = Rollouts(
+            [
+                Rollout(
+                    env, policy, [ChunkSink(self.chunks, self._enqueue, offset=k * robots)],
+                    config.replay.codec, actor=ident, global_step=lambda: self.global_step,
+                    numbers=lambda: next(numbers), sim=k,
+                )
+                for k, env in enumerate(self.envs)
+            ],
+            policy, self.sims, pause=self._give_way,
+        )  # fmt: skip
+        for env in self.envs:
+            if isinstance(env, MultiRobotEnv):
+                env.between_renders = self._give_way
+        policy.forward, self.compiled = choose_policy_compile(
+            self.nets.current, rollouts.batches, self.precision.precision, config.actor.compile
+        )
+        return rollouts
 
     # ----------------------------------------------------------------- weights
     def on_weights(self, msg: Weights, key: str = "weights") -> None:
@@ -395,7 +406,7 @@ class ActorNode(ServiceNode):
             sample = inbox.take(POLL_S)
             if sample is None:
                 continue
-            self._no_load.clear()  # the step loop waits at its next simulator step
+            self._no_load.clear()  # (the put did) the step loop waits at its next render
             try:
                 self._take(sample.key_expr, sample.payload.to_bytes())
             except Exception:  # a bug here must not end the thread: the loop asks as well
@@ -404,15 +415,17 @@ class ActorNode(ServiceNode):
                 self._no_load.set()
 
     def _give_way(self) -> None:
-        """The step loop, before each simulator step in this process: while the weights thread
-        applies a publication, wait for it (at most :data:`GIVE_WAY_S`). PyBullet keeps the GIL
-        for the whole of each step and render, and every call into torch the load makes gives
-        the GIL up and must win it back; standing aside, the loop lets the load run alone.
-        Against a thread stepping a simulator, decoding and loading the bf16 payload took a
-        median 7 ms this way (p90 9-15 ms) against 34 ms sharing the GIL (p90 43-45 ms; /tmp
-        script, 25 loads per run)."""
-        if not self._no_load.is_set():
-            self._no_load.wait(GIVE_WAY_S)
+        """The step loop, before each simulator step in this process and before each of its
+        camera renders (``MultiRobotEnv.between_renders``): from the moment a publication
+        arrives until the weights thread has applied it, wait (at most :data:`GIVE_WAY_S`).
+        PyBullet keeps the GIL for the whole of each call, a render ~2.6 ms of CPU (more when
+        the scheduler pauses the step loop, which runs at a lower priority), and every call
+        into torch the load makes gives the GIL up and must win it back; standing aside, the
+        loop lets the load run alone. Against a thread stepping a simulator, decoding and
+        loading the bf16 payload took a median 7 ms this way (p90 9-15 ms) against 34 ms
+        sharing the GIL (p90 43-45 ms; /tmp script, 25 loads per run)."""
+        if not self._no_load.is_set() and not self._no_load.wait(GIVE_WAY_S):
+            self._no_load.set()  # a load this long (or a lost one) need not stop every render
 
     # ----------------------------------------------------------------- sending
     def _enqueue(self, chunk: Chunk) -> None:
@@ -475,7 +488,8 @@ class ActorNode(ServiceNode):
         simulators going on as they were: after a partition heals, a Zenoh client session can
         come back with its token seen but no query reaching it or its replies reaching it, and
         only a new session (a new Zenoh id, fresh routes at the router) mends that."""
-        first, reopen, inbox = True, True, Newest()
+        # a publication that arrives stops the step loop at its next render, until applied
+        first, reopen, inbox = True, True, Newest(self._no_load.clear)
         with self._weights_thread(inbox):  # one for every session
             while reopen:
                 with self.open_session() as session:
@@ -668,14 +682,17 @@ class ActorNode(ServiceNode):
 
 class Newest:
     """The newest sample a subscriber delivered: :meth:`put` on Zenoh's thread (a publication
-    not yet taken is replaced, as weights supersede each other), :meth:`take` on one other."""
+    not yet taken is replaced, as weights supersede each other), :meth:`take` on one other.
+    ``arrived`` is called at each put, before the taker wakes."""
 
-    def __init__(self) -> None:
+    def __init__(self, arrived: Callable[[], None] = lambda: None) -> None:
         self._sample: zenoh.Sample | None = None
         self._lock = threading.Lock()
         self._arrived = threading.Event()
+        self._on_put = arrived
 
     def put(self, sample: zenoh.Sample) -> None:
+        self._on_put()
         with self._lock:
             self._sample = sample
             self._arrived.set()
