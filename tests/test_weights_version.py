@@ -116,7 +116,7 @@ def test_a_publication_arriving_mid_step_holds_the_step_loop_before_its_next_ren
     camera render (PyBullet would keep the GIL from the load for each), then goes on."""
     net = build_network("tfdueling")
     data = encode(Weights(9, 0, "tfdueling", weights_to_bytes(net), 1))
-    inbox = Newest(actor._no_load.clear)  # as ActorNode.serve makes it
+    inbox = actor.inbox  # ActorNode.serve's
     env = actor.envs[0]
     assert isinstance(env, MultiRobotEnv)  # smoke: one simulator, in the actor's process
     world_step, render = env.world.step, env.fpv_camera.render

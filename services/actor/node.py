@@ -207,6 +207,9 @@ class ActorNode(ServiceNode):
         # cleared from a publication's arrival until it is applied: the step loop gives way
         self._no_load = threading.Event()
         self._no_load.set()
+        # weights publications for the weights thread; one that arrives stops the step loop
+        # at its next render until it is applied
+        self.inbox = Newest(self._no_load.clear)
         self._latest_tries = 0  # asks of weights/latest still to make until one is answered
         self._latest: zenoh.handlers.Handler[zenoh.Reply] | None = None  # the ask in flight
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
@@ -488,8 +491,7 @@ class ActorNode(ServiceNode):
         simulators going on as they were: after a partition heals, a Zenoh client session can
         come back with its token seen but no query reaching it or its replies reaching it, and
         only a new session (a new Zenoh id, fresh routes at the router) mends that."""
-        # a publication that arrives stops the step loop at its next render, until applied
-        first, reopen, inbox = True, True, Newest(self._no_load.clear)
+        first, reopen, inbox = True, True, self.inbox
         with self._weights_thread(inbox):  # one for every session
             while reopen:
                 with self.open_session() as session:
