@@ -411,8 +411,8 @@ class ActorConfig(Section):
     compile: Literal["auto", "on", "off"] = knob(
         "auto", "Compile the policy forward with torch.compile (inductor) at start, seconds "
         "per batch size ('auto': then time it against the eager forward and keep the faster; "
-        "eager, with a warning, where it cannot compile). Batch 16 in bf16: 3.5 ms against "
-        "6.4 eager on a 2-core AMX box (tfd bench e2e).",
+        "eager, with a warning, where it cannot compile). An actor of 8 simulators on one "
+        "core, bf16: 0.70-0.76 ms of forward per simulator step compiled, 0.88-0.93 eager.",
     )  # fmt: skip
     drain_s: float = knob(
         5.0, "On stop, how long the actor still tries to deliver its buffered chunks."
