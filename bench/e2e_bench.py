@@ -94,17 +94,20 @@ def _common(root: str, port: int) -> list[str]:
             "--set", f"network.connect={harness.loopback(port)}"]  # fmt: skip
 
 
-def bare_rate(config: Config, steps: int) -> float:
+def bare_rate(config: Config, steps: int | None, halt: threading.Event | None = None) -> float:
+    """The bare simulator loop's env steps/s over ``steps`` steps, or (``None``) until ``halt``
+    is set."""
     env = MultiRobotEnv(config.world, config.reward)
     rng = np.random.default_rng(0)
     try:
         env.reset(seed=0)
-        start = time.perf_counter()
-        for _ in range(steps):
+        done, start = 0, time.perf_counter()
+        while done != steps and not (halt is not None and halt.is_set()):
             if not env.agents:
                 env.reset()
             env.step({a: int(rng.integers(3)) for a in env.agents})
-        return steps / (time.perf_counter() - start)
+            done += 1
+        return done / (time.perf_counter() - start)
     finally:
         env.close()
 
@@ -135,19 +138,7 @@ class BareBeside:
         try:
             os.sched_setaffinity(0, {self._cpu})  # this thread only
             lower_priority(nice_now(), self._nice, "the bare simulator loop")
-            env = MultiRobotEnv(self._config.world, self._config.reward)
-            rng = np.random.default_rng(0)
-            try:
-                env.reset(seed=0)
-                steps, start = 0, time.perf_counter()
-                while not self._halt.is_set():
-                    if not env.agents:
-                        env.reset()
-                    env.step({a: int(rng.integers(3)) for a in env.agents})
-                    steps += 1
-                self._rate = steps / (time.perf_counter() - start)
-            finally:
-                env.close()
+            self._rate = bare_rate(self._config, None, self._halt)
         except BaseException as exc:  # stop() raises it in the measuring thread
             self._failed = exc
 

@@ -129,9 +129,10 @@ class MultiRobotEnv(ParallelEnv[str, Obs, int]):
         self.possible_agents = [f"robot_{i}" for i in range(self.cfg.num_robots)]
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
-        # called before each camera render: where the caller must let other work run first
-        # (an actor's step loop gives way there to a weights load, services/actor/node.py)
-        self.between_renders: Callable[[], None] = _nothing
+        # called before each step's moves and before each camera render (the long calls into
+        # PyBullet, which keep the GIL): where the caller lets other work run first (an
+        # actor's step loop gives way there to a weights load, services/actor/node.py)
+        self.give_way: Callable[[], None] = _nothing
         self.client = int(p.connect(p.DIRECT))
         self.world = World(self.client, self.cfg, draw_layout(self.cfg))
         self.top_camera = TopCamera(self.cfg)
@@ -180,6 +181,7 @@ class MultiRobotEnv(ParallelEnv[str, Obs, int]):
     ]:
         """One simultaneous move of every robot; every live agent must have an action."""
         ids = self._check_actions(actions)
+        self.give_way()
         self._t += 1
         collision = self.world.step(ids)
         distance, nearest = self.world.target_distances()
@@ -215,14 +217,14 @@ class MultiRobotEnv(ParallelEnv[str, Obs, int]):
     def observe(self) -> dict[str, Obs]:
         """Render every robot's frames of the scene as it is now."""
         self._require_started("observe")
-        self.between_renders()
+        self.give_way()
         small = self.top_camera.shrink(to_gray(self.top_camera.render(self.client)))
         obs: dict[str, Obs] = {}
         for agent, (x, y, heading) in zip(
             self.possible_agents, self.world.robot_poses, strict=True
         ):
             top = self.top_camera.crop(small, float(x), float(y))
-            self.between_renders()
+            self.give_way()
             fpv = to_gray(self.fpv_camera.render(self.client, float(x), float(y), float(heading)))
             obs[agent] = {"top": top, "fpv": fpv}
         return obs

@@ -239,11 +239,11 @@ class ActorNode(ServiceNode):
                 )
                 for k, env in enumerate(self.envs)
             ],
-            policy, self.sims, pause=self._give_way,
+            policy, self.sims,
         )  # fmt: skip
-        for env in self.envs:
+        for env in self.envs:  # in this process (with overlap, the simulators hold no GIL here)
             if isinstance(env, MultiRobotEnv):
-                env.between_renders = self._give_way
+                env.give_way = self._give_way
         policy.forward, self.compiled = choose_policy_compile(
             self.nets.current, rollouts.batches, self.precision.precision, config.actor.compile
         )
@@ -419,7 +419,7 @@ class ActorNode(ServiceNode):
 
     def _give_way(self) -> None:
         """The step loop, before each simulator step in this process and before each of its
-        camera renders (``MultiRobotEnv.between_renders``): from the moment a publication
+        camera renders (``MultiRobotEnv.give_way``): from the moment a publication
         arrives until the weights thread has applied it, wait (at most :data:`GIVE_WAY_S`).
         PyBullet keeps the GIL for the whole of each call, a render ~2.6 ms of CPU (more when
         the scheduler pauses the step loop, which runs at a lower priority), and every call

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -49,16 +49,13 @@ def overlap_on(setting: str, envs: int) -> bool:
 
 class Rollouts:
     """K rollouts stepped together by one policy; with ``sims`` (the process whose simulators
-    the rollouts' envs are, in order), overlapped as the module says (needs K >= 2). ``pause``
-    is called before each simulator step made in this process (the actor gives way there to a
-    weights load, :meth:`~services.actor.node.ActorNode._give_way`)."""
+    the rollouts' envs are, in order), overlapped as the module says (needs K >= 2)."""
 
     def __init__(
         self,
         rollouts: Sequence[Rollout],
         policy: Policy,
         sims: SimProcess | None = None,
-        pause: Callable[[], None] = lambda: None,
     ) -> None:
         if not rollouts:
             raise ValueError("Rollouts needs at least one rollout")
@@ -73,7 +70,6 @@ class Rollouts:
         self._ks = (list(range(half)), list(range(half, len(self.rollouts))))
         self._asked: tuple[Actions, int] | None = None  # group 0's next step: actions, ticket
         self.policy_s = 0.0
-        self.pause = pause  # called before each simulator step in this process
 
     @property
     def first(self) -> Rollout:
@@ -152,8 +148,4 @@ class Rollouts:
         return ended
 
     def _advance(self, group: Sequence[Rollout], actions: Actions) -> list[Outcome]:
-        outs = []
-        for r, a in zip(group, actions, strict=True):
-            self.pause()
-            outs.append(r.advance(a))
-        return outs
+        return [r.advance(a) for r, a in zip(group, actions, strict=True)]
