@@ -185,3 +185,26 @@ def test_the_step_loop_gives_way_to_a_publication_being_applied(
         stepper.join()
     assert actor.counters.weights_version == 7 and holds(actor, net)
     assert actor.rollout.counters.env_steps == steps + 1
+
+
+def test_the_weights_thread_first_rehearses_a_load_into_both_copies_changing_nothing(
+    actor: ActorNode,
+) -> None:
+    """Before it takes a publication, the weights thread decodes the policy's own weights and
+    loads them into each copy (a thread's first decode and loads are the slow ones): both
+    copies then hold the weights the policy acts with, the same copy acts, and no version,
+    time or refusal is counted."""
+    acting = actor.net
+    before = [p.detach().clone() for p in acting.parameters()]
+    spare = next(n for n in (actor.nets.current, *actor.nets._nets) if n is not acting)
+    with torch.no_grad():
+        for p in spare.parameters():
+            p.zero_()  # the spare holds other values until a load fills it
+    done = threading.Event()
+    done.set()  # the thread's loop ends at once: only its rehearsal runs
+    actor._take_weights(Newest(), done)
+    assert actor.net is acting
+    for net in (acting, spare):
+        assert all(torch.equal(x, y) for x, y in zip(before, net.parameters(), strict=True))
+    assert actor.counters.weights_version == -1 and math.isnan(actor.status().weights_applied_at)
+    assert actor.rejected.counts() == {}

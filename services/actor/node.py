@@ -50,7 +50,7 @@ from common.bus import (
 from common.config import Config
 from common.cpu import lower_priority, nice_now
 from common.exploration import epsilon
-from common.model import QNetwork, build_network, load_weights, to_bf16
+from common.model import QNetwork, build_network, load_weights, to_bf16, weights_to_bytes
 from common.precision import Choice, torch_device
 from common.run_record import RunPaths, new_incarnation
 from common.service import ServiceNode
@@ -65,6 +65,7 @@ from common.wire import (
     Poses,
     ReplayStatus,
     Weights,
+    decode,
     encode,
 )
 from services.actor.chunker import ChunkBuilder, ChunkSink
@@ -405,6 +406,10 @@ class ActorNode(ServiceNode):
         the step loop's next turn (a step of K simulators is tens of milliseconds), and at
         the process's own priority, above the step loop's (``actor.step_nice``); the forward
         waits for the load, never the other way round."""
+        try:
+            self._rehearse_weights()
+        except Exception:  # a rehearsal only: publications are taken all the same
+            log.exception("rehearsing a weights load failed")
         while not done.is_set():
             sample = inbox.take(POLL_S)
             if sample is None:
@@ -416,6 +421,22 @@ class ActorNode(ServiceNode):
                 log.exception("applying a weights publication failed")
             finally:
                 self._no_load.set()
+
+    def _rehearse_weights(self) -> None:
+        """The weights thread, first: decode a publication of the policy's own weights, in the
+        dtype this actor subscribes to, and load it into each copy of :attr:`nets` (the values
+        the policy acts with unchanged, nothing counted). A thread's first decode and first
+        load into each copy pay for what later ones reuse (its allocator arena's first
+        buffers of a payload's size, torch's first calls): at 4 actors on 2 cores, a first bf16
+        publication took 8 ms of CPU to decode and 22-28 ms to load, the first load into the
+        other copy up to 11, against 0.5 and 3 ms later. Paid here, no publication waits."""
+        dtype = torch.bfloat16 if self._bf16 else torch.float32
+        with self._applying:  # not between a weights/latest reply and the copy it went into
+            payload = encode(Weights(0, 0, self.config.learner.variant,
+                                     weights_to_bytes(self.nets.current, dtype)))  # fmt: skip
+            for _ in range(2):  # each load fills the spare copy, which then is the current one
+                msg = decode(payload, Weights)
+                self.nets.load(functools.partial(load_weights, data=msg.tensors, bf16=self._bf16))
 
     def _give_way(self) -> None:
         """The step loop, before each simulator step in this process and before each of its
