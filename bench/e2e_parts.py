@@ -72,6 +72,7 @@ def weights_applied(
     for k in actors:
         harness.wait_alive(s, keys.alive("actor", k))
     out = WeightsOut(s, keys, zenoh.CongestionControl.BLOCK)
+    _until_subscribed(s, keys, out, actors)
     net = build_network(config.learner.variant)
     tensors = {t: weights_to_bytes(net, dtype) for t, dtype in DTYPES.items()}
     ms, took = [], {}
@@ -86,8 +87,7 @@ def weights_applied(
                 st = harness.query_status(s, keys.status("actor", k), ActorStatus)
                 if st is not None and st.weights_version >= 1000 + version:
                     applied[k] = st.weights_applied_at
-                    dtype = "bfloat16" if st.precision.startswith("bf16") else "float32"
-                    took[dtype] = len(payloads[dtype])
+                    took[_dtype(st)] = len(payloads[_dtype(st)])
             time.sleep(POLL_S)
         if len(applied) < len(actors):
             raise RuntimeError(
@@ -96,6 +96,32 @@ def weights_applied(
         ms.append(1000 * (max(applied.values()) - start))
         time.sleep(0.5)
     return ms[0], ms[1:], took
+
+
+def _dtype(status: ActorStatus) -> str:
+    """The weights dtype an actor subscribes to, by its policy's precision."""
+    return "bfloat16" if status.precision.startswith("bf16") else "float32"
+
+
+def _until_subscribed(
+    s: zenoh.Session, keys: Keys, out: WeightsOut, actors: list[int], timeout_s: float = 30
+) -> None:
+    """Return once the publisher matches the subscription of every dtype ``actors`` take: an
+    actor's liveliness token can come before Zenoh matches its subscription, and a put until
+    then would reach none of them (a learner's next publication would; a trial would wait
+    for ever)."""
+    deadline = time.monotonic() + timeout_s
+    wanted: set[str] = set()
+    for k in actors:
+        while (st := harness.query_status(s, keys.status("actor", k), ActorStatus)) is None:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"actor {k} never answered a status query")
+        wanted.add(_dtype(st))
+    while not wanted <= out.subscribed():
+        if time.monotonic() > deadline:
+            missing = ", ".join(sorted(wanted - out.subscribed()))
+            raise RuntimeError(f"no subscriber of the {missing} weights matched in {timeout_s} s")
+        time.sleep(POLL_S)
 
 
 def describe_sizes(sizes: dict[str, int]) -> str:

@@ -216,6 +216,13 @@ class WeightsOut:
         if _matched(self._float32):
             self._float32.put(float32)
 
+    def subscribed(self) -> set[str]:
+        """The dtypes (``"float32"``, ``"bfloat16"``) a subscriber matches now: a put reaches no
+        actor whose subscription Zenoh has not matched yet (that can trail the actor's
+        liveliness token), which takes the next publication or ``weights/latest``."""
+        pubs = (("float32", self._float32), ("bfloat16", self._bf16))
+        return {dtype for dtype, pub in pubs if _matched(pub)}
+
 
 def _matched(pub: zenoh.Publisher) -> bool:
     """Whether a subscriber matches ``pub`` (Zenoh's stubs type ``matching_status`` as a bool;

@@ -544,7 +544,8 @@ def test_a_publication_is_applied_while_a_step_is_under_way(tmp_path: Path, prec
     with the loop held inside a step, a publication is still applied (the real node, its
     step made to wait until the test lets it go). Published as the learner does
     (:class:`WeightsOut`), a bf16 policy takes the bfloat16 payload and a float32 one the
-    float32 payload; the step loop runs actor.step_nice below the weights thread."""
+    float32 payload (and the publisher sees which it is subscribed to); the step loop runs
+    actor.step_nice below the weights thread."""
     port = free_port()
     service = Service(tmp_path, port)
     service.start()
@@ -590,6 +591,7 @@ def test_a_publication_is_applied_while_a_step_is_under_way(tmp_path: Path, prec
                 out.put(made[torch.float32], bf16)
                 time.sleep(0.5)
             assert node.counters.weights_version == 7, "not applied while the step went on"
+            assert out.subscribed() == {"bfloat16" if precision == "bf16" else "float32"}
             assert not release.is_set() and serving.is_alive()
     finally:
         release.set()
