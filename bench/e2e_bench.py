@@ -57,6 +57,17 @@ BASELINES = {  # how envs_figures timed a baseline, for the report
 
 
 @dataclass
+class EnvsFigure:
+    """One actor with K simulators: its env steps/s, the bare simulator's (its baseline), K bare
+    simulators' stepped in turn (timed as the baseline) and how the baseline was timed."""
+
+    rate: float
+    bare: float
+    bare_k: float
+    how: str
+
+
+@dataclass
 class E2EBench:
     bare_steps_per_s: float
     actor_steps_per_s: dict[str, list[float]]  # "1" / "2" actors -> each actor's rate
@@ -82,6 +93,9 @@ class E2EBench:
     # how each baseline was timed: "beside" (at the same time, on another core; the actor held
     # to one) or "around" (just before and just after the actor)
     envs_baseline: dict[str, str] = field(default_factory=dict)
+    # K bare simulators stepped in turn, timed as the baseline: steps/s of each (what K of them
+    # cost in one process, before any actor's work)
+    envs_bare_k_steps_per_s: dict[str, float] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -94,53 +108,93 @@ def _common(root: str, port: int) -> list[str]:
             "--set", f"network.connect={harness.loopback(port)}"]  # fmt: skip
 
 
-def bare_rate(config: Config, steps: int | None, halt: threading.Event | None = None) -> float:
+def _bare_step(env: MultiRobotEnv, rng: np.random.Generator) -> None:
+    """One step of the bare simulator loop: random actions, a reset at each episode's end."""
+    if not env.agents:
+        env.reset()
+    env.step({a: int(rng.integers(3)) for a in env.agents})
+
+
+def bare_rate(
+    config: Config, steps: int | None, halt: threading.Event | None = None, envs: int = 1
+) -> float:
     """The bare simulator loop's env steps/s over ``steps`` steps, or (``None``) until ``halt``
-    is set."""
-    env = MultiRobotEnv(config.world, config.reward)
+    is set: of one simulator, or of ``envs`` stepped in turn as an actor steps them (each
+    simulator's step counts one)."""
+    sims = [MultiRobotEnv(config.world, config.reward) for _ in range(envs)]
     rng = np.random.default_rng(0)
     try:
-        env.reset(seed=0)
+        for k, env in enumerate(sims):
+            env.reset(seed=k)
         done, start = 0, time.perf_counter()
         while done != steps and not (halt is not None and halt.is_set()):
-            if not env.agents:
-                env.reset()
-            env.step({a: int(rng.integers(3)) for a in env.agents})
+            _bare_step(sims[done % envs], rng)
             done += 1
         return done / (time.perf_counter() - start)
     finally:
-        env.close()
+        for env in sims:
+            env.close()
+
+
+ROUND_STEPS = 80  # env steps per round of BareBeside: one simulator, then K in turn
 
 
 class BareBeside:
     """The bare simulator loop on a thread of its own, held to ``cpu`` and at ``nice`` above
     this process's priority (an actor's step loop runs there, ``actor.step_nice``), stepping
-    from :meth:`start` until :meth:`stop`, which returns its steps/s."""
+    from :meth:`start` until :meth:`stop`, which returns its steps/s: of one simulator (the
+    baseline), and of ``envs`` simulators stepped in turn, as an actor steps them, in rounds
+    of :data:`ROUND_STEPS` alternating with it. The second figure is what K of them cost in
+    one process before any actor's work: less per step than one, the Python per step being
+    the same (most likely one simulator's working set stays in the core's caches from one
+    step to the next and K simulators' do not)."""
 
-    def __init__(self, config: Config, cpu: int, nice: int) -> None:
-        self._config, self._cpu, self._nice = config, cpu, nice
+    def __init__(self, config: Config, cpu: int, nice: int, envs: int = 1) -> None:
+        self._config, self._cpu, self._nice, self._envs = config, cpu, nice, envs
         self._halt = threading.Event()
-        self._rate = 0.0
+        self._rates = (0.0, 0.0)
         self._failed: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="bare-simulator", daemon=True)
 
     def start(self) -> None:
         self._thread.start()
 
-    def stop(self) -> float:
+    def stop(self) -> tuple[float, float]:
+        """(one simulator's steps/s, ``envs`` simulators' in turn, per simulator step)."""
         self._halt.set()
         self._thread.join()
         if self._failed is not None:
             raise RuntimeError("the bare simulator loop failed") from self._failed
-        return self._rate
+        return self._rates
 
     def _run(self) -> None:
         try:
             os.sched_setaffinity(0, {self._cpu})  # this thread only
             lower_priority(nice_now(), self._nice, "the bare simulator loop")
-            self._rate = bare_rate(self._config, None, self._halt)
+            self._rates = self._alternate()
         except BaseException as exc:  # stop() raises it in the measuring thread
             self._failed = exc
+
+    def _alternate(self) -> tuple[float, float]:
+        sims = [MultiRobotEnv(self._config.world, self._config.reward) for _ in range(self._envs)]
+        rng = np.random.default_rng(0)
+        try:
+            for k, env in enumerate(sims):
+                env.reset(seed=k)
+            done, spent = [0, 0], [0.0, 0.0]
+            while not self._halt.is_set():
+                for g, group in enumerate((sims[:1], sims)):
+                    start = time.perf_counter()
+                    for n in range(ROUND_STEPS):
+                        if self._halt.is_set():
+                            break
+                        _bare_step(group[n % len(group)], rng)
+                        done[g] += 1
+                    spent[g] += time.perf_counter() - start
+            return done[0] / spent[0], done[1] / spent[1]
+        finally:
+            for env in sims:
+                env.close()
 
 
 def pinned(argv: list[str], cpu: int) -> list[str]:
@@ -233,34 +287,37 @@ def say(msg: str) -> None:
 def envs_figures(
     config: Config, config_args: list[str], root: str, port: int, steps: int,
     envs: tuple[int, ...],
-) -> dict[str, tuple[float, float, str]]:  # fmt: skip
+) -> dict[str, EnvsFigure]:  # fmt: skip
     """One actor's env steps/s with K simulators, overlap off and on (``"K/off"``, ``"K/on"``;
     K = 1 only off), ``steps`` env steps per simulator, through the replay; each with its own
     baseline, so that a shared machine's drift over the phase does not land in the ratio:
     overlap off where this process may use two cores, the bare simulator's steps/s on another
     core while the actor, held to one, steps ("beside"); else the mean of those measured just
-    before and just after it ("around"). Returns (the actor's, the bare's, which baseline)."""
+    before and just after it ("around"); timed the same way, K bare simulators stepped in
+    turn (:class:`BareBeside`, :func:`bare_rate`)."""
     cores = sorted(os.sched_getaffinity(0))
-    out: dict[str, tuple[float, float, str]] = {}
+    out: dict[str, EnvsFigure] = {}
     for k in envs:
         for overlap in ("off", "on") if k > 1 else ("off",):
             args = [*config_args, "--set", f"actor.envs={k}", "--set", f"actor.overlap={overlap}"]
             if overlap == "off" and len(cores) >= 2:
                 say(f"1 actor, {k} simulator(s), overlap off, on core {cores[0]}: {steps} steps "
                     f"each; the bare simulator meanwhile on core {cores[1]}")  # fmt: skip
-                beside = BareBeside(config, cores[1], config.actor.step_nice)
+                beside = BareBeside(config, cores[1], config.actor.step_nice, k)
                 beside.start()
                 try:
                     counters = actors_rates(args, root, port, 1, steps * k, cores[0])[0]
                 finally:
-                    bare = beside.stop()
+                    bare, bare_k = beside.stop()
                 how = "beside"
             else:
                 say(f"1 actor, {k} simulator(s), overlap {overlap}: {steps} steps each")
-                before = bare_rate(config, steps)
+                before = bare_rate(config, steps), bare_rate(config, steps, envs=k)
                 counters = actors_rates(args, root, port, 1, steps * k)[0]
-                bare, how = (before + bare_rate(config, steps)) / 2, "around"
-            out[f"{k}/{overlap}"] = (counters["env_steps"] / counters["stepping_s"], bare, how)
+                bare = (before[0] + bare_rate(config, steps)) / 2
+                bare_k, how = (before[1] + bare_rate(config, steps, envs=k)) / 2, "around"
+            rate = counters["env_steps"] / counters["stepping_s"]
+            out[f"{k}/{overlap}"] = EnvsFigure(rate, bare, bare_k, how)
     return out
 
 
@@ -303,10 +360,11 @@ def measure(
         1.0 if step_ms["overlap"] else step_ms["env"] / (step_ms["env"] + step_ms["policy"]),
         updates / fed_s, updates / bare_s, bare_s / fed_s, weights_ms, first_ms, size, forward,
         lag,
-        {k: rate / base for k, (rate, base, _) in by_envs.items()},
-        {k: rate * config.world.num_robots for k, (rate, _, _) in by_envs.items()},
-        {k: base for k, (_, base, _) in by_envs.items()},
-        {k: how for k, (_, _, how) in by_envs.items()},
+        {k: f.rate / f.bare for k, f in by_envs.items()},
+        {k: f.rate * config.world.num_robots for k, f in by_envs.items()},
+        {k: f.bare for k, f in by_envs.items()},
+        {k: f.how for k, f in by_envs.items()},
+        {k: f.bare_k for k, f in by_envs.items()},
     )  # fmt: skip
 
 
@@ -397,6 +455,14 @@ def format_report(r: E2EBench) -> str:
             f"({r.envs_bare_steps_per_s[key]:.1f} steps/s; targets >= 0.80 on one core, batched, "
             ">= 0.95 with overlap on a second core)"
         )
+        if int(k) > 1:
+            bare_k = r.envs_bare_k_steps_per_s[key]
+            of_k = ratio * r.envs_bare_steps_per_s[key] / bare_k
+            lines.append(
+                f"  {k} bare simulators stepped in turn, timed alike: {bare_k:.1f} steps/s each, "
+                f"{bare_k / r.envs_bare_steps_per_s[key]:.3f} of one (what {k} cost in one "
+                f"process); the actor is {of_k:.3f} of them"
+            )
     lines += e2e_lag.format_lines(r.lag)
     return "\n".join(lines)
 

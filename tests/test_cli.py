@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -173,3 +174,10 @@ def test_bench_e2e_json_shape() -> None:
     for key, ratio in data["envs_ratio"].items():  # against the baseline measured around it
         robot_steps = data["envs_robot_steps_per_s"][key]
         assert ratio == pytest.approx(robot_steps / robots / data["envs_bare_steps_per_s"][key])
+    # overlap off, with a second core: the baseline steps beside the actor; else it is timed
+    # around it; and K bare simulators stepped in turn, timed alike (steps/s of each)
+    two_cores = len(os.sched_getaffinity(0)) >= 2
+    beside = {k for k in keys if k.endswith("/off")} if two_cores else set()
+    assert {k for k, how in data["envs_baseline"].items() if how == "beside"} == beside
+    assert set(data["envs_bare_k_steps_per_s"]) == keys
+    assert all(rate > 0 for rate in data["envs_bare_k_steps_per_s"].values())
