@@ -94,6 +94,12 @@ def eager_forward(net: QNetwork, top: torch.Tensor, fpv: torch.Tensor) -> torch.
     return q
 
 
+# graphs of eager_forward one process may compile (a batch size and precision each): past
+# Dynamo's default of 8 it would run the rest eagerly, with a warning (tfd bench e2e's table
+# times 5 batch sizes in 2 precisions)
+RECOMPILE_LIMIT = 32
+
+
 @functools.cache
 def compiled_forward() -> Forward:
     """:func:`eager_forward` through ``torch.compile`` (inductor), one per process: it takes
@@ -101,9 +107,11 @@ def compiled_forward() -> Forward:
     compiled graph, and weights loaded in place are the ones it computes with (no recompile).
     Each batch size gets a graph of its own (``dynamic=False``), compiled at its first call;
     inductor compiles in this process (no pool of compile workers left behind)."""
+    import torch._dynamo.config as dynamo
     import torch._inductor.config as inductor
 
     inductor.compile_threads = 1
+    dynamo.recompile_limit = max(dynamo.recompile_limit, RECOMPILE_LIMIT)
     return cast(Forward, torch.compile(eager_forward, dynamic=False))
 
 
