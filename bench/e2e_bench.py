@@ -191,7 +191,8 @@ class BareBeside:
                         _bare_step(group[n % len(group)], rng)
                         done[g] += 1
                     spent[g] += time.perf_counter() - start
-            return done[0] / spent[0], done[1] / spent[1]
+            one, many = (n / t if t > 0 else 0.0 for n, t in zip(done, spent, strict=True))
+            return one, many
         finally:
             for env in sims:
                 env.close()
