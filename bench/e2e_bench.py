@@ -10,6 +10,8 @@
   bare simulator steps on another at the same time, at the step loop's priority: both see the
   same moment of a shared machine, so its drift does not land in the ratio. On (the actor needs
   both cores) and on a one-core machine, the bare simulator is timed just before and after it.
+  K bare simulators stepped in turn are timed the same way (beside: in rounds alternating with
+  the one), so the report shows what K simulators cost in one process apart from the actor.
 - Learner: updates/s on batches prefetched from the replay service against updates on resident
   tensors, alternating one update at a time.
 - Weights: a full-size network published as the learner publishes it (float32 on
@@ -478,8 +480,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument(
         "--envs", default="1,2,4,8", metavar="K,...",
-        help="simulators per actor to measure one actor with, overlap off and on (default "
-        "1,2,4,8; '' skips that phase)",
+        help="simulators per actor to measure one actor with, overlap off and on, each against "
+        "the bare simulator and K bare simulators in turn (default 1,2,4,8; '' skips that phase)",
     )  # fmt: skip
     parser.add_argument(
         "--hosts", type=int, metavar="N",
