@@ -99,6 +99,13 @@ GIVE_WAY_S = 0.5
 # the bf16 payload took a median 31 / 30 ms at 0.5 ms against 65 / 79 ms at 5 ms (p90 42-51
 # against 146-166 ms; /tmp script, four alternating runs of 25 loads).
 SWITCH_INTERVAL_S = 0.0005
+# Zenoh's link lease (its default, kept): a silence this long closes a link on either side
+LEASE_S = 10.0
+# An outage of at least the lease that ended without the replay's liveliness token coming back
+# to this session means its link did not come back as a new transport: the router took it into
+# its stale one (eclipse-zenoh/zenoh#2806) or the old TCP connection lived through the cut. The
+# actor reopens the session this long after the outage ended (ActorNode._split).
+SPLIT_S = 2.0
 # after a heal (or an outage), an ask that got no answer (the reply of megabytes goes with
 # DROP) is made again, this many times, at least this far apart, before the 10 s refresh
 LATEST_RETRIES, LATEST_RETRY_S = 5, 1.0
@@ -205,6 +212,9 @@ class ActorNode(ServiceNode):
         self._weights_at = self._weights_asked = -math.inf  # monotonic: applied, asked for
         self._was_outage = False
         self._learner_back = threading.Event()  # a learner's token appeared: ask its weights
+        self._replay_seen_at = -math.inf  # monotonic: the replay's token last appeared
+        self._outage_checked: tuple[float, float] | None = None  # the last outage _split saw
+        self._reconnected_at: float | None = None  # monotonic: the session's link came back
         # cleared from a publication's arrival until it is applied: the step loop gives way
         self._no_load = threading.Event()
         self._no_load.set()
@@ -333,12 +343,22 @@ class ActorNode(ServiceNode):
 
     def _on_replay_token(self, sample: zenoh.Sample) -> None:
         """The replay's token appeared (Zenoh's thread): the insert in flight, sent perhaps
-        into a cut that has healed, is sent again now rather than at its timeout."""
+        into a cut that has healed, is sent again now rather than at its timeout. When it last
+        appeared is kept for :meth:`_split`."""
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        self._replay_seen_at = time.monotonic()
         replay = self._replay
-        if sample.kind == zenoh.SampleKind.PUT and replay is not None:
+        if replay is not None:
             if self.outbox is not None and self.outbox.state == "outage":
                 log.info("the replay is in view again: sending the chunk in flight again now")
             replay.interrupt()
+
+    def _on_transport(self, event: zenoh.TransportEvent) -> None:
+        """A transport of this session opened (Zenoh's thread): after the session's first, a
+        reconnect, which :meth:`_split` watches for the tokens it should bring."""
+        if event.kind == zenoh.SampleKind.PUT:
+            self._reconnected_at = time.monotonic()
 
     def _refresh_weights(self, session: zenoh.Session) -> None:
         """From the step loop, never waiting: ask ``weights/latest`` as soon as a learner's
@@ -531,9 +551,11 @@ class ActorNode(ServiceNode):
                     learner_sub = session.liveliness().declare_subscriber(
                         self.keys.alive("learner", "*"), self._on_learner_token
                     )
-                    replay_sub = session.liveliness().declare_subscriber(
-                        self.keys.alive("replay", "*"), self._on_replay_token
-                    )
+                    replay_sub = session.liveliness().declare_subscriber(  # history: the token
+                        self.keys.alive("replay", "*"), self._on_replay_token, history=True
+                    )  # seen by this session, also one it finds at its start
+                    self._reconnected_at = None
+                    transports = session.info.declare_transport_events_listener(self._on_transport)
                     publishers = _Publishers(session, self.keys)
                     if first:
                         self._begin(publishers)
@@ -547,7 +569,8 @@ class ActorNode(ServiceNode):
                     if not reopen:
                         self._finish()
                     self._session = None
-                    del weights_sub, stats_sub, learner_sub, replay_sub, publishers, claim_token
+                    del weights_sub, stats_sub, learner_sub, replay_sub, transports
+                    del publishers, claim_token
                 self.counters.sessions_reopened += reopen
         self.rollout.close()
         for env in self.envs:
@@ -595,7 +618,7 @@ class ActorNode(ServiceNode):
         while outbox.conflict is None and time.monotonic() < self._drain_until:
             if not outbox.drain(min(1.0, self._drain_until - time.monotonic())):
                 break
-            if self._stuck():
+            if self._stuck() or self._split():
                 return True
         return False
 
@@ -609,6 +632,44 @@ class ActorNode(ServiceNode):
         log.warning(
             "no answer from the replay for %.0f s through this session: reopening it "
             "(%d chunks buffered)", silent, len(self.outbox),
+        )  # fmt: skip
+        return True
+
+    def _split(self) -> bool:
+        """True (logged) :data:`SPLIT_S` after the session's link came back as a new transport
+        (:meth:`_on_transport`), or after an outage of at least :data:`LEASE_S` of silence
+        ended, without the replay's liveliness token coming back to this session. A link that
+        came back as a new transport brings the tokens again; one that did not leaves the
+        session half there: Zenoh's router took the reconnect into its stale transport, which
+        sends no declarations again (eclipse-zenoh/zenoh#2806), or the old TCP connection lived
+        through the cut and comes back at its next retransmission, seconds later. Inserts can
+        go through, while the learner's token, publications and queries to this actor stay
+        away (the partition test saw 5-11 s of it). A new session mends it at once."""
+        assert self.outbox is not None
+        back, now = self._reconnected_at, time.monotonic()
+        if back is not None and self._replay_seen_at >= back:
+            self._reconnected_at = back = None  # the reconnect brought the replay's token
+        if back is not None and now - back >= SPLIT_S:
+            self._reconnected_at = None
+            log.warning(
+                "this session's link came back %.0f s ago without the replay's liveliness "
+                "token: the router took it into a stale transport; reopening it", now - back,
+            )  # fmt: skip
+            return True
+        outage = self.outbox.last_outage
+        if outage is None or outage == self._outage_checked:
+            return False
+        began, ended = outage
+        silent_from = began - self.config.network.timeout_s  # its first unanswered insert
+        if ended - silent_from < LEASE_S or self._replay_seen_at >= silent_from:
+            self._outage_checked = outage  # too short to close a link, or the token came back
+            return False
+        if time.monotonic() - ended < SPLIT_S:
+            return False
+        self._outage_checked = outage
+        log.warning(
+            "%.0f s without the replay ended but its liveliness token has not come back: this "
+            "session's link came back into a stale transport; reopening it", ended - silent_from,
         )  # fmt: skip
         return True
 
@@ -641,7 +702,7 @@ class ActorNode(ServiceNode):
         while not self.stop.is_set() and self.outbox.conflict is None:
             if max_env_steps is not None and self.rollout.counters.env_steps >= max_env_steps:
                 break
-            if self._stuck():
+            if self._stuck() or self._split():
                 return True
             self._refresh_weights(session)
             self._poll_stats(stats_sub)

@@ -101,6 +101,7 @@ class Outbox:
         self._since = clock()  # when the state's time was last accounted
         self._summary = self._since
         self._entered = self._since  # when the state began
+        self.last_outage: tuple[float, float] | None = None  # (began, ended) by the clock
         self._waiting_since: float | None = None  # the step loop blocked in put since then
 
     def __len__(self) -> int:
@@ -268,6 +269,8 @@ class Outbox:
             self._cond.notify_all()
         if state != old:
             lasted, self._summary = now - self._entered, now
+            if old == "outage":
+                self.last_outage = (self._entered, now)
             self._entered = now
             if old != "ok" and state == "ok":
                 log.info("replay accepting again after %.1f s %s", lasted, old)

@@ -1,0 +1,83 @@
+"""An actor reopens a session that is half there after a cut: its link came back, or a long
+outage ended, and the replay's liveliness token did not come back with it (a reconnect the
+router took into its stale transport, eclipse-zenoh/zenoh#2806). The partition test in
+tests/multihost/ runs the real thing; these pin the rule on a real node and a real outbox."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+
+import pytest
+import zenoh
+
+from common import config as cfgmod
+from common.wire import Ack, Chunk
+from services.actor.node import LEASE_S, SPLIT_S, ActorNode
+from services.actor.outbox import Outbox
+
+
+class _Event:
+    """What the node reads of a Zenoh transport event or liveliness sample: its kind."""
+
+    def __init__(self, kind: zenoh.SampleKind) -> None:
+        self.kind = kind
+
+
+def _never(chunk: Chunk) -> Ack:
+    raise AssertionError("nothing is sent here")
+
+
+@pytest.fixture
+def actor() -> Iterator[ActorNode]:
+    node = ActorNode(cfgmod.load(preset="smoke"), 0)
+    node.outbox = Outbox(_never, max_inflight=1, outage_chunks=3, outage_s=60, retry_s=0.01)
+    yield node
+    node.env.close()
+
+
+def test_a_link_back_without_the_replays_token_is_reopened_after_the_grace(
+    actor: ActorNode,
+) -> None:
+    actor._on_transport(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
+    assert not actor._split(), "reopened before the token had SPLIT_S to come"
+    assert actor._reconnected_at is not None
+    actor._reconnected_at -= SPLIT_S  # as if SPLIT_S had passed
+    assert actor._split()
+    assert not actor._split(), "one reconnect, one reopen"
+
+
+def test_a_link_back_with_the_replays_token_is_whole(actor: ActorNode) -> None:
+    actor._on_transport(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
+    assert actor._reconnected_at is not None
+    actor._reconnected_at -= SPLIT_S
+    actor._on_replay_token(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
+    assert not actor._split()
+    actor._on_transport(_Event(zenoh.SampleKind.DELETE))  # type: ignore[arg-type]
+    assert actor._reconnected_at is None and not actor._split()  # a link that went is no sign
+
+
+def test_a_long_outage_that_ended_without_the_token_is_reopened_once(actor: ActorNode) -> None:
+    assert actor.outbox is not None
+    timeout = actor.config.network.timeout_s
+    ended = time.monotonic() - SPLIT_S
+    actor._replay_seen_at = ended - 60  # the token was last seen long before the outage
+    actor.outbox.last_outage = (ended - max(LEASE_S - timeout, 0) - 1, ended)
+    assert actor._split()
+    assert not actor._split(), "one outage, one reopen"
+
+
+@pytest.mark.parametrize("why", ["short", "token back"])
+def test_a_short_outage_or_one_the_token_came_back_from_is_whole(
+    actor: ActorNode, why: str
+) -> None:
+    assert actor.outbox is not None
+    timeout = actor.config.network.timeout_s
+    ended = time.monotonic() - SPLIT_S
+    actor._replay_seen_at = ended - 60
+    if why == "short":  # silence shorter than the lease: no link was given up
+        actor.outbox.last_outage = (ended - (LEASE_S - timeout) + 1, ended)
+    else:
+        actor.outbox.last_outage = (ended - LEASE_S, ended)
+        actor._on_replay_token(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
+    assert not actor._split()
