@@ -288,7 +288,7 @@ class ActorNode(ServiceNode):
             self.rejected.count(key, f"weights v{msg.version}: {why}")
             return
         try:
-            self.nets.load(functools.partial(load_weights, data=msg.tensors, bf16=self._bf16))
+            self._load(msg.tensors)
         except ValueError as exc:
             self.rejected.count(key, f"weights v{msg.version}: {exc}")
             return
@@ -455,8 +455,12 @@ class ActorNode(ServiceNode):
             payload = encode(Weights(0, 0, self.config.learner.variant,
                                      weights_to_bytes(self.nets.current, dtype)))  # fmt: skip
             for _ in range(2):  # each load fills the spare copy, which then is the current one
-                msg = decode(payload, Weights)
-                self.nets.load(functools.partial(load_weights, data=msg.tensors, bf16=self._bf16))
+                self._load(decode(payload, Weights).tensors)
+
+    def _load(self, tensors: bytes) -> None:
+        """Load safetensors bytes into the spare copy of :attr:`nets`, which then acts
+        (:func:`~common.model.load_weights`: ``ValueError`` and nothing changed if refused)."""
+        self.nets.load(functools.partial(load_weights, data=tensors, bf16=self._bf16))
 
     def _give_way(self) -> None:
         """The step loop, before each simulator step in this process and before each of its
@@ -664,7 +668,7 @@ class ActorNode(ServiceNode):
         if ended - silent_from < LEASE_S or self._replay_seen_at >= silent_from:
             self._outage_checked = outage  # too short to close a link, or the token came back
             return False
-        if time.monotonic() - ended < SPLIT_S:
+        if now - ended < SPLIT_S:
             return False
         self._outage_checked = outage
         log.warning(
