@@ -65,6 +65,9 @@ STATUS_PRIORITY = zenoh.Priority.INTERACTIVE_LOW
 # rest: 6 MB of fragments filled the DATA queue towards an actor, and an ack behind them
 # (DROP) was lost; the actor then waited out the insert's timeout
 WEIGHTS_PRIORITY = zenoh.Priority.DATA_LOW
+# A request that ends unanswered before this share of its timeout was ended by Zenoh: no
+# queryable matched it, or the one that did went away (the replay stopping), and says so
+EARLY_END = 0.9
 log = logging.getLogger("tfd.network")
 
 
@@ -292,6 +295,7 @@ class ReplayClient:
     ) -> M:
         timeout = timeout_s or self.timeout_s
         self._pending = pending = zenoh.CancellationToken()
+        asked = time.monotonic()
         replies = self.session.get(
             key,
             payload=payload,
@@ -318,6 +322,12 @@ class ReplayClient:
         said = f" ({bad} bad replies skipped)" if bad else ""
         if pending.is_cancelled:
             raise ReplayError(f"{key}: no reply yet, and the request was interrupted{said}", True)
+        took = time.monotonic() - asked
+        if took < EARLY_END * timeout:  # Zenoh ended it: the queryable went, or none matched
+            raise ReplayError(
+                f"{key}: no reply; the request ended after {took:.1f} s of its {timeout:g} "
+                f"(no replay answering){said}", True,
+            )  # fmt: skip
         raise ReplayError(f"{key}: no reply within {timeout:g} s{said}", True)
 
     def _raise_error(self, key: str, raw: bytes, timeout: float) -> None:

@@ -268,6 +268,15 @@ def test_corrupt_snapshot_stops_the_start_unless_told(tmp_path: Path) -> None:
             svc.proc.kill()
 
 
+def test_a_request_no_replay_answers_says_it_ended_early(session: zenoh.Session) -> None:
+    client = ReplayClient(session, Keys("no-such-run"), timeout_s=8)
+    started = time.monotonic()
+    with pytest.raises(ReplayError, match=r"no reply; the request ended after .* of its 8") as err:
+        client.status()  # no queryable matches: Zenoh ends the request at once
+    assert err.value.timed_out and time.monotonic() - started < 4
+    assert ReplayClient(session, Keys(RUN), timeout_s=8).status().size == 0  # the real one
+
+
 def test_samples_wait_for_the_minimum_size_and_prefetch(session: zenoh.Session) -> None:
     client = ReplayClient(session, Keys(RUN), timeout_s=10)
     client.insert(chunk(0, 0, 0, 10, base=0))
