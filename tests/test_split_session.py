@@ -1,7 +1,8 @@
 """An actor reopens a session that is half there after a cut: its link came back, or a long
 outage ended, and the replay's liveliness token did not come back with it (a reconnect the
-router took into its stale transport, eclipse-zenoh/zenoh#2806). The partition test in
-tests/multihost/ runs the real thing; these pin the rule on a real node and a real outbox."""
+router took into its stale transport, eclipse-zenoh/zenoh#2806); and a session back after a
+cut catches up on the learner's weights at once. The partition test in tests/multihost/ runs
+the real thing; these pin the rules on a real node, a real outbox and a real Zenoh session."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import zenoh
 
 from common import config as cfgmod
 from common.wire import Ack, Chunk
-from services.actor.node import LEASE_S, SPLIT_S, ActorNode
+from services.actor.node import LATEST_RETRIES, LATEST_RETRY_S, LEASE_S, SPLIT_S, ActorNode
 from services.actor.outbox import Outbox
 
 
@@ -81,3 +82,54 @@ def test_a_short_outage_or_one_the_token_came_back_from_is_whole(
         actor.outbox.last_outage = (ended - LEASE_S, ended)
         actor._on_replay_token(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
     assert not actor._split()
+
+
+# ---------------------------------------------------------------- catching up on weights
+@pytest.fixture
+def lone() -> Iterator[zenoh.Session]:
+    """A real Zenoh session with nobody else: every ask of weights/latest ends unanswered."""
+    conf = zenoh.Config()
+    for key, value in (("connect/endpoints", "[]"), ("listen/endpoints", "[]"),
+                       ("scouting/multicast/enabled", "false")):  # fmt: skip
+        conf.insert_json5(key, value)
+    with zenoh.open(conf) as s:
+        yield s
+
+
+def test_a_reopened_session_that_got_no_weights_at_its_start_keeps_asking(
+    actor: ActorNode, lone: zenoh.Session
+) -> None:
+    actor._fetch_latest(lone)  # the first session: a learner may simply not be up yet
+    assert actor._latest_tries == 0
+    actor._fetch_latest(lone, catch_up=True)
+    assert actor._latest_tries == LATEST_RETRIES
+    actor._weights_asked -= LATEST_RETRY_S  # as if a retry's spacing had passed
+    actor._refresh_weights(lone)
+    assert actor._latest is not None, "the step loop asked again"
+
+
+def test_a_learner_token_asks_unless_weights_came_since_it_appeared(
+    actor: ActorNode, lone: zenoh.Session
+) -> None:
+    actor._on_learner_token(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
+    actor._weights_at = actor._weights_asked = time.monotonic()  # taken since the token
+    actor._refresh_weights(lone)
+    assert actor._latest is None and actor._latest_tries == 0, "old news: no ask"
+    actor._on_learner_token(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
+    actor._refresh_weights(lone)  # a token newer than the weights held
+    assert actor._latest is not None and actor._latest_tries == LATEST_RETRIES
+
+
+def test_a_learner_back_replaces_an_ask_sent_before(actor: ActorNode, lone: zenoh.Session) -> None:
+    held: list[zenoh.Query] = []  # a learner that never answers: each ask stays in flight
+    queryable = lone.declare_queryable(actor.keys.weights_latest, held.append)
+    actor._weights_at = time.monotonic()
+    in_flight = actor._latest = actor._ask_latest(lone)  # sent into the cut, say
+    actor._on_learner_token(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
+    actor._refresh_weights(lone)
+    assert actor._latest is not None and actor._latest is not in_flight
+    deadline = time.monotonic() + 1.0  # within LATEST_TIMEOUT_S: not the first ask's timeout
+    while len(held) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)  # the queryable's callback runs on Zenoh's thread
+    assert len(held) == 2, "the learner got the first ask and a new one"
+    del held[:], queryable

@@ -212,7 +212,8 @@ class ActorNode(ServiceNode):
         self._weights_at = self._weights_asked = -math.inf  # monotonic: applied, asked for
         self._was_outage = False
         self._learner_back = threading.Event()  # a learner's token appeared: ask its weights
-        self._replay_seen_at = -math.inf  # monotonic: the replay's token last appeared
+        # monotonic: the replay's token, a learner's token, last appeared
+        self._replay_seen_at = self._learner_seen_at = -math.inf
         self._outage_checked: tuple[float, float] | None = None  # the last outage _split saw
         self._reconnected_at: float | None = None  # monotonic: the session's link came back
         # cleared from a publication's arrival until it is applied: the step loop gives way
@@ -303,12 +304,17 @@ class ActorNode(ServiceNode):
         self.counters.weights_applied_at = time.time()
         self._weights_at = time.monotonic()
 
-    def _fetch_latest(self, session: zenoh.Session) -> None:
+    def _fetch_latest(self, session: zenoh.Session, catch_up: bool = False) -> None:
         """Ask the learner for its newest weights (``weights/latest``) and wait for them: when
         a session opens, before the first steps (the later asks, which never wait, are
-        :meth:`_refresh_weights`')."""
+        :meth:`_refresh_weights`'). A reopened session (``catch_up``) that got none this way
+        (the router had not yet told it of the learner, or the reply was lost) asks again
+        from the step loop, as after an outage."""
+        took = False
         for reply in self._ask_latest(session):
-            self._take_latest(reply)
+            took = self._take_latest(reply) or took
+        if catch_up and not took:
+            self._latest_tries = LATEST_RETRIES
 
     def _ask_latest(self, session: zenoh.Session) -> zenoh.handlers.Handler[zenoh.Reply]:
         self._weights_asked = time.monotonic()
@@ -339,6 +345,7 @@ class ActorNode(ServiceNode):
         learner again, after a partition healed (a client drops every token it saw when its
         link goes, and is told them again once it is back) or a learner's restart."""
         if sample.kind == zenoh.SampleKind.PUT:
+            self._learner_seen_at = time.monotonic()
             self._learner_back.set()
 
     def _on_replay_token(self, sample: zenoh.Sample) -> None:
@@ -375,6 +382,9 @@ class ActorNode(ServiceNode):
         back = self._learner_back.is_set()
         if back:
             self._learner_back.clear()
+            # a token a session finds at its start (history) is old news if weights came since
+            back = self._weights_at < self._learner_seen_at
+        if back:
             log.info("a learner is in view: asking for its newest weights")
         if self._latest is not None:
             self._poll_latest(self._latest, now)
@@ -382,6 +392,7 @@ class ActorNode(ServiceNode):
             self._latest_tries = 0  # a publication came since the last ask
         if recovered or back:
             self._latest_tries = LATEST_RETRIES
+            self._latest = None  # one in flight went before the link came back: ask anew
         stale = now - max(self._weights_at, self._weights_asked) > WEIGHTS_REFRESH_S
         due = self._latest_tries > 0 and now - self._weights_asked >= LATEST_RETRY_S
         if self._latest is None and (recovered or back or due or stale):
@@ -552,8 +563,8 @@ class ActorNode(ServiceNode):
                     stats_sub = session.declare_subscriber(
                         self.keys.stats, zenoh.handlers.RingChannel(1)
                     )
-                    learner_sub = session.liveliness().declare_subscriber(
-                        self.keys.alive("learner", "*"), self._on_learner_token
+                    learner_sub = session.liveliness().declare_subscriber(  # history: as below
+                        self.keys.alive("learner", "*"), self._on_learner_token, history=True
                     )
                     replay_sub = session.liveliness().declare_subscriber(  # history: the token
                         self.keys.alive("replay", "*"), self._on_replay_token, history=True
@@ -567,7 +578,8 @@ class ActorNode(ServiceNode):
                         sink.recorder = publishers
                     self.announce(session)
                     self._session = session
-                    self._fetch_latest(session)
+                    self._latest = None  # an ask of the session before never answers
+                    self._fetch_latest(session, catch_up=not first)
                     first = False
                     reopen = self._loop(session, stats_sub, max_env_steps) or self._drain()
                     if not reopen:
