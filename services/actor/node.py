@@ -104,8 +104,10 @@ LEASE_S = 10.0
 # An outage of at least the lease that ended without the replay's liveliness token coming back
 # to this session means its link did not come back as a new transport: the router took it into
 # its stale one (eclipse-zenoh/zenoh#2806) or the old TCP connection lived through the cut. The
-# actor reopens the session this long after the outage ended (ActorNode._split).
-SPLIT_S = 2.0
+# actor reopens the session this long after the outage ended, or after a link that came back
+# as a new transport brought no token (ActorNode._split). A link that came back whole brought
+# the token 0.00-0.09 s after it (six in two partition runs, logged "came back whole").
+SPLIT_S = 1.0
 # after a heal (or an outage), an ask that got no answer (the reply of megabytes goes with
 # DROP) is made again, this many times, at least this far apart, before the 10 s refresh
 LATEST_RETRIES, LATEST_RETRY_S = 5, 1.0
@@ -412,6 +414,10 @@ class ActorNode(ServiceNode):
             self._latest, self._latest_tries = None, 0
         elif ended or now - self._weights_asked >= LATEST_TIMEOUT_S:
             self._latest = None
+            if self._latest_tries:
+                log.info("weights/latest: no weights for ask %d of a catch-up (%s after %.2f s)",
+                         LATEST_RETRIES + 1 - self._latest_tries,
+                         "ended" if ended else "unanswered", now - self._weights_asked)  # fmt: skip
             if self._latest_tries == 1:
                 log.warning("weights/latest unanswered %d times: asking again in %g s",
                             LATEST_RETRIES, WEIGHTS_REFRESH_S)  # fmt: skip
@@ -664,6 +670,10 @@ class ActorNode(ServiceNode):
         assert self.outbox is not None
         back, now = self._reconnected_at, time.monotonic()
         if back is not None and self._replay_seen_at >= back:
+            log.info(
+                "this session's link came back whole: the replay's token %.2f s after it",
+                self._replay_seen_at - back,
+            )  # fmt: skip
             self._reconnected_at = back = None  # the reconnect brought the replay's token
         if back is not None and now - back >= SPLIT_S:
             self._reconnected_at = None
