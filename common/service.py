@@ -43,6 +43,7 @@ STATUS_QUERIES_HELD = 8  # status queries waiting for the replying thread; older
 MAX_KEY_CHARS = 200
 OTHER_KEYS = "(other keys)"
 LOG_EVERY_S = 60.0
+CLOSE_RETRY_S = 5.0  # close_session: how long a refused close is tried again
 
 
 def source_address(endpoints: list[str]) -> str:
@@ -96,6 +97,21 @@ class Rejections:
     def counts(self) -> dict[str, int]:
         with self._lock:
             return dict(self._counts)
+
+
+def close_session(session: zenoh.Session, retry_s: float = CLOSE_RETRY_S) -> None:
+    """Close ``session``. While a call of another thread's on it is under way, Zenoh's Python
+    binding refuses ("Already borrowed": seen once, as an actor reopened its session just
+    after its router's host came back), so this tries again every 10 ms for ``retry_s``."""
+    deadline = time.monotonic() + retry_s
+    while True:
+        try:
+            session.close()  # type: ignore[no-untyped-call]  # the stub names no return type
+            return
+        except RuntimeError as exc:
+            if "borrowed" not in str(exc) or time.monotonic() >= deadline:
+                raise
+            time.sleep(0.01)
 
 
 class ServiceNode(abc.ABC):
@@ -179,7 +195,9 @@ class ServiceNode(abc.ABC):
         Zenoh's thread: a node whose callbacks only enqueue passes its queue's ``put``), by
         default with :meth:`reply_status` on a thread of its own. The token and the status
         queryable go when the block ends."""
-        with self._connect() as session:
+        session = self._connect()
+        with contextlib.ExitStack() as closing:
+            closing.callback(close_session, session)
             key = self.keys.status(self.service, self.ident)
             status_q: object  # the queryable: undeclared when the session closes
             if on_status is not None:

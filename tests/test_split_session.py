@@ -13,6 +13,7 @@ import pytest
 import zenoh
 
 from common import config as cfgmod
+from common.service import close_session
 from common.wire import Ack, Chunk
 from services.actor.node import LATEST_RETRIES, LATEST_RETRY_S, LEASE_S, SPLIT_S, ActorNode
 from services.actor.outbox import Outbox
@@ -133,3 +134,33 @@ def test_a_learner_back_replaces_an_ask_sent_before(actor: ActorNode, lone: zeno
         time.sleep(0.01)  # the queryable's callback runs on Zenoh's thread
     assert len(held) == 2, "the learner got the first ask and a new one"
     del held[:], queryable
+
+
+# ---------------------------------------------------------------- closing a session to reopen it
+class _Refusing:
+    """A session's ``close`` as Zenoh's binding answers while another thread's call on the
+    session is under way, ``refusals`` times (the race itself could not be provoked at will)."""
+
+    def __init__(self, refusals: int, message: str = "Already borrowed") -> None:
+        self.refusals, self.message, self.closed = refusals, message, False
+
+    def close(self) -> None:
+        if self.refusals:
+            self.refusals -= 1
+            raise RuntimeError(self.message)
+        self.closed = True
+
+
+def test_a_close_refused_while_another_call_is_under_way_is_tried_again() -> None:
+    busy = _Refusing(3)
+    close_session(busy, retry_s=2.0)  # type: ignore[arg-type]
+    assert busy.closed and busy.refusals == 0
+    with pytest.raises(RuntimeError, match="borrowed"):  # for a while, not for ever
+        close_session(_Refusing(10**6), retry_s=0.05)  # type: ignore[arg-type]
+    with pytest.raises(RuntimeError, match="something else"):  # other errors are not retried
+        close_session(_Refusing(1, "something else"))  # type: ignore[arg-type]
+
+
+def test_a_real_session_is_closed(lone: zenoh.Session) -> None:
+    close_session(lone)
+    assert lone.is_closed()

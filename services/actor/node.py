@@ -106,7 +106,8 @@ LEASE_S = 10.0
 # its stale one (eclipse-zenoh/zenoh#2806) or the old TCP connection lived through the cut. The
 # actor reopens the session this long after the outage ended, or after a link that came back
 # as a new transport brought no token (ActorNode._split). A link that came back whole brought
-# the token 0.00-0.09 s after it (six in two partition runs, logged "came back whole").
+# the token 0.00-0.19 s after it (18 reconnects in six partition runs, logged "came back
+# whole").
 SPLIT_S = 1.0
 # after a heal (or an outage), an ask that got no answer (the reply of megabytes goes with
 # DROP) is made again, this many times, at least this far apart, before the 10 s refresh
