@@ -13,9 +13,17 @@ import pytest
 import zenoh
 
 from common import config as cfgmod
+from common.model import build_network, weights_to_bytes
 from common.service import close_session
-from common.wire import Ack, Chunk
-from services.actor.node import LATEST_RETRIES, LATEST_RETRY_S, LEASE_S, SPLIT_S, ActorNode
+from common.wire import Ack, Chunk, Weights, encode
+from services.actor.node import (
+    FRESH_S,
+    LATEST_RETRIES,
+    LATEST_RETRY_S,
+    LEASE_S,
+    SPLIT_S,
+    ActorNode,
+)
 from services.actor.outbox import Outbox
 
 
@@ -114,11 +122,46 @@ def test_a_learner_token_asks_unless_weights_came_since_it_appeared(
 ) -> None:
     actor._on_learner_token(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
     actor._weights_at = actor._weights_asked = time.monotonic()  # taken since the token
+    actor._current_at = actor._weights_at
     actor._refresh_weights(lone)
     assert actor._latest is None and actor._latest_tries == 0, "old news: no ask"
     actor._on_learner_token(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
     actor._refresh_weights(lone)  # a token newer than the weights held
     assert actor._latest is not None and actor._latest_tries == LATEST_RETRIES
+
+
+def test_an_outage_end_asks_unless_the_newest_weights_just_came(
+    actor: ActorNode, lone: zenoh.Session
+) -> None:
+    actor._was_outage = True  # the outbox was in an outage and is not now: it ended
+    actor._weights_at = actor._weights_asked = actor._current_at = time.monotonic()
+    actor._refresh_weights(lone)  # a reopened session's ask was answered just now
+    assert actor._latest is None and actor._latest_tries == 0, "asked twice for the same"
+    actor._was_outage = True
+    actor._current_at -= FRESH_S  # the weights held are from before the cut
+    actor._refresh_weights(lone)
+    assert actor._latest is not None and actor._latest_tries == LATEST_RETRIES
+
+
+def test_a_reply_of_weights_already_held_counts_as_current(
+    actor: ActorNode, lone: zenoh.Session
+) -> None:
+    tensors = weights_to_bytes(build_network(actor.config.learner.variant))
+    actor.on_weights(Weights(3, 30, actor.config.learner.variant, tensors, incarnation=1))
+    applied_at = actor._current_at
+    payload = encode(Weights(3, 30, actor.config.learner.variant, tensors, incarnation=1))
+    queryable = lone.declare_queryable(
+        actor.keys.weights_latest, lambda q: q.reply(actor.keys.weights_latest, payload)
+    )
+    replies = list(actor._ask_latest(lone))
+    assert replies and actor._take_latest(replies[0])
+    assert actor.counters.weights_version == 3, "old news is not applied again"
+    assert actor._current_at > applied_at, "but the learner's newest is known to be held"
+    actor._on_learner_token(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
+    actor._learner_seen_at = applied_at  # the token came before that reply
+    actor._refresh_weights(lone)
+    assert actor._latest is None, "a token older than the reply asks nothing"
+    queryable.undeclare()
 
 
 def test_a_learner_back_replaces_an_ask_sent_before(actor: ActorNode, lone: zenoh.Session) -> None:

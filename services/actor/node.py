@@ -112,6 +112,13 @@ SPLIT_S = 1.0
 # after a heal (or an outage), an ask that got no answer (the reply of megabytes goes with
 # DROP) is made again, this many times, at least this far apart, before the 10 s refresh
 LATEST_RETRIES, LATEST_RETRY_S = 5, 1.0
+# An outage's end asks weights/latest unless the learner's newest weights came this recently
+# (the ask of a session reopened after a heal, answered before the replay's acks resumed):
+# each ask brings a reply of megabytes, and after a heal the asks of every actor on the host
+# come at once. In the router's trace of four partition runs (RUST_LOG, a /tmp patch), 21
+# asks went within 1 s of a weights/latest reply, and 10 replies were lost in the learner's
+# own queue to the router, each with its final, so that the ask hung to its timeout.
+FRESH_S = 2.0
 
 
 class ActorIdTakenError(RuntimeError):
@@ -212,7 +219,9 @@ class ActorNode(ServiceNode):
         self._sender: threading.Thread | None = None
         self._nice = nice_now()  # the step loop's goes actor.step_nice above it (common.cpu)
         self._drain_until: float | None = None  # once the stop's drain began
-        self._weights_at = self._weights_asked = -math.inf  # monotonic: applied, asked for
+        # monotonic: weights applied, asked for; and when this actor last knew it held the
+        # learner's newest (it applied some, or a weights/latest reply brought none newer)
+        self._weights_at = self._weights_asked = self._current_at = -math.inf
         self._was_outage = False
         self._learner_back = threading.Event()  # a learner's token appeared: ask its weights
         # monotonic: the replay's token, a learner's token, last appeared
@@ -305,7 +314,7 @@ class ActorNode(ServiceNode):
         self._learners.add(msg.incarnation)
         self.counters.weights_version = msg.version
         self.counters.weights_applied_at = time.time()
-        self._weights_at = time.monotonic()
+        self._weights_at = self._current_at = time.monotonic()
 
     def _fetch_latest(self, session: zenoh.Session, catch_up: bool = False) -> None:
         """Ask the learner for its newest weights (``weights/latest``) and wait for them: when
@@ -332,7 +341,10 @@ class ActorNode(ServiceNode):
         if reply.ok is None:
             return False
         key = self.keys.weights_latest
-        return self._take(key, reply.ok.payload.to_bytes(), key)
+        took = self._take(key, reply.ok.payload.to_bytes(), key)
+        if took:  # applied, or old news: the learner's newest is held either way
+            self._current_at = time.monotonic()
+        return took
 
     def _take(self, received_on: object, payload: bytes, key: str = "weights") -> bool:
         """Decode ``payload`` (received on ``received_on``) as weights and apply them (a refusal
@@ -377,16 +389,21 @@ class ActorNode(ServiceNode):
         before the outbox sees the replay back; the token comes within a second of the link),
         and take its reply when it has come. After the first two, an ask that ends or times
         out (:data:`LATEST_TIMEOUT_S`) with no weights is made again, :data:`LATEST_RETRIES`
-        times and :data:`LATEST_RETRY_S` apart at least, unless a publication comes first."""
+        times and :data:`LATEST_RETRY_S` apart at least, unless a publication comes first.
+        A trigger that would bring what is held is skipped: an outage's end within
+        :data:`FRESH_S` of the newest weights, a token older than them."""
         assert self.outbox is not None
         state, now = self.outbox.state, time.monotonic()
         recovered = self._was_outage and state != "outage"
         self._was_outage = state == "outage"
+        if recovered and now - self._current_at < FRESH_S:
+            recovered = False  # the newest weights came since the link did (a reopen's ask)
         back = self._learner_back.is_set()
         if back:
             self._learner_back.clear()
-            # a token a session finds at its start (history) is old news if weights came since
-            back = self._weights_at < self._learner_seen_at
+            # a token a session finds at its start (history) is old news if the newest
+            # weights came since: the start's ask, answered with what this actor held or newer
+            back = self._current_at < self._learner_seen_at
         if back:
             log.info("a learner is in view: asking for its newest weights")
         if self._latest is not None:
