@@ -161,7 +161,7 @@ def test_a_reply_of_weights_already_held_counts_as_current(
     actor._learner_seen_at = applied_at  # the token came before that reply
     actor._refresh_weights(lone)
     assert actor._latest is None, "a token older than the reply asks nothing"
-    queryable.undeclare()
+    del queryable
 
 
 def test_a_learner_back_replaces_an_ask_sent_before(actor: ActorNode, lone: zenoh.Session) -> None:
