@@ -86,6 +86,13 @@ class _Key:
         return f"{keys.prefix}/{self.suffix}"
 
 
+# The parameter of a weights/latest ask that names the dtype wanted: "bf16" (an actor acting in
+# bf16: half the bytes, 3.1 instead of 6.2 MB for the paper's network) or "float32" (the same as
+# none). A learner answers bf16 once a publication has made them, else float32, which a bf16
+# actor takes as well.
+LATEST_DTYPE = "dtype"
+
+
 @dataclass(frozen=True)
 class Keys:
     """Key expressions of one run: two runs on one Zenoh network never see each other."""
@@ -106,7 +113,7 @@ class Keys:
     stats = _Key("replay/stats")
     weights = _Key("weights")  # float32
     weights_bf16 = _Key("weights/bf16")  # the same, in bfloat16, for actors acting in bf16
-    weights_latest = _Key("weights/latest")
+    weights_latest = _Key("weights/latest")  # float32, or ?dtype=bf16 (LATEST_DTYPE)
     telemetry_poses = _Key("telemetry/poses")
     telemetry_episodes = _Key("telemetry/episodes")
     telemetry_frames = _Key("telemetry/frames")

@@ -55,6 +55,7 @@ from common.precision import Choice, torch_device
 from common.run_record import RunPaths, new_incarnation
 from common.service import ServiceNode
 from common.wire import (
+    LATEST_DTYPE,
     MAX_VERSION_JUMP,
     Ack,
     ActorStatus,
@@ -330,9 +331,10 @@ class ActorNode(ServiceNode):
 
     def _ask_latest(self, session: zenoh.Session) -> zenoh.handlers.Handler[zenoh.Reply]:
         self._weights_asked = time.monotonic()
-        key = self.keys.weights_latest
+        key = self.keys.weights_latest  # a bf16 policy asks for half the bytes
+        selector = f"{key}?{LATEST_DTYPE}=bf16" if self._bf16 else key
         return session.get(
-            key, timeout=LATEST_TIMEOUT_S, congestion_control=ACROSS_HOSTS,
+            selector, timeout=LATEST_TIMEOUT_S, congestion_control=ACROSS_HOSTS,
             priority=WEIGHTS_PRIORITY,
         )  # fmt: skip
 

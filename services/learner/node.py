@@ -43,7 +43,15 @@ from common.model import weights_to_bytes
 from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import EpisodeRow, LearnerRow, RunRecord, new_incarnation
 from common.service import Rejections, ServiceNode
-from common.wire import EpisodeEnd, LearnerStatus, RunConfigText, Sample, Weights, encode
+from common.wire import (
+    LATEST_DTYPE,
+    EpisodeEnd,
+    LearnerStatus,
+    RunConfigText,
+    Sample,
+    Weights,
+    encode,
+)
 from services.learner import checkpoint
 from services.learner.checkpoint import CheckpointError
 from services.learner.update import BadUpdatesError, Learner, stop_message
@@ -51,6 +59,7 @@ from services.learner.update import BadUpdatesError, Learner, stop_message
 log = logging.getLogger("tfd.learner")
 LOG_EVERY = 100
 EPISODE_QUEUE = 10_000  # episode messages waiting to be written; more are dropped (counted)
+MAX_SHOWN = 40  # characters of a refused weights/latest parameter that its count shows
 
 
 def first_version(saved: int | None, logged: int | None, publish_every_updates: int) -> int:
@@ -90,6 +99,7 @@ class LearnerNode(ServiceNode):
         self.lag_figures = LagFigures(rows=0, timed=0)  # the latest window that measured any
         self.version = self._resume()
         self.latest = self._weights()
+        self.latest_bf16: bytes | None = None  # the same in bfloat16, once a publication made it
         self.sessions_reopened = 0  # after the replay went unanswered through one (see _train)
         self._episode_queue: queue.Queue[EpisodeEnd] = queue.Queue(maxsize=EPISODE_QUEUE)
         self._bad_samples = Rejections(log, self.keys.prefix)  # skipped sample replies, by key
@@ -166,8 +176,15 @@ class LearnerNode(ServiceNode):
     def _publish(self, pub: WeightsOut) -> None:
         """Put the latest weights, in float32 and, for actors acting in bf16, in bfloat16,
         remembering when (for the lag in seconds)."""
-        pub.put(self.latest, lambda: self._weights(torch.bfloat16))
+        pub.put(self.latest, self._latest_bf16)
         self.lag.published(self.version, time.monotonic())
+
+    def _latest_bf16(self) -> bytes:
+        """The latest weights in bfloat16, made once per version (by the training loop, never
+        by a Zenoh thread: the network may be mid-update there) and kept for weights/latest."""
+        if self.latest_bf16 is None:
+            self.latest_bf16 = self._weights(torch.bfloat16)
+        return self.latest_bf16
 
     def _record_start(self) -> None:
         """A ``learner.jsonl`` line with the first version, written before any actor can see
@@ -176,8 +193,17 @@ class LearnerNode(ServiceNode):
         self.record.learner(LearnerRow(self.learner.updates, weights_version=self.version))
 
     def _on_latest(self, query: zenoh.Query) -> None:
+        """``weights/latest``: the newest weights, in bfloat16 for an ask with ``dtype=bf16``
+        once a publication made them (else float32, which a bf16 actor takes too). Another
+        dtype is refused, counted, unanswered."""
         with query:
-            query.reply(self.keys.weights_latest, self.latest)
+            dtype = query.parameters.get(LATEST_DTYPE)
+            if dtype not in (None, "bf16", "float32"):
+                why = f"{LATEST_DTYPE}={dtype[:MAX_SHOWN]!r}: not bf16 or float32"
+                self.rejected.count(self.keys.weights_latest, why)
+                return
+            bf16 = self.latest_bf16 if dtype == "bf16" else None  # read once: a Zenoh thread
+            query.reply(self.keys.weights_latest, bf16 if bf16 is not None else self.latest)
 
     def _on_config(self, query: zenoh.Query) -> None:
         """The run's resolved configuration, for a host that joins (``tfd join``)."""
@@ -314,7 +340,7 @@ class LearnerNode(ServiceNode):
                 replay.update_priorities(batch.ids.numpy(), result.td_error)
             if self.learner.updates % lc.publish_every_updates == 0:
                 self.version += 1
-                self.latest = self._weights()
+                self.latest, self.latest_bf16 = self._weights(), None
                 self._publish(weights_pub)
             if len(losses) >= LOG_EVERY:
                 self._record_losses(losses)
