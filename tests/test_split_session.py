@@ -6,6 +6,7 @@ the real thing; these pin the rules on a real node, a real outbox and a real Zen
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Iterator
 
@@ -115,6 +116,17 @@ def test_a_reopened_session_that_got_no_weights_at_its_start_keeps_asking(
     actor._weights_asked -= LATEST_RETRY_S  # as if a retry's spacing had passed
     actor._refresh_weights(lone)
     assert actor._latest is not None, "the step loop asked again"
+
+
+def test_a_reopened_session_holding_the_newest_weights_asks_nothing(
+    actor: ActorNode, lone: zenoh.Session
+) -> None:
+    actor._current_at = time.monotonic()  # the old session's last ask was answered just now
+    actor._fetch_latest(lone, catch_up=True)
+    assert actor._weights_asked == -math.inf and actor._latest_tries == 0
+    actor._current_at -= FRESH_S
+    actor._fetch_latest(lone, catch_up=True)
+    assert actor._weights_asked > -math.inf, "weights older than FRESH_S: asked"
 
 
 def test_a_learner_token_asks_unless_weights_came_since_it_appeared(

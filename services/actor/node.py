@@ -113,8 +113,9 @@ SPLIT_S = 1.0
 # after a heal (or an outage), an ask that got no answer (the reply of megabytes goes with
 # DROP) is made again, this many times, at least this far apart, before the 10 s refresh
 LATEST_RETRIES, LATEST_RETRY_S = 5, 1.0
-# An outage's end asks weights/latest unless the learner's newest weights came this recently
-# (the ask of a session reopened after a heal, answered before the replay's acks resumed):
+# An outage's end, or a reopened session's start, asks weights/latest unless the learner's
+# newest weights came this recently (the ask of a session reopened after a heal, answered
+# before the replay's acks resumed; the old session's, answered just before the reopen):
 # each ask brings a reply of megabytes, and after a heal the asks of every actor on the host
 # come at once. In the router's trace of four partition runs (RUST_LOG, a /tmp patch), 21
 # asks went within 1 s of a weights/latest reply, and 10 replies were lost in the learner's
@@ -322,7 +323,10 @@ class ActorNode(ServiceNode):
         a session opens, before the first steps (the later asks, which never wait, are
         :meth:`_refresh_weights`'). A reopened session (``catch_up``) that got none this way
         (the router had not yet told it of the learner, or the reply was lost) asks again
-        from the step loop, as after an outage."""
+        from the step loop, as after an outage; one that holds weights newer than
+        :data:`FRESH_S` (the old session's last ask was answered) asks nothing."""
+        if catch_up and time.monotonic() - self._current_at < FRESH_S:
+            return
         took = False
         for reply in self._ask_latest(session):
             took = self._take_latest(reply) or took
