@@ -45,7 +45,7 @@ ACTORS_PER_HOST = 2
 STARTUP_S = 300  # everything trained from cold on a shared 2-core machine
 CUT_S = 15.0
 # The newest weights after the link is back, by the actors' own clocks (weights_applied_at:
-# the namespaces share this machine's clock): 1.0-4.2 s in ten runs on a loaded 2-core box,
+# the namespaces share this machine's clock): 1.0-4.2 s in fifteen runs on a loaded 2-core box,
 # once each actor asked once per catch-up and in its own dtype (the figures report it against
 # the 5 s target; before those rules, up to 7.7 s); this bound, twice the target, leaves room
 # for a slower box
