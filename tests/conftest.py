@@ -7,6 +7,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
+import zenoh
 
 from bench.harness import tfd_argv
 from common.wire import ActorStatus
@@ -40,6 +41,18 @@ def tfd(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
         timeout=timeout,
         check=False,
     )
+
+
+@pytest.fixture
+def lone() -> Iterator[zenoh.Session]:
+    """A real Zenoh session with nobody else (no endpoints, no scouting): a test's queryables
+    and asks meet in it, and an ask nobody serves ends unanswered."""
+    conf = zenoh.Config()
+    for key, value in (("connect/endpoints", "[]"), ("listen/endpoints", "[]"),
+                       ("scouting/multicast/enabled", "false")):  # fmt: skip
+        conf.insert_json5(key, value)
+    with zenoh.open(conf) as s:
+        yield s
 
 
 @pytest.fixture

@@ -95,15 +95,8 @@ def test_a_short_outage_or_one_the_token_came_back_from_is_whole(
 
 
 # ---------------------------------------------------------------- catching up on weights
-@pytest.fixture
-def lone() -> Iterator[zenoh.Session]:
-    """A real Zenoh session with nobody else: every ask of weights/latest ends unanswered."""
-    conf = zenoh.Config()
-    for key, value in (("connect/endpoints", "[]"), ("listen/endpoints", "[]"),
-                       ("scouting/multicast/enabled", "false")):  # fmt: skip
-        conf.insert_json5(key, value)
-    with zenoh.open(conf) as s:
-        yield s
+# ``lone`` (tests/conftest.py): a real Zenoh session with nobody else, so every ask of
+# weights/latest ends unanswered unless a test declares a queryable on it
 
 
 def test_a_reopened_session_that_got_no_weights_at_its_start_keeps_asking(

@@ -5,27 +5,14 @@ answer and ask through a real Zenoh session."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
-import pytest
 import zenoh
 
 from common import config as cfgmod
 from common.wire import LATEST_DTYPE, Weights, decode
 from services.actor.node import ActorNode
 from services.learner.node import LearnerNode
-
-
-@pytest.fixture
-def lone() -> Iterator[zenoh.Session]:
-    """A Zenoh session with nobody else: the learner's queryable and the asks meet in it."""
-    conf = zenoh.Config()
-    for key, value in (("connect/endpoints", "[]"), ("listen/endpoints", "[]"),
-                       ("scouting/multicast/enabled", "false")):  # fmt: skip
-        conf.insert_json5(key, value)
-    with zenoh.open(conf) as s:
-        yield s
 
 
 def _config(tmp_path: Path, *overrides: str) -> cfgmod.Config:

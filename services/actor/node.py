@@ -325,13 +325,18 @@ class ActorNode(ServiceNode):
         (the router had not yet told it of the learner, or the reply was lost) asks again
         from the step loop, as after an outage; one that holds weights newer than
         :data:`FRESH_S` (the old session's last ask was answered) asks nothing."""
-        if catch_up and time.monotonic() - self._current_at < FRESH_S:
+        if catch_up and self._holds_newest(time.monotonic()):
             return
         took = False
         for reply in self._ask_latest(session):
             took = self._take_latest(reply) or took
         if catch_up and not took:
             self._latest_tries = LATEST_RETRIES
+
+    def _holds_newest(self, now: float) -> bool:
+        """Whether the learner's newest weights came within :data:`FRESH_S`: an ask now would
+        bring what is held, or one publication short of the next."""
+        return now - self._current_at < FRESH_S
 
     def _ask_latest(self, session: zenoh.Session) -> zenoh.handlers.Handler[zenoh.Reply]:
         self._weights_asked = time.monotonic()
@@ -402,7 +407,7 @@ class ActorNode(ServiceNode):
         state, now = self.outbox.state, time.monotonic()
         recovered = self._was_outage and state != "outage"
         self._was_outage = state == "outage"
-        if recovered and now - self._current_at < FRESH_S:
+        if recovered and self._holds_newest(now):
             recovered = False  # the newest weights came since the link did (a reopen's ask)
         back = self._learner_back.is_set()
         if back:
