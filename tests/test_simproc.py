@@ -11,6 +11,7 @@ import textwrap
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -72,8 +73,11 @@ def _seeds(k: int) -> Callable[[int], int]:
     return lambda episode: 100 * k + episode
 
 
-def _streams(overlap: bool, steps: int) -> tuple[list[Record], list[int]]:
-    """Two simulators under one greedy policy (eps 0: actions follow from the frames alone)."""
+def _streams(overlap: bool, steps: int, seeded: bool) -> tuple[list[Record], list[int], int]:
+    """Two simulators under one greedy policy (eps 0: actions follow from the frames alone);
+    each episode ``seeded`` (``seed_of``), or on each simulator's own stream, seeded once at
+    the start, as an actor's are (then the process begins each next episode itself). Also how
+    many resets the rollouts asked of the process after their first episodes."""
     torch.manual_seed(0)
     net = build_network("tfdueling").eval()
     policy = Policy(net, np.random.default_rng(0))
@@ -82,37 +86,58 @@ def _streams(overlap: bool, steps: int) -> tuple[list[Record], list[int]]:
         list(process.envs) if process else [MultiRobotEnv(WORLD, RewardConfig()) for _ in range(2)]
     )
     records = [Record(), Record()]
+    for k, env in enumerate(envs):
+        if not seeded:
+            env.reset(seed=100 * k)
     rollouts = Rollouts(
         [
-            Rollout(env, policy, [records[k]], codec="lz4", seed_of=_seeds(k))
+            Rollout(env, policy, [records[k]], codec="lz4", seed_of=_seeds(k) if seeded else None)
             for k, env in enumerate(envs)
         ],
         policy,
         process,
     )
     assert rollouts.overlap is overlap
+    asked: list[object] = []
     try:
         rollouts.begin()
+        if process is not None:
+            call = process.call
+
+            def counted(msg: dict[str, Any]) -> dict[str, Any]:
+                asked.append(msg["op"])
+                return call(msg)
+
+            process.call = counted  # type: ignore[method-assign]
         for _ in range(steps):
             rollouts.step(0.0)
     finally:
         rollouts.close()
         for env in envs:
             env.close()
-    return records, [r.counters.env_steps for r in rollouts.rollouts]
+    return records, [r.counters.env_steps for r in rollouts.rollouts], asked.count("reset")
 
 
-def test_simulators_in_their_own_process_give_the_streams_of_the_actors_own() -> None:
+@pytest.mark.parametrize("seeded", [True, False], ids=["seeded", "own-stream"])
+def test_simulators_in_their_own_process_give_the_streams_of_the_actors_own(
+    seeded: bool,
+) -> None:
     """Overlapped (group 0's next step asked for before group 1's results are read), each
     simulator's stream is the one it has stepped in the actor's process, episode ends and
-    resets included: the same frames, actions, rewards, infos."""
-    apart, counted_apart = _streams(True, 30)
-    here, counted_here = _streams(False, 30)
+    resets included: the same frames, actions, rewards, infos; on the simulators' own streams
+    the process begins each next episode itself, as the actor's own reset would."""
+    apart, counted_apart, resets = _streams(True, 30, seeded)
+    here, counted_here, _ = _streams(False, 30, seeded)
     assert counted_apart == counted_here == [30, 30]
     for k in range(2):
         assert apart[k].starts >= 2, "no episode ended: the reset path went untested"
-        assert apart[k].steps == here[k].steps, f"simulator {k}'s stream differs"
+        # overlapped, group 0's next episode may begin within the last step (its next step
+        # is asked for then), and unoverlapped within the step after it, which never comes
+        same, extra = apart[k].steps[: len(here[k].steps)], apart[k].steps[len(here[k].steps) :]
+        assert same == here[k].steps, f"simulator {k}'s stream differs"
+        assert [s[0] for s in extra] in ([], ["begin"]) and (not extra or k == 0)
     assert apart[0].steps != apart[1].steps  # two streams, not one twice
+    assert resets == (sum(r.starts for r in apart) - 2 if seeded else 0)
 
 
 def test_a_simulator_error_is_named_and_the_process_goes_on(sims: SimProcess) -> None:

@@ -297,7 +297,8 @@ class _Tally:
 class Rollout:
     """One env, one policy, any number of sinks.
 
-    ``seed_of(k)`` gives the reset seed of episode ``k`` (``None``: the env's own stream);
+    ``seed_of(k)`` gives the reset seed of episode ``k`` (``None``, or no ``seed_of``: the
+    env's own stream);
     episodes are numbered from ``first_episode`` (or each by ``numbers()``, when several
     rollouts of one actor share a numbering) and env steps counted from ``first_env_step`` (a
     resumed run). Each finished episode is an :class:`~common.wire.EpisodeEnd` of ``actor``
@@ -310,7 +311,7 @@ class Rollout:
         policy: Policy,
         sinks: Sequence[Sink] = (),
         codec: Codec | None = None,
-        seed_of: Callable[[int], int | None] = lambda k: None,
+        seed_of: Callable[[int], int | None] | None = None,
         first_episode: int = 0,
         first_env_step: int = 0,
         actor: int = 0,
@@ -342,7 +343,8 @@ class Rollout:
         """Reset the env for a new episode (a running one is abandoned) and tell the sinks."""
         self._number = self.numbers() if self.numbers is not None else self.counters.episodes
         start = time.perf_counter()
-        obs, _ = self.env.reset(seed=self.seed_of(self.episode))
+        seed = self.seed_of(self.episode) if self.seed_of is not None else None
+        obs, _ = self.env.reset(seed=seed)
         self.counters.env_s += time.perf_counter() - start
         self.stacks.reset(obs)
         frames = [self._compress(obs[a]) for a in self.agents] if self.codec else []

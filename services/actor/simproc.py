@@ -103,11 +103,18 @@ class SimEnv:
         self.possible_agents = list(agents)
         self.agents: list[str] = []
         self._poses: dict[str, npt.NDArray[np.float64]] = {}
+        self._began: dict[str, Any] | None = None  # the process's reset after the last step
 
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Observations, Infos]:
-        reply = self._process.call({"op": "reset", "k": self.k, "seed": seed})
+        """A new episode: the one the process began when the last step ended an episode
+        (:meth:`SimProcess.send_step` with ``reset``), where no seed is asked for; else one
+        reset now."""
+        began, self._began = self._began, None
+        reply = began if began is not None and seed is None else self._process.call(
+            {"op": "reset", "k": self.k, "seed": seed}
+        )  # fmt: skip
         out = self._take(reply)
         return out.obs, out.infos
 
@@ -147,10 +154,14 @@ class SimEnv:
                 float(r["seconds"]),
             )  # fmt: skip
             agents = [str(a) for a in r["agents"]]
+            began = r.get("reset")
+            if began is not None and (not isinstance(began, dict) or agents):
+                raise TypeError("a reset after a step whose episode did not end")
         except (KeyError, TypeError, ValueError) as exc:
             raise SimProcessError(f"simulator {self.k}: a malformed result ({exc})") from exc
         self.agents = agents
         self._poses = poses
+        self._began = began
         return out
 
 
@@ -183,11 +194,18 @@ class SimProcess:
     def pid(self) -> int:
         return self._proc.pid
 
-    def send_step(self, ks: Sequence[int], actions: Sequence[npt.ArrayLike]) -> int:
+    def send_step(
+        self, ks: Sequence[int], actions: Sequence[npt.ArrayLike], reset: bool = False
+    ) -> int:
         """Ask for one step of simulators ``ks`` with ``actions`` (one list per simulator, one
-        action per robot); the ticket to :meth:`wait` on."""
+        action per robot); the ticket to :meth:`wait` on. With ``reset``, a simulator whose
+        episode that step ends is reset at once, on the simulator's own stream (``seed=None``),
+        and its :meth:`SimEnv.reset` with no seed takes that reset instead of asking for one:
+        the process never waits for the actor between an episode and the next. The step's
+        ``seconds`` then count the reset too."""
         acts = [np.asarray(row, np.int64).tolist() for row in actions]
-        return self._send({"op": "step", "ks": [int(k) for k in ks], "actions": acts})
+        msg = {"op": "step", "ks": [int(k) for k in ks], "actions": acts, "reset": reset}
+        return self._send(msg)
 
     def wait(self, ticket: int) -> list[Outcome]:
         """The outcomes of the step ``ticket`` asked for (the simulators' state is now theirs)."""
@@ -273,6 +291,14 @@ def _result(env: MultiRobotEnv, r: tuple[Any, ...], seconds: float) -> dict[str,
     return out
 
 
+def _reset(env: MultiRobotEnv, seed: int | None) -> dict[str, Any]:
+    start = time.perf_counter()
+    obs, infos = env.reset(seed=seed)
+    none = dict.fromkeys(env.possible_agents, 0.0)
+    no = dict.fromkeys(env.possible_agents, False)
+    return _result(env, (obs, none, no, no, infos), time.perf_counter() - start)
+
+
 def _serve(sock: socket.socket) -> int:
     init = _receive(sock)
     if init is None:
@@ -293,14 +319,12 @@ def _serve(sock: socket.socket) -> int:
                     start = time.perf_counter()
                     r = env.step(dict(zip(env.possible_agents, acts, strict=True)))
                     steps.append(_result(env, r, time.perf_counter() - start))
+                    if msg.get("reset") and not env.agents:  # its episode ended: begin the next
+                        steps[-1]["reset"] = _reset(env, None)
+                        steps[-1]["seconds"] += steps[-1]["reset"]["seconds"]
                 reply: dict[str, Any] = {"ks": msg["ks"], "steps": steps}
             elif op == "reset":
-                env = envs[msg["k"]]
-                start = time.perf_counter()
-                obs, infos = env.reset(seed=msg["seed"])
-                none = dict.fromkeys(env.possible_agents, 0.0)
-                no = dict.fromkeys(env.possible_agents, False)
-                reply = _result(env, (obs, none, no, no, infos), time.perf_counter() - start)
+                reply = _reset(envs[msg["k"]], msg["seed"])
             else:
                 reply = {"error": f"no such request: {op!r}"}
         except Exception as exc:  # the parent says what failed; this process goes on

@@ -14,7 +14,9 @@ double-buffered sampling and EnvPool's async mode do, so on two cores a step cos
 max(simulator, forward) instead of their sum. A thread in the actor's own process cannot do
 this: PyBullet keeps the GIL while it steps and renders (measured slower than no overlap).
 Group 0's next step is asked for as soon as its actions are chosen, before group 1's results
-are read, so the simulators always have a step queued. The actions of a group are chosen from
+are read, so the simulators always have a step queued; a simulator whose episode ends begins
+the next at once, in that process, where its episodes are on its own stream (no ``seed_of``),
+so a reset does not wait for the actor either. The actions of a group are chosen from
 its newest observation, as without overlap; they may come from weights one publication older,
 as with any actor. The records, the sinks (chunks, the outbox, telemetry) and the weights stay
 in the actor's process.
@@ -69,6 +71,8 @@ class Rollouts:
         self.groups = (self.rollouts[:half], self.rollouts[half:])
         self._ks = (list(range(half)), list(range(half, len(self.rollouts))))
         self._asked: tuple[Actions, int] | None = None  # group 0's next step: actions, ticket
+        # episodes on the simulators' own streams: the process begins the next one itself
+        self._resets = all(r.seed_of is None for r in self.rollouts)
         self.policy_s = 0.0
 
     @property
@@ -106,15 +110,15 @@ class Rollouts:
         sims, (g0, g1), (k0, k1) = self.sims, self.groups, self._ks
         if self._asked is None:
             a0 = self._act(g0, eps)
-            asked0 = sims.send_step(k0, a0)
+            asked0 = sims.send_step(k0, a0, self._resets)
         else:
             a0, asked0 = self._asked
         a1 = self._act(g1, eps)  # while group 0's simulators step
-        asked1 = sims.send_step(k1, a1)
+        asked1 = sims.send_step(k1, a1, self._resets)
         ended = self._record(g0, a0, sims.wait(asked0))
         self._asked = None
         a0 = self._act(g0, eps)  # while group 1's simulators step
-        self._asked = (a0, sims.send_step(k0, a0))
+        self._asked = (a0, sims.send_step(k0, a0, self._resets))
         ended += self._record(g1, a1, sims.wait(asked1))
         return ended
 
