@@ -41,7 +41,13 @@ import numpy as np
 import zenoh
 
 from bench import e2e_lag, harness
-from bench.e2e_parts import describe_sizes, learner_seconds, weights_applied
+from bench.e2e_parts import (
+    WeightsTimes,
+    describe_sizes,
+    learner_seconds,
+    weights_applied,
+    weights_text,
+)
 from common.bus import ReplayClient
 from common.cliargs import add_config_args, config_flags, resolve
 from common.config import Config
@@ -84,6 +90,7 @@ class E2EBench:
     learner_ratio: float
     weights_ms: list[float]  # publish -> applied by every actor, per trial
     weights_first_ms: float  # the same for the first publication, as the actors start
+    weights_arrived_ms: list[float]  # publish -> reached every actor, per trial (the network)
     weights_bytes: dict[str, int]  # the payload by the dtype the actors took
     # the actor's forward alone, one thread, per robot: setting -> {batch: ms per sample}
     policy_ms_per_sample: dict[str, dict[str, float]]
@@ -354,14 +361,15 @@ def measure(
             say("learner: batches from the replay vs resident tensors")
             fed_s, bare_s = learner_seconds(ReplayClient(s, keys, timeout_s=30), config, updates)
             say("weights: publish -> applied by every actor")
-            first_ms, weights_ms, size = _weights_latency(s, keys, config, config_args, root, port)
+            weights = _weights_latency(s, keys, config, config_args, root, port)
     finally:
         harness.stop(replay)
     lag = e2e_lag.measure(config_args, lag_seconds) if lag_seconds > 0 else {}
     return E2EBench(
         bare, rates, {k: min(v) / bare for k, v in rates.items()}, step_ms,
         1.0 if step_ms["overlap"] else step_ms["env"] / (step_ms["env"] + step_ms["policy"]),
-        updates / fed_s, updates / bare_s, bare_s / fed_s, weights_ms, first_ms, size, forward,
+        updates / fed_s, updates / bare_s, bare_s / fed_s, weights.applied_ms, weights.first_ms,
+        weights.arrived_ms, weights.sizes, forward,
         lag,
         {k: f.rate / f.bare for k, f in by_envs.items()},
         {k: f.rate * config.world.num_robots for k, f in by_envs.items()},
@@ -401,7 +409,7 @@ def _weights_latency(
     root: str,
     port: int,
     trials: int = 5,
-) -> tuple[float, list[float], dict[str, int]]:
+) -> WeightsTimes:
     procs = [
         subprocess.Popen(
             harness.tfd_argv("actor", "--id", str(10 + k), *config_args, *_common(root, port)),
@@ -445,10 +453,10 @@ def format_report(r: E2EBench) -> str:
         f"{r.learner_resident_updates_per_s:.2f} on resident tensors: "
         f"ratio {r.learner_ratio:.3f} (target >= 0.9)"
     )
-    ms = ", ".join(f"{x:.0f}" for x in r.weights_ms)
     lines.append(
-        f"weights ({describe_sizes(r.weights_bytes)}) publish -> applied by both actors: {ms} ms "
-        f"(target <= 100; the first, as the actors start: {r.weights_first_ms:.0f} ms)"
+        f"weights ({describe_sizes(r.weights_bytes)}) publish -> applied by both actors: "
+        f"{weights_text(r.weights_ms, r.weights_arrived_ms)} (target <= 100; the first, as the "
+        f"actors start: {r.weights_first_ms:.0f} ms)"
     )
     for key, ratio in r.envs_ratio.items():
         k, overlap = key.split("/")

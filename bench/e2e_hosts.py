@@ -35,7 +35,7 @@ from typing import Any
 import zenoh
 
 from bench import harness
-from bench.e2e_parts import describe_sizes, learner_seconds, weights_applied
+from bench.e2e_parts import describe_sizes, learner_seconds, weights_applied, weights_text
 from bench.netns import Host, Network
 from common import auth
 from common.bus import ReplayClient, session_config
@@ -56,6 +56,7 @@ class LayoutFigures:
     learner_resident_updates_per_s: float
     weights_ms: list[float]  # publish -> applied by every actor, per trial
     weights_first_ms: float  # the same for the first publication, as the actors start
+    weights_arrived_ms: list[float]  # publish -> reached every actor, per trial (the network)
 
     @property
     def learner_ratio(self) -> float:
@@ -187,11 +188,12 @@ def run_layout(
         idle = [(h, WEIGHTS_ID0 + i) for h, i in ids]
         for h, i in idle:
             lay.start(h, f"actor-{i}", "actor", "--id", str(i), *lay.flags, *connect)
-        first_ms, weights_ms, size = weights_applied(s, keys, config, [i for _, i in idle])
+        w = weights_applied(s, keys, config, [i for _, i in idle])
     figures = LayoutFigures(
-        lay.name, len(ids), rates, updates / fed_s, updates / bare_s, weights_ms, first_ms
+        lay.name, len(ids), rates, updates / fed_s, updates / bare_s, w.applied_ms, w.first_ms,
+        w.arrived_ms,
     )  # fmt: skip
-    return figures, size
+    return figures, w.sizes
 
 
 def measure(
@@ -227,13 +229,13 @@ def format_report(r: HostsBench) -> str:
     ]
     for f in (r.one, r.many):
         each = ", ".join(f"{x:.1f}" for x in f.actor_steps_per_s)
-        ms = ", ".join(f"{x:.0f}" for x in f.weights_ms)
+        ms = weights_text(f.weights_ms, f.weights_arrived_ms)
         lines += [
             f"{f.layout}: actors {each} env steps/s (mean {f.actors_mean:.1f}); learner "
             f"{f.learner_fed_updates_per_s:.2f} updates/s fed vs "
             f"{f.learner_resident_updates_per_s:.2f} resident (ratio {f.learner_ratio:.3f}); "
             f"weights ({describe_sizes(r.weights_bytes)}) publish -> applied by {f.actors} actors: "
-            f"{ms} ms (the first, as the actors start: {f.weights_first_ms:.0f} ms)",
+            f"{ms} (the first, as the actors start: {f.weights_first_ms:.0f} ms)",
         ]
     q = r.ratios()
     lines.append(

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import functools
 import time
+from typing import NamedTuple
 
 import torch
 import zenoh
@@ -55,9 +56,18 @@ def learner_seconds(
 POLL_S = 0.02  # between rounds of status asks (each goes through the router and the actor)
 
 
+class WeightsTimes(NamedTuple):
+    """:func:`weights_applied`'s figures: ms from the put, per trial after the first."""
+
+    first_ms: float  # the first publication, until every actor applied it
+    applied_ms: list[float]  # until every actor applied it
+    arrived_ms: list[float]  # until it had reached every actor (the network's share)
+    sizes: dict[str, int]  # the payload's bytes, by the dtype the actors took
+
+
 def weights_applied(
     s: zenoh.Session, keys: Keys, config: Config, actors: list[int], trials: int = 5
-) -> tuple[float, list[float], dict[str, int]]:
+) -> WeightsTimes:
     """Publish a full-size network ``1 + trials`` times as the learner does
     (:class:`~common.bus.WeightsOut`: float32, and bfloat16 for actors acting in bf16), with
     BLOCK so that no trial is lost; for each, the ms from the put until the last of ``actors``
@@ -68,25 +78,28 @@ def weights_applied(
     was the slowest in most runs (105-176 ms against 36-109 after). Also the payload's bytes
     by the dtype the actors took. Statuses are polled only to read that time, every
     :data:`POLL_S`, so their round trips are not counted and the polling loads the host
-    little. Returns (the first's ms, each later one's ms, the bytes)."""
+    little. Each status also says when the publication reached that actor, before it was
+    decoded and loaded (``weights_arrived_at``), so each trial also gives the ms until the
+    last actor had it."""
     for k in actors:
         harness.wait_alive(s, keys.alive("actor", k))
     out = WeightsOut(s, keys, zenoh.CongestionControl.BLOCK)
     _until_subscribed(s, keys, out, actors)
     net = build_network(config.learner.variant)
     tensors = {t: weights_to_bytes(net, dtype) for t, dtype in DTYPES.items()}
-    ms, took = [], {}
+    ms, reached, took = [], [], {}
     for version in range(1, trials + 2):
         payloads = {t: encode(Weights(1000 + version, 0, config.learner.variant, data))
                     for t, data in tensors.items()}  # fmt: skip
         start = time.time()
         out.put(payloads["float32"], functools.partial(payloads.__getitem__, "bfloat16"))
         applied: dict[int, float] = {}
+        arrived: dict[int, float] = {}
         while len(applied) < len(actors) and time.time() - start < 30:
             for k in set(actors) - set(applied):
                 st = harness.query_status(s, keys.status("actor", k), ActorStatus)
                 if st is not None and st.weights_version >= 1000 + version:
-                    applied[k] = st.weights_applied_at
+                    applied[k], arrived[k] = st.weights_applied_at, st.weights_arrived_at
                     took[_dtype(st)] = len(payloads[_dtype(st)])
             time.sleep(POLL_S)
         if len(applied) < len(actors):
@@ -94,8 +107,16 @@ def weights_applied(
                 f"actors {sorted(set(actors) - set(applied))} never applied v{1000 + version}"
             )
         ms.append(1000 * (max(applied.values()) - start))
+        reached.append(1000 * (max(arrived.values()) - start))
         time.sleep(0.5)
-    return ms[0], ms[1:], took
+    return WeightsTimes(ms[0], ms[1:], reached[1:], took)
+
+
+def weights_text(applied_ms: list[float], arrived_ms: list[float]) -> str:
+    """Each trial's ms until every actor applied it, and until it had reached every actor."""
+    applied = ", ".join(f"{x:.0f}" for x in applied_ms)
+    arrived = ", ".join(f"{x:.0f}" for x in arrived_ms)
+    return f"{applied} ms (reached every actor after {arrived} ms: the network's share)"
 
 
 def _dtype(status: ActorStatus) -> str:

@@ -34,7 +34,7 @@ import numpy.typing as npt
 from common.config import MAX_ROBOTS
 from common.framestack import FRAME_STACK
 
-SCHEMA_VERSION = 7  # 2: poses carry movers and targets; frames for the viewer
+SCHEMA_VERSION = 8  # 2: poses carry movers and targets; frames for the viewer
 # 3: typed status messages per service (ReplayStatus, ...) instead of Stats
 # 4: chunks carry their acting weights version and a final flag; the Throttled reply
 #    also: samples carry each row's acting weights version; the learner status, its lag
@@ -47,6 +47,7 @@ SCHEMA_VERSION = 7  # 2: poses carry movers and targets; frames for the viewer
 # 7: an actor's status says when (its wall clock) it applied the weights it holds; poses,
 #    frames and episode ends say which of the actor's simulators (``env``) they come from;
 #    the learner's and each actor's status, how often it reopened its session
+# 8: an actor's status also says when the weights it holds reached it (``weights_arrived_at``)
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_FRAME_BYTES = 64 * 1024
 MAX_SAMPLE_ROWS = 4096
@@ -316,6 +317,9 @@ class ActorStatus:
     # before any): publish -> applied, measured by a publisher that shares the clock
     weights_applied_at: float = math.nan
     sessions_reopened: int = 0  # the replay unanswered through one (docs/operations.md)
+    # when those weights reached it (its subscriber, or the weights/latest reply), same clock:
+    # publish -> arrived is the network's share, arrived -> applied the actor's decode and load
+    weights_arrived_at: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -759,6 +763,7 @@ def _actor_status(r: _Reader) -> ActorStatus:
         host=r.text("host"), address=r.text("address"), precision=r.text("precision"),
         weights_applied_at=r.number("weights_applied_at"),
         sessions_reopened=r.integer("sessions_reopened"),
+        weights_arrived_at=r.number("weights_arrived_at"),
     )  # fmt: skip
 
 

@@ -163,6 +163,11 @@ def test_bench_e2e_json_shape() -> None:
     assert step["env"] > 0 and step["policy"] > 0 and 0 < data["actor_ratio_bound"] < 1
     assert data["learner_ratio"] > 0 and len(data["weights_ms"]) == 5
     assert 0 < data["weights_first_ms"] < 30_000  # reported apart, not dropped
+    # each reached every actor before every actor had applied it (the actors' own clocks)
+    assert all(
+        0 < a <= w for a, w in zip(data["weights_arrived_ms"], data["weights_ms"], strict=True)
+    )
+    assert len(data["weights_arrived_ms"]) == 5
     forward = data["policy_ms_per_sample"]
     assert set(forward) == {"contiguous_fp32", "channels_last_fp32", "channels_last_bf16"}
     batches = {"1", "2", "4", "8", "16"}  # smoke: actor.compile off, no compiled settings

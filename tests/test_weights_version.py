@@ -76,6 +76,7 @@ def test_an_actor_takes_a_lower_version_only_from_a_new_learner(
     assert actor.counters.weights_version == 50 and holds(actor, a)
     applied = actor.status().weights_applied_at
     assert before <= applied <= time.time()  # when it applied them, on the wall clock
+    assert before <= actor.status().weights_arrived_at <= applied  # given none: when offered
     actor.on_weights(weights(50, incarnation=111, net=b))  # the same version again: ignored
     actor.on_weights(weights(49, incarnation=111, net=b))  # older: ignored
     assert actor.counters.weights_version == 50 and holds(actor, a)
@@ -159,16 +160,19 @@ def test_the_step_loop_gives_way_to_a_publication_being_applied(
     inside, release = threading.Event(), threading.Event()
     take = actor._take
 
-    def held_take(received_on: object, payload: bytes, key: str = "weights") -> bool:
+    def held_take(
+        received_on: object, payload: bytes, key: str = "weights", arrived_at: float | None = None
+    ) -> bool:
         inside.set()
         release.wait(10)
-        return take(received_on, payload, key)
+        return take(received_on, payload, key, arrived_at)
 
     monkeypatch.setattr(actor, "_take", held_take)
     actor.rollout.begin()
     inbox = Newest()
     stepped = threading.Event()
     with actor._weights_thread(inbox):
+        put_at = time.time()
         inbox.put(_Delivered("tfd/test/weights", data))  # type: ignore[arg-type]
         assert inside.wait(10), "the weights thread never took the publication"
 
@@ -185,6 +189,10 @@ def test_the_step_loop_gives_way_to_a_publication_being_applied(
         stepper.join()
     assert actor.counters.weights_version == 7 and holds(actor, net)
     assert actor.rollout.counters.env_steps == steps + 1
+    # arrived when the subscriber put it, not when the (held) load began
+    status = actor.status()
+    assert put_at <= status.weights_arrived_at < put_at + 0.25
+    assert status.weights_applied_at - status.weights_arrived_at >= 0.3
 
 
 def test_the_weights_thread_first_rehearses_a_load_into_both_copies_changing_nothing(

@@ -133,6 +133,7 @@ class ActorCounters:
 
     weights_version: int = -1
     weights_applied_at: float = math.nan  # time.time() when it was applied
+    weights_arrived_at: float = math.nan  # time.time() when that publication reached this actor
     sessions_reopened: int = 0  # after the replay went unanswered through one (see serve)
     learner_restarts: int = 0  # weights taken below the version held, from a new learner
     stepping_s: float = 0.0
@@ -276,7 +277,9 @@ class ActorNode(ServiceNode):
         return rollouts
 
     # ----------------------------------------------------------------- weights
-    def on_weights(self, msg: Weights, key: str = "weights") -> None:
+    def on_weights(
+        self, msg: Weights, key: str = "weights", arrived_at: float | None = None
+    ) -> None:
         """Apply ``msg`` if its version is above the one held, or if it comes from a learner
         incarnation this actor has never taken weights from: a new learner process may number
         below what this actor holds (say, one resumed from an older checkpoint), and it is
@@ -287,9 +290,9 @@ class ActorNode(ServiceNode):
         :data:`~common.wire.MAX_VERSION_JUMP` ahead of the held one (which would make every
         later publication look old)."""
         with self._applying:  # the weights thread and the step loop (weights/latest) both apply
-            self._apply(msg, key)
+            self._apply(msg, key, time.time() if arrived_at is None else arrived_at)
 
-    def _apply(self, msg: Weights, key: str) -> None:
+    def _apply(self, msg: Weights, key: str, arrived_at: float) -> None:
         held = self.counters.weights_version
         new_learner = msg.incarnation not in self._learners
         if msg.version <= held and not new_learner:
@@ -316,6 +319,7 @@ class ActorNode(ServiceNode):
         self._learners.add(msg.incarnation)
         self.counters.weights_version = msg.version
         self.counters.weights_applied_at = time.time()
+        self.counters.weights_arrived_at = arrived_at
         self._weights_at = self._current_at = time.monotonic()
 
     def _fetch_latest(self, session: zenoh.Session, catch_up: bool = False) -> None:
@@ -357,13 +361,17 @@ class ActorNode(ServiceNode):
             self._current_at = time.monotonic()
         return took
 
-    def _take(self, received_on: object, payload: bytes, key: str = "weights") -> bool:
-        """Decode ``payload`` (received on ``received_on``) as weights and apply them (a refusal
-        counted under ``key``); True if it held weights (applied, or old news), False if it
-        did not decode."""
+    def _take(
+        self, received_on: object, payload: bytes, key: str = "weights",
+        arrived_at: float | None = None,
+    ) -> bool:  # fmt: skip
+        """Decode ``payload`` (received on ``received_on``, at ``arrived_at``: now if not
+        given) as weights and apply them (a refusal counted under ``key``); True if it held
+        weights (applied, or old news), False if it did not decode."""
+        arrived_at = time.time() if arrived_at is None else arrived_at
         msg = self.decode(received_on, payload, Weights)
         if msg is not None:
-            self.on_weights(msg, key)
+            self.on_weights(msg, key, arrived_at)
         return msg is not None
 
     def _on_learner_token(self, sample: zenoh.Sample) -> None:
@@ -477,12 +485,13 @@ class ActorNode(ServiceNode):
         except Exception:  # a rehearsal only: publications are taken all the same
             log.exception("rehearsing a weights load failed")
         while not done.is_set():
-            sample = inbox.take(POLL_S)
-            if sample is None:
+            taken = inbox.take(POLL_S)
+            if taken is None:
                 continue
+            sample, arrived_at = taken
             self._no_load.clear()  # (the put did) the step loop waits at its next render
             try:
-                self._take(sample.key_expr, sample.payload.to_bytes())
+                self._take(sample.key_expr, sample.payload.to_bytes(), arrived_at=arrived_at)
             except Exception:  # a bug here must not end the thread: the loop asks as well
                 log.exception("applying a weights publication failed")
             finally:
@@ -569,6 +578,7 @@ class ActorNode(ServiceNode):
             precision=f"{self.precision.describe()}; forward {self.compiled.describe()}",
             weights_applied_at=c.weights_applied_at,
             sessions_reopened=c.sessions_reopened,
+            weights_arrived_at=c.weights_arrived_at,
             last_delivered_s=(self.outbox.clock() if self.outbox is not None else math.nan)
             - o.last_ack_at,
         )  # fmt: skip
@@ -825,7 +835,7 @@ class Newest:
     ``arrived`` is called at each put, before the taker wakes."""
 
     def __init__(self, arrived: Callable[[], None] = lambda: None) -> None:
-        self._sample: zenoh.Sample | None = None
+        self._sample: tuple[zenoh.Sample, float] | None = None
         self._lock = threading.Lock()
         self._arrived = threading.Event()
         self._on_put = arrived
@@ -833,17 +843,18 @@ class Newest:
     def put(self, sample: zenoh.Sample) -> None:
         self._on_put()
         with self._lock:
-            self._sample = sample
+            self._sample = sample, time.time()
             self._arrived.set()
 
-    def take(self, timeout_s: float) -> zenoh.Sample | None:
-        """The newest sample, waiting up to ``timeout_s`` for one; None if none came."""
+    def take(self, timeout_s: float) -> tuple[zenoh.Sample, float] | None:
+        """The newest sample and when it was put (``time.time()``), waiting up to
+        ``timeout_s`` for one; None if none came."""
         if not self._arrived.wait(timeout_s):
             return None
         with self._lock:
-            sample, self._sample = self._sample, None
+            taken, self._sample = self._sample, None
             self._arrived.clear()
-        return sample
+        return taken
 
 
 def _ids(session: zenoh.Session, key: str, position: int) -> list[tuple[int, str]]:

@@ -32,6 +32,10 @@ def test_hosts_bench_reports_both_layouts_and_their_ratios() -> None:
         assert figures["learner_fed_updates_per_s"] > 0 and figures["learner_ratio"] > 0
         assert len(figures["weights_ms"]) == 5 and max(figures["weights_ms"]) < 30_000
         assert 0 < figures["weights_first_ms"] < 30_000  # reported apart, not dropped
+        arrived = figures["weights_arrived_ms"]
+        assert len(arrived) == 5 and all(
+            0 < a <= w for a, w in zip(arrived, figures["weights_ms"], strict=True)
+        )
     assert data["hosts_run"]["layout"] == "3 hosts" and data["one_host"]["layout"] == "one host"
     assert all(math.isfinite(v) and v > 0 for v in data["ratios"].values())
     assert max(data["weights_bytes"].values()) > 1_000_000  # the full-size network
