@@ -317,8 +317,9 @@ class ActorStatus:
     # before any): publish -> applied, measured by a publisher that shares the clock
     weights_applied_at: float = math.nan
     sessions_reopened: int = 0  # the replay unanswered through one (docs/operations.md)
-    # when those weights reached it (its subscriber, or the weights/latest reply), same clock:
-    # publish -> arrived is the network's share, arrived -> applied the actor's decode and load
+    # when those weights reached it (its subscriber's callback; for a weights/latest reply,
+    # when its step loop took it), on the same clock: publish -> arrived is the network's
+    # share, arrived -> applied the actor's decode and load
     weights_arrived_at: float = math.nan
 
 

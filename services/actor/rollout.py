@@ -298,11 +298,11 @@ class Rollout:
     """One env, one policy, any number of sinks.
 
     ``seed_of(k)`` gives the reset seed of episode ``k`` (``None``, or no ``seed_of``: the
-    env's own stream);
-    episodes are numbered from ``first_episode`` (or each by ``numbers()``, when several
-    rollouts of one actor share a numbering) and env steps counted from ``first_env_step`` (a
-    resumed run). Each finished episode is an :class:`~common.wire.EpisodeEnd` of ``actor``
-    whose ``global_step`` is ``global_step()`` (default: this rollout's env steps).
+    env's own stream); episodes are numbered from ``first_episode`` (or each by ``numbers()``,
+    when several rollouts of one actor share a numbering) and env steps counted from
+    ``first_env_step`` (a resumed run). Each finished episode is an
+    :class:`~common.wire.EpisodeEnd` of ``actor`` whose ``global_step`` is ``global_step()``
+    (default: this rollout's env steps).
     """
 
     def __init__(
