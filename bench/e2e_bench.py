@@ -333,7 +333,7 @@ def envs_figures(
 
 def measure(
     config: Config, config_args: list[str], steps: int, updates: int, lag_seconds: float = 0.0,
-    envs: tuple[int, ...] = (),
+    envs: tuple[int, ...] = (), weights_trials: int = 5,
 ) -> E2EBench:  # fmt: skip
     root = tempfile.mkdtemp(prefix="tfd-bench-e2e-")
     port = harness.free_port()
@@ -361,7 +361,7 @@ def measure(
             say("learner: batches from the replay vs resident tensors")
             fed_s, bare_s = learner_seconds(ReplayClient(s, keys, timeout_s=30), config, updates)
             say("weights: publish -> applied by every actor")
-            weights = _weights_latency(s, keys, config, config_args, root, port)
+            weights = _weights_latency(s, keys, config, config_args, root, port, weights_trials)
     finally:
         harness.stop(replay)
     lag = e2e_lag.measure(config_args, lag_seconds) if lag_seconds > 0 else {}
@@ -482,6 +482,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=300, help="env steps per actor (300)")
     parser.add_argument("--updates", type=int, default=30, help="learner updates of each kind (30)")
     parser.add_argument(
+        "--weights-trials", type=int, default=5, metavar="N",
+        help="timed weights publications, after the first (reported apart) (default 5)",
+    )  # fmt: skip
+    parser.add_argument(
         "--lag-seconds", type=float, default=60.0, metavar="S",
         help="wall time of each fresh-experience configuration (1 and 2 actors under the rate "
         "limiter); 0 skips that phase (default 60)",
@@ -505,6 +509,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.weights_trials < 1:
+        print(f"tfd bench e2e: --weights-trials {args.weights_trials}: at least 1", file=sys.stderr)
+        return 2
     if args.hosts is not None:
         return run_hosts(args)
     try:
@@ -515,8 +522,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"tfd bench e2e: --envs {args.envs!r}: whole numbers 1-64", file=sys.stderr)
         return 2
     result = measure(
-        resolve(args), config_flags(args), args.steps, args.updates, args.lag_seconds, envs
-    )
+        resolve(args), config_flags(args), args.steps, args.updates, args.lag_seconds, envs,
+        args.weights_trials,
+    )  # fmt: skip
     print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
     return 0
 
@@ -533,7 +541,7 @@ def run_hosts(args: argparse.Namespace) -> int:
         return 2
     result = e2e_hosts.measure(
         resolve(args), config_flags(args), args.hosts, args.actors_per_host, args.steps,
-        args.updates,
+        args.updates, args.weights_trials,
     )  # fmt: skip
     print(json.dumps(result.as_dict(), indent=2) if args.json else e2e_hosts.format_report(result))
     return 0

@@ -147,8 +147,9 @@ def _final_counters(text: str) -> dict[str, float]:
 
 
 def run_layout(
-    lay: Layout, config: Config, auth_dir: Path, steps: int, updates: int, per_host: int
-) -> tuple[LayoutFigures, dict[str, int]]:
+    lay: Layout, config: Config, auth_dir: Path, steps: int, updates: int, per_host: int,
+    weights_trials: int = 5,
+) -> tuple[LayoutFigures, dict[str, int]]:  # fmt: skip
     """Router, replay, then the stepping actors, the learner phase and the weights phase."""
     net = ["--set", f"network.auth_dir={auth_dir}"]
     lay.start(lay.router_host, "router", "router", *lay.flags, *net,
@@ -188,7 +189,7 @@ def run_layout(
         idle = [(h, WEIGHTS_ID0 + i) for h, i in ids]
         for h, i in idle:
             lay.start(h, f"actor-{i}", "actor", "--id", str(i), *lay.flags, *connect)
-        w = weights_applied(s, keys, config, [i for _, i in idle])
+        w = weights_applied(s, keys, config, [i for _, i in idle], weights_trials)
     figures = LayoutFigures(
         lay.name, len(ids), rates, updates / fed_s, updates / bare_s, w.applied_ms, w.first_ms,
         w.arrived_ms,
@@ -197,8 +198,9 @@ def run_layout(
 
 
 def measure(
-    config: Config, config_args: list[str], hosts: int, per_host: int, steps: int, updates: int
-) -> HostsBench:
+    config: Config, config_args: list[str], hosts: int, per_host: int, steps: int, updates: int,
+    weights_trials: int = 5,
+) -> HostsBench:  # fmt: skip
     logs = Path(tempfile.mkdtemp(prefix="tfd-bench-e2e-hosts-"))
     say(f"logs in {logs}")
     flags = [*config_args, "--set", f"run.name={RUN}"]
@@ -212,12 +214,12 @@ def measure(
             "one host", f"tls/127.0.0.1:{local_port}", None, [None] * (hosts - 1),
             [*flags, "--set", "run.root_dir=" + str(logs / "one")], logs,
         ) as lay:  # fmt: skip
-            one, size = run_layout(lay, config, auth_dir, steps, updates, per_host)
+            one, size = run_layout(lay, config, auth_dir, steps, updates, per_host, weights_trials)
         with Layout(
             f"{hosts} hosts", f"tls/{a.address}:{PORT}", a, remote,
             [*flags, "--set", "run.root_dir=" + str(logs / "many")], logs,
         ) as lay:  # fmt: skip
-            many, _ = run_layout(lay, config, auth_dir, steps, updates, per_host)
+            many, _ = run_layout(lay, config, auth_dir, steps, updates, per_host, weights_trials)
     return HostsBench(hosts, per_host, one, many, size)
 
 

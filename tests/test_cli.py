@@ -153,21 +153,31 @@ def test_bench_learner_json_shape() -> None:
     )
 
 
+def test_bench_e2e_refuses_a_bad_count_before_starting_anything() -> None:
+    for flags, says in [
+        (["--weights-trials", "0"], "--weights-trials 0: at least 1"),
+        (["--envs", "0"], "--envs '0': whole numbers 1-64"),
+    ]:
+        out = tfd("bench", "e2e", *flags, timeout=60)
+        assert out.returncode == 2 and says in out.stderr, out.stderr
+
+
 def test_bench_e2e_json_shape() -> None:
-    args = ["--preset", "smoke", "--steps", "30", "--updates", "3", "--lag-seconds", "0", "--json"]
+    args = ["--preset", "smoke", "--steps", "30", "--updates", "3", "--lag-seconds", "0",
+            "--weights-trials", "4", "--json"]  # fmt: skip
     out = tfd("bench", "e2e", *args, timeout=400)
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
     assert len(data["actor_steps_per_s"]["2"]) == 2 and data["actor_ratio"]["1"] > 0
     step = data["actor_step_ms"]
     assert step["env"] > 0 and step["policy"] > 0 and 0 < data["actor_ratio_bound"] < 1
-    assert data["learner_ratio"] > 0 and len(data["weights_ms"]) == 5
+    assert data["learner_ratio"] > 0 and len(data["weights_ms"]) == 4
     assert 0 < data["weights_first_ms"] < 30_000  # reported apart, not dropped
     # each reached every actor before every actor had applied it (the actors' own clocks)
     assert all(
         0 < a <= w for a, w in zip(data["weights_arrived_ms"], data["weights_ms"], strict=True)
     )
-    assert len(data["weights_arrived_ms"]) == 5
+    assert len(data["weights_arrived_ms"]) == 4
     forward = data["policy_ms_per_sample"]
     assert set(forward) == {"contiguous_fp32", "channels_last_fp32", "channels_last_bf16"}
     batches = {"1", "2", "4", "8", "16"}  # smoke: actor.compile off, no compiled settings
