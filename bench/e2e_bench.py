@@ -42,6 +42,7 @@ import zenoh
 
 from bench import e2e_lag, harness
 from bench.e2e_parts import (
+    WEIGHTS_TRIALS,
     WeightsTimes,
     describe_sizes,
     learner_seconds,
@@ -333,7 +334,7 @@ def envs_figures(
 
 def measure(
     config: Config, config_args: list[str], steps: int, updates: int, lag_seconds: float = 0.0,
-    envs: tuple[int, ...] = (), weights_trials: int = 5,
+    envs: tuple[int, ...] = (), weights_trials: int = WEIGHTS_TRIALS,
 ) -> E2EBench:  # fmt: skip
     root = tempfile.mkdtemp(prefix="tfd-bench-e2e-")
     port = harness.free_port()
@@ -408,7 +409,7 @@ def _weights_latency(
     config_args: list[str],
     root: str,
     port: int,
-    trials: int = 5,
+    trials: int,
 ) -> WeightsTimes:
     procs = [
         subprocess.Popen(
@@ -482,8 +483,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=300, help="env steps per actor (300)")
     parser.add_argument("--updates", type=int, default=30, help="learner updates of each kind (30)")
     parser.add_argument(
-        "--weights-trials", type=int, default=5, metavar="N",
-        help="timed weights publications, after the first (reported apart) (default 5)",
+        "--weights-trials", type=int, default=WEIGHTS_TRIALS, metavar="N",
+        help="timed weights publications, after the first (reported apart) "
+        f"(default {WEIGHTS_TRIALS})",
     )  # fmt: skip
     parser.add_argument(
         "--lag-seconds", type=float, default=60.0, metavar="S",

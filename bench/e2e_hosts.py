@@ -148,7 +148,7 @@ def _final_counters(text: str) -> dict[str, float]:
 
 def run_layout(
     lay: Layout, config: Config, auth_dir: Path, steps: int, updates: int, per_host: int,
-    weights_trials: int = 5,
+    weights_trials: int,
 ) -> tuple[LayoutFigures, dict[str, int]]:  # fmt: skip
     """Router, replay, then the stepping actors, the learner phase and the weights phase."""
     net = ["--set", f"network.auth_dir={auth_dir}"]
@@ -199,7 +199,7 @@ def run_layout(
 
 def measure(
     config: Config, config_args: list[str], hosts: int, per_host: int, steps: int, updates: int,
-    weights_trials: int = 5,
+    weights_trials: int,
 ) -> HostsBench:  # fmt: skip
     logs = Path(tempfile.mkdtemp(prefix="tfd-bench-e2e-hosts-"))
     say(f"logs in {logs}")

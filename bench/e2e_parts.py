@@ -54,6 +54,7 @@ def learner_seconds(
 
 
 POLL_S = 0.02  # between rounds of status asks (each goes through the router and the actor)
+WEIGHTS_TRIALS = 5  # timed publications of a weights phase (tfd bench e2e --weights-trials)
 
 
 class WeightsTimes(NamedTuple):
@@ -66,7 +67,7 @@ class WeightsTimes(NamedTuple):
 
 
 def weights_applied(
-    s: zenoh.Session, keys: Keys, config: Config, actors: list[int], trials: int = 5
+    s: zenoh.Session, keys: Keys, config: Config, actors: list[int], trials: int
 ) -> WeightsTimes:
     """Publish a full-size network ``1 + trials`` times as the learner does
     (:class:`~common.bus.WeightsOut`: float32, and bfloat16 for actors acting in bf16), with
