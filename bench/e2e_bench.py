@@ -506,6 +506,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--actors-per-host", type=int, default=2, metavar="K",
         help="with --hosts: actors on each actor host (default 2)",
     )  # fmt: skip
+    parser.add_argument(
+        "--split-cpus", action="store_true",
+        help="with --hosts: the router's host and the learner's side on the first half of this "
+        "process's CPUs, the actors on the rest, in both layouts (namespaces do not split CPUs; "
+        "separate machines would not share them)",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_config_args(parser)
 
@@ -516,6 +522,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.hosts is not None:
         return run_hosts(args)
+    if args.split_cpus:
+        print("tfd bench e2e: --split-cpus is only for --hosts", file=sys.stderr)
+        return 2
     try:
         envs = tuple(int(k) for k in args.envs.split(",") if k.strip())
     except ValueError:
@@ -537,13 +546,18 @@ def run_hosts(args: argparse.Namespace) -> int:
     if args.hosts < 2 or args.actors_per_host < 1:
         print("tfd bench e2e: --hosts needs N >= 2 and --actors-per-host >= 1", file=sys.stderr)
         return 2
+    try:
+        split = e2e_hosts.CpuSplit.of(os.sched_getaffinity(0)) if args.split_cpus else None
+    except e2e_hosts.CpuSplitError as exc:
+        print(f"tfd bench e2e --hosts: {exc}", file=sys.stderr)
+        return 2
     why = netns.unavailable()
     if why is not None:
         print(f"tfd bench e2e --hosts: {why}", file=sys.stderr)
         return 2
     result = e2e_hosts.measure(
         resolve(args), config_flags(args), args.hosts, args.actors_per_host, args.steps,
-        args.updates, args.weights_trials,
+        args.updates, args.weights_trials, split,
     )  # fmt: skip
     print(json.dumps(result.as_dict(), indent=2) if args.json else e2e_hosts.format_report(result))
     return 0

@@ -16,6 +16,12 @@ reports it applied. Reported: each figure on N hosts over its figure on one
 host (target >= 0.95 for the actors' steps/s and the learner's fed/resident ratio) and the
 publish-to-applied milliseconds (target <= 100, moonshot <= 50).
 
+Namespaces give each host its own network stack, not its own CPUs: by default every process
+runs on all of this machine's CPUs, so the actors' simulators load the router's host too.
+``--split-cpus`` gives the router's host and the learner's side the first half of this process's
+CPUs and the actor hosts the rest (``taskset``), in both layouts, as separate machines would not
+share them; each process's CPUs, read back while it runs, are in the report.
+
 Namespaces need root (``sudo``); without, the bench says why and exits 2. A run's processes and
 namespaces are removed at its end, after failures too; their logs stay in a temporary folder,
 named at the start.
@@ -25,9 +31,12 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
+import shutil
 import subprocess
 import sys
 import tempfile
+from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -47,6 +56,59 @@ PORT = 7447
 WEIGHTS_ID0 = 100  # the idle actors of the weights phase: ids from here
 
 
+class CpuSplitError(RuntimeError):
+    """``--split-cpus`` cannot be honoured here (one CPU, no ``taskset``)."""
+
+
+@dataclass(frozen=True)
+class CpuSplit:
+    """``--split-cpus``: the CPUs of the router's host (router, replay) and of this process
+    (the learner's side), and the CPUs of the actor hosts."""
+
+    services: tuple[int, ...]
+    actors: tuple[int, ...]
+
+    @classmethod
+    def of(cls, cpus: Iterable[int]) -> CpuSplit:
+        """The first half of ``cpus`` (at least one) for the services, the rest for the actors.
+
+        Raises:
+            CpuSplitError: fewer than two CPUs, or no ``taskset`` to start processes on them.
+        """
+        ordered = sorted(cpus)
+        if len(ordered) < 2:
+            raise CpuSplitError(f"--split-cpus needs 2 or more CPUs, this process has {ordered}")
+        if shutil.which("taskset") is None:
+            raise CpuSplitError("--split-cpus needs taskset (util-linux) on the PATH")
+        half = len(ordered) // 2
+        return cls(tuple(ordered[:half]), tuple(ordered[half:]))
+
+    def argv(self, argv: list[str], actor: bool) -> list[str]:
+        """``argv`` started on the actors' CPUs or the services' (``taskset`` execs it)."""
+        cpus = self.actors if actor else self.services
+        return ["taskset", "-c", ",".join(map(str, cpus)), *argv]
+
+
+@contextlib.contextmanager
+def pinned(cpus: Iterable[int] | None) -> Iterator[None]:
+    """Run every thread of this process on ``cpus`` (None: as they are) until the block ends,
+    then as before; threads started meanwhile take their creator's CPUs."""
+    if cpus is None:
+        yield
+        return
+    before = os.sched_getaffinity(0)
+    threads = [int(t) for t in os.listdir("/proc/self/task")]
+    for tid in threads:
+        with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+            os.sched_setaffinity(tid, set(cpus))
+    try:
+        yield
+    finally:
+        for tid in [int(t) for t in os.listdir("/proc/self/task")]:
+            with contextlib.suppress(ProcessLookupError):
+                os.sched_setaffinity(tid, before)
+
+
 @dataclass
 class LayoutFigures:
     layout: str  # "one host", "N hosts"
@@ -57,6 +119,7 @@ class LayoutFigures:
     weights_ms: list[float]  # publish -> applied by every actor, per trial
     weights_first_ms: float  # the same for the first publication, as the actors start
     weights_arrived_ms: list[float]  # publish -> reached every actor, per trial (the network)
+    cpus: dict[str, list[int]]  # each process of the weights phase: the CPUs it may run on
 
     @property
     def learner_ratio(self) -> float:
@@ -74,6 +137,7 @@ class HostsBench:
     one: LayoutFigures
     many: LayoutFigures
     weights_bytes: dict[str, int]  # the payload by the dtype the actors took
+    split: CpuSplit | None  # --split-cpus
 
     def ratios(self) -> dict[str, float]:
         return {
@@ -82,7 +146,11 @@ class HostsBench:
         }
 
     def as_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"hosts": self.hosts, "actors_per_host": self.actors_per_host}
+        out: dict[str, Any] = {
+            "hosts": self.hosts,
+            "actors_per_host": self.actors_per_host,
+            "split_cpus": None if self.split is None else asdict(self.split),
+        }
         for name, f in (("one_host", self.one), ("hosts_run", self.many)):
             out[name] = {**asdict(f), "learner_ratio": f.learner_ratio}
         return {**out, "weights_bytes": self.weights_bytes, "ratios": self.ratios()}
@@ -98,7 +166,7 @@ class Layout:
 
     def __init__(
         self, name: str, endpoint: str, router_host: Host | None, actor_hosts: list[Host | None],
-        flags: list[str], logs: Path,
+        flags: list[str], logs: Path, split: CpuSplit | None,
     ) -> None:  # fmt: skip
         self.name = name
         self.endpoint = endpoint
@@ -106,10 +174,18 @@ class Layout:
         self.actor_hosts = actor_hosts
         self.flags = flags  # the run's flags, the network's included
         self.logs = logs
+        self.split = split
         self.procs: list[subprocess.Popen[bytes]] = []
+        self.named: dict[str, subprocess.Popen[bytes]] = {}
 
-    def start(self, host: Host | None, name: str, *args: str) -> subprocess.Popen[bytes]:
+    def start(
+        self, host: Host | None, name: str, *args: str, actor: bool = False
+    ) -> subprocess.Popen[bytes]:
+        """``tfd ARGS`` in ``host`` (None: this machine), logged as ``name``; with
+        ``--split-cpus`` on the actors' CPUs (``actor``) or the services'."""
         argv = harness.tfd_argv(*args)
+        if self.split is not None:
+            argv = self.split.argv(argv, actor)
         log = self.logs / f"{self.name.replace(' ', '-')}-{name}.log"
         if host is not None:
             proc = host.popen(argv, log)
@@ -117,7 +193,17 @@ class Layout:
             with open(log, "ab") as out:
                 proc = subprocess.Popen(argv, stdout=out, stderr=out, stdin=subprocess.DEVNULL)
         self.procs.append(proc)
+        self.named[name] = proc
         return proc
+
+    def cpus(self) -> dict[str, list[int]]:
+        """The CPUs each process still running may run on, by name."""
+        seen = {}
+        for name, proc in self.named.items():
+            if proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    seen[name] = sorted(os.sched_getaffinity(proc.pid))
+        return seen
 
     def log(self, name: str) -> str:
         return (self.logs / f"{self.name.replace(' ', '-')}-{name}.log").read_text()
@@ -150,7 +236,16 @@ def run_layout(
     lay: Layout, config: Config, auth_dir: Path, steps: int, updates: int, per_host: int,
     weights_trials: int,
 ) -> tuple[LayoutFigures, dict[str, int]]:  # fmt: skip
-    """Router, replay, then the stepping actors, the learner phase and the weights phase."""
+    """Router, replay, then the stepping actors, the learner phase and the weights phase;
+    with ``--split-cpus``, this process on the services' CPUs meanwhile."""
+    with pinned(None if lay.split is None else lay.split.services):
+        return _run_layout(lay, config, auth_dir, steps, updates, per_host, weights_trials)
+
+
+def _run_layout(
+    lay: Layout, config: Config, auth_dir: Path, steps: int, updates: int, per_host: int,
+    weights_trials: int,
+) -> tuple[LayoutFigures, dict[str, int]]:  # fmt: skip
     net = ["--set", f"network.auth_dir={auth_dir}"]
     lay.start(lay.router_host, "router", "router", *lay.flags, *net,
               "--set", f"network.listen={lay.endpoint}")  # fmt: skip
@@ -172,7 +267,7 @@ def run_layout(
         say(f"{lay.name}: {len(ids)} actors stepping {steps} steps each")
         stepping = [
             (i, lay.start(h, f"actor-{i}", "actor", "--id", str(i), "--steps", str(steps),
-                          *lay.flags, *connect))
+                          *lay.flags, *connect, actor=True))
             for h, i in ids
         ]  # fmt: skip
         for _, p in stepping:
@@ -188,19 +283,21 @@ def run_layout(
         say(f"{lay.name}: weights publish -> applied by {len(ids)} idle actors")
         idle = [(h, WEIGHTS_ID0 + i) for h, i in ids]
         for h, i in idle:
-            lay.start(h, f"actor-{i}", "actor", "--id", str(i), *lay.flags, *connect)
+            lay.start(h, f"actor-{i}", "actor", "--id", str(i), *lay.flags, *connect, actor=True)
         w = weights_applied(s, keys, config, [i for _, i in idle], weights_trials)
+        cpus = lay.cpus()
     figures = LayoutFigures(
         lay.name, len(ids), rates, updates / fed_s, updates / bare_s, w.applied_ms, w.first_ms,
-        w.arrived_ms,
+        w.arrived_ms, cpus,
     )  # fmt: skip
     return figures, w.sizes
 
 
 def measure(
     config: Config, config_args: list[str], hosts: int, per_host: int, steps: int, updates: int,
-    weights_trials: int,
+    weights_trials: int, split: CpuSplit | None = None,
 ) -> HostsBench:  # fmt: skip
+    """Both layouts, one after the other, their processes on ``split``'s CPUs if given."""
     logs = Path(tempfile.mkdtemp(prefix="tfd-bench-e2e-hosts-"))
     say(f"logs in {logs}")
     flags = [*config_args, "--set", f"run.name={RUN}"]
@@ -212,15 +309,15 @@ def measure(
         local_port = harness.free_port()
         with Layout(
             "one host", f"tls/127.0.0.1:{local_port}", None, [None] * (hosts - 1),
-            [*flags, "--set", "run.root_dir=" + str(logs / "one")], logs,
+            [*flags, "--set", "run.root_dir=" + str(logs / "one")], logs, split,
         ) as lay:  # fmt: skip
             one, size = run_layout(lay, config, auth_dir, steps, updates, per_host, weights_trials)
         with Layout(
             f"{hosts} hosts", f"tls/{a.address}:{PORT}", a, remote,
-            [*flags, "--set", "run.root_dir=" + str(logs / "many")], logs,
+            [*flags, "--set", "run.root_dir=" + str(logs / "many")], logs, split,
         ) as lay:  # fmt: skip
             many, _ = run_layout(lay, config, auth_dir, steps, updates, per_host, weights_trials)
-    return HostsBench(hosts, per_host, one, many, size)
+    return HostsBench(hosts, per_host, one, many, size, split)
 
 
 def format_report(r: HostsBench) -> str:
@@ -229,6 +326,12 @@ def format_report(r: HostsBench) -> str:
         f"{r.hosts - 1} more, the learner on the bridge; TLS and passwords on; against the same "
         "run on one host"
     ]
+    if r.split is not None:
+        lines.append(
+            f"--split-cpus: router, replay and the learner's side on CPUs "
+            f"{','.join(map(str, r.split.services))}, the actors on "
+            f"{','.join(map(str, r.split.actors))}"
+        )
     for f in (r.one, r.many):
         each = ", ".join(f"{x:.1f}" for x in f.actor_steps_per_s)
         ms = weights_text(f.weights_ms, f.weights_arrived_ms)
