@@ -41,6 +41,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
 import zenoh
 
 from bench import harness
@@ -91,19 +92,23 @@ class CpuSplit:
 
 @contextlib.contextmanager
 def pinned(cpus: Iterable[int] | None) -> Iterator[None]:
-    """Run every thread of this process on ``cpus`` (None: as they are) until the block ends,
-    then as before; threads started meanwhile take their creator's CPUs."""
+    """Run every thread of this process on ``cpus`` (None: as they are), and torch on as many
+    threads as there are of them (two threads on one CPU spin against each other: the
+    learner phase's updates/s were 0.82 against 12.6-13.9), until the block ends; then as
+    before. Threads
+    started meanwhile take their creator's CPUs."""
     if cpus is None:
         yield
         return
-    before = os.sched_getaffinity(0)
-    threads = [int(t) for t in os.listdir("/proc/self/task")]
-    for tid in threads:
+    before, threads = os.sched_getaffinity(0), torch.get_num_threads()
+    for tid in [int(t) for t in os.listdir("/proc/self/task")]:
         with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
             os.sched_setaffinity(tid, set(cpus))
+    torch.set_num_threads(len(set(cpus)))
     try:
         yield
     finally:
+        torch.set_num_threads(threads)
         for tid in [int(t) for t in os.listdir("/proc/self/task")]:
             with contextlib.suppress(ProcessLookupError):
                 os.sched_setaffinity(tid, before)
