@@ -95,8 +95,7 @@ def pinned(cpus: Iterable[int] | None) -> Iterator[None]:
     """Run every thread of this process on ``cpus`` (None: as they are), and torch on as many
     threads as there are of them (two threads on one CPU spin against each other: the
     learner phase's updates/s were 0.82 against 12.6-13.9), until the block ends; then as
-    before. Threads
-    started meanwhile take their creator's CPUs."""
+    before. Threads started meanwhile take their creator's CPUs."""
     if cpus is None:
         yield
         return
