@@ -99,18 +99,20 @@ def pinned(cpus: Iterable[int] | None) -> Iterator[None]:
     if cpus is None:
         yield
         return
+
+    def every_thread_on(on: set[int]) -> None:
+        for tid in os.listdir("/proc/self/task"):
+            with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+                os.sched_setaffinity(int(tid), on)
+
     before, threads = os.sched_getaffinity(0), torch.get_num_threads()
-    for tid in [int(t) for t in os.listdir("/proc/self/task")]:
-        with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
-            os.sched_setaffinity(tid, set(cpus))
+    every_thread_on(set(cpus))
     torch.set_num_threads(len(set(cpus)))
     try:
         yield
     finally:
         torch.set_num_threads(threads)
-        for tid in [int(t) for t in os.listdir("/proc/self/task")]:
-            with contextlib.suppress(ProcessLookupError):
-                os.sched_setaffinity(tid, before)
+        every_thread_on(before)
 
 
 @dataclass
@@ -179,8 +181,7 @@ class Layout:
         self.flags = flags  # the run's flags, the network's included
         self.logs = logs
         self.split = split
-        self.procs: list[subprocess.Popen[bytes]] = []
-        self.named: dict[str, subprocess.Popen[bytes]] = {}
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}  # by name, in the order started
 
     def start(
         self, host: Host | None, name: str, *args: str, actor: bool = False
@@ -196,14 +197,13 @@ class Layout:
         else:
             with open(log, "ab") as out:
                 proc = subprocess.Popen(argv, stdout=out, stderr=out, stdin=subprocess.DEVNULL)
-        self.procs.append(proc)
-        self.named[name] = proc
+        self.procs[name] = proc
         return proc
 
     def cpus(self) -> dict[str, list[int]]:
         """The CPUs each process still running may run on, by name."""
         seen = {}
-        for name, proc in self.named.items():
+        for name, proc in self.procs.items():
             if proc.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
                     seen[name] = sorted(os.sched_getaffinity(proc.pid))
@@ -219,7 +219,7 @@ class Layout:
         self.close()
 
     def close(self) -> None:
-        live = [p for p in self.procs if p.poll() is None]
+        live = [p for p in self.procs.values() if p.poll() is None]
         with contextlib.suppress(subprocess.TimeoutExpired):
             harness.stop(*live, timeout_s=30)
         for p in live:
@@ -240,16 +240,7 @@ def run_layout(
     lay: Layout, config: Config, auth_dir: Path, steps: int, updates: int, per_host: int,
     weights_trials: int,
 ) -> tuple[LayoutFigures, dict[str, int]]:  # fmt: skip
-    """Router, replay, then the stepping actors, the learner phase and the weights phase;
-    with ``--split-cpus``, this process on the services' CPUs meanwhile."""
-    with pinned(None if lay.split is None else lay.split.services):
-        return _run_layout(lay, config, auth_dir, steps, updates, per_host, weights_trials)
-
-
-def _run_layout(
-    lay: Layout, config: Config, auth_dir: Path, steps: int, updates: int, per_host: int,
-    weights_trials: int,
-) -> tuple[LayoutFigures, dict[str, int]]:  # fmt: skip
+    """Router, replay, then the stepping actors, the learner phase and the weights phase."""
     net = ["--set", f"network.auth_dir={auth_dir}"]
     lay.start(lay.router_host, "router", "router", *lay.flags, *net,
               "--set", f"network.listen={lay.endpoint}")  # fmt: skip
@@ -301,11 +292,12 @@ def measure(
     config: Config, config_args: list[str], hosts: int, per_host: int, steps: int, updates: int,
     weights_trials: int, split: CpuSplit | None = None,
 ) -> HostsBench:  # fmt: skip
-    """Both layouts, one after the other, their processes on ``split``'s CPUs if given."""
+    """Both layouts, one after the other; with ``split``, their processes on its CPUs, and this
+    one (the learner's side) on the services'."""
     logs = Path(tempfile.mkdtemp(prefix="tfd-bench-e2e-hosts-"))
     say(f"logs in {logs}")
     flags = [*config_args, "--set", f"run.name={RUN}"]
-    with Network() as network:
+    with pinned(None if split is None else split.services), Network() as network:
         a = network.host("a")
         remote: list[Host | None] = [network.host(chr(ord("b") + k)) for k in range(hosts - 1)]
         auth_dir = logs / "auth"
