@@ -2,12 +2,13 @@
 learner (``tfd up --actors 0``), host B joins with two actors (``tfd join``).
 
 One stack for both tests (the second goes on where the first left it). First an actor, the
-learner, the replay and the router are SIGKILLed in turn: supervisord starts each again, training
-goes on within 30 s, no chunk acknowledged before a kill is lost, the learner's weights versions
-go on above every version before. Then host C joins with two actors and later leaves (SIGTERM of
-its supervisord): the learner keeps updating through both, and the replay frees the departed
-actors' streams after ``replay.stream_idle_s``. At the end everything stops cleanly and the
-replay's snapshot is held against what the actors said they delivered.
+learner, the replay and the router are SIGKILLed in turn: supervisord starts each again,
+training goes on within 30 s, no chunk acknowledged before a kill is lost, the learner's weights
+versions go on above every version before and its update count from its last checkpoint's (one
+with updates in it: the kill waits for it). Then host C joins with two actors and later leaves
+(SIGTERM of its supervisord): the learner keeps updating through both, and the replay frees the
+departed actors' streams after ``replay.stream_idle_s``. At the end everything stops cleanly and
+the replay's snapshot is held against what the actors said they delivered.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import signal
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -114,6 +116,15 @@ def restarted(sup: Supervised, program: str, old: int) -> int:
     return pids[program]
 
 
+def saved_updates(path: Path) -> int:
+    """The update count of the learner's checkpoint at ``path``; 0 while there is none (or,
+    for a moment, while a new one is renamed into place)."""
+    try:
+        return int(checkpoint.read_info(path).counters["updates"])
+    except (FileNotFoundError, checkpoint.CheckpointError):
+        return 0
+
+
 def complete(cluster: Cluster, ids: set[int]) -> dict[str, Any]:
     """A status with the replay, the learner and the actors ``ids`` in it."""
     return wait_for(
@@ -187,8 +198,14 @@ def test_each_service_killed_in_turn_is_restarted_and_nothing_acknowledged_is_lo
         ln = learner(before)
         versions = [ln["weights_version"], *(a["weights_version"] for a in before["actors"])]
         highest = max(highest, *versions)
+        saved_at = stack.top.run_dir / "checkpoint.safetensors"
+        wait_for(  # a kill before the first checkpoint with updates would resume at update 0
+            lambda: saved_updates(saved_at), lambda n: n > 0, 3 * CHECKPOINT_S + GOES_ON_S,
+            "a checkpoint with updates in it",
+        )  # fmt: skip
         old, killed_at = sigkill(stack.top, "learner")
-        saved = checkpoint.read_info(stack.top.run_dir / "checkpoint.safetensors").counters
+        saved = checkpoint.read_info(saved_at).counters
+        assert saved["updates"] > 0, saved
         pids["a"]["learner"] = restarted(stack.top, "learner", old)
         first = wait_for(
             cluster.status, lambda s: learner(s).get("weights_version", -1) > highest,
