@@ -4,7 +4,8 @@
   ``tfd replay`` (acknowledged inserts, rate limiter off), each against the bare simulator loop
   (``MultiRobotEnv.step`` with random actions, no policy, no network) measured in this process;
   and where one actor's step goes (simulator, policy forward, the rest), from its counters,
-  with the forward alone timed by batch size and precision.
+  with the forward alone timed by batch size and precision on ``actor.device`` (a GPU with
+  ``--set actor.device=cuda``; a device torch does not see is refused before anything starts).
 - Simulators per actor (--envs): one actor with K simulators, overlap off and on. Off, where
   this process may use two cores, the actor (with its threads) is held to one core and the
   bare simulator steps on another at the same time, at the step loop's priority: both see the
@@ -34,8 +35,10 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zenoh
@@ -53,11 +56,16 @@ from common.bus import ReplayClient
 from common.cliargs import add_config_args, config_flags, resolve
 from common.config import Config
 from common.cpu import lower_priority, nice_now
-from common.model import build_network
+from common.model import QNetwork, build_network
+from common.precision import torch_device
 from common.wire import Keys
 from services.actor.env import MultiRobotEnv
 
+if TYPE_CHECKING:
+    from services.actor.rollout import Forward
+
 RUN = "bench-e2e"
+ERROR_LINES = 15  # of a failed bench actor's log, in the error
 COMPILED = {0.0: "", 1.0: " (compiled)"}
 BASELINES = {  # how envs_figures timed a baseline, for the report
     "beside": "stepping on another core meanwhile (the actor held to one)",
@@ -106,6 +114,7 @@ class E2EBench:
     # K bare simulators stepped in turn, timed as the baseline: steps/s of each (what K of them
     # cost in one process, before any actor's work)
     envs_bare_k_steps_per_s: dict[str, float] = field(default_factory=dict)
+    policy_device: str = "cpu"  # where policy_ms_per_sample was timed (actor.device)
 
     def as_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -224,43 +233,64 @@ def actors_rates(
     cpu: int | None = None,
 ) -> list[dict[str, float]]:  # fmt: skip
     """Each actor's final counters (``tfd actor`` prints them as JSON at exit); held to ``cpu``
-    if given."""
+    if given. Each actor's log goes to a file under ``root`` (a pipe nobody reads while the
+    others run could fill and stall it).
+
+    Raises:
+        RuntimeError: an actor printed no counters (it failed): its exit status and the end of
+            its log.
+    """
     argvs = [
         harness.tfd_argv(
             "actor", "--id", str(k), "--steps", str(steps), *config_args, *_common(root, port)
         )
         for k in range(actors)
     ]
-    procs = [
-        subprocess.Popen(
-            argv if cpu is None else pinned(argv, cpu),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-        )
-        for argv in argvs
-    ]
+    logs = [Path(root) / f"bench-actor-{k}.log" for k in range(actors)]
+    procs = []
+    for argv, log_path in zip(argvs, logs, strict=True):
+        with open(log_path, "wb") as log_file:  # the child keeps its own descriptor
+            procs.append(
+                subprocess.Popen(
+                    argv if cpu is None else pinned(argv, cpu),
+                    stdout=subprocess.PIPE,
+                    stderr=log_file,
+                )
+            )
     every = []
-    for p in procs:
+    for p, log_path in zip(procs, logs, strict=True):
         out, _ = p.communicate(timeout=600)
-        every.append(json.loads(out.decode().strip().splitlines()[-1]))
+        lines = out.decode().strip().splitlines()
+        if p.returncode != 0 or not lines:
+            tail = log_path.read_text(errors="replace").strip().splitlines()[-ERROR_LINES:]
+            raise RuntimeError(
+                f"a bench actor exited with status {p.returncode} and no counters; the end of "
+                f"its log ({log_path}):\n" + "\n".join(tail)
+            )
+        every.append(json.loads(lines[-1]))
     return every
 
 
 def policy_ms_per_sample(
     variant: str, compiled: bool = False, batches: tuple[int, ...] = (1, 2, 4, 8, 16),
-    reps: int = 30,
+    reps: int = 30, device: str = "cpu",
 ) -> dict[str, dict[str, float]]:  # fmt: skip
     """What a forward pass costs an actor (one torch thread), per robot, in three settings:
     whether batching more robots, channels_last or bf16 could close the gap to the simulator;
     with ``compiled`` (``actor.compile`` not "off"), also both channels_last precisions through
     ``torch.compile`` (a graph per batch size, compiled before it is timed). bf16 runs as an
     actor runs it: under autocast, on a network kept in bf16 (16: the default actor's batch,
-    8 simulators of 2 robots)."""
+    8 simulators of 2 robots). On ``device`` (``actor.device``): a CUDA device times the mean
+    of ``reps`` calls between two synchronisations (its calls run asynchronously), from uint8
+    frames already on it; bf16 is left out where the GPU has none. A compiled setting that
+    fails to compile (no Triton for a GPU, say) is left out, said on stderr."""
     import torch
 
     from common.model import to_bf16
-    from services.actor.rollout import Forward, compiled_forward, eager_forward
+    from services.actor.rollout import compiled_forward, eager_forward
 
+    dev = torch_device(device, "actor.device")
+    cuda = dev.type == "cuda"
     settings: list[tuple[str, bool, bool, Forward]] = [
         ("contiguous_fp32", False, False, eager_forward),
         ("channels_last_fp32", True, False, eager_forward),
@@ -269,26 +299,48 @@ def policy_ms_per_sample(
     if compiled:
         settings += [("channels_last_fp32_compiled", True, False, compiled_forward()),
                      ("channels_last_bf16_compiled", True, True, compiled_forward())]  # fmt: skip
+    if cuda and not torch.cuda.is_bf16_supported():
+        settings = [row for row in settings if not row[2]]
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     out: dict[str, dict[str, float]] = {}
     try:
         for name, channels_last, bf16, forward in settings:
-            net = build_network(variant, "cpu", channels_last=channels_last).eval()
+            net = build_network(variant, dev, channels_last=channels_last).eval()
             net = to_bf16(net) if bf16 else net
-            out[name] = {}
-            for b in batches:
-                frames = torch.randint(0, 256, (b, 4, 64, 64), dtype=torch.uint8)
-                with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=bf16):
-                    for _ in range(2):  # warm-up (and the compile, where compiled)
-                        forward(net, net.prepare(frames), net.prepare(frames))
-                    start = time.perf_counter()
-                    for _ in range(reps):
-                        forward(net, net.prepare(frames), net.prepare(frames))
-                    out[name][str(b)] = (time.perf_counter() - start) / reps / b * 1e3
+            try:
+                row = {str(b): _forward_ms(net, forward, b, reps, bf16, sync) for b in batches}
+            except Exception as exc:  # dynamo and inductor raise errors of many types
+                if forward is eager_forward:
+                    raise
+                why = (str(exc).strip().splitlines() or [""])[0][:200]
+                say(f"{name} left out: torch.compile failed on {dev}: {type(exc).__name__}: {why}")
+                continue
+            out[name] = row
     finally:
         torch.set_num_threads(threads)
     return out
+
+
+def _forward_ms(
+    net: QNetwork, forward: Forward, batch: int, reps: int, bf16: bool, sync: Callable[[], None]
+) -> float:
+    """ms per robot of ``forward(net, ...)`` on a batch of ``batch`` random frames, on the
+    network's device, after two warm-up calls (and the compile, where compiled)."""
+    import torch
+
+    dev = next(net.parameters()).device
+    frames = torch.randint(0, 256, (batch, 4, 64, 64), dtype=torch.uint8, device=dev)
+    with torch.inference_mode(), torch.autocast(dev.type, torch.bfloat16, enabled=bf16):
+        for _ in range(2):
+            forward(net, net.prepare(frames), net.prepare(frames))
+        sync()
+        start = time.perf_counter()
+        for _ in range(reps):
+            forward(net, net.prepare(frames), net.prepare(frames))
+        sync()
+    return (time.perf_counter() - start) / reps / batch * 1e3
 
 
 def say(msg: str) -> None:
@@ -358,7 +410,9 @@ def measure(
             rates, step_ms = _actor_figures(config_args, root, port, steps)
             by_envs = envs_figures(config, config_args, root, port, steps, envs) if envs else {}
             say("the policy forward alone, per robot, by batch size and precision")
-            forward = policy_ms_per_sample(config.learner.variant, config.actor.compile != "off")
+            forward = policy_ms_per_sample(
+                config.learner.variant, config.actor.compile != "off", device=config.actor.device
+            )
             say("learner: batches from the replay vs resident tensors")
             fed_s, bare_s = learner_seconds(ReplayClient(s, keys, timeout_s=30), config, updates)
             say("weights: publish -> applied by every actor")
@@ -377,6 +431,7 @@ def measure(
         {k: f.bare for k, f in by_envs.items()},
         {k: f.how for k, f in by_envs.items()},
         {k: f.bare_k for k, f in by_envs.items()},
+        config.actor.device,
     )  # fmt: skip
 
 
@@ -448,7 +503,7 @@ def format_report(r: E2EBench) -> str:
         )
     for name, by_batch in r.policy_ms_per_sample.items():
         each = ", ".join(f"batch {b}: {ms:.2f}" for b, ms in by_batch.items())
-        lines.append(f"policy forward, ms per robot, {name}: {each}")
+        lines.append(f"policy forward on {r.policy_device}, ms per robot, {name}: {each}")
     lines.append(
         f"learner: {r.learner_fed_updates_per_s:.2f} updates/s fed by the replay vs "
         f"{r.learner_resident_updates_per_s:.2f} on resident tensors: "
@@ -516,6 +571,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_args(parser)
 
 
+def check_devices(config: Config) -> Config:
+    """``config``, once its torch devices are known to be there: before anything starts, not
+    in each actor's log after it.
+
+    Raises:
+        ConfigError: ``actor.device`` or ``learner.device`` names a CUDA device torch does not
+            see.
+    """
+    torch_device(config.actor.device, "actor.device")
+    torch_device(config.learner.device, "learner.device")
+    return config
+
+
 def run(args: argparse.Namespace) -> int:
     if args.weights_trials < 1:
         print(f"tfd bench e2e: --weights-trials {args.weights_trials}: at least 1", file=sys.stderr)
@@ -532,8 +600,9 @@ def run(args: argparse.Namespace) -> int:
     if any(not 1 <= k <= 64 for k in envs):
         print(f"tfd bench e2e: --envs {args.envs!r}: whole numbers 1-64", file=sys.stderr)
         return 2
+    config = check_devices(resolve(args))
     result = measure(
-        resolve(args), config_flags(args), args.steps, args.updates, args.lag_seconds, envs,
+        config, config_flags(args), args.steps, args.updates, args.lag_seconds, envs,
         args.weights_trials,
     )  # fmt: skip
     print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
@@ -546,6 +615,7 @@ def run_hosts(args: argparse.Namespace) -> int:
     if args.hosts < 2 or args.actors_per_host < 1:
         print("tfd bench e2e: --hosts needs N >= 2 and --actors-per-host >= 1", file=sys.stderr)
         return 2
+    config = check_devices(resolve(args))
     try:
         split = e2e_hosts.CpuSplit.of(os.sched_getaffinity(0)) if args.split_cpus else None
     except e2e_hosts.CpuSplitError as exc:
@@ -556,8 +626,8 @@ def run_hosts(args: argparse.Namespace) -> int:
         print(f"tfd bench e2e --hosts: {why}", file=sys.stderr)
         return 2
     result = e2e_hosts.measure(
-        resolve(args), config_flags(args), args.hosts, args.actors_per_host, args.steps,
-        args.updates, args.weights_trials, split,
+        config, config_flags(args), args.hosts, args.actors_per_host,
+        args.steps, args.updates, args.weights_trials, split,
     )  # fmt: skip
     print(json.dumps(result.as_dict(), indent=2) if args.json else e2e_hosts.format_report(result))
     return 0

@@ -1,7 +1,8 @@
-"""``tfd bench learner``: learner updates/s (batch 32) per variant on resident tensors, and the
-ratio of a full local training step (sample from the frame-once store, decompress, build tensors,
-update) to a bare update (target >= 0.9), timed alternately one update at a time in the same run.
---set learner.device=cuda measures a GPU.
+"""``tfd bench learner``: learner updates/s per variant on resident tensors (at
+``learner.batch_size``, 32 by default, and at each of ``--batch-sizes``), and the ratio of a full
+local training step (sample from the frame-once store, decompress, build tensors, update) to a
+bare update (target >= 0.9), timed alternately one update at a time in the same run.
+--set learner.device=cuda measures a GPU (``--batch-sizes 256`` adds the batch a GPU is run at).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from services.learner.update import Learner, synthetic_batch
 from services.replay.storage import FrameStore
 
 FILL_TRANSITIONS = 2000
+MAX_BATCH = 4096  # --batch-sizes: the largest
 SETTINGS: tuple[tuple[str, bool, Literal["fp32", "bf16"]], ...] = (  # name, layout, precision
     ("contiguous fp32", False, "fp32"),
     ("channels_last fp32", True, "fp32"),
@@ -67,6 +69,8 @@ def fill_store(config: Config, transitions: int, seed: int = 0) -> FrameStore:
 @dataclass(frozen=True)
 class LearnerBench:
     updates_per_s: dict[str, float]  # per variant, as configured
+    # per batch size (learner.batch_size, then each further one asked for): per variant
+    by_batch: dict[int, dict[str, float]]
     settings_per_s: dict[str, float]  # tfdueling under each memory layout and precision
     full_step_per_s: float
     bare_update_per_s: float
@@ -83,11 +87,13 @@ def _time(fn: object, count: int) -> float:
     return time.perf_counter() - start
 
 
-def measure(
-    config: Config, updates: int, rounds: int, fill: int, progress: bool = True
-) -> LearnerBench:
+def variant_rates(
+    config: Config, batch_size: int, updates: int, progress: bool = True
+) -> dict[str, float]:
+    """Updates/s of each variant on a resident batch of ``batch_size``, after 3 warm-up
+    updates. Each update reads its loss back to the host, so a GPU's are timed whole."""
     cfg = config.learner
-    batch = resident_batch(cfg.batch_size, config.world.image_px, config.world.frame_stack)
+    batch = resident_batch(batch_size, config.world.image_px, config.world.frame_stack)
     rates: dict[str, float] = {}
     for variant in VARIANTS:
         learner = Learner(dataclasses.replace(cfg, variant=variant))  # type: ignore[arg-type]
@@ -95,7 +101,24 @@ def measure(
         seconds = _time(lambda: learner.update(batch), updates)  # noqa: B023
         rates[variant] = updates / seconds
         if progress:
-            print(f"bench learner: {variant}: {rates[variant]:.2f} updates/s", file=sys.stderr)
+            print(
+                f"bench learner: {variant}, batch {batch_size}: {rates[variant]:.2f} updates/s",
+                file=sys.stderr,
+            )
+    return rates
+
+
+def measure(
+    config: Config, updates: int, rounds: int, fill: int, progress: bool = True,
+    batch_sizes: tuple[int, ...] = (),
+) -> LearnerBench:  # fmt: skip
+    """The figures of :class:`LearnerBench`; ``batch_sizes``: more batch sizes to time each
+    variant at, besides ``learner.batch_size`` (at which everything else is timed)."""
+    cfg = config.learner
+    batch = resident_batch(cfg.batch_size, config.world.image_px, config.world.frame_stack)
+    sizes = [cfg.batch_size, *(b for b in dict.fromkeys(batch_sizes) if b != cfg.batch_size)]
+    by_batch = {b: variant_rates(config, b, updates, progress) for b in sizes}
+    rates = by_batch[cfg.batch_size]
     settings: dict[str, float] = {}
     for name, channels_last, precision in SETTINGS:
         setting = dataclasses.replace(
@@ -125,13 +148,16 @@ def measure(
     for _ in range(total):  # alternate one by one: both see the same machine load
         full_s += _time(full, 1)
         bare_s += _time(lambda: learner.update(batch), 1)
-    return LearnerBench(rates, settings, total / full_s, total / bare_s)
+    return LearnerBench(rates, by_batch, settings, total / full_s, total / bare_s)
 
 
 def format_report(result: LearnerBench, device: str) -> str:
-    lines = [f"updates/s, batch 32, {device}, {torch.get_num_threads()} threads"]
-    lines += [f"  {variant:10} {rate:8.2f}" for variant, rate in result.updates_per_s.items()]
-    lines.append("tfdueling by memory layout and precision:")
+    lines = []
+    for size, rates in result.by_batch.items():
+        lines.append(f"updates/s, batch {size}, {device}, {torch.get_num_threads()} threads")
+        lines += [f"  {variant:10} {rate:8.2f}" for variant, rate in rates.items()]
+    first = next(iter(result.by_batch))
+    lines.append(f"tfdueling by memory layout and precision (batch {first}):")
     lines += [f"  {name:20} {rate:8.2f}" for name, rate in result.settings_per_s.items()]
     lines.append(
         f"full local step {result.full_step_per_s:.2f}/s vs "
@@ -148,17 +174,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--fill", type=int, default=FILL_TRANSITIONS,
         help=f"real transitions in the sampled store ({FILL_TRANSITIONS})",
     )  # fmt: skip
+    parser.add_argument(
+        "--batch-sizes", default="", metavar="B,...",
+        help="more batch sizes to time each variant at, besides learner.batch_size (e.g. 256 on "
+        "a GPU); the rest is timed at learner.batch_size",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_config_args(parser)
 
 
+def parse_sizes(text: str) -> tuple[int, ...] | None:
+    """``--batch-sizes``: whole numbers 1-4096, comma-separated; None if it is not that."""
+    try:
+        sizes = tuple(int(b) for b in text.split(",") if b.strip())
+    except ValueError:
+        return None
+    return sizes if all(1 <= b <= MAX_BATCH for b in sizes) else None
+
+
 def run(args: argparse.Namespace) -> int:
+    sizes = parse_sizes(args.batch_sizes)
+    if sizes is None:
+        print(
+            f"tfd bench learner: --batch-sizes {args.batch_sizes!r}: whole numbers 1-{MAX_BATCH}",
+            file=sys.stderr,
+        )
+        return 2
     config = resolve(args)
-    result = measure(config, args.updates, args.rounds, args.fill)
+    result = measure(config, args.updates, args.rounds, args.fill, batch_sizes=sizes)
     if args.json:
         out = {
             "device": config.learner.device,
+            "batch_size": config.learner.batch_size,
             "updates_per_s": {k: round(v, 3) for k, v in result.updates_per_s.items()},
+            "updates_per_s_by_batch": {
+                str(b): {k: round(v, 3) for k, v in rates.items()}
+                for b, rates in result.by_batch.items()
+            },
             "tfdueling_settings_per_s": {k: round(v, 3) for k, v in result.settings_per_s.items()},
             "full_step_per_s": round(result.full_step_per_s, 3),
             "bare_update_per_s": round(result.bare_update_per_s, 3),

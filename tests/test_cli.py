@@ -17,6 +17,12 @@ from services.cli import build_parser
 from tests.conftest import tfd
 
 
+def torch_cuda() -> bool:
+    import torch
+
+    return bool(torch.cuda.is_available())
+
+
 def command_parsers(
     parser: argparse.ArgumentParser, path: tuple[str, ...] = ()
 ) -> Iterator[tuple[tuple[str, ...], argparse.ArgumentParser]]:
@@ -142,11 +148,15 @@ def test_bench_env_json_shape() -> None:
 
 def test_bench_learner_json_shape() -> None:
     args = ("bench", "learner", "--updates", "1", "--rounds", "1", "--fill", "50", "--json")
-    out = tfd(*args, "--set", "learner.batch_size=4")
+    out = tfd(*args, "--set", "learner.batch_size=4", "--batch-sizes", "2,4")
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
     assert set(data["updates_per_s"]) == {"tfdueling", "tfddqn", "tfdqn", "tdueling", "fdueling"}
     assert all(rate > 0 for rate in data["updates_per_s"].values())
+    # learner.batch_size first, then each further --batch-sizes one (4 is not timed twice)
+    assert data["batch_size"] == 4 and list(data["updates_per_s_by_batch"]) == ["4", "2"]
+    assert data["updates_per_s_by_batch"]["4"] == data["updates_per_s"]
+    assert set(data["updates_per_s_by_batch"]["2"]) == set(data["updates_per_s"])
     assert len(data["tfdueling_settings_per_s"]) == 3
     assert data["ratio"] == pytest.approx(
         data["full_step_per_s"] / data["bare_update_per_s"], rel=1e-2
@@ -160,6 +170,18 @@ def test_bench_e2e_refuses_a_bad_count_before_starting_anything() -> None:
     ]:
         out = tfd("bench", "e2e", *flags, timeout=60)
         assert out.returncode == 2 and says in out.stderr, out.stderr
+    out = tfd("bench", "learner", "--batch-sizes", "32,0", timeout=60)
+    assert out.returncode == 2 and "--batch-sizes '32,0': whole numbers" in out.stderr, out.stderr
+
+
+@pytest.mark.skipif(torch_cuda(), reason="torch sees a CUDA device here: the bench would run")
+@pytest.mark.parametrize("key", ["actor.device", "learner.device"])
+def test_bench_e2e_refuses_a_missing_gpu_before_starting_anything(key: str) -> None:
+    for mode in ([], ["--hosts", "2"]):  # the check comes before the namespaces' root check
+        out = tfd("bench", "e2e", *mode, "--set", f"{key}=cuda", timeout=60)
+        assert out.returncode == 2, out.stderr
+        assert f"config error: {key} = 'cuda', but torch" in out.stderr, out.stderr
+        assert "Traceback" not in out.stderr and "bench e2e:" not in out.stderr, out.stderr
 
 
 def test_bench_e2e_json_shape() -> None:
@@ -180,6 +202,7 @@ def test_bench_e2e_json_shape() -> None:
     assert len(data["weights_arrived_ms"]) == 4
     forward = data["policy_ms_per_sample"]
     assert set(forward) == {"contiguous_fp32", "channels_last_fp32", "channels_last_bf16"}
+    assert data["policy_device"] == "cpu"  # actor.device, where the forward was timed
     batches = {"1", "2", "4", "8", "16"}  # smoke: actor.compile off, no compiled settings
     assert all(set(v) == batches and min(v.values()) > 0 for v in forward.values())
     assert data["lag"] == {}  # --lag-seconds 0 skips the fresh-experience phase
@@ -196,3 +219,14 @@ def test_bench_e2e_json_shape() -> None:
     assert {k for k, how in data["envs_baseline"].items() if how == "beside"} == beside
     assert set(data["envs_bare_k_steps_per_s"]) == keys
     assert all(rate > 0 for rate in data["envs_bare_k_steps_per_s"].values())
+
+
+def test_a_bench_actor_that_fails_is_named_with_the_end_of_its_log(tmp_path: Path) -> None:
+    """A real ``tfd actor`` refused at start (a bad key): the bench says so, with its log."""
+    from bench.e2e_bench import actors_rates
+
+    with pytest.raises(RuntimeError) as failed:
+        actors_rates(["--set", "actor.bogus=1"], str(tmp_path), 9, 1, 5)
+    said = str(failed.value)
+    assert "exited with status 2 and no counters" in said, said
+    assert "unknown key actor.bogus" in said and str(tmp_path / "bench-actor-0.log") in said
