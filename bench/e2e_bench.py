@@ -28,6 +28,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import subprocess
@@ -301,7 +302,7 @@ def policy_ms_per_sample(
                      ("channels_last_bf16_compiled", True, True, compiled_forward())]  # fmt: skip
     if cuda and not torch.cuda.is_bf16_supported():
         settings = [row for row in settings if not row[2]]
-    sync = torch.cuda.synchronize if cuda else (lambda: None)
+    sync = functools.partial(torch.cuda.synchronize, dev) if cuda else (lambda: None)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     out: dict[str, dict[str, float]] = {}

@@ -37,7 +37,7 @@ def learner_seconds(
         client.sample, lc.batch_size, lc.gamma, config.world.image_px, config.replay.codec,
         lc.prefetch_depth, lc.batches_per_request, nice=lc.prefetch_nice,
     )  # fmt: skip
-    resident = resident_batch(lc.batch_size)
+    resident = resident_batch(lc.batch_size).to(learner.device)  # resident: on the device
     fed_s = bare_s = 0.0
     try:
         learner.update(prefetch.next(timeout_s=60))

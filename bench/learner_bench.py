@@ -23,6 +23,7 @@ from common.cliargs import add_config_args, resolve
 from common.codec import compress
 from common.config import Config
 from common.model import VARIANTS
+from common.precision import candidates_on, torch_device
 from common.transition import RobotStep
 from services.actor.env import MultiRobotEnv
 from services.learner.update import Learner, synthetic_batch
@@ -35,6 +36,14 @@ SETTINGS: tuple[tuple[str, bool, Literal["fp32", "bf16"]], ...] = (  # name, lay
     ("channels_last fp32", True, "fp32"),
     ("channels_last bf16", True, "bf16"),
 )
+
+
+def settings_on(device: torch.device) -> list[tuple[str, bool, Literal["fp32", "bf16"]]]:
+    """:data:`SETTINGS` as they run on ``device``: a GPU's learner keeps the contiguous layout
+    (``channels_last`` is for the CPU), and bf16 only where the GPU has it."""
+    if device.type == "cpu":
+        return list(SETTINGS)
+    return [(f"contiguous {p}", False, p) for p in ("fp32", "bf16") if p in candidates_on(device)]
 
 
 def resident_batch(batch: int, px: int = 64, frame_stack: int = 4, seed: int = 0) -> Batch:
@@ -94,6 +103,7 @@ def variant_rates(
     updates. Each update reads its loss back to the host, so a GPU's are timed whole."""
     cfg = config.learner
     batch = resident_batch(batch_size, config.world.image_px, config.world.frame_stack)
+    batch = batch.to(cfg.device)  # resident: on the device, as a GPU's would be
     rates: dict[str, float] = {}
     for variant in VARIANTS:
         learner = Learner(dataclasses.replace(cfg, variant=variant))  # type: ignore[arg-type]
@@ -115,12 +125,14 @@ def measure(
     """The figures of :class:`LearnerBench`; ``batch_sizes``: more batch sizes to time each
     variant at, besides ``learner.batch_size`` (at which everything else is timed)."""
     cfg = config.learner
+    device = torch_device(cfg.device, "learner.device")  # a missing GPU: the config error
     batch = resident_batch(cfg.batch_size, config.world.image_px, config.world.frame_stack)
+    batch = batch.to(device)
     sizes = [cfg.batch_size, *(b for b in dict.fromkeys(batch_sizes) if b != cfg.batch_size)]
     by_batch = {b: variant_rates(config, b, updates, progress) for b in sizes}
     rates = by_batch[cfg.batch_size]
     settings: dict[str, float] = {}
-    for name, channels_last, precision in SETTINGS:
+    for name, channels_last, precision in settings_on(device):
         setting = dataclasses.replace(
             cfg, variant="tfdueling", channels_last=channels_last, precision=precision
         )

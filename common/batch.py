@@ -36,8 +36,11 @@ class Batch:
     versions: npt.NDArray[np.int32]  # [B] weights version that acted in each row, -1 unknown
 
     def to(self, device: str | torch.device) -> Batch:
+        """The batch on ``device``; asynchronous only towards a GPU (a copy to the host that
+        did not wait could be read before it landed)."""
+        ahead = str(device).split(":")[0] != "cpu"  # (torch is not imported here)
         move = {
-            k: v.to(device, non_blocking=True) for k, v in self.__dict__.items() if k != "versions"
+            k: v.to(device, non_blocking=ahead) for k, v in self.__dict__.items() if k != "versions"
         }
         return Batch(**move, versions=self.versions)
 

@@ -16,6 +16,7 @@ the same choice without timing).
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable, Hashable
@@ -25,6 +26,7 @@ import torch
 
 from common.config import ConfigError
 
+log = logging.getLogger("tfd.precision")
 CANDIDATES = ("fp32", "bf16")
 ROUNDS = 2
 ROUNDS_WITHIN_S = 2.0  # a second round only if the first took less (a loaded machine: one)
@@ -46,12 +48,12 @@ class Choice:
     why: str = ""  # where it was not timed and not configured either: why it is this one
 
     def describe(self) -> str:
+        if self.ms:
+            each = ", ".join(f"{p} {ms:.2f} ms" for p, ms in self.ms.items())
+            return f"{self.precision} (auto: {each}{'; ' + self.why if self.why else ''})"
         if self.why:
             return f"{self.precision} ({self.why})"
-        if not self.ms:
-            return f"{self.precision} (as configured)"
-        each = ", ".join(f"{p} {ms:.2f} ms" for p, ms in self.ms.items())
-        return f"{self.precision} (auto: {each})"
+        return f"{self.precision} (as configured)"
 
 
 _chosen: dict[Hashable, Choice] = {}
@@ -66,51 +68,73 @@ def choose(
     """The fastest of ``candidates`` by ``timer(precision)`` (seconds per call, warmed up by
     the timer itself); remembered under ``key`` for this process. ``allowance`` lets a
     candidate that saves elsewhere be that much slower and still be kept: its time is divided
-    by it before the comparison (an actor's bf16, :data:`ACTOR_BF16_ALLOWANCE`)."""
+    by it before the comparison (an actor's bf16, :data:`ACTOR_BF16_ALLOWANCE`).
+
+    A candidate whose timer raises (a kernel the device lacks, say) is left out, logged, and
+    named in the choice's ``why``; if every one raises, the last error is raised."""
     if key in _chosen:
         return _chosen[key]
     best: dict[str, float] = {}
+    failed: dict[str, Exception] = {}
     start = time.perf_counter()
     for _ in range(ROUNDS):
         for p in candidates:
-            best[p] = min(best.get(p, float("inf")), timer(p))
+            if p in failed:
+                continue
+            try:
+                best[p] = min(best.get(p, math.inf), timer(p))
+            except Exception as exc:  # torch raises errors of many types
+                log.warning("%s left out of the choice of %s: %s: %s", p, "/".join(candidates),
+                            type(exc).__name__, str(exc).strip()[:200])  # fmt: skip
+                failed[p] = exc
+                best.pop(p, None)
         if time.perf_counter() - start > ROUNDS_WITHIN_S:
             break
+    if not best:
+        raise failed[candidates[-1]]
     allow = allowance or {}
     kept = min(best, key=lambda p: best[p] / allow.get(p, 1.0))
-    choice = Choice(kept, {p: 1e3 * s for p, s in best.items()})
+    why = f"{', '.join(failed)} failed to run" if failed else ""
+    choice = Choice(kept, {p: 1e3 * s for p, s in best.items()}, why)
     _chosen[key] = choice
     return choice
 
 
 def candidates_on(device: torch.device) -> tuple[str, ...]:
-    """What may run on ``device``: bf16 only where the GPU supports it."""
-    if device.type == "cuda" and not torch.cuda.is_bf16_supported():
-        return ("fp32",)
+    """What may run on ``device``: on a GPU, bf16 only where it has bf16 of its own (compute
+    capability 8.0 and up; torch also calls one that only emulates it "supported", and cuDNN
+    has no bf16 convolutions there)."""
+    if device.type == "cuda":
+        with torch.cuda.device(device):
+            if not torch.cuda.is_bf16_supported(including_emulation=False):
+                return ("fp32",)
     return CANDIDATES
 
 
-def time_calls(call: Callable[[], object], warmup: int, seconds: float, sync: bool) -> float:
+def time_calls(
+    call: Callable[[], object], warmup: int, seconds: float, device: torch.device
+) -> float:
     """Seconds per ``call()`` after ``warmup`` calls, calling for at least ``seconds`` (and at
     least once). On a CPU, the fastest call: one the scheduler paused for another process says
     nothing of the precision, and on a loaded host most windows hold such a pause (four actors
     timing at once on two cores chose fp32 or bf16 at random by the mean). On a GPU
-    (``sync``), the mean over the window: its calls run asynchronously."""
+    (``device``, the one the calls run on), the mean over the window between two
+    synchronisations of it: its calls run asynchronously."""
     for _ in range(warmup):
         call()
-    if not sync:
+    if device.type != "cuda":
         fastest, start = math.inf, time.perf_counter()
         while fastest == math.inf or time.perf_counter() - start < seconds:
             began = time.perf_counter()
             call()
             fastest = min(fastest, time.perf_counter() - began)
         return fastest
-    torch.cuda.synchronize()
+    torch.cuda.synchronize(device)
     n, start = 0, time.perf_counter()
     while n < 1 or time.perf_counter() - start < seconds:
         call()
         n += 1
-    torch.cuda.synchronize()
+    torch.cuda.synchronize(device)
     return (time.perf_counter() - start) / n
 
 

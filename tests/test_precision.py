@@ -37,6 +37,23 @@ def test_the_faster_candidate_wins_and_the_choice_is_kept_for_the_process() -> N
     assert precision.Choice("bf16").describe() == "bf16 (as configured)"
 
 
+def test_a_candidate_that_fails_to_run_is_left_out_and_named() -> None:
+    def timer(p: str) -> float:
+        if p == "bf16":  # e.g. a GPU whose cuDNN has no bf16 convolution
+            raise RuntimeError("no kernel for bf16 here")
+        return 0.003
+
+    choice = precision.choose(("test", "fails"), timer)
+    assert choice.precision == "fp32" and set(choice.ms) == {"fp32"}
+    assert choice.describe() == "fp32 (auto: fp32 3.00 ms; bf16 failed to run)"
+
+    def neither(p: str) -> float:
+        raise RuntimeError(f"{p} cannot run")
+
+    with pytest.raises(RuntimeError, match="bf16 cannot run"):  # nothing left: the last error
+        precision.choose(("test", "neither"), neither)
+
+
 def test_an_allowance_keeps_a_candidate_that_is_slower_by_less() -> None:
     """An actor keeps bf16 while its forward is within ACTOR_BF16_ALLOWANCE of fp32's (it then
     takes weights of half the bytes), and drops it beyond."""
@@ -72,7 +89,8 @@ def test_a_cpu_call_paused_by_the_scheduler_does_not_count() -> None:
         calls.append(time.perf_counter())
         time.sleep(0.2 if len(calls) == 3 else 0.001)
 
-    seconds = precision.time_calls(call, 1, 0.05, sync=False)  # the 3rd call ends the window
+    # the 3rd call ends the window
+    seconds = precision.time_calls(call, 1, 0.05, torch.device("cpu"))
     assert len(calls) == 3 and 0.001 <= seconds < 0.01  # the mean of the two timed is 0.1
 
 

@@ -192,9 +192,7 @@ def choose_policy_precision(net: QNetwork, batch: int) -> Choice:
 
     def timer(precision: str) -> float:
         policy = Policy(nets[precision], rng, precision)
-        return time_calls(
-            lambda: policy.q_values(frames, frames), 3, TIMING_S, device.type == "cuda"
-        )
+        return time_calls(lambda: policy.q_values(frames, frames), 3, TIMING_S, device)
 
     layout = str(net.input_format)
     key = ("policy", net.variant, layout, batch, str(device), torch.get_num_threads())
@@ -240,9 +238,7 @@ def choose_policy_compile(
 
     def timer(kind: str) -> float:
         policy = Policy(net, rng, precision, forwards[kind])
-        return time_calls(
-            lambda: policy.q_values(frames, frames), 3, TIMING_S, device.type == "cuda"
-        )
+        return time_calls(lambda: policy.q_values(frames, frames), 3, TIMING_S, device)
 
     key = ("compile", net.variant, precision, max(stacks), str(device), torch.get_num_threads())
     choice = choose(key, timer, tuple(forwards))

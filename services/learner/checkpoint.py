@@ -250,6 +250,10 @@ def load(path: Path, learner: Learner) -> dict[str, Any]:
         if "betas" in group:
             group["betas"] = tuple(group["betas"])
     kernels = [(g.get("fused"), g.get("foreach")) for g in learner.optimizer.param_groups]
+    for group, (fused, foreach) in zip(groups, kernels, strict=False):  # a mismatch: below
+        # before the load: torch puts each moment's step count on the parameter's device only
+        # for a group it reads as fused, which a GPU's fused Adam needs, whatever saved it
+        group["fused"], group["foreach"] = fused, foreach
     try:
         learner.optimizer.load_state_dict({"state": state, "param_groups": groups})
     except (ValueError, KeyError) as exc:

@@ -91,7 +91,7 @@ def choose_precision(cfg: LearnerConfig, device: torch.device) -> Choice:
         if precision not in trials:
             trials[precision] = Learner(dataclasses.replace(cfg, precision=precision))  # type: ignore[arg-type]
         trial = trials[precision]
-        return time_calls(lambda: trial.update(batch), 1, TIMING_S, device.type == "cuda")
+        return time_calls(lambda: trial.update(batch), 1, TIMING_S, device)
 
     key = ("learner", cfg.variant, cfg.batch_size, str(device), cfg.channels_last,
            torch.get_num_threads())  # fmt: skip
