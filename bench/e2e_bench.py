@@ -58,7 +58,7 @@ from common.cliargs import add_config_args, config_flags, resolve
 from common.config import Config
 from common.cpu import lower_priority, nice_now
 from common.model import QNetwork, build_network
-from common.precision import torch_device
+from common.precision import candidates_on, torch_device
 from common.wire import Keys
 from services.actor.env import MultiRobotEnv
 
@@ -300,7 +300,7 @@ def policy_ms_per_sample(
     if compiled:
         settings += [("channels_last_fp32_compiled", True, False, compiled_forward()),
                      ("channels_last_bf16_compiled", True, True, compiled_forward())]  # fmt: skip
-    if cuda and not torch.cuda.is_bf16_supported():
+    if "bf16" not in candidates_on(dev):
         settings = [row for row in settings if not row[2]]
     sync = functools.partial(torch.cuda.synchronize, dev) if cuda else (lambda: None)
     threads = torch.get_num_threads()

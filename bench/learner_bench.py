@@ -77,12 +77,16 @@ def fill_store(config: Config, transitions: int, seed: int = 0) -> FrameStore:
 
 @dataclass(frozen=True)
 class LearnerBench:
-    updates_per_s: dict[str, float]  # per variant, as configured
-    # per batch size (learner.batch_size, then each further one asked for): per variant
+    # updates/s per batch size (learner.batch_size, then each further one asked for), per variant
     by_batch: dict[int, dict[str, float]]
     settings_per_s: dict[str, float]  # tfdueling under each memory layout and precision
     full_step_per_s: float
     bare_update_per_s: float
+
+    @property
+    def updates_per_s(self) -> dict[str, float]:
+        """Per variant, at learner.batch_size."""
+        return next(iter(self.by_batch.values()))
 
     @property
     def ratio(self) -> float:
@@ -130,7 +134,6 @@ def measure(
     batch = batch.to(device)
     sizes = [cfg.batch_size, *(b for b in dict.fromkeys(batch_sizes) if b != cfg.batch_size)]
     by_batch = {b: variant_rates(config, b, updates, progress) for b in sizes}
-    rates = by_batch[cfg.batch_size]
     settings: dict[str, float] = {}
     for name, channels_last, precision in settings_on(device):
         setting = dataclasses.replace(
@@ -160,7 +163,7 @@ def measure(
     for _ in range(total):  # alternate one by one: both see the same machine load
         full_s += _time(full, 1)
         bare_s += _time(lambda: learner.update(batch), 1)
-    return LearnerBench(rates, by_batch, settings, total / full_s, total / bare_s)
+    return LearnerBench(by_batch, settings, total / full_s, total / bare_s)
 
 
 def format_report(result: LearnerBench, device: str) -> str:
