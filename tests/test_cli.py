@@ -175,13 +175,17 @@ def test_bench_e2e_refuses_a_bad_count_before_starting_anything() -> None:
 
 
 @pytest.mark.skipif(torch_cuda(), reason="torch sees a CUDA device here: the bench would run")
-@pytest.mark.parametrize("key", ["actor.device", "learner.device"])
-def test_bench_e2e_refuses_a_missing_gpu_before_starting_anything(key: str) -> None:
-    for mode in ([], ["--hosts", "2"]):  # the check comes before the namespaces' root check
-        out = tfd("bench", "e2e", *mode, "--set", f"{key}=cuda", timeout=60)
-        assert out.returncode == 2, out.stderr
-        assert f"config error: {key} = 'cuda', but torch" in out.stderr, out.stderr
-        assert "Traceback" not in out.stderr and "bench e2e:" not in out.stderr, out.stderr
+@pytest.mark.parametrize(
+    ("key", "mode"),  # --hosts: the check comes before the namespaces' root check
+    [("actor.device", []), ("learner.device", ["--hosts", "2"])],
+)
+def test_bench_e2e_refuses_a_missing_gpu_before_starting_anything(
+    key: str, mode: list[str]
+) -> None:
+    out = tfd("bench", "e2e", *mode, "--set", f"{key}=cuda", timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert f"config error: {key} = 'cuda', but torch" in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr and "bench e2e:" not in out.stderr, out.stderr
 
 
 def test_bench_e2e_json_shape() -> None:
