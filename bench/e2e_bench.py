@@ -218,17 +218,6 @@ class BareBeside:
                 env.close()
 
 
-def pinned(argv: list[str], cpu: int) -> list[str]:
-    """``argv`` (a Python command line) run held to ``cpu``: its threads and processes inherit
-    the affinity, set before the interpreter starts any of them."""
-    assert argv[0] == sys.executable
-    hold = (
-        f"import os, sys; os.sched_setaffinity(0, {{{cpu}}}); "
-        "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])"
-    )
-    return [sys.executable, "-c", hold, *argv[1:]]
-
-
 def actors_rates(
     config_args: list[str], root: str, port: int, actors: int, steps: int,
     cpu: int | None = None,
@@ -253,7 +242,7 @@ def actors_rates(
         with open(log_path, "wb") as log_file:  # the child keeps its own descriptor
             procs.append(
                 subprocess.Popen(
-                    argv if cpu is None else pinned(argv, cpu),
+                    argv if cpu is None else harness.held_to(argv, [cpu]),
                     stdout=subprocess.PIPE,
                     stderr=log_file,
                 )

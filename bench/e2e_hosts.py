@@ -19,8 +19,9 @@ publish-to-applied milliseconds (target <= 100, moonshot <= 50).
 Namespaces give each host its own network stack, not its own CPUs: by default every process
 runs on all of this machine's CPUs, so the actors' simulators load the router's host too.
 ``--split-cpus`` gives the router's host and the learner's side the first half of this process's
-CPUs and the actor hosts the rest (``taskset``), in both layouts, as separate machines would not
-share them; each process's CPUs, read back while it runs, are in the report.
+CPUs and the actor hosts the rest (each started held to them, :func:`~bench.harness.held_to`),
+in both layouts, as separate machines would not share them; each process's CPUs, read back
+while it runs, are in the report.
 
 Namespaces need root (``sudo``); without, the bench says why and exits 2. A run's processes and
 namespaces are removed at its end, after failures too; their logs stay in a temporary folder,
@@ -32,7 +33,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -58,7 +58,7 @@ WEIGHTS_ID0 = 100  # the idle actors of the weights phase: ids from here
 
 
 class CpuSplitError(RuntimeError):
-    """``--split-cpus`` cannot be honoured here (one CPU, no ``taskset``)."""
+    """``--split-cpus`` cannot be honoured here (one CPU)."""
 
 
 @dataclass(frozen=True)
@@ -74,24 +74,21 @@ class CpuSplit:
         """The first half of ``cpus`` (at least one) for the services, the rest for the actors.
 
         Raises:
-            CpuSplitError: fewer than two CPUs, or no ``taskset`` to start processes on them.
+            CpuSplitError: fewer than two CPUs.
         """
         ordered = sorted(cpus)
         if len(ordered) < 2:
             raise CpuSplitError(f"--split-cpus needs 2 or more CPUs, this process has {ordered}")
-        if shutil.which("taskset") is None:
-            raise CpuSplitError("--split-cpus needs taskset (util-linux) on the PATH")
         half = len(ordered) // 2
         return cls(tuple(ordered[:half]), tuple(ordered[half:]))
 
     def argv(self, argv: list[str], actor: bool) -> list[str]:
-        """``argv`` started on the actors' CPUs or the services' (``taskset`` execs it)."""
-        cpus = self.actors if actor else self.services
-        return ["taskset", "-c", ",".join(map(str, cpus)), *argv]
+        """``argv`` started on the actors' CPUs or the services'."""
+        return harness.held_to(argv, self.actors if actor else self.services)
 
 
 @contextlib.contextmanager
-def pinned(cpus: Iterable[int] | None) -> Iterator[None]:
+def threads_on(cpus: Iterable[int] | None) -> Iterator[None]:
     """Run every thread of this process on ``cpus`` (None: as they are), and torch on as many
     threads as there are of them (two threads on one CPU spin against each other: the
     learner phase's updates/s were 0.82 against 12.6-13.9), until the block ends; then as
@@ -297,7 +294,7 @@ def measure(
     logs = Path(tempfile.mkdtemp(prefix="tfd-bench-e2e-hosts-"))
     say(f"logs in {logs}")
     flags = [*config_args, "--set", f"run.name={RUN}"]
-    with pinned(None if split is None else split.services), Network() as network:
+    with threads_on(None if split is None else split.services), Network() as network:
         a = network.host("a")
         remote: list[Host | None] = [network.host(chr(ord("b") + k)) for k in range(hosts - 1)]
         auth_dir = logs / "auth"

@@ -13,6 +13,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -44,6 +45,18 @@ def loopback(port: int) -> str:
 def tfd_argv(*args: str) -> list[str]:
     """The command line of ``tfd ARGS...`` with this interpreter."""
     return [sys.executable, "-m", "services.cli", *args]
+
+
+def held_to(argv: list[str], cpus: Iterable[int]) -> list[str]:
+    """``argv`` (a Python command line) run held to ``cpus``: its threads and processes inherit
+    the affinity, set before the interpreter starts any of them."""
+    assert argv[0] == sys.executable
+    on = ", ".join(str(c) for c in sorted(set(cpus)))
+    hold = (
+        f"import os, sys; os.sched_setaffinity(0, {{{on}}}); "
+        "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])"
+    )
+    return [sys.executable, "-c", hold, *argv[1:]]
 
 
 def open_session(port: int) -> zenoh.Session:
