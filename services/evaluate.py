@@ -1,8 +1,8 @@
 """The paper's test protocol (docs/paper.md §5, paper §5.3): N episodes from random start poses at
 the test epsilon (``exploration.eval_epsilon``, 0.01), successes counted cumulatively (Fig. 8).
 With no network it runs the uniform-random policy, the baseline of ``tfd bench learn``. Episode
-``k`` starts from ``env.reset(seed=seed + k)``, so two policies evaluated with the same ``seed``
-face the same start poses."""
+``k`` starts from ``env.reset(seed=episode_seed(seed, k))`` (common.seeds), so two policies
+evaluated with the same ``seed`` face the same start poses."""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ import numpy as np
 from common import config as cfgmod
 from common.config import RewardConfig, WorldConfig
 from common.model import QNetwork, build_network
+from common.seeds import episode_seed
 from common.wire import EpisodeEnd
 from services.actor.env import MultiRobotEnv
 from services.actor.rollout import Policy, Rollout
@@ -71,7 +72,7 @@ def evaluate(
     ``recorder``, every pose, some frames and each episode's end are drawn (``--record``)."""
     env = MultiRobotEnv(world, reward)
     policy = Policy(net, np.random.default_rng(seed))
-    rollout = Rollout(env, policy, seed_of=lambda k: seed + k)
+    rollout = Rollout(env, policy, seed_of=lambda k: episode_seed(seed, k))
     if recorder is not None:
         sink = TelemetrySink(env, 0, recorder, _every_frames)
         rollout.sinks.append(sink)

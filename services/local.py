@@ -34,6 +34,7 @@ from common.batch import to_batch
 from common.config import Config
 from common.exploration import epsilon
 from common.run_record import EpisodeRow, LearnerRow, RunRecord, new_incarnation
+from common.seeds import episode_seed
 from common.wire import EpisodeEnd
 from services.actor.env import MultiRobotEnv
 from services.actor.rollout import Policy, Rollout, Start, Step
@@ -91,7 +92,7 @@ class Trainer:
         policy = Policy(self.learner.online, self.rng, self.learner.cfg.precision)
         self.rollout = Rollout(
             self.env, policy, [StoreSink(self.store, self.sampler)], config.replay.codec,
-            seed_of=lambda k: config.world.seed + k, first_episode=self.counters.episodes,
+            seed_of=lambda k: episode_seed(config.world.seed, k), first_episode=self.counters.episodes,
             first_env_step=self.counters.global_step,
         )  # fmt: skip
         self.recent = deque[bool](maxlen=100)

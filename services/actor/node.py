@@ -53,6 +53,7 @@ from common.exploration import epsilon
 from common.model import QNetwork, build_network, load_weights, to_bf16, weights_to_bytes
 from common.precision import Choice, torch_device
 from common.run_record import RunPaths, new_incarnation
+from common.seeds import policy_seed, simulator_seed
 from common.service import ServiceNode
 from common.wire import (
     LATEST_DTYPE,
@@ -84,7 +85,6 @@ from services.actor.spool import Spool, recover
 from services.actor.telemetry import TelemetrySink
 from services.actor.vector import Rollouts, overlap_on
 
-SIM_SEED_STRIDE = 1_000_003  # simulator k > 0 of an actor starts its stream this far apart
 log = logging.getLogger("tfd.actor")
 POLL_S = 0.1
 ID_CHECK_S = 1.0  # how long a starting actor looks for its id's token once connected
@@ -189,8 +189,8 @@ class ActorNode(ServiceNode):
             list(self.sims.envs) if self.sims is not None
             else [MultiRobotEnv(config.world, config.reward) for _ in range(ac.envs)]
         )  # fmt: skip
-        for k, env in enumerate(self.envs[1:], 1):  # each simulator its own episode stream
-            env.reset(seed=config.world.seed + 7919 * actor_id + SIM_SEED_STRIDE * k)
+        for k, env in enumerate(self.envs):  # each simulator its own episode stream
+            env.reset(seed=simulator_seed(config.world.seed, actor_id, k))
         self.env = self.envs[0]  # the first simulator
         torch.set_num_threads(config.actor.torch_threads)
         device = torch_device(config.actor.device, "actor.device")
@@ -254,7 +254,7 @@ class ActorNode(ServiceNode):
         (:attr:`compiled`); each step in this process gives way to a weights load before each
         simulator step and each render (:meth:`_give_way`)."""
         config, ident, robots = self.config, self.ident, self.config.world.num_robots
-        rng = np.random.default_rng(config.world.seed + 7919 * ident)
+        rng = np.random.default_rng(policy_seed(config.world.seed, ident))
         policy = Policy(self.nets, rng, self.precision.precision)
         numbers = itertools.count()  # one episode numbering across the simulators
         rollouts = Rollouts(
