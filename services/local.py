@@ -92,8 +92,8 @@ class Trainer:
         policy = Policy(self.learner.online, self.rng, self.learner.cfg.precision)
         self.rollout = Rollout(
             self.env, policy, [StoreSink(self.store, self.sampler)], config.replay.codec,
-            seed_of=lambda k: episode_seed(config.world.seed, k), first_episode=self.counters.episodes,
-            first_env_step=self.counters.global_step,
+            seed_of=lambda k: episode_seed(config.world.seed, k),
+            first_episode=self.counters.episodes, first_env_step=self.counters.global_step,
         )  # fmt: skip
         self.recent = deque[bool](maxlen=100)
         self._stop = False
