@@ -20,7 +20,7 @@ from typing import Any
 import zenoh
 
 from common.config import ConfigError
-from common.wire import NAMESPACE
+from common.wire import Keys
 
 ROLES = ("router", "replay", "learner", "actor", "viewer", "observer")
 # passwords that mark a file as a template: refused, so that no shipped file logs anyone in
@@ -77,7 +77,6 @@ def authenticates(conf: zenoh.Config) -> bool:
 PLACEHOLDER = "SET-BY-TFD-AUTH-INIT"  # the password of the shipped templates (deploy/zenoh/)
 CLIENT_ROLES = tuple(r for r in ROLES if r != "router")  # Zenoh clients of the router
 SERVICES = ("replay", "learner", "actor", "viewer")  # roles that declare status and alive/
-RUN_PREFIX = f"{NAMESPACE}/*"  # every run: Keys(run).prefix is tfd/<run>, a run has no "/"
 LISTEN_HOST = "0.0.0.0"  # the router's file listens on every IPv4 interface (TLS + passwords)
 CERT_DAYS = 3650
 SECRET_MODE, PUBLIC_MODE, DIR_MODE = 0o600, 0o644, 0o700
@@ -103,64 +102,67 @@ VERBS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 }
 FLOWS = ("ingress", "egress")
 
-# Per role: (verb, key under tfd/<run>/) — common.wire.Keys. Default deny: nothing else passes.
+K = Keys.ANY_RUN  # every key below in every run: tfd/*/...
+
+# Per role: (verb, key expression), every key from common.wire.Keys. Default deny: nothing else
+# passes.
 GRANTS: dict[str, tuple[tuple[str, str], ...]] = {
     "router": (),  # its own session declares nothing; a client logging in as router gets nothing
     "replay": (
-        ("serve", "replay/insert"),
-        ("serve", "replay/sample"),
-        ("subscribe", "replay/priorities"),
-        ("publish", "replay/stats"),
+        ("serve", K.insert),
+        ("serve", K.sample),
+        ("subscribe", K.priorities),
+        ("publish", K.stats),
     ),
     "learner": (
-        ("publish", "weights"),
-        ("publish", "weights/bf16"),
-        ("serve", "weights/latest"),
-        ("query", "replay/sample"),
-        ("publish", "replay/priorities"),
-        ("subscribe", "telemetry/episodes"),
-        ("serve", "config"),
+        ("publish", K.weights),
+        ("publish", K.weights_bf16),
+        ("serve", K.weights_latest),
+        ("query", K.sample),
+        ("publish", K.priorities),
+        ("subscribe", K.telemetry_episodes),
+        ("serve", K.config),
     ),
     "actor": (
-        ("query", "config"),  # tfd join
-        ("announce", "claim/actor/**"),  # tfd actor --id auto
-        ("watch", "claim/**"),
-        ("query", "replay/insert"),
-        ("query", "weights/latest"),
-        ("subscribe", "weights"),
-        ("subscribe", "weights/bf16"),
-        ("subscribe", "replay/stats"),
-        ("publish", "telemetry/poses"),
-        ("publish", "telemetry/frames"),
-        ("publish", "telemetry/episodes"),
+        ("query", K.config),  # tfd join
+        ("announce", K.claim("actor")),  # tfd actor --id auto
+        ("watch", K.every_claim),
+        ("query", K.insert),
+        ("query", K.weights_latest),
+        ("subscribe", K.weights),
+        ("subscribe", K.weights_bf16),
+        ("subscribe", K.stats),
+        ("publish", K.telemetry_poses),
+        ("publish", K.telemetry_frames),
+        ("publish", K.telemetry_episodes),
     ),
     "viewer": (
-        ("subscribe", "telemetry/poses"),
-        ("subscribe", "telemetry/frames"),
-        ("subscribe", "telemetry/episodes"),
-        ("subscribe", "replay/stats"),
+        ("subscribe", K.telemetry_poses),
+        ("subscribe", K.telemetry_frames),
+        ("subscribe", K.telemetry_episodes),
+        ("subscribe", K.stats),
     ),
     "observer": (  # tfd status and other tools: read-only
-        ("query", "config"),
-        ("watch", "claim/**"),
-        ("subscribe", "telemetry/poses"),
-        ("subscribe", "telemetry/frames"),
-        ("subscribe", "telemetry/episodes"),
-        ("subscribe", "replay/stats"),
+        ("query", K.config),
+        ("watch", K.every_claim),
+        ("subscribe", K.telemetry_poses),
+        ("subscribe", K.telemetry_frames),
+        ("subscribe", K.telemetry_episodes),
+        ("subscribe", K.stats),
     ),
 }
 
 
 def grants(role: str) -> list[tuple[str, str]]:
-    """Everything ``role`` may do: its :data:`GRANTS`, its own ``status/<role>/*`` queryable and
-    ``alive/<role>/*`` token (a service), and for everyone (but the router) status queries and
-    liveliness watching."""
+    """Everything ``role`` may do: its :data:`GRANTS`, its own status queryable and liveliness
+    token (a service), and for everyone (but the router) status queries and liveliness
+    watching."""
     out = list(GRANTS[role])
     if role in SERVICES:
-        out += [("serve", f"status/{role}/*"), ("asked", "status/**")]
-        out += [("announce", f"alive/{role}/*")]
+        out += [("serve", K.status(role, "*")), ("asked", K.every_status)]
+        out += [("announce", K.alive(role, "*"))]
     if role != "router":
-        out += [("query", "status/**"), ("watch", "alive/**")]
+        out += [("query", K.every_status), ("watch", K.every_alive)]
     return out
 
 
@@ -173,7 +175,7 @@ def access_control() -> dict[str, Any]:
     for role in ROLES:
         keys_by_verb: dict[str, list[str]] = {}
         for verb, key in grants(role):
-            keys_by_verb.setdefault(verb, []).append(f"{RUN_PREFIX}/{key}")
+            keys_by_verb.setdefault(verb, []).append(key)
         ids = []
         for verb, keys in keys_by_verb.items():
             for flow, messages in zip(FLOWS, VERBS[verb], strict=True):

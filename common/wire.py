@@ -96,12 +96,20 @@ LATEST_DTYPE = "dtype"
 
 @dataclass(frozen=True)
 class Keys:
-    """Key expressions of one run: two runs on one Zenoh network never see each other."""
+    """Key expressions of one run: two runs on one Zenoh network never see each other.
+
+    Every key and wildcard of the system is spelled here once. ``Keys.ANY_RUN`` (``run`` = ``*``)
+    gives the same expressions across every run: the router's access control rules
+    (:mod:`common.auth`) are built from it."""
 
     run: str
+    any_run: bool = False  # only for ANY_RUN: ``run`` is the wildcard ``*``
+
+    ANY_RUN: ClassVar[Keys]
 
     def __post_init__(self) -> None:
-        if not self.run or any(c in self.run for c in "/*$?#"):
+        wildcard = self.any_run and self.run == "*"
+        if not wildcard and (not self.run or any(c in self.run for c in "/*$?#")):
             raise ValueError(f"run name {self.run!r} cannot be used in a key expression")
 
     @property
@@ -129,6 +137,29 @@ class Keys:
 
     def alive(self, service: str, ident: int | str = 0) -> str:
         return f"{self.prefix}/alive/{service}/{ident}"
+
+    def named(self, key: str) -> str:
+        """What a ``status/``, ``alive/`` or ``claim/`` key of this run names: the part after
+        the kind (``actor/3``)."""
+        return key.removeprefix(f"{self.prefix}/").partition("/")[2]
+
+    @property
+    def every_status(self) -> str:
+        """Every service's status queryable: one ask reaches them all."""
+        return f"{self.prefix}/status/**"
+
+    @property
+    def every_alive(self) -> str:
+        """Every service's liveliness token."""
+        return f"{self.prefix}/alive/**"
+
+    @property
+    def every_claim(self) -> str:
+        """Every id claim's liveliness token."""
+        return f"{self.prefix}/claim/**"
+
+
+Keys.ANY_RUN = Keys("*", any_run=True)
 
 
 # ----------------------------------------------------------------- messages

@@ -194,20 +194,20 @@ def status(config: Config, timeout_s: float = 3.0) -> dict[str, Any]:
         alive: set[str] = set()
 
         def read_alive() -> None:
-            for reply in session.liveliness().get(f"{keys.prefix}/alive/**", timeout=1.0):
+            for reply in session.liveliness().get(keys.every_alive, timeout=1.0):
                 if reply.ok is not None:
-                    alive.add(str(reply.ok.key_expr).removeprefix(f"{keys.prefix}/alive/"))
+                    alive.add(keys.named(str(reply.ok.key_expr)))
 
         deadline = time.monotonic() + timeout_s  # the session connects in the background
         while not alive and time.monotonic() < deadline:
             read_alive()
             if not alive:
                 time.sleep(0.2)
-        for reply in bus.ask_status(session, f"{keys.prefix}/status/**", timeout_s):
+        for reply in bus.ask_status(session, keys.every_status, timeout_s):
             if reply.ok is None:
                 continue
             key = str(reply.ok.key_expr)
-            answered.add(key.removeprefix(f"{keys.prefix}/status/"))
+            answered.add(keys.named(key))
             try:
                 msg = decode_status(reply.ok.payload.to_bytes())
             except WireError as exc:

@@ -287,14 +287,13 @@ class ViewerNode(ServiceNode):
     def status_key(self, key: str) -> str:
         """A status reply's key as counted: ``status/<service>``, or ``status/other`` for no
         service this build knows (whatever peers answer on, the counted keys stay few)."""
-        service = key.removeprefix(f"{self.keys.prefix}/status/").split("/")[0]
+        service = self.keys.named(key).split("/")[0]
         return f"{self.keys.prefix}/status/{service if service in self._services else 'other'}"
 
     def _poll(self, session: zenoh.Session) -> None:
         """Every ``poll_s``: each service's status reply, for the learner and actor plots."""
         while not self.stop.wait(self.config.viewer.poll_s):
-            key = f"{self.keys.prefix}/status/**"
-            for reply in ask_status(session, key, self.config.viewer.poll_s):
+            for reply in ask_status(session, self.keys.every_status, self.config.viewer.poll_s):
                 if reply.ok is not None:
                     key = self.status_key(str(reply.ok.key_expr))
                     self.inbox.put("status", reply.ok.payload.to_bytes(), key)
