@@ -24,10 +24,12 @@ from common.bus import ReplayClient, WeightsOut, session_config
 from common.config import NetworkConfig
 from common.config import load as load_config
 from common.model import build_network, weights_to_bytes
-from common.wire import ActorStatus, Keys, Weights, decode, encode
+from common.run_record import RunPaths
+from common.wire import ActorStatus, Chunk, Keys, Weights, decode, encode
 from services.actor.node import ActorNode
 from services.actor.spool import recover
 from services.replay import snapshot
+from services.replay.log import LogReader
 from tests.test_replay_service import RUN, Service, wait_alive
 from tests.test_replay_service import chunk as made_chunk
 
@@ -477,10 +479,10 @@ def test_an_actor_with_two_simulators_streams_each_robot_of_each_and_the_replay_
             status = ReplayClient(s, Keys(RUN)).status()
         assert status.inserted == status.size == counters["transitions_sent"] > 0
         assert status.rejections == {}
+        logged = [decode(r.payload, Chunk) for r in LogReader(RunPaths(tmp_path / RUN).replay_log)]
+        assert {c.robot for c in logged} == {0, 1}  # one stream per simulator
+        assert sum(c.steps for c in logged) == status.inserted
         assert service.stop() == 0
-        state = snapshot.read(tmp_path / RUN / "replay.snap").store.state()
-        keys = [key for key in state.streams if isinstance(key, tuple)]
-        assert {key[2] for key in keys} == {0, 1}  # (actor, incarnation, robot): one per simulator
         service.start()  # the run's actors have one simulator each
         refused = subprocess.run(
             actor_args(port, tmp_path, 40, *two), capture_output=True, timeout=180, check=False

@@ -1,187 +1,172 @@
-"""An actor reopens a session that is half there after a cut: its link came back, or a long
-outage ended, and the replay's liveliness token did not come back with it (a reconnect the
-router took into its stale transport, eclipse-zenoh/zenoh#2806); and a session back after a
-cut catches up on the learner's weights at once. The partition test in tests/multihost/ runs
-the real thing; these pin the rules on a real node, a real outbox and a real Zenoh session."""
+"""The rules an actor reopens a session by and catches up on weights by, tested by value with
+the clock passed in: a session half there after a cut (its link came back, or a long outage
+ended, and the replay's liveliness token did not come back with it: a reconnect the router took
+into its stale transport, eclipse-zenoh/zenoh#2806), and a session back after a cut asking for
+the learner's newest weights. The partition test in tests/multihost/ runs the real thing."""
 
 from __future__ import annotations
-
-import math
-import time
-from collections.abc import Iterator
 
 import pytest
 import zenoh
 
-from common import config as cfgmod
-from common.model import build_network, weights_to_bytes
 from common.service import close_session
-from common.wire import Ack, Chunk, Weights, encode
-from services.actor.node import (
+from services.actor.catchup import (
     FRESH_S,
     LATEST_RETRIES,
     LATEST_RETRY_S,
-    LEASE_S,
-    SPLIT_S,
-    ActorNode,
+    LATEST_TIMEOUT_S,
+    WEIGHTS_REFRESH_S,
+    CatchUp,
 )
-from services.actor.outbox import Outbox
+from services.actor.halfopen import LEASE_S, SPLIT_S, HalfOpenDetector
+
+TIMEOUT_S = 2.0  # network.timeout_s: an outage begins this long after the first silent insert
+T0 = 1000.0  # a moment on the monotonic clock
 
 
-class _Event:
-    """What the node reads of a Zenoh transport event or liveliness sample: its kind."""
-
-    def __init__(self, kind: zenoh.SampleKind) -> None:
-        self.kind = kind
+def reopens(watch: HalfOpenDetector, now: float, outage: tuple[float, float] | None) -> bool:
+    return any(f.reopen for f in watch.check(now, outage))
 
 
-def _never(chunk: Chunk) -> Ack:
-    raise AssertionError("nothing is sent here")
+# ---------------------------------------------------------------- a session half there
+def test_a_link_back_without_the_replays_token_is_reopened_after_the_grace() -> None:
+    watch = HalfOpenDetector(TIMEOUT_S)
+    watch.transport_opened(T0)
+    assert not reopens(watch, T0 + SPLIT_S / 2, None), "reopened before the token had time"
+    assert reopens(watch, T0 + SPLIT_S, None)
+    assert not reopens(watch, T0 + 2 * SPLIT_S, None), "one reconnect, one reopen"
 
 
-@pytest.fixture
-def actor() -> Iterator[ActorNode]:
-    node = ActorNode(cfgmod.load(preset="smoke"), 0)
-    node.outbox = Outbox(_never, max_inflight=1, outage_chunks=3, outage_s=60, retry_s=0.01)
-    yield node
-    node.env.close()
+def test_a_link_back_with_the_replays_token_is_whole() -> None:
+    watch = HalfOpenDetector(TIMEOUT_S)
+    watch.transport_opened(T0)
+    watch.replay_token(T0 + 0.1)
+    found = watch.check(T0 + SPLIT_S, None)
+    assert [f.reopen for f in found] == [False] and "came back whole" in found[0].message
+    assert watch.check(T0 + 2 * SPLIT_S, None) == []
 
 
-def test_a_link_back_without_the_replays_token_is_reopened_after_the_grace(
-    actor: ActorNode,
-) -> None:
-    actor._on_transport(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
-    assert not actor._split(), "reopened before the token had SPLIT_S to come"
-    assert actor._reconnected_at is not None
-    actor._reconnected_at -= SPLIT_S  # as if SPLIT_S had passed
-    assert actor._split()
-    assert not actor._split(), "one reconnect, one reopen"
+def test_a_new_session_forgets_a_reconnect_of_the_old_one() -> None:
+    watch = HalfOpenDetector(TIMEOUT_S)
+    watch.transport_opened(T0)
+    watch.session_opened()
+    assert watch.check(T0 + SPLIT_S, None) == []
 
 
-def test_a_link_back_with_the_replays_token_is_whole(actor: ActorNode) -> None:
-    actor._on_transport(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
-    assert actor._reconnected_at is not None
-    actor._reconnected_at -= SPLIT_S
-    actor._on_replay_token(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
-    assert not actor._split()
-    actor._on_transport(_Event(zenoh.SampleKind.DELETE))  # type: ignore[arg-type]
-    assert actor._reconnected_at is None and not actor._split()  # a link that went is no sign
-
-
-def test_a_long_outage_that_ended_without_the_token_is_reopened_once(actor: ActorNode) -> None:
-    assert actor.outbox is not None
-    timeout = actor.config.network.timeout_s
-    ended = time.monotonic() - SPLIT_S
-    actor._replay_seen_at = ended - 60  # the token was last seen long before the outage
-    actor.outbox.last_outage = (ended - max(LEASE_S - timeout, 0) - 1, ended)
-    assert actor._split()
-    assert not actor._split(), "one outage, one reopen"
+def test_a_long_outage_that_ended_without_the_token_is_reopened_once() -> None:
+    watch = HalfOpenDetector(TIMEOUT_S)
+    watch.replay_token(T0 - 60)  # the token was last seen long before the outage
+    ended = T0
+    outage = (ended - max(LEASE_S - TIMEOUT_S, 0) - 1, ended)
+    assert not reopens(watch, ended + SPLIT_S / 2, outage), "the token may still come"
+    assert reopens(watch, ended + SPLIT_S, outage)
+    assert not reopens(watch, ended + 2 * SPLIT_S, outage), "one outage, one reopen"
 
 
 @pytest.mark.parametrize("why", ["short", "token back"])
-def test_a_short_outage_or_one_the_token_came_back_from_is_whole(
-    actor: ActorNode, why: str
-) -> None:
-    assert actor.outbox is not None
-    timeout = actor.config.network.timeout_s
-    ended = time.monotonic() - SPLIT_S
-    actor._replay_seen_at = ended - 60
+def test_a_short_outage_or_one_the_token_came_back_from_is_whole(why: str) -> None:
+    watch = HalfOpenDetector(TIMEOUT_S)
+    watch.replay_token(T0 - 60)
+    ended = T0
     if why == "short":  # silence shorter than the lease: no link was given up
-        actor.outbox.last_outage = (ended - (LEASE_S - timeout) + 1, ended)
+        outage = (ended - (LEASE_S - TIMEOUT_S) + 1, ended)
     else:
-        actor.outbox.last_outage = (ended - LEASE_S, ended)
-        actor._on_replay_token(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
-    assert not actor._split()
+        outage = (ended - LEASE_S, ended)
+        watch.replay_token(ended - 1)
+    assert not reopens(watch, ended + SPLIT_S, outage)
 
 
 # ---------------------------------------------------------------- catching up on weights
-# ``lone`` (tests/conftest.py): a real Zenoh session with nobody else, so every ask of
-# weights/latest ends unanswered unless a test declares a queryable on it
+def step(schedule: CatchUp, now: float, outage: bool = False, back: bool = False,
+         in_flight: bool = False) -> tuple[bool, bool]:  # fmt: skip
+    """One turn of the step loop: (drop the ask in flight, ask now)."""
+    plan = schedule.plan(now, schedule.trigger(now, outage, back), in_flight)
+    return plan.drop, plan.ask
 
 
-def test_a_reopened_session_that_got_no_weights_at_its_start_keeps_asking(
-    actor: ActorNode, lone: zenoh.Session
+def test_the_first_session_asks_and_a_reopened_one_without_weights_keeps_asking() -> None:
+    schedule = CatchUp()
+    assert schedule.asks_at_start(T0, reopened=False)
+    schedule.asked(T0)
+    schedule.start_unanswered(reopened=False)  # the first session: a learner may not be up yet
+    assert schedule.tries == 0
+    schedule.start_unanswered(reopened=True)
+    assert schedule.tries == LATEST_RETRIES
+    assert step(schedule, T0 + LATEST_RETRY_S / 2) == (False, False), "retries are spaced"
+    assert step(schedule, T0 + LATEST_RETRY_S) == (False, True), "the step loop asks again"
+
+
+def test_a_reopened_session_holding_the_newest_weights_asks_nothing() -> None:
+    schedule = CatchUp()
+    schedule.answered(T0)  # the old session's last ask was answered just now
+    assert not schedule.asks_at_start(T0 + FRESH_S / 2, reopened=True)
+    assert schedule.asks_at_start(T0 + FRESH_S, reopened=True), "older than FRESH_S: asked"
+    assert schedule.asks_at_start(T0, reopened=False), "a first session always asks"
+
+
+def test_a_learner_token_asks_unless_weights_came_since_it_appeared() -> None:
+    schedule = CatchUp()
+    schedule.learner_token(T0)
+    schedule.asked(T0 + 0.1)
+    schedule.applied(T0 + 0.1)  # taken since the token
+    assert step(schedule, T0 + 0.2, back=True) == (False, False), "old news: no ask"
+    assert schedule.tries == 0
+    schedule.learner_token(T0 + 0.3)  # a token newer than the weights held
+    assert step(schedule, T0 + 0.3, back=True) == (False, True)
+    assert schedule.tries == LATEST_RETRIES
+
+
+def test_an_outage_end_asks_unless_the_newest_weights_just_came() -> None:
+    schedule = CatchUp()
+    schedule.asked(T0)
+    schedule.applied(T0)
+    step(schedule, T0, outage=True)
+    assert step(schedule, T0 + 0.1) == (False, False), "a reopen's ask answered just now"
+    step(schedule, T0 + 0.2, outage=True)
+    assert step(schedule, T0 + FRESH_S) == (False, True), "the weights held are from before"
+    assert schedule.tries == LATEST_RETRIES
+
+
+def test_a_learner_back_replaces_an_ask_sent_before() -> None:
+    schedule = CatchUp()
+    schedule.applied(T0)
+    schedule.asked(T0 + 0.1)  # sent into the cut, say; still in flight
+    schedule.learner_token(T0 + 0.2)
+    assert step(schedule, T0 + 0.2, back=True, in_flight=True) == (True, True)
+
+
+def test_nothing_for_the_refresh_period_asks_once_in_flight_or_not() -> None:
+    schedule = CatchUp()
+    schedule.applied(T0)
+    schedule.asked(T0)
+    assert step(schedule, T0 + WEIGHTS_REFRESH_S) == (False, False)
+    assert step(schedule, T0 + WEIGHTS_REFRESH_S + 0.1) == (False, True)
+    assert step(schedule, T0 + WEIGHTS_REFRESH_S + 0.1, in_flight=True) == (False, False)
+
+
+def test_unanswered_asks_spend_the_retries_then_wait_for_the_refresh(
+    caplog: pytest.LogCaptureFixture,
 ) -> None:
-    actor._fetch_latest(lone)  # the first session: a learner may simply not be up yet
-    assert actor._latest_tries == 0
-    actor._fetch_latest(lone, catch_up=True)
-    assert actor._latest_tries == LATEST_RETRIES
-    actor._weights_asked -= LATEST_RETRY_S  # as if a retry's spacing had passed
-    actor._refresh_weights(lone)
-    assert actor._latest is not None, "the step loop asked again"
+    schedule = CatchUp()
+    schedule.start_unanswered(reopened=True)
+    now = T0
+    for _ in range(LATEST_RETRIES):
+        schedule.asked(now)
+        assert not schedule.timed_out(now + LATEST_TIMEOUT_S / 2)
+        assert schedule.timed_out(now + LATEST_TIMEOUT_S)
+        now += LATEST_TIMEOUT_S
+        schedule.reply_missing(now, ended=False)
+    assert schedule.tries == 0
+    assert f"unanswered {LATEST_RETRIES} times" in caplog.text
+    assert step(schedule, now + LATEST_RETRY_S) == (False, False), "no retry left"
 
 
-def test_a_reopened_session_holding_the_newest_weights_asks_nothing(
-    actor: ActorNode, lone: zenoh.Session
-) -> None:
-    actor._current_at = time.monotonic()  # the old session's last ask was answered just now
-    actor._fetch_latest(lone, catch_up=True)
-    assert actor._weights_asked == -math.inf and actor._latest_tries == 0
-    actor._current_at -= FRESH_S
-    actor._fetch_latest(lone, catch_up=True)
-    assert actor._weights_asked > -math.inf, "weights older than FRESH_S: asked"
-
-
-def test_a_learner_token_asks_unless_weights_came_since_it_appeared(
-    actor: ActorNode, lone: zenoh.Session
-) -> None:
-    actor._on_learner_token(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
-    actor._weights_at = actor._weights_asked = time.monotonic()  # taken since the token
-    actor._current_at = actor._weights_at
-    actor._refresh_weights(lone)
-    assert actor._latest is None and actor._latest_tries == 0, "old news: no ask"
-    actor._on_learner_token(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
-    actor._refresh_weights(lone)  # a token newer than the weights held
-    assert actor._latest is not None and actor._latest_tries == LATEST_RETRIES
-
-
-def test_an_outage_end_asks_unless_the_newest_weights_just_came(
-    actor: ActorNode, lone: zenoh.Session
-) -> None:
-    actor._was_outage = True  # the outbox was in an outage and is not now: it ended
-    actor._weights_at = actor._weights_asked = actor._current_at = time.monotonic()
-    actor._refresh_weights(lone)  # a reopened session's ask was answered just now
-    assert actor._latest is None and actor._latest_tries == 0, "asked twice for the same"
-    actor._was_outage = True
-    actor._current_at -= FRESH_S  # the weights held are from before the cut
-    actor._refresh_weights(lone)
-    assert actor._latest is not None and actor._latest_tries == LATEST_RETRIES
-
-
-def test_a_reply_of_weights_already_held_counts_as_current(
-    actor: ActorNode, lone: zenoh.Session
-) -> None:
-    tensors = weights_to_bytes(build_network(actor.config.learner.variant))
-    actor.on_weights(Weights(3, 30, actor.config.learner.variant, tensors, incarnation=1))
-    applied_at = actor._current_at
-    payload = encode(Weights(3, 30, actor.config.learner.variant, tensors, incarnation=1))
-    queryable = lone.declare_queryable(
-        actor.keys.weights_latest, lambda q: q.reply(actor.keys.weights_latest, payload)
-    )
-    replies = list(actor._ask_latest(lone))
-    assert replies and actor._take_latest(replies[0])
-    assert actor.counters.weights_version == 3, "old news is not applied again"
-    assert actor._current_at > applied_at, "but the learner's newest is known to be held"
-    actor._on_learner_token(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
-    actor._learner_seen_at = applied_at  # the token came before that reply
-    actor._refresh_weights(lone)
-    assert actor._latest is None, "a token older than the reply asks nothing"
-    del queryable
-
-
-def test_a_learner_back_replaces_an_ask_sent_before(actor: ActorNode, lone: zenoh.Session) -> None:
-    held: list[zenoh.Query] = []  # a learner that never answers: each ask stays in flight
-    queryable = lone.declare_queryable(actor.keys.weights_latest, held.append)
-    actor._weights_at = time.monotonic()
-    in_flight = actor._latest = actor._ask_latest(lone)  # sent into the cut, say
-    actor._on_learner_token(_Event(zenoh.SampleKind.PUT))  # type: ignore[arg-type]
-    actor._refresh_weights(lone)
-    assert actor._latest is not None and actor._latest is not in_flight
-    deadline = time.monotonic() + 1.0  # within LATEST_TIMEOUT_S: not the first ask's timeout
-    while len(held) < 2 and time.monotonic() < deadline:
-        time.sleep(0.01)  # the queryable's callback runs on Zenoh's thread
-    assert len(held) == 2, "the learner got the first ask and a new one"
-    del held[:], queryable
+def test_a_reply_with_weights_ends_the_catch_up() -> None:
+    schedule = CatchUp()
+    schedule.start_unanswered(reopened=True)
+    schedule.asked(T0)
+    schedule.reply_taken(T0 + 0.5, version=3)
+    assert schedule.tries == 0
 
 
 # ---------------------------------------------------------------- closing a session to reopen it

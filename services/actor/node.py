@@ -57,7 +57,6 @@ from common.seeds import policy_seed, simulator_seed
 from common.service import ServiceNode
 from common.wire import (
     LATEST_DTYPE,
-    MAX_VERSION_JUMP,
     Ack,
     ActorStatus,
     Chunk,
@@ -70,8 +69,10 @@ from common.wire import (
     decode,
     encode,
 )
+from services.actor.catchup import LATEST_TIMEOUT_S, CatchUp
 from services.actor.chunker import ChunkBuilder, ChunkSink
 from services.actor.env import MultiRobotEnv, Simulator
+from services.actor.halfopen import HalfOpenDetector
 from services.actor.outbox import Outbox, OutboxCounters
 from services.actor.rollout import (
     Policy,
@@ -84,43 +85,19 @@ from services.actor.simproc import SimProcess
 from services.actor.spool import Spool, recover
 from services.actor.telemetry import TelemetrySink
 from services.actor.vector import Rollouts, overlap_on
+from services.actor.weights_gate import WeightsGate
 
 log = logging.getLogger("tfd.actor")
 POLL_S = 0.1
 ID_CHECK_S = 1.0  # how long a starting actor looks for its id's token once connected
 CLAIM_SETTLE_S = 0.5  # a claimer waits this long for rival claims of the same id
-WEIGHTS_REFRESH_S = 10.0  # with no publication for this long, an actor asks weights/latest
-LATEST_TIMEOUT_S = 2.0  # an ask of weights/latest waits this long for its reply
 # A publication's load waits at most this long for the step loop to give way (a load alone
-# is ~5 ms); past it the two share the GIL as before.
+# is a few milliseconds); past it the two share the GIL.
 GIVE_WAY_S = 0.5
 # The actor process's GIL switch interval (Python's default is 5 ms): a thread that wants the
 # GIL asks the holder to let go after this long, so Zenoh's callbacks and the weights thread
-# wait less behind the step loop. Against a thread stepping a simulator, decoding and loading
-# the bf16 payload took a median 31 / 30 ms at 0.5 ms against 65 / 79 ms at 5 ms (p90 42-51
-# against 146-166 ms; /tmp script, four alternating runs of 25 loads).
+# wait less behind the step loop, which keeps the GIL for whole simulator calls.
 SWITCH_INTERVAL_S = 0.0005
-# Zenoh's link lease (its default, kept): a silence this long closes a link on either side
-LEASE_S = 10.0
-# An outage of at least the lease that ended without the replay's liveliness token coming back
-# to this session means its link did not come back as a new transport: the router took it into
-# its stale one (eclipse-zenoh/zenoh#2806) or the old TCP connection lived through the cut. The
-# actor reopens the session this long after the outage ended, or after a link that came back
-# as a new transport brought no token (ActorNode._split). A link that came back whole brought
-# the token 0.00-0.19 s after it (18 reconnects in six partition runs, logged "came back
-# whole").
-SPLIT_S = 1.0
-# after a heal (or an outage), an ask that got no answer (the reply of megabytes goes with
-# DROP) is made again, this many times, at least this far apart, before the 10 s refresh
-LATEST_RETRIES, LATEST_RETRY_S = 5, 1.0
-# An outage's end, or a reopened session's start, asks weights/latest unless the learner's
-# newest weights came this recently (the ask of a session reopened after a heal, answered
-# before the replay's acks resumed; the old session's, answered just before the reopen):
-# each ask brings a reply of megabytes, and after a heal the asks of every actor on the host
-# come at once. In the router's trace of four partition runs (RUST_LOG, a /tmp patch), 21
-# asks went within 1 s of a weights/latest reply, and 10 replies were lost in the learner's
-# own queue to the router, each with its final, so that the ask hung to its timeout.
-FRESH_S = 2.0
 
 
 class ActorIdTakenError(RuntimeError):
@@ -214,7 +191,9 @@ class ActorNode(ServiceNode):
         self.spool: Spool | None = None
         self._halt = threading.Event()  # ends the sender, after the outbox is drained
         self.counters = ActorCounters()
-        self._learners: set[int] = set()  # incarnations of the learners whose weights it took
+        self.gate = WeightsGate(config.learner.variant)  # which publications it takes
+        self.catchup = CatchUp()  # when it asks weights/latest
+        self.half_open = HalfOpenDetector(config.network.timeout_s)  # when it reopens a session
         self._applying = threading.RLock()  # the weights thread or the step loop (weights/latest)
         self._session: zenoh.Session | None = None  # of the loop now, for _idle's asks
         self._replay: ReplayClient | None = None  # of the session open now
@@ -222,22 +201,13 @@ class ActorNode(ServiceNode):
         self._sender: threading.Thread | None = None
         self._nice = nice_now()  # the step loop's goes actor.step_nice above it (common.cpu)
         self._drain_until: float | None = None  # once the stop's drain began
-        # monotonic: weights applied, asked for; and when this actor last knew it held the
-        # learner's newest (it applied some, or a weights/latest reply brought none newer)
-        self._weights_at = self._weights_asked = self._current_at = -math.inf
-        self._was_outage = False
         self._learner_back = threading.Event()  # a learner's token appeared: ask its weights
-        # monotonic: the replay's token, a learner's token, last appeared
-        self._replay_seen_at = self._learner_seen_at = -math.inf
-        self._outage_checked: tuple[float, float] | None = None  # the last outage _split saw
-        self._reconnected_at: float | None = None  # monotonic: the session's link came back
         # cleared from a publication's arrival until it is applied: the step loop gives way
         self._no_load = threading.Event()
         self._no_load.set()
         # weights publications for the weights thread; one that arrives stops the step loop
         # at its next render until it is applied
         self.inbox = Newest(self._no_load.clear)
-        self._latest_tries = 0  # asks of weights/latest still to make until one is answered
         self._latest: zenoh.handlers.Handler[zenoh.Reply] | None = None  # the ask in flight
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
         self._steps_then = 0  # ... and this actor's env steps when they arrived
@@ -280,70 +250,49 @@ class ActorNode(ServiceNode):
     def on_weights(
         self, msg: Weights, key: str = "weights", arrived_at: float | None = None
     ) -> None:
-        """Apply ``msg`` if its version is above the one held, or if it comes from a learner
-        incarnation this actor has never taken weights from: a new learner process may number
-        below what this actor holds (say, one resumed from an older checkpoint), and it is
-        the learner now. Anything else at or below the held version is old news and ignored.
-        Refused (counted in ``rejected`` under ``key``, the last good weights kept): another
-        variant, other names or shapes, a dtype other than float32 (or bfloat16, for a bf16
-        policy), a NaN or infinite value, or a version more than
-        :data:`~common.wire.MAX_VERSION_JUMP` ahead of the held one (which would make every
-        later publication look old)."""
+        """Apply ``msg`` if :attr:`gate` takes it (services/actor/weights_gate.py) and its
+        payload loads (names, shapes, dtype, finite values: common.model.load_weights);
+        a refusal is counted in ``rejected`` under ``key``, the last good weights kept."""
         with self._applying:  # the weights thread and the step loop (weights/latest) both apply
             self._apply(msg, key, time.time() if arrived_at is None else arrived_at)
 
     def _apply(self, msg: Weights, key: str, arrived_at: float) -> None:
         held = self.counters.weights_version
-        new_learner = msg.incarnation not in self._learners
-        if msg.version <= held and not new_learner:
-            return
-        if held >= 0 and msg.version - held > MAX_VERSION_JUMP:
-            why = f"version {msg.version} jumps more than {MAX_VERSION_JUMP} over v{held}"
-            self.rejected.count(key, why)
-            return
-        if msg.variant != self.config.learner.variant:
-            why = f"variant {msg.variant!r}, this actor runs {self.config.learner.variant!r}"
-            self.rejected.count(key, f"weights v{msg.version}: {why}")
+        verdict = self.gate.judge(held, msg.version, msg.incarnation, msg.variant)
+        if verdict.refusal is not None:
+            self.rejected.count(key, verdict.refusal)
+        if not verdict.take:
             return
         try:
             self._load(msg.tensors)
         except ValueError as exc:
             self.rejected.count(key, f"weights v{msg.version}: {exc}")
             return
-        if msg.version <= held:
+        if verdict.learner_restarted:
             log.info(
                 "took weights v%d of a new learner (incarnation %d) over v%d",
                 msg.version, msg.incarnation, held,
             )  # fmt: skip
             self.counters.learner_restarts += 1
-        self._learners.add(msg.incarnation)
+        self.gate.taken(msg.incarnation)
         self.counters.weights_version = msg.version
         self.counters.weights_applied_at = time.time()
         self.counters.weights_arrived_at = arrived_at
-        self._weights_at = self._current_at = time.monotonic()
+        self.catchup.applied(time.monotonic())
 
-    def _fetch_latest(self, session: zenoh.Session, catch_up: bool = False) -> None:
-        """Ask the learner for its newest weights (``weights/latest``) and wait for them: when
-        a session opens, before the first steps (the later asks, which never wait, are
-        :meth:`_refresh_weights`'). A reopened session (``catch_up``) that got none this way
-        (the router had not yet told it of the learner, or the reply was lost) asks again
-        from the step loop, as after an outage; one that holds weights newer than
-        :data:`FRESH_S` (the old session's last ask was answered) asks nothing."""
-        if catch_up and self._holds_newest(time.monotonic()):
+    def _fetch_latest(self, session: zenoh.Session, reopened: bool = False) -> None:
+        """Ask the learner for its newest weights (``weights/latest``) and wait for them, when
+        a session opens, before the first steps (the schedule: services/actor/catchup.py)."""
+        if not self.catchup.asks_at_start(time.monotonic(), reopened):
             return
         took = False
         for reply in self._ask_latest(session):
             took = self._take_latest(reply) or took
-        if catch_up and not took:
-            self._latest_tries = LATEST_RETRIES
-
-    def _holds_newest(self, now: float) -> bool:
-        """Whether the learner's newest weights came within :data:`FRESH_S`: an ask now would
-        bring what is held, or one publication short of the next."""
-        return now - self._current_at < FRESH_S
+        if not took:
+            self.catchup.start_unanswered(reopened)
 
     def _ask_latest(self, session: zenoh.Session) -> zenoh.handlers.Handler[zenoh.Reply]:
-        self._weights_asked = time.monotonic()
+        self.catchup.asked(time.monotonic())
         key = self.keys.weights_latest  # a bf16 policy asks for half the bytes
         selector = f"{key}?{LATEST_DTYPE}=bf16" if self._bf16 else key
         return session.get(
@@ -358,7 +307,7 @@ class ActorNode(ServiceNode):
         key = self.keys.weights_latest
         took = self._take(key, reply.ok.payload.to_bytes(), key)
         if took:  # applied, or old news: the learner's newest is held either way
-            self._current_at = time.monotonic()
+            self.catchup.answered(time.monotonic())
         return took
 
     def _take(
@@ -379,16 +328,16 @@ class ActorNode(ServiceNode):
         learner again, after a partition healed (a client drops every token it saw when its
         link goes, and is told them again once it is back) or a learner's restart."""
         if sample.kind == zenoh.SampleKind.PUT:
-            self._learner_seen_at = time.monotonic()
+            self.catchup.learner_token(time.monotonic())
             self._learner_back.set()
 
     def _on_replay_token(self, sample: zenoh.Sample) -> None:
         """The replay's token appeared (Zenoh's thread): the insert in flight, sent perhaps
         into a cut that has healed, is sent again now rather than at its timeout. When it last
-        appeared is kept for :meth:`_split`."""
+        appeared is told to :attr:`half_open`."""
         if sample.kind != zenoh.SampleKind.PUT:
             return
-        self._replay_seen_at = time.monotonic()
+        self.half_open.replay_token(time.monotonic())
         replay = self._replay
         if replay is not None:
             if self.outbox is not None and self.outbox.state == "outage":
@@ -397,44 +346,26 @@ class ActorNode(ServiceNode):
 
     def _on_transport(self, event: zenoh.TransportEvent) -> None:
         """A transport of this session opened (Zenoh's thread): after the session's first, a
-        reconnect, which :meth:`_split` watches for the tokens it should bring."""
+        reconnect, which :attr:`half_open` watches for the tokens it should bring."""
         if event.kind == zenoh.SampleKind.PUT:
-            self._reconnected_at = time.monotonic()
+            self.half_open.transport_opened(time.monotonic())
 
     def _refresh_weights(self, session: zenoh.Session) -> None:
-        """From the step loop, never waiting: ask ``weights/latest`` as soon as a learner's
-        token appears again, once an outage is over, or when the weights are
-        :data:`WEIGHTS_REFRESH_S` old (the inserts of an outage may wait out their timeout
-        before the outbox sees the replay back; the token comes within a second of the link),
-        and take its reply when it has come. After the first two, an ask that ends or times
-        out (:data:`LATEST_TIMEOUT_S`) with no weights is made again, :data:`LATEST_RETRIES`
-        times and :data:`LATEST_RETRY_S` apart at least, unless a publication comes first.
-        A trigger that would bring what is held is skipped: an outage's end within
-        :data:`FRESH_S` of the newest weights, a token older than them."""
+        """From the step loop, never waiting: ask ``weights/latest`` when the schedule
+        (:attr:`catchup`) says so, and take the reply of the ask in flight when it has come."""
         assert self.outbox is not None
-        state, now = self.outbox.state, time.monotonic()
-        recovered = self._was_outage and state != "outage"
-        self._was_outage = state == "outage"
-        if recovered and self._holds_newest(now):
-            recovered = False  # the newest weights came since the link did (a reopen's ask)
+        now = time.monotonic()
         back = self._learner_back.is_set()
-        if back:
-            self._learner_back.clear()
-            # a token a session finds at its start (history) is old news if the newest
-            # weights came since: the start's ask, answered with what this actor held or newer
-            back = self._current_at < self._learner_seen_at
-        if back:
+        self._learner_back.clear()
+        trigger = self.catchup.trigger(now, self.outbox.state == "outage", back)
+        if trigger.learner_back:
             log.info("a learner is in view: asking for its newest weights")
         if self._latest is not None:
             self._poll_latest(self._latest, now)
-        if self._weights_at >= self._weights_asked:
-            self._latest_tries = 0  # a publication came since the last ask
-        if recovered or back:
-            self._latest_tries = LATEST_RETRIES
-            self._latest = None  # one in flight went before the link came back: ask anew
-        stale = now - max(self._weights_at, self._weights_asked) > WEIGHTS_REFRESH_S
-        due = self._latest_tries > 0 and now - self._weights_asked >= LATEST_RETRY_S
-        if self._latest is None and (recovered or back or due or stale):
+        plan = self.catchup.plan(now, trigger, self._latest is not None)
+        if plan.drop:
+            self._latest = None  # it went before the link came back: ask anew
+        if plan.ask:
             self._latest = self._ask_latest(session)
 
     def _poll_latest(self, replies: zenoh.handlers.Handler[zenoh.Reply], now: float) -> None:
@@ -444,21 +375,11 @@ class ActorNode(ServiceNode):
         except zenoh.ZError:  # "empty and closed": the query is over, no weights came
             reply, ended = None, True
         if reply is not None and self._take_latest(reply):
-            if self._latest_tries:
-                log.info("weights/latest answered in %.2f s (ask %d of a catch-up): v%d",
-                         now - self._weights_asked, LATEST_RETRIES + 1 - self._latest_tries,
-                         self.counters.weights_version)  # fmt: skip
-            self._latest, self._latest_tries = None, 0
-        elif ended or now - self._weights_asked >= LATEST_TIMEOUT_S:
+            self.catchup.reply_taken(now, self.counters.weights_version)
             self._latest = None
-            if self._latest_tries:
-                log.info("weights/latest: no weights for ask %d of a catch-up (%s after %.2f s)",
-                         LATEST_RETRIES + 1 - self._latest_tries,
-                         "ended" if ended else "unanswered", now - self._weights_asked)  # fmt: skip
-            if self._latest_tries == 1:
-                log.warning("weights/latest unanswered %d times: asking again in %g s",
-                            LATEST_RETRIES, WEIGHTS_REFRESH_S)  # fmt: skip
-            self._latest_tries = max(self._latest_tries - 1, 0)
+        elif ended or self.catchup.timed_out(now):
+            self._latest = None
+            self.catchup.reply_missing(now, ended)
 
     @contextlib.contextmanager
     def _weights_thread(self, inbox: Newest) -> Iterator[None]:
@@ -501,10 +422,8 @@ class ActorNode(ServiceNode):
         """The weights thread, first: decode a publication of the policy's own weights, in the
         dtype this actor subscribes to, and load it into each copy of :attr:`nets` (the values
         the policy acts with unchanged, nothing counted). A thread's first decode and first
-        load into each copy pay for what later ones reuse (its allocator arena's first
-        buffers of a payload's size, torch's first calls): at 4 actors on 2 cores, a first bf16
-        publication took 8 ms of CPU to decode and 22-28 ms to load, the first load into the
-        other copy up to 11, against 0.5 and 3 ms later. Paid here, no publication waits."""
+        load into each copy pay for what later ones reuse (its allocator's first buffers of a
+        payload's size, torch's first calls); paid here, no publication waits for them."""
         dtype = torch.bfloat16 if self._bf16 else torch.float32
         with self._applying:  # not between a weights/latest reply and the copy it went into
             payload = encode(Weights(0, 0, self.config.learner.variant,
@@ -521,12 +440,9 @@ class ActorNode(ServiceNode):
         """The step loop, before each simulator step in this process and before each of its
         camera renders (``MultiRobotEnv.give_way``): from the moment a publication
         arrives until the weights thread has applied it, wait (at most :data:`GIVE_WAY_S`).
-        PyBullet keeps the GIL for the whole of each call, a render ~2.6 ms of CPU (more when
-        the scheduler pauses the step loop, which runs at a lower priority), and every call
-        into torch the load makes gives the GIL up and must win it back; standing aside, the
-        loop lets the load run alone. Against a thread stepping a simulator, decoding and
-        loading the bf16 payload took a median 7 ms this way (p90 9-15 ms) against 34 ms
-        sharing the GIL (p90 43-45 ms; /tmp script, 25 loads per run)."""
+        PyBullet keeps the GIL for the whole of each call, and every call into torch the load
+        makes gives the GIL up and must win it back; standing aside, the loop lets the load
+        run alone."""
         if not self._no_load.is_set() and not self._no_load.wait(GIVE_WAY_S):
             self._no_load.set()  # a load this long (or a lost one) need not stop every render
 
@@ -614,7 +530,7 @@ class ActorNode(ServiceNode):
                     replay_sub = session.liveliness().declare_subscriber(  # history: the token
                         self.keys.alive("replay", "*"), self._on_replay_token, history=True
                     )  # seen by this session, also one it finds at its start
-                    self._reconnected_at = None
+                    self.half_open.session_opened()
                     transports = session.info.declare_transport_events_listener(self._on_transport)
                     publishers = _Publishers(session, self.keys)
                     if first:
@@ -624,7 +540,7 @@ class ActorNode(ServiceNode):
                     self.announce(session)
                     self._session = session
                     self._latest = None  # an ask of the session before never answers
-                    self._fetch_latest(session, catch_up=not first)
+                    self._fetch_latest(session, reopened=not first)
                     first = False
                     reopen = self._loop(session, stats_sub, max_env_steps) or self._drain()
                     if not reopen:
@@ -697,46 +613,13 @@ class ActorNode(ServiceNode):
         return True
 
     def _split(self) -> bool:
-        """True (logged) :data:`SPLIT_S` after the session's link came back as a new transport
-        (:meth:`_on_transport`), or after an outage of at least :data:`LEASE_S` of silence
-        ended, without the replay's liveliness token coming back to this session. A link that
-        came back as a new transport brings the tokens again; one that did not leaves the
-        session half there: Zenoh's router took the reconnect into its stale transport, which
-        sends no declarations again (eclipse-zenoh/zenoh#2806), or the old TCP connection lived
-        through the cut and comes back at its next retransmission, seconds later. Inserts can
-        go through, while the learner's token, publications and queries to this actor stay
-        away (the partition test saw 5-11 s of it). A new session mends it at once."""
+        """True (logged) when :attr:`half_open` finds this session half there: reopen it."""
         assert self.outbox is not None
-        back, now = self._reconnected_at, time.monotonic()
-        if back is not None and self._replay_seen_at >= back:
-            log.info(
-                "this session's link came back whole: the replay's token %.2f s after it",
-                self._replay_seen_at - back,
-            )  # fmt: skip
-            self._reconnected_at = back = None  # the reconnect brought the replay's token
-        if back is not None and now - back >= SPLIT_S:
-            self._reconnected_at = None
-            log.warning(
-                "this session's link came back %.0f s ago without the replay's liveliness "
-                "token: the router took it into a stale transport; reopening it", now - back,
-            )  # fmt: skip
-            return True
-        outage = self.outbox.last_outage
-        if outage is None or outage == self._outage_checked:
-            return False
-        began, ended = outage
-        silent_from = began - self.config.network.timeout_s  # its first unanswered insert
-        if ended - silent_from < LEASE_S or self._replay_seen_at >= silent_from:
-            self._outage_checked = outage  # too short to close a link, or the token came back
-            return False
-        if now - ended < SPLIT_S:
-            return False
-        self._outage_checked = outage
-        log.warning(
-            "%.0f s without the replay ended but its liveliness token has not come back: this "
-            "session's link came back into a stale transport; reopening it", ended - silent_from,
-        )  # fmt: skip
-        return True
+        reopen = False
+        for finding in self.half_open.check(time.monotonic(), self.outbox.last_outage):
+            (log.warning if finding.reopen else log.info)("%s", finding.message)
+            reopen = reopen or finding.reopen
+        return reopen
 
     def _finish(self) -> None:
         """At the stop, in the last session: stop the sender, close the spool (what is still
