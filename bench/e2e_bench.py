@@ -63,7 +63,7 @@ from common.wire import Keys
 from services.actor.env import MultiRobotEnv
 
 if TYPE_CHECKING:
-    from services.actor.rollout import Forward
+    from services.actor.policy import Forward
 
 RUN = "bench-e2e"
 ERROR_LINES = 15  # of a failed bench actor's log, in the error
@@ -277,7 +277,7 @@ def policy_ms_per_sample(
     import torch
 
     from common.model import to_bf16
-    from services.actor.rollout import compiled_forward, eager_forward
+    from services.actor.policy import compiled_forward, eager_forward
 
     dev = torch_device(device, "actor.device")
     cuda = dev.type == "cuda"

@@ -20,7 +20,8 @@ from common.model import QNetwork, build_network
 from common.seeds import episode_seed
 from common.wire import EpisodeEnd
 from services.actor.env import MultiRobotEnv
-from services.actor.rollout import Policy, Rollout
+from services.actor.policy import Policy, assemble_policy
+from services.actor.rollout import Rollout
 from services.actor.telemetry import Recorder, TelemetrySink
 from services.learner.checkpoint import load_network, read_info
 
@@ -71,7 +72,9 @@ def evaluate(
     """Run ``episodes`` test episodes; ``net=None`` is the uniform-random policy. With a
     ``recorder``, every pose, some frames and each episode's end are drawn (``--record``)."""
     env = MultiRobotEnv(world, reward)
-    policy = Policy(net, np.random.default_rng(seed))
+    rng = np.random.default_rng(seed)
+    robots = {world.num_robots}
+    policy = Policy(None, rng) if net is None else assemble_policy(net, rng, robots).policy
     rollout = Rollout(env, policy, seed_of=lambda k: episode_seed(seed, k))
     if recorder is not None:
         sink = TelemetrySink(env, 0, recorder, _every_frames)

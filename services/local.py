@@ -37,7 +37,8 @@ from common.run_record import EpisodeRow, LearnerRow, RunRecord, new_incarnation
 from common.seeds import episode_seed
 from common.wire import EpisodeEnd
 from services.actor.env import MultiRobotEnv
-from services.actor.rollout import Policy, Rollout, Start, Step
+from services.actor.policy import assemble_policy
+from services.actor.rollout import Rollout, Start, Step
 from services.learner import checkpoint
 from services.learner.checkpoint import CheckpointError
 from services.learner.update import BadUpdatesError, Learner, stop_message
@@ -89,7 +90,9 @@ class Trainer:
         self.learner = Learner(config.learner, seed=config.learner.seed)
         self.rng = np.random.default_rng(config.learner.seed)
         self.counters = self._resume()
-        policy = Policy(self.learner.online, self.rng, self.learner.cfg.precision)
+        policy = assemble_policy(  # acting with the network it trains, as it trains it
+            self.learner.online, self.rng, {config.world.num_robots}, self.learner.cfg.precision
+        ).policy
         self.rollout = Rollout(
             self.env, policy, [StoreSink(self.store, self.sampler)], config.replay.codec,
             seed_of=lambda k: episode_seed(config.world.seed, k),

@@ -15,7 +15,7 @@ from safetensors.torch import load_file, save_file
 
 from bench.learner_bench import resident_batch
 from common.config import LearnerConfig
-from services.actor.rollout import Policy
+from services.actor.policy import Policy
 from services.learner import checkpoint
 from services.learner.checkpoint import CheckpointError
 from services.learner.update import Learner

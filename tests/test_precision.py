@@ -13,7 +13,7 @@ from common import config as cfgmod
 from common import precision
 from common.config import ConfigError
 from common.model import build_network
-from services.actor.rollout import choose_policy_precision
+from services.actor.policy import choose_policy_precision
 from services.learner.update import Learner, synthetic_batch
 from tests.conftest import tfd
 

@@ -20,16 +20,14 @@ from common.model import build_network, load_weights, weights_to_bytes
 from common.transition import RobotStep
 from common.wire import EpisodeEnd
 from services.actor.env import MultiRobotEnv
-from services.actor.rollout import (
+from services.actor.policy import (
     Policy,
-    Rollout,
-    Start,
-    Step,
     SwappedNetwork,
     choose_policy_compile,
     compiled_forward,
     eager_forward,
 )
+from services.actor.rollout import Rollout, Start, Step
 
 WORLD = WorldConfig(num_robots=2, max_steps=12)
 
@@ -207,7 +205,7 @@ def test_a_compiled_policy_acts_as_the_eager_one_and_on_weights_loaded_after_it_
 COMPILE_WITHOUT_A_COMPILER = """
 from common.config import ConfigError
 from common.model import build_network
-from services.actor.rollout import choose_policy_compile, eager_forward
+from services.actor.policy import choose_policy_compile, eager_forward
 net = build_network("tdueling").eval()
 forward, choice = choose_policy_compile(net, {2}, "fp32", "auto")
 assert forward is eager_forward, choice

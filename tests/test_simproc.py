@@ -21,7 +21,8 @@ from common.config import RewardConfig, WorldConfig
 from common.model import build_network
 from common.wire import EpisodeEnd
 from services.actor.env import MultiRobotEnv, Simulator
-from services.actor.rollout import Policy, Rollout, Start, Step
+from services.actor.policy import Policy
+from services.actor.rollout import Rollout, Start, Step
 from services.actor.simproc import SimProcess, SimProcessError
 from services.actor.vector import Rollouts
 

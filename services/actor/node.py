@@ -50,8 +50,8 @@ from common.bus import (
 from common.config import Config
 from common.cpu import lower_priority, nice_now
 from common.exploration import epsilon
-from common.model import QNetwork, build_network, load_weights, to_bf16, weights_to_bytes
-from common.precision import Choice, torch_device
+from common.model import QNetwork, build_network, load_weights, weights_to_bytes
+from common.precision import torch_device
 from common.run_record import RunPaths, new_incarnation
 from common.seeds import policy_seed, simulator_seed
 from common.service import ServiceNode
@@ -74,17 +74,12 @@ from services.actor.chunker import ChunkBuilder, ChunkSink
 from services.actor.env import MultiRobotEnv, Simulator
 from services.actor.halfopen import HalfOpenDetector
 from services.actor.outbox import Outbox, OutboxCounters
-from services.actor.rollout import (
-    Policy,
-    Rollout,
-    SwappedNetwork,
-    choose_policy_compile,
-    choose_policy_precision,
-)
+from services.actor.policy import assemble_policy
+from services.actor.rollout import Rollout
 from services.actor.simproc import SimProcess
 from services.actor.spool import Spool, recover
 from services.actor.telemetry import TelemetrySink
-from services.actor.vector import Rollouts, overlap_on
+from services.actor.vector import Rollouts, forward_batches, overlap_on
 from services.actor.weights_gate import WeightsGate
 
 log = logging.getLogger("tfd.actor")
@@ -171,19 +166,18 @@ class ActorNode(ServiceNode):
         self.env = self.envs[0]  # the first simulator
         torch.set_num_threads(config.actor.torch_threads)
         device = torch_device(config.actor.device, "actor.device")
-        net = build_network(config.learner.variant, device).eval()
-        if config.actor.precision == "auto":
-            self.precision = choose_policy_precision(net, robots * ac.envs)
-        else:
-            self.precision = Choice(config.actor.precision)
+        ready = assemble_policy(
+            build_network(config.learner.variant, device).eval(),
+            np.random.default_rng(policy_seed(config.world.seed, actor_id)),
+            forward_batches(ac.envs, robots, self.sims is not None), ac.precision, ac.compile,
+            swapped=True,
+        )  # fmt: skip
+        assert ready.nets is not None
+        self.policy, self.nets = ready.policy, ready.nets  # weights load into the spare copy
+        self.precision, self.compiled = ready.precision, ready.compiled
         log.info("actor %d policy on %s, precision %s", actor_id, device,
                  self.precision.describe())  # fmt: skip
-        # a forward under bf16 autocast rounds each weight to bf16: the same actions from the
-        # learner's bfloat16 publication, half the bytes, held in a network kept in bf16 so
-        # that no forward casts them again (common.model.load_weights, to_bf16)
         self._bf16 = self.precision.precision == "bf16"
-        # weights are loaded into a spare copy while the policy acts on the other
-        self.nets = SwappedNetwork(to_bf16(net) if self._bf16 else net)
         self._weights_key = self.keys.weights_bf16 if self._bf16 else self.keys.weights
         self.incarnation = new_incarnation()  # names this process's chunks, and sends them
         self.chunks = ChunkBuilder(actor_id, robots * ac.envs, ac.chunk_steps, self.incarnation)
@@ -224,26 +218,22 @@ class ActorNode(ServiceNode):
         (:attr:`compiled`); each step in this process gives way to a weights load before each
         simulator step and each render (:meth:`_give_way`)."""
         config, ident, robots = self.config, self.ident, self.config.world.num_robots
-        rng = np.random.default_rng(policy_seed(config.world.seed, ident))
-        policy = Policy(self.nets, rng, self.precision.precision)
         numbers = itertools.count()  # one episode numbering across the simulators
         rollouts = Rollouts(
             [
                 Rollout(
-                    env, policy, [ChunkSink(self.chunks, self._enqueue, offset=k * robots)],
+                    env, self.policy,
+                    [ChunkSink(self.chunks, self._enqueue, offset=k * robots)],
                     config.replay.codec, actor=ident, global_step=lambda: self.global_step,
                     numbers=lambda: next(numbers), sim=k,
                 )
                 for k, env in enumerate(self.envs)
             ],
-            policy, self.sims,
+            self.policy, self.sims,
         )  # fmt: skip
         for env in self.envs:  # in this process (with overlap, the simulators hold no GIL here)
             if isinstance(env, MultiRobotEnv):
                 env.give_way = self._give_way
-        policy.forward, self.compiled = choose_policy_compile(
-            self.nets.current, rollouts.batches, self.precision.precision, config.actor.compile
-        )
         return rollouts
 
     # ----------------------------------------------------------------- weights

@@ -33,7 +33,8 @@ import numpy.typing as npt
 
 from common.wire import EpisodeEnd
 from services.actor.env import Outcome
-from services.actor.rollout import Policy, Rollout, RolloutCounters
+from services.actor.policy import Policy
+from services.actor.rollout import Rollout, RolloutCounters
 from services.actor.simproc import SimProcess
 
 Actions = list[npt.NDArray[np.int64]]
@@ -153,3 +154,12 @@ class Rollouts:
 
     def _advance(self, group: Sequence[Rollout], actions: Actions) -> list[Outcome]:
         return [r.advance(a) for r, a in zip(group, actions, strict=True)]
+
+
+def forward_batches(envs: int, robots: int, overlap: bool) -> set[int]:
+    """:attr:`Rollouts.batches` of ``envs`` simulators of ``robots`` robots each, known before
+    they are built (the policy's forward is compiled for them first)."""
+    if not overlap or envs < 2:
+        return {envs * robots}
+    half = (envs + 1) // 2
+    return {half * robots, (envs - half) * robots}
