@@ -34,7 +34,7 @@ import numpy.typing as npt
 from common.config import MAX_ROBOTS
 from common.framestack import FRAME_STACK
 
-SCHEMA_VERSION = 8  # 2: poses carry movers and targets; frames for the viewer
+SCHEMA_VERSION = 9  # 2: poses carry movers and targets; frames for the viewer
 # 3: typed status messages per service (ReplayStatus, ...) instead of Stats
 # 4: chunks carry their acting weights version and a final flag; the Throttled reply
 #    also: samples carry each row's acting weights version; the learner status, its lag
@@ -48,6 +48,7 @@ SCHEMA_VERSION = 8  # 2: poses carry movers and targets; frames for the viewer
 #    frames and episode ends say which of the actor's simulators (``env``) they come from;
 #    the learner's and each actor's status, how often it reopened its session
 # 8: an actor's status also says when the weights it holds reached it (``weights_arrived_at``)
+# 9: the simulator index of poses, frames and episode ends is ``sim``
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_FRAME_BYTES = 64 * 1024
 MAX_SAMPLE_ROWS = 4096
@@ -396,7 +397,7 @@ class Poses:
     poses: npt.NDArray[np.float32]  # [N, 3] robots: x, y, heading (rad)
     movers: npt.NDArray[np.float32]  # [M, 3] moving obstacles: x, y, direction (rad)
     targets: npt.NDArray[np.float32]  # [N, 2] target centres
-    env: int = 0  # which of the actor's simulators (actor.envs)
+    sim: int = 0  # which of the actor's simulators (actor.envs)
 
 
 @dataclass(frozen=True)
@@ -408,7 +409,7 @@ class Frames:
     step: int
     top: npt.NDArray[np.uint8]  # [N, H, W] grayscale
     fpv: npt.NDArray[np.uint8]  # [N, H, W]
-    env: int = 0  # which of the actor's simulators (actor.envs)
+    sim: int = 0  # which of the actor's simulators (actor.envs)
 
 
 @dataclass(frozen=True)
@@ -423,7 +424,7 @@ class EpisodeEnd:
     collisions: int
     steps: int
     global_step: int
-    env: int = 0  # which of the actor's simulators (actor.envs)
+    sim: int = 0  # which of the actor's simulators (actor.envs)
 
 
 @dataclass(frozen=True)
@@ -513,11 +514,11 @@ def encode(msg: Message) -> bytes:
     elif isinstance(msg, Priorities):
         body |= {"ids": _array(msg.ids), "priorities": _array(msg.priorities)}
     elif isinstance(msg, Poses):
-        body |= {"actor": msg.actor, "episode": msg.episode, "step": msg.step, "env": msg.env}
+        body |= {"actor": msg.actor, "episode": msg.episode, "step": msg.step, "sim": msg.sim}
         for name in ("poses", "movers", "targets"):
             body[name] = _array(getattr(msg, name).astype(np.float32))
     elif isinstance(msg, Frames):
-        body |= {"actor": msg.actor, "episode": msg.episode, "step": msg.step, "env": msg.env}
+        body |= {"actor": msg.actor, "episode": msg.episode, "step": msg.step, "sim": msg.sim}
         body |= {"top": _array(msg.top), "fpv": _array(msg.fpv)}
     else:
         body |= msg.__dict__
@@ -706,11 +707,11 @@ def _count(kind: str, name: str, n: int, low: int, high: int) -> None:
         raise WireError("shape", f"{kind}.{name}: {n} rows, expected {low} to {high}")
 
 
-def _env(r: _Reader) -> int:
-    env = r.integer("env")
-    if env >= MAX_ENVS:
-        raise WireError("field", f"{r.kind}.env: simulator {env}, at most {MAX_ENVS - 1}")
-    return env
+def _sim(r: _Reader) -> int:
+    sim = r.integer("sim")
+    if sim >= MAX_ENVS:
+        raise WireError("field", f"{r.kind}.sim: simulator {sim}, at most {MAX_ENVS - 1}")
+    return sim
 
 
 def _poses(r: _Reader) -> Poses:
@@ -719,7 +720,7 @@ def _poses(r: _Reader) -> Poses:
     msg = Poses(
         r.integer("actor"), r.integer("episode"), r.integer("step"), poses,
         r.array("movers", "<f4", (None, 3)), r.array("targets", "<f4", (len(poses), 2)),
-        _env(r),
+        _sim(r),
     )  # fmt: skip
     _count("poses", "movers", len(msg.movers), 0, MAX_MOVERS)
     if not all(np.isfinite(a).all() for a in (msg.poses, msg.movers, msg.targets)):
@@ -736,7 +737,7 @@ def _frames(r: _Reader) -> Frames:
         )
     return Frames(
         r.integer("actor"), r.integer("episode"), r.integer("step"), top,
-        r.array("fpv", "u1", top.shape), _env(r),
+        r.array("fpv", "u1", top.shape), _sim(r),
     )  # fmt: skip
 
 
@@ -838,7 +839,7 @@ _PARSERS: dict[str, Callable[[_Reader], Message]] = {
         r.integer("collisions"),
         r.integer("steps"),
         r.integer("global_step"),
-        _env(r),
+        _sim(r),
     ),
     "poses": _poses,
     "frames": _frames,

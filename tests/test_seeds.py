@@ -44,8 +44,7 @@ def first_starts(actor: int, envs: int) -> list[bytes]:
             )
         return starts
     finally:
-        for env in node.envs:
-            env.close()
+        node.close()
 
 
 def test_two_actors_of_one_run_never_share_a_start() -> None:

@@ -141,9 +141,9 @@ def test_each_simulator_of_an_actor_is_an_arena_of_its_own(tmp_path: Path) -> No
     for sim, episode in ((0, 0), (1, 1)):  # one episode numbering across the simulators
         for step in range(3):
             pose = np.array([[step + 10 * sim, 0.0, 0.0]], np.float32)
-            recorder.on_poses(Poses(3, episode, step, pose, none, targets, env=sim))
-        recorder.on_frames(Frames(3, episode, 2, frames, frames, env=sim))
-        recorder.on_episode(EpisodeEnd(3, episode, 1, 1.0, True, 0, 2, 3, env=sim))
+            recorder.on_poses(Poses(3, episode, step, pose, none, targets, sim=sim))
+        recorder.on_frames(Frames(3, episode, 2, frames, frames, sim=sim))
+        recorder.on_episode(EpisodeEnd(3, episode, 1, 1.0, True, 0, 2, 3, sim=sim))
     recorder.close()
     rows = read_recording(path)
     for name, first_x in (("actor_3", 0.0), ("actor_3_sim_1", 10.0)):

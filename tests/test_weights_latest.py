@@ -62,4 +62,4 @@ def test_a_bf16_actor_asks_for_bf16_and_takes_them(tmp_path: Path, lone: zenoh.S
         assert not actor.rejected.counts(), "bf16 weights taken by a bf16 policy"
         del queryable
     finally:
-        actor.env.close()
+        actor.close()

@@ -63,7 +63,7 @@ def holds(actor: ActorNode, net: torch.nn.Module) -> bool:
 def actor() -> Iterator[ActorNode]:
     node = ActorNode(cfgmod.load(preset="smoke"), 0)
     yield node
-    node.env.close()
+    node.close()
 
 
 def test_an_actor_takes_a_lower_version_only_from_a_new_learner(

@@ -163,7 +163,6 @@ class ActorNode(ServiceNode):
         )  # fmt: skip
         for k, env in enumerate(self.envs):  # each simulator its own episode stream
             env.reset(seed=simulator_seed(config.world.seed, actor_id, k))
-        self.env = self.envs[0]  # the first simulator
         torch.set_num_threads(config.actor.torch_threads)
         device = torch_device(config.actor.device, "actor.device")
         ready = assemble_policy(
@@ -539,9 +538,7 @@ class ActorNode(ServiceNode):
                     del weights_sub, stats_sub, learner_sub, replay_sub, transports
                     del publishers, claim_token
                 self.counters.sessions_reopened += reopen
-        self.rollout.close()
-        for env in self.envs:
-            env.close()
+        self.close()
         assert self.outbox is not None
         if self.outbox.conflict is not None:
             raise ActorIdTakenError(f"actor id {self.ident} is taken: {self.outbox.conflict}")
@@ -552,6 +549,12 @@ class ActorNode(ServiceNode):
             "overlap": self.rollout.overlap,  # the simulators stepped while the policy ran
             "compiled": self.compiled.precision == "compiled",  # the policy's forward
         }
+
+    def close(self) -> None:
+        """Close the rollouts and the simulators (:meth:`serve` does at its end)."""
+        self.rollout.close()
+        for env in self.envs:
+            env.close()
 
     def _begin(self, publishers: _Publishers) -> None:
         """In the first session: the outbox and its sender (what an earlier run spooled goes

@@ -173,8 +173,8 @@ class RunRecorder:
 
     # ----------------------------------------------------------------- telemetry
     def on_poses(self, msg: Poses) -> None:
-        track = self._track(msg.actor, msg.env)
-        base = f"world/{arena_name(msg.actor, msg.env)}"
+        track = self._track(msg.actor, msg.sim)
+        base = f"world/{arena_name(msg.actor, msg.sim)}"
         self._now(msg.step)
         # A new episode number, a step count that went back or more poses after the end of the
         # episode (the actor restarted), or another number of robots: the trajectory starts anew.
@@ -268,15 +268,15 @@ class RunRecorder:
     def on_frames(self, msg: Frames) -> None:
         self._now(msg.step)
         image = rr.Image(mosaic(msg.top, msg.fpv), color_model="L").compress(jpeg_quality=90)
-        self.rec.log(f"images/{arena_name(msg.actor, msg.env)}", image)
+        self.rec.log(f"images/{arena_name(msg.actor, msg.sim)}", image)
 
     def on_episode(self, msg: EpisodeEnd) -> None:
-        track = self.tracks.get((msg.actor, msg.env))
+        track = self.tracks.get((msg.actor, msg.sim))
         if track is not None and track.episode == msg.episode:
             track.expected = msg.steps + 1
             if track.points and len(track.points[0]) >= track.expected:
                 self._now(track.step)
-                self._close_episode(f"world/{arena_name(msg.actor, msg.env)}", track)
+                self._close_episode(f"world/{arena_name(msg.actor, msg.sim)}", track)
         self.episodes += 1
         self.recent.append(msg.success)
         self._now()
@@ -291,7 +291,7 @@ class RunRecorder:
         self.rec.log(
             "log",
             rr.TextLog(
-                f"actor {msg.actor}{f' simulator {msg.env}' if msg.env else ''} episode "
+                f"actor {msg.actor}{f' simulator {msg.sim}' if msg.sim else ''} episode "
                 f"{msg.episode}: {outcome}, score {msg.score:.2f}, "
                 f"{msg.steps} steps, {msg.collisions} collisions",
                 level="INFO" if msg.success else "DEBUG",
