@@ -18,7 +18,7 @@ from services.evaluate import EVAL_SEED, EvalResult, evaluate, load_policy
 from services.learner.checkpoint import CheckpointError
 
 if TYPE_CHECKING:
-    from services.viewer.recorder import RunRecorder
+    from services.viewer.recorder import RerunDrawer
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -76,12 +76,12 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _recorder(args: argparse.Namespace, world: WorldConfig) -> RunRecorder | None:
+def _recorder(args: argparse.Namespace, world: WorldConfig) -> RerunDrawer | None:
     if args.record is None:
         return None
-    from services.viewer.recorder import RunRecorder
+    from services.viewer.recorder import RerunDrawer
 
-    return RunRecorder.to_file(args.record, world, f"eval-{args.checkpoint.stem}")
+    return RerunDrawer.to_file(args.record, world, f"eval-{args.checkpoint.stem}")
 
 
 def _print_result(result: EvalResult, eps: float) -> None:

@@ -22,7 +22,7 @@ from common.wire import EpisodeEnd
 from services.actor.env import MultiRobotEnv
 from services.actor.policy import Policy, assemble_policy
 from services.actor.rollout import Rollout
-from services.actor.telemetry import Recorder, TelemetrySink
+from services.actor.telemetry import TelemetryReceiver, TelemetrySink
 from services.learner.checkpoint import load_network, read_info
 
 EVAL_SEED = 1_000_000  # far from the training episodes' seeds
@@ -67,7 +67,7 @@ def evaluate(
     eps: float,
     seed: int = EVAL_SEED,
     out: TextIO | None = sys.stderr,
-    recorder: Recorder | None = None,
+    recorder: TelemetryReceiver | None = None,
 ) -> EvalResult:
     """Run ``episodes`` test episodes; ``net=None`` is the uniform-random policy. With a
     ``recorder``, every pose, some frames and each episode's end are drawn (``--record``)."""

@@ -34,7 +34,7 @@ from common.config import NetworkConfig
 from common.wire import EpisodeEnd, Frames, LearnerStatus, Poses
 from services.actor.env import MultiRobotEnv
 from services.actor.telemetry import frames_of, poses_of
-from services.viewer.recorder import RunRecorder, mosaic
+from services.viewer.recorder import RerunDrawer, mosaic
 from tests.conftest import actor_status, tfd
 from tests.test_replay_service import RUN, Service, wait_alive
 
@@ -70,7 +70,7 @@ def test_recorder_keeps_every_point_of_each_episode_however_slowly_it_draws(
     rec = rr.RecordingStream("tfdueling", recording_id="unit")
     rec.set_sinks(rr.FileSink(str(path)))
     # pose_hz so low that, but for episode starts, no pose is drawn: trajectories stay whole
-    recorder = RunRecorder(rec, config.world, pose_hz=1e-6)
+    recorder = RerunDrawer(rec, config.world, pose_hz=1e-6)
     env = MultiRobotEnv(config.world, config.reward)
     lengths, step = [], 0
     try:
@@ -116,7 +116,7 @@ def test_recorder_keeps_every_point_of_each_episode_however_slowly_it_draws(
 def test_an_episode_without_its_end_message_is_closed_by_the_next_one(tmp_path: Path) -> None:
     world = cfgmod.load("smoke", None, []).world
     path = tmp_path / "gap.rrd"
-    recorder = RunRecorder.to_file(path, world, "gap")
+    recorder = RerunDrawer.to_file(path, world, "gap")
     targets = np.zeros((1, 2), np.float32)
     for step in range(3):
         pose = np.array([[step, 0.0, 0.0]], np.float32)
@@ -135,7 +135,7 @@ def test_each_simulator_of_an_actor_is_an_arena_of_its_own(tmp_path: Path) -> No
     with its own trajectory, image and finished episode."""
     world = cfgmod.load("smoke", None, []).world
     path = tmp_path / "sims.rrd"
-    recorder = RunRecorder.to_file(path, world, "sims")
+    recorder = RerunDrawer.to_file(path, world, "sims")
     targets, none = np.zeros((1, 2), np.float32), np.zeros((0, 3), np.float32)
     frames = np.zeros((1, 8, 8), np.uint8)
     for sim, episode in ((0, 0), (1, 1)):  # one episode numbering across the simulators
@@ -182,7 +182,7 @@ def test_bad_messages_are_counted_per_key_and_the_viewer_keeps_drawing(
     config = cfgmod.load("smoke", None, ["world.num_robots=2", "run.name=bad"])
     node = ViewerNode(config, save=tmp_path / "bad.rrd", serve=False)
     node.rec.set_sinks(rr.FileSink(str(tmp_path / "bad.rrd")))
-    node.recorder = RunRecorder(node.rec, config.world, max_actors=2)
+    node.recorder = RerunDrawer(node.rec, config.world, max_actors=2)
     f32 = np.float32
 
     def poses(actor: int, episode: int, step: int, robots: int = 2) -> bytes:

@@ -112,8 +112,8 @@ class ActorCounters:
 
 
 class _Publishers:
-    """The actor's telemetry as a :class:`~services.actor.telemetry.Recorder` over Zenoh: poses
-    and frames may be dropped under congestion, episode ends never are."""
+    """The actor's telemetry as a :class:`~services.actor.telemetry.TelemetryReceiver` over
+    Zenoh: poses and frames may be dropped under congestion, episode ends never are."""
 
     def __init__(self, session: zenoh.Session, keys: Keys) -> None:
         drop, block = zenoh.CongestionControl.DROP, zenoh.CongestionControl.BLOCK

@@ -2,8 +2,9 @@
 and for ``tfd eval --record``.
 
 :class:`TelemetrySink` is a rollout sink (:mod:`services.actor.rollout`) that draws every pose,
-frames when ``frames_due`` says so, and each episode's end, through any :class:`Recorder`: the
-viewer's ``RunRecorder`` in a recording, Zenoh publishers in the actor.
+frames when ``frames_due`` says so, and each episode's end, through any
+:class:`TelemetryReceiver`: the viewer's ``RerunDrawer`` in a recording, Zenoh publishers in the
+actor.
 """
 
 from __future__ import annotations
@@ -23,8 +24,8 @@ if TYPE_CHECKING:
 Observations = dict[str, dict[str, npt.NDArray[np.uint8]]]
 
 
-class Recorder(Protocol):
-    """What telemetry is drawn with (``services.viewer.recorder.RunRecorder`` is one)."""
+class TelemetryReceiver(Protocol):
+    """What telemetry is drawn with (``services.viewer.recorder.RerunDrawer`` is one)."""
 
     def on_poses(self, msg: Poses) -> None: ...
     def on_frames(self, msg: Frames) -> None: ...
@@ -57,7 +58,7 @@ class TelemetrySink:
         self,
         env: Simulator,
         actor: int,
-        recorder: Recorder,
+        recorder: TelemetryReceiver,
         frames_due: Callable[[int], bool],
         sim: int = 0,
     ) -> None:

@@ -52,7 +52,7 @@ from common.wire import (
     WireError,
     decode_status,
 )
-from services.viewer.recorder import RefusedError, RunRecorder
+from services.viewer.recorder import RefusedError, RerunDrawer
 
 log = logging.getLogger("tfd.viewer")
 DRAIN_S = 5.0  # on stop, how long the queued messages are still drawn
@@ -248,7 +248,7 @@ class Inbox:
 
 
 class ViewerNode(ServiceNode):
-    """Zenoh subscriptions feeding a :class:`RunRecorder` through an :class:`Inbox`."""
+    """Zenoh subscriptions feeding a :class:`RerunDrawer` through an :class:`Inbox`."""
 
     def __init__(self, config: Config, save: Path | None = None, serve: bool = True) -> None:
         super().__init__(config, "viewer")
@@ -256,7 +256,7 @@ class ViewerNode(ServiceNode):
         self.inbox = Inbox(config.viewer.queue_messages)
         self.drawn = self.unsaid = self.failures = 0
         self.rec = rr.RecordingStream("tfdueling", recording_id=config.run.name)
-        self.recorder: RunRecorder | None = None  # made once the sinks are set
+        self.recorder: RerunDrawer | None = None  # made once the sinks are set
         self.server: RerunServer | None = None  # serving the web viewer, from serve() on
         self.failure: str | None = None  # why the node stopped on its own: the server exited
         self.key_of = {  # the key each kind of message is received on, for draw() calls
@@ -383,7 +383,7 @@ class ViewerNode(ServiceNode):
             watcher = threading.Thread(target=self._watch, args=(self.server,), daemon=True)
             watcher.start()
         self.rec.set_sinks(*self._sinks())
-        self.recorder = RunRecorder(
+        self.recorder = RerunDrawer(
             self.rec, self.config.world, vc.pose_hz, self.config.actor.actors
         )
         if self.server is not None:

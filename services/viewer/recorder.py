@@ -105,7 +105,7 @@ class _Track:
     traced: int = 0  # poses in the trajectory as last logged
 
 
-class RunRecorder:
+class RerunDrawer:
     """Logs telemetry to ``rec``; see the module docstring for what goes where."""
 
     def __init__(
@@ -156,7 +156,7 @@ class RunRecorder:
         return track
 
     @classmethod
-    def to_file(cls, path: Path, world: WorldConfig, recording_id: str) -> RunRecorder:
+    def to_file(cls, path: Path, world: WorldConfig, recording_id: str) -> RerunDrawer:
         """A recorder writing to ``path`` alone, drawing every pose (``tfd eval --record``)."""
         path.parent.mkdir(parents=True, exist_ok=True)
         rec = rr.RecordingStream("tfdueling", recording_id=recording_id)
