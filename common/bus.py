@@ -267,15 +267,15 @@ class ReplayClient:
         keys: Keys,
         timeout_s: float = 10.0,
         on_bad_reply: Callable[[str, Exception], None] | None = None,
-        across_hosts: bool = False,
+        droppable: bool = False,
     ) -> None:
         self.session = session
-        # an actor's: ACROSS_HOSTS. The others' (the learner's samples) go at DATA_LOW, so that
-        # a dropped-when-full ack never waits in the replay's queue behind a sample reply of
-        # hundreds of kB; inserts at DATA_HIGH instead starved an actor's status replies for
-        # the whole drain after a heal
-        self.congestion_control = ACROSS_HOSTS if across_hosts else zenoh.CongestionControl.BLOCK
-        self.priority = zenoh.Priority.DATA if across_hosts else zenoh.Priority.DATA_LOW
+        # ``droppable`` (an actor's inserts): ACROSS_HOSTS at DATA, a dropped request being one
+        # unanswered that the actor sends again. The others' (the learner's samples) block, at
+        # DATA_LOW, so that an actor's ack never waits in the replay's queue behind a sample
+        # reply of hundreds of kB; inserts above DATA would starve the actor's status replies
+        self.congestion_control = ACROSS_HOSTS if droppable else zenoh.CongestionControl.BLOCK
+        self.priority = zenoh.Priority.DATA if droppable else zenoh.Priority.DATA_LOW
         self.keys = keys
         self.timeout_s = timeout_s
         self.on_bad_reply = on_bad_reply or (lambda key, exc: None)

@@ -507,7 +507,7 @@ class ActorNode(ServiceNode):
                     claim_token = session.liveliness().declare_token(claim)  # seen by --id auto
                     self._replay = ReplayClient(
                         session, self.keys, self.config.network.timeout_s, self.rejected.count,
-                        across_hosts=True,
+                        droppable=True,
                     )  # fmt: skip
                     weights_sub = session.declare_subscriber(self._weights_key, inbox.put)
                     stats_sub = session.declare_subscriber(
