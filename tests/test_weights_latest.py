@@ -55,9 +55,9 @@ def test_a_bf16_actor_asks_for_bf16_and_takes_them(tmp_path: Path, lone: zenoh.S
 
         queryable = lone.declare_queryable(learner.keys.weights_latest, on_latest)
         learner._latest_bf16()
-        replies = list(actor._ask_latest(lone))
+        replies = list(actor.weights.ask(lone))
         assert asked == ["bf16"]
-        assert len(replies) == 1 and actor._take_latest(replies[0])
+        assert len(replies) == 1 and actor.weights.take_reply(replies[0])
         assert actor.counters.weights_version == learner.version
         assert not actor.rejected.counts(), "bf16 weights taken by a bf16 policy"
         del queryable

@@ -19,7 +19,7 @@ from common.model import QNetwork, build_network, weights_to_bytes
 from common.wire import Weights, decode, encode
 from services.actor.camera import Image
 from services.actor.env import MultiRobotEnv
-from services.actor.node import ActorNode, Newest
+from services.actor.node import ActorNode
 from services.learner.node import LOG_EVERY, first_version
 
 
@@ -72,24 +72,24 @@ def test_an_actor_takes_a_lower_version_only_from_a_new_learner(
     a, b = build_network("tfdueling"), build_network("tfdueling")
     assert math.isnan(actor.status().weights_applied_at)
     before = time.time()
-    actor.on_weights(weights(50, incarnation=111, net=a))
+    actor.weights.on_weights(weights(50, incarnation=111, net=a))
     assert actor.counters.weights_version == 50 and holds(actor, a)
     applied = actor.status().weights_applied_at
     assert before <= applied <= time.time()  # when it applied them, on the wall clock
     assert before <= actor.status().weights_arrived_at <= applied  # given none: when offered
-    actor.on_weights(weights(50, incarnation=111, net=b))  # the same version again: ignored
-    actor.on_weights(weights(49, incarnation=111, net=b))  # older: ignored
+    actor.weights.on_weights(weights(50, incarnation=111, net=b))  # the same version again: ignored
+    actor.weights.on_weights(weights(49, incarnation=111, net=b))  # older: ignored
     assert actor.counters.weights_version == 50 and holds(actor, a)
     assert actor.status().weights_applied_at == applied
     with caplog.at_level(logging.INFO, logger="tfd.actor"):
-        actor.on_weights(weights(3, incarnation=222, net=b))  # a new learner, numbering low
+        actor.weights.on_weights(weights(3, incarnation=222, net=b))  # a new learner, numbering low
     assert actor.counters.weights_version == 3 and holds(actor, b)
     assert actor.counters.learner_restarts == 1
     assert "new learner (incarnation 222)" in caplog.text and "over v50" in caplog.text
-    actor.on_weights(weights(40, incarnation=111, net=a))  # the old learner, late: not new
-    actor.on_weights(weights(3, incarnation=222, net=a))
+    actor.weights.on_weights(weights(40, incarnation=111, net=a))  # the old learner, late: not new
+    actor.weights.on_weights(weights(3, incarnation=222, net=a))
     assert actor.counters.weights_version == 40 and holds(actor, a)  # 40 > 3: taken
-    actor.on_weights(weights(7, incarnation=222, net=b))  # known, not above 40: ignored
+    actor.weights.on_weights(weights(7, incarnation=222, net=b))  # known, not above 40: ignored
     assert actor.counters.weights_version == 40 and actor.counters.learner_restarts == 1
 
 
@@ -117,7 +117,7 @@ def test_a_publication_arriving_mid_step_holds_the_step_loop_before_its_next_ren
     camera render (PyBullet would keep the GIL from the load for each), then goes on."""
     net = build_network("tfdueling")
     data = encode(Weights(9, 0, "tfdueling", weights_to_bytes(net), 1))
-    inbox = actor.inbox  # ActorNode.serve's
+    inbox = actor.weights.inbox  # ActorNode.serve's subscriber puts into it
     env = actor.envs[0]
     assert isinstance(env, MultiRobotEnv)  # smoke: one simulator, in the actor's process
     world_step, render = env.world.step, env.fpv_camera.render
@@ -144,7 +144,7 @@ def test_a_publication_arriving_mid_step_holds_the_step_loop_before_its_next_ren
     stepper = threading.Thread(target=step)
     stepper.start()
     assert not stepped.wait(0.3) and renders == [], "a render ran before the weights were taken"
-    with actor._weights_thread(inbox):
+    with actor.weights.thread():
         assert stepped.wait(10), "the step loop never went on after the load"
     stepper.join()
     assert actor.counters.weights_version == 9 and holds(actor, net) and renders
@@ -158,7 +158,7 @@ def test_the_step_loop_gives_way_to_a_publication_being_applied(
     net = build_network("tfdueling")
     data = encode(Weights(7, 0, "tfdueling", weights_to_bytes(net), 1))
     inside, release = threading.Event(), threading.Event()
-    take = actor._take
+    take = actor.weights.take
 
     def held_take(
         received_on: object, payload: bytes, key: str = "weights", arrived_at: float | None = None
@@ -167,11 +167,11 @@ def test_the_step_loop_gives_way_to_a_publication_being_applied(
         release.wait(10)
         return take(received_on, payload, key, arrived_at)
 
-    monkeypatch.setattr(actor, "_take", held_take)
+    monkeypatch.setattr(actor.weights, "take", held_take)
     actor.rollout.begin()
-    inbox = Newest()
+    inbox = actor.weights.inbox
     stepped = threading.Event()
-    with actor._weights_thread(inbox):
+    with actor.weights.thread():
         put_at = time.time()
         inbox.put(_Delivered("tfd/test/weights", data))  # type: ignore[arg-type]
         assert inside.wait(10), "the weights thread never took the publication"
@@ -204,13 +204,11 @@ def test_the_weights_thread_first_rehearses_a_load_into_both_copies_changing_not
     time or refusal is counted."""
     acting = actor.net
     before = [p.detach().clone() for p in acting.parameters()]
-    spare = next(n for n in (actor.nets.current, *actor.nets._nets) if n is not acting)
+    spare = next(n for n in actor.weights.nets.copies if n is not acting)
     with torch.no_grad():
         for p in spare.parameters():
             p.zero_()  # the spare holds other values until a load fills it
-    done = threading.Event()
-    done.set()  # the thread's loop ends at once: only its rehearsal runs
-    actor._take_weights(Newest(), done)
+    actor.weights.rehearse()  # what the weights thread does first
     assert actor.net is acting
     for net in (acting, spare):
         assert all(torch.equal(x, y) for x, y in zip(before, net.parameters(), strict=True))

@@ -23,9 +23,7 @@ check; the replay then refuses the second one's chunks (``incarnation``) and it 
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import functools
 import itertools
 import json
 import logging
@@ -33,7 +31,6 @@ import math
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -41,8 +38,6 @@ import torch
 import zenoh
 
 from common.bus import (
-    ACROSS_HOSTS,
-    WEIGHTS_PRIORITY,
     ReplayClient,
     ReplayError,
     session_config,
@@ -50,13 +45,12 @@ from common.bus import (
 from common.config import Config
 from common.cpu import lower_priority, nice_now
 from common.exploration import epsilon
-from common.model import QNetwork, build_network, load_weights, weights_to_bytes
+from common.model import QNetwork, build_network
 from common.precision import torch_device
 from common.run_record import RunPaths, new_incarnation
 from common.seeds import policy_seed, simulator_seed
 from common.service import ServiceNode
 from common.wire import (
-    LATEST_DTYPE,
     Ack,
     ActorStatus,
     Chunk,
@@ -65,11 +59,8 @@ from common.wire import (
     Keys,
     Poses,
     ReplayStatus,
-    Weights,
-    decode,
     encode,
 )
-from services.actor.catchup import LATEST_TIMEOUT_S, CatchUp
 from services.actor.chunker import ChunkBuilder, ChunkSink
 from services.actor.env import MultiRobotEnv, Simulator
 from services.actor.halfopen import HalfOpenDetector
@@ -80,15 +71,12 @@ from services.actor.simproc import SimProcess
 from services.actor.spool import Spool, recover
 from services.actor.telemetry import TelemetrySink
 from services.actor.vector import Rollouts, forward_batches, overlap_on
-from services.actor.weights_gate import WeightsGate
+from services.actor.weights_in import WeightsIn
 
 log = logging.getLogger("tfd.actor")
 POLL_S = 0.1
 ID_CHECK_S = 1.0  # how long a starting actor looks for its id's token once connected
 CLAIM_SETTLE_S = 0.5  # a claimer waits this long for rival claims of the same id
-# A publication's load waits at most this long for the step loop to give way (a load alone
-# is a few milliseconds); past it the two share the GIL.
-GIVE_WAY_S = 0.5
 # The actor process's GIL switch interval (Python's default is 5 ms): a thread that wants the
 # GIL asks the holder to let go after this long, so Zenoh's callbacks and the weights thread
 # wait less behind the step loop, which keeps the GIL for whole simulator calls.
@@ -172,36 +160,27 @@ class ActorNode(ServiceNode):
             swapped=True,
         )  # fmt: skip
         assert ready.nets is not None
-        self.policy, self.nets = ready.policy, ready.nets  # weights load into the spare copy
+        self.policy = ready.policy
         self.precision, self.compiled = ready.precision, ready.compiled
         log.info("actor %d policy on %s, precision %s", actor_id, device,
                  self.precision.describe())  # fmt: skip
-        self._bf16 = self.precision.precision == "bf16"
-        self._weights_key = self.keys.weights_bf16 if self._bf16 else self.keys.weights
         self.incarnation = new_incarnation()  # names this process's chunks, and sends them
         self.chunks = ChunkBuilder(actor_id, robots * ac.envs, ac.chunk_steps, self.incarnation)
         self.outbox: Outbox | None = None  # made with the session's replay client
         self.spool: Spool | None = None
         self._halt = threading.Event()  # ends the sender, after the outbox is drained
         self.counters = ActorCounters()
-        self.gate = WeightsGate(config.learner.variant)  # which publications it takes
-        self.catchup = CatchUp()  # when it asks weights/latest
+        self.weights = WeightsIn(  # publications load into the spare copy of the pair
+            ready.nets, self.precision.precision == "bf16", config.learner.variant, self.keys,
+            self.counters, self.rejected, self.decode,
+        )  # fmt: skip
         self.half_open = HalfOpenDetector(config.network.timeout_s)  # when it reopens a session
-        self._applying = threading.RLock()  # the weights thread or the step loop (weights/latest)
         self._session: zenoh.Session | None = None  # of the loop now, for _idle's asks
         self._replay: ReplayClient | None = None  # of the session open now
         self._telemetry: list[TelemetrySink] = []
         self._sender: threading.Thread | None = None
         self._nice = nice_now()  # the step loop's goes actor.step_nice above it (common.cpu)
         self._drain_until: float | None = None  # once the stop's drain began
-        self._learner_back = threading.Event()  # a learner's token appeared: ask its weights
-        # cleared from a publication's arrival until it is applied: the step loop gives way
-        self._no_load = threading.Event()
-        self._no_load.set()
-        # weights publications for the weights thread; one that arrives stops the step loop
-        # at its next render until it is applied
-        self.inbox = Newest(self._no_load.clear)
-        self._latest: zenoh.handlers.Handler[zenoh.Reply] | None = None  # the ask in flight
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
         self._steps_then = 0  # ... and this actor's env steps when they arrived
         self.rollout = self._rollouts()
@@ -215,7 +194,7 @@ class ActorNode(ServiceNode):
     def _rollouts(self) -> Rollouts:
         """The simulators' rollouts under one policy, its forward compiled or not
         (:attr:`compiled`); each step in this process gives way to a weights load before each
-        simulator step and each render (:meth:`_give_way`)."""
+        simulator step and each render (:meth:`WeightsIn.give_way`)."""
         config, ident, robots = self.config, self.ident, self.config.world.num_robots
         numbers = itertools.count()  # one episode numbering across the simulators
         rollouts = Rollouts(
@@ -232,93 +211,8 @@ class ActorNode(ServiceNode):
         )  # fmt: skip
         for env in self.envs:  # in this process (with overlap, the simulators hold no GIL here)
             if isinstance(env, MultiRobotEnv):
-                env.give_way = self._give_way
+                env.give_way = self.weights.give_way
         return rollouts
-
-    # ----------------------------------------------------------------- weights
-    def on_weights(
-        self, msg: Weights, key: str = "weights", arrived_at: float | None = None
-    ) -> None:
-        """Apply ``msg`` if :attr:`gate` takes it (services/actor/weights_gate.py) and its
-        payload loads (names, shapes, dtype, finite values: common.model.load_weights);
-        a refusal is counted in ``rejected`` under ``key``, the last good weights kept."""
-        with self._applying:  # the weights thread and the step loop (weights/latest) both apply
-            self._apply(msg, key, time.time() if arrived_at is None else arrived_at)
-
-    def _apply(self, msg: Weights, key: str, arrived_at: float) -> None:
-        held = self.counters.weights_version
-        verdict = self.gate.judge(held, msg.version, msg.incarnation, msg.variant)
-        if verdict.refusal is not None:
-            self.rejected.count(key, verdict.refusal)
-        if not verdict.take:
-            return
-        try:
-            self._load(msg.tensors)
-        except ValueError as exc:
-            self.rejected.count(key, f"weights v{msg.version}: {exc}")
-            return
-        if verdict.learner_restarted:
-            log.info(
-                "took weights v%d of a new learner (incarnation %d) over v%d",
-                msg.version, msg.incarnation, held,
-            )  # fmt: skip
-            self.counters.learner_restarts += 1
-        self.gate.taken(msg.incarnation)
-        self.counters.weights_version = msg.version
-        self.counters.weights_applied_at = time.time()
-        self.counters.weights_arrived_at = arrived_at
-        self.catchup.applied(time.monotonic())
-
-    def _fetch_latest(self, session: zenoh.Session, reopened: bool = False) -> None:
-        """Ask the learner for its newest weights (``weights/latest``) and wait for them, when
-        a session opens, before the first steps (the schedule: services/actor/catchup.py)."""
-        if not self.catchup.asks_at_start(time.monotonic(), reopened):
-            return
-        took = False
-        for reply in self._ask_latest(session):
-            took = self._take_latest(reply) or took
-        if not took:
-            self.catchup.start_unanswered(reopened)
-
-    def _ask_latest(self, session: zenoh.Session) -> zenoh.handlers.Handler[zenoh.Reply]:
-        self.catchup.asked(time.monotonic())
-        key = self.keys.weights_latest  # a bf16 policy asks for half the bytes
-        selector = f"{key}?{LATEST_DTYPE}=bf16" if self._bf16 else key
-        return session.get(
-            selector, timeout=LATEST_TIMEOUT_S, congestion_control=ACROSS_HOSTS,
-            priority=WEIGHTS_PRIORITY,
-        )  # fmt: skip
-
-    def _take_latest(self, reply: zenoh.Reply) -> bool:
-        """Apply the weights of a ``weights/latest`` reply; True if it held weights."""
-        if reply.ok is None:
-            return False
-        key = self.keys.weights_latest
-        took = self._take(key, reply.ok.payload.to_bytes(), key)
-        if took:  # applied, or old news: the learner's newest is held either way
-            self.catchup.answered(time.monotonic())
-        return took
-
-    def _take(
-        self, received_on: object, payload: bytes, key: str = "weights",
-        arrived_at: float | None = None,
-    ) -> bool:  # fmt: skip
-        """Decode ``payload`` (received on ``received_on``, at ``arrived_at``: now if not
-        given) as weights and apply them (a refusal counted under ``key``); True if it held
-        weights (applied, or old news), False if it did not decode."""
-        arrived_at = time.time() if arrived_at is None else arrived_at
-        msg = self.decode(received_on, payload, Weights)
-        if msg is not None:
-            self.on_weights(msg, key, arrived_at)
-        return msg is not None
-
-    def _on_learner_token(self, sample: zenoh.Sample) -> None:
-        """A learner's liveliness token appeared (Zenoh's thread): this session reaches a
-        learner again, after a partition healed (a client drops every token it saw when its
-        link goes, and is told them again once it is back) or a learner's restart."""
-        if sample.kind == zenoh.SampleKind.PUT:
-            self.catchup.learner_token(time.monotonic())
-            self._learner_back.set()
 
     def _on_replay_token(self, sample: zenoh.Sample) -> None:
         """The replay's token appeared (Zenoh's thread): the insert in flight, sent perhaps
@@ -339,102 +233,6 @@ class ActorNode(ServiceNode):
         if event.kind == zenoh.SampleKind.PUT:
             self.half_open.transport_opened(time.monotonic())
 
-    def _refresh_weights(self, session: zenoh.Session) -> None:
-        """From the step loop, never waiting: ask ``weights/latest`` when the schedule
-        (:attr:`catchup`) says so, and take the reply of the ask in flight when it has come."""
-        assert self.outbox is not None
-        now = time.monotonic()
-        back = self._learner_back.is_set()
-        self._learner_back.clear()
-        trigger = self.catchup.trigger(now, self.outbox.state == "outage", back)
-        if trigger.learner_back:
-            log.info("a learner is in view: asking for its newest weights")
-        if self._latest is not None:
-            self._poll_latest(self._latest, now)
-        plan = self.catchup.plan(now, trigger, self._latest is not None)
-        if plan.drop:
-            self._latest = None  # it went before the link came back: ask anew
-        if plan.ask:
-            self._latest = self._ask_latest(session)
-
-    def _poll_latest(self, replies: zenoh.handlers.Handler[zenoh.Reply], now: float) -> None:
-        """The ask in flight: its weights taken, or its end or timeout with none (a try)."""
-        try:
-            reply, ended = replies.try_recv(), False
-        except zenoh.ZError:  # "empty and closed": the query is over, no weights came
-            reply, ended = None, True
-        if reply is not None and self._take_latest(reply):
-            self.catchup.reply_taken(now, self.counters.weights_version)
-            self._latest = None
-        elif ended or self.catchup.timed_out(now):
-            self._latest = None
-            self.catchup.reply_missing(now, ended)
-
-    @contextlib.contextmanager
-    def _weights_thread(self, inbox: Newest) -> Iterator[None]:
-        """The weights thread (:meth:`_take_weights`) taking from ``inbox`` while the block
-        runs; started before the step loop lowers its own priority, which threads inherit."""
-        done = threading.Event()
-        taker = threading.Thread(
-            target=self._take_weights, args=(inbox, done), name="weights", daemon=True
-        )
-        taker.start()
-        try:
-            yield
-        finally:
-            done.set()
-            taker.join(timeout=5)
-
-    def _take_weights(self, inbox: Newest, done: threading.Event) -> None:
-        """The weights thread: each publication is decoded and applied as it arrives, not at
-        the step loop's next turn (a step of K simulators is tens of milliseconds), and at
-        the process's own priority, above the step loop's (``actor.step_nice``); the forward
-        waits for the load, never the other way round."""
-        try:
-            self._rehearse_weights()
-        except Exception:  # a rehearsal only: publications are taken all the same
-            log.exception("rehearsing a weights load failed")
-        while not done.is_set():
-            taken = inbox.take(POLL_S)
-            if taken is None:
-                continue
-            sample, arrived_at = taken
-            self._no_load.clear()  # (the put did) the step loop waits at its next render
-            try:
-                self._take(sample.key_expr, sample.payload.to_bytes(), arrived_at=arrived_at)
-            except Exception:  # a bug here must not end the thread: the loop asks as well
-                log.exception("applying a weights publication failed")
-            finally:
-                self._no_load.set()
-
-    def _rehearse_weights(self) -> None:
-        """The weights thread, first: decode a publication of the policy's own weights, in the
-        dtype this actor subscribes to, and load it into each copy of :attr:`nets` (the values
-        the policy acts with unchanged, nothing counted). A thread's first decode and first
-        load into each copy pay for what later ones reuse (its allocator's first buffers of a
-        payload's size, torch's first calls); paid here, no publication waits for them."""
-        dtype = torch.bfloat16 if self._bf16 else torch.float32
-        with self._applying:  # not between a weights/latest reply and the copy it went into
-            payload = encode(Weights(0, 0, self.config.learner.variant,
-                                     weights_to_bytes(self.nets.current, dtype)))  # fmt: skip
-            for _ in range(2):  # each load fills the spare copy, which then is the current one
-                self._load(decode(payload, Weights).tensors)
-
-    def _load(self, tensors: bytes) -> None:
-        """Load safetensors bytes into the spare copy of :attr:`nets`, which then acts
-        (:func:`~common.model.load_weights`: ``ValueError`` and nothing changed if refused)."""
-        self.nets.load(functools.partial(load_weights, data=tensors, bf16=self._bf16))
-
-    def _give_way(self) -> None:
-        """The step loop, before each simulator step in this process and before each of its
-        camera renders (``MultiRobotEnv.give_way``): from the moment a publication
-        arrives until the weights thread has applied it, wait (at most :data:`GIVE_WAY_S`).
-        PyBullet keeps the GIL for the whole of each call, and every call into torch the load
-        makes gives the GIL up and must win it back; standing aside, the loop lets the load
-        run alone."""
-        if not self._no_load.is_set() and not self._no_load.wait(GIVE_WAY_S):
-            self._no_load.set()  # a load this long (or a lost one) need not stop every render
-
     # ----------------------------------------------------------------- sending
     def _enqueue(self, chunk: Chunk) -> None:
         assert self.outbox is not None, "chunks are made only while serving"
@@ -447,12 +245,15 @@ class ActorNode(ServiceNode):
         """While the step loop waits for the replay (back-pressure, or a drain after an
         outage): new weights are still taken, published or asked for."""
         if self._session is not None:
-            self._refresh_weights(self._session)
+            self.weights.refresh(self._session, self._in_outage())
+
+    def _in_outage(self) -> bool:
+        return self.outbox is not None and self.outbox.state == "outage"
 
     @property
     def net(self) -> QNetwork:
         """The policy's network now (of :attr:`nets`)."""
-        return self.nets.current
+        return self.weights.net
 
     @property
     def global_step(self) -> int:
@@ -497,8 +298,8 @@ class ActorNode(ServiceNode):
         simulators going on as they were: after a partition heals, a Zenoh client session can
         come back with its token seen but no query reaching it or its replies reaching it, and
         only a new session (a new Zenoh id, fresh routes at the router) mends that."""
-        first, reopen, inbox = True, True, self.inbox
-        with self._weights_thread(inbox):  # one for every session
+        first, reopen, weights = True, True, self.weights
+        with weights.thread():  # one for every session
             while reopen:
                 with self.open_session() as session:
                     if first:
@@ -509,12 +310,12 @@ class ActorNode(ServiceNode):
                         session, self.keys, self.config.network.timeout_s, self.rejected.count,
                         droppable=True,
                     )  # fmt: skip
-                    weights_sub = session.declare_subscriber(self._weights_key, inbox.put)
+                    weights_sub = session.declare_subscriber(weights.key, weights.inbox.put)
                     stats_sub = session.declare_subscriber(
                         self.keys.stats, zenoh.handlers.RingChannel(1)
                     )
                     learner_sub = session.liveliness().declare_subscriber(  # history: as below
-                        self.keys.alive("learner", "*"), self._on_learner_token, history=True
+                        self.keys.alive("learner", "*"), weights.on_learner_token, history=True
                     )
                     replay_sub = session.liveliness().declare_subscriber(  # history: the token
                         self.keys.alive("replay", "*"), self._on_replay_token, history=True
@@ -528,8 +329,8 @@ class ActorNode(ServiceNode):
                         sink.recorder = publishers
                     self.announce(session)
                     self._session = session
-                    self._latest = None  # an ask of the session before never answers
-                    self._fetch_latest(session, reopened=not first)
+                    weights.session_opened()
+                    weights.fetch_at_start(session, reopened=not first)
                     first = False
                     reopen = self._loop(session, stats_sub, max_env_steps) or self._drain()
                     if not reopen:
@@ -645,7 +446,7 @@ class ActorNode(ServiceNode):
                 break
             if self._stuck() or self._split():
                 return True
-            self._refresh_weights(session)
+            self.weights.refresh(session, self._in_outage())
             self._poll_stats(stats_sub)
             self._step()
         self.counters.stepping_s = time.monotonic() - self._started
@@ -703,34 +504,6 @@ class ActorNode(ServiceNode):
             if msg is not None:
                 self._replay_steps = msg.inserted // self.config.world.num_robots
                 self._steps_then = self.rollout.counters.env_steps
-
-
-class Newest:
-    """The newest sample a subscriber delivered: :meth:`put` on Zenoh's thread (a publication
-    not yet taken is replaced, as weights supersede each other), :meth:`take` on one other.
-    ``arrived`` is called at each put, before the taker wakes."""
-
-    def __init__(self, arrived: Callable[[], None] = lambda: None) -> None:
-        self._sample: tuple[zenoh.Sample, float] | None = None
-        self._lock = threading.Lock()
-        self._arrived = threading.Event()
-        self._on_put = arrived
-
-    def put(self, sample: zenoh.Sample) -> None:
-        self._on_put()
-        with self._lock:
-            self._sample = sample, time.time()
-            self._arrived.set()
-
-    def take(self, timeout_s: float) -> tuple[zenoh.Sample, float] | None:
-        """The newest sample and when it was put (``time.time()``), waiting up to
-        ``timeout_s`` for one; None if none came."""
-        if not self._arrived.wait(timeout_s):
-            return None
-        with self._lock:
-            taken, self._sample = self._sample, None
-            self._arrived.clear()
-        return taken
 
 
 def _ids(session: zenoh.Session, key: str, position: int) -> list[tuple[int, str]]:

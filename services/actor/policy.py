@@ -62,6 +62,11 @@ class SwappedNetwork:
     def current(self) -> QNetwork:
         return self._nets[self._current]
 
+    @property
+    def copies(self) -> tuple[QNetwork, QNetwork]:
+        """Both copies: the current one and the spare."""
+        return self._nets
+
     @contextlib.contextmanager
     def forward(self) -> Iterator[QNetwork]:
         k = self._current
