@@ -6,7 +6,7 @@ A joining host fetches it, checks the digest, keeps its own ``[network]`` sectio
 ``run.root_dir`` (the serving host's paths and endpoints mean nothing here), writes the result
 to its own ``runs/<run>/config.toml`` and runs its actors under supervisord, as ``tfd up --role
 actors`` does. Their ids are not guessed: each actor runs ``--id auto`` and claims a free id
-(:func:`services.actor.node.claim_actor_id`), so two hosts never run the same one.
+(:func:`services.actor.claim.claim_actor_id`), so two hosts never run the same one.
 """
 
 from __future__ import annotations

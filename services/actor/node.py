@@ -62,6 +62,7 @@ from common.wire import (
     encode,
 )
 from services.actor.chunker import ChunkBuilder, ChunkSink
+from services.actor.claim import ActorIdTakenError, check_id_free, claim_actor_id
 from services.actor.env import MultiRobotEnv, Simulator
 from services.actor.halfopen import HalfOpenDetector
 from services.actor.outbox import Outbox, OutboxCounters
@@ -74,17 +75,10 @@ from services.actor.vector import Rollouts, forward_batches, overlap_on
 from services.actor.weights_in import WeightsIn
 
 log = logging.getLogger("tfd.actor")
-POLL_S = 0.1
-ID_CHECK_S = 1.0  # how long a starting actor looks for its id's token once connected
-CLAIM_SETTLE_S = 0.5  # a claimer waits this long for rival claims of the same id
 # The actor process's GIL switch interval (Python's default is 5 ms): a thread that wants the
 # GIL asks the holder to let go after this long, so Zenoh's callbacks and the weights thread
 # wait less behind the step loop, which keeps the GIL for whole simulator calls.
 SWITCH_INTERVAL_S = 0.0005
-
-
-class ActorIdTakenError(RuntimeError):
-    """Another live process holds this actor id (``tfd actor`` exits with status 2)."""
 
 
 @dataclass
@@ -303,7 +297,9 @@ class ActorNode(ServiceNode):
             while reopen:
                 with self.open_session() as session:
                     if first:
-                        self._check_id_free(session)  # before the spool, which is this id's
+                        check_id_free(
+                            session, self.keys, self.ident, self.config.network.timeout_s
+                        )  # before the spool, which is this id's
                     claim = self.keys.claim("actor", self.ident, self.incarnation)
                     claim_token = session.liveliness().declare_token(claim)  # seen by --id auto
                     self._replay = ReplayClient(
@@ -452,27 +448,6 @@ class ActorNode(ServiceNode):
         self.counters.stepping_s = time.monotonic() - self._started
         return False
 
-    def _check_id_free(self, session: zenoh.Session) -> None:
-        """Raise :class:`ActorIdTakenError` if another process holds this id's liveliness token.
-
-        Tokens reach a session a few milliseconds after it connects, so this waits for a
-        connection (at most ``network.timeout_s``), then looks for :data:`ID_CHECK_S`. With no
-        router or peer to ask, it says so and lets the actor start: the replay still refuses a
-        second live process under one id.
-        """
-        key = self.keys.alive("actor", self.ident)
-        if not _wait_connected(session, self.config.network.timeout_s):
-            log.warning("no router or peer: actor id %d not checked", self.ident)
-            return
-        deadline = time.monotonic() + ID_CHECK_S
-        while time.monotonic() < deadline:
-            if any(r.ok is not None for r in session.liveliness().get(key, timeout=ID_CHECK_S)):
-                raise ActorIdTakenError(
-                    f"actor id {self.ident} is already alive in run {self.config.run.name!r} "
-                    f"(another process holds {key}): give this actor another --id"
-                )
-            time.sleep(POLL_S / 2)
-
     def _open_outbox(self) -> tuple[Outbox, list[Chunk]]:
         """The outbox (with its spool), and the chunks an earlier run spooled and never
         delivered (to be sent before anything new)."""
@@ -504,67 +479,6 @@ class ActorNode(ServiceNode):
             if msg is not None:
                 self._replay_steps = msg.inserted // self.config.world.num_robots
                 self._steps_then = self.rollout.counters.env_steps
-
-
-def _ids(session: zenoh.Session, key: str, position: int) -> list[tuple[int, str]]:
-    """The (id, rest) of the liveliness tokens matching ``key``, by the id's ``position`` among
-    the key's chunks below the run's prefix."""
-    out = []
-    for reply in session.liveliness().get(key, timeout=ID_CHECK_S):
-        if reply.ok is not None:
-            parts = str(reply.ok.key_expr).split("/")
-            if len(parts) > position and parts[position].isdigit():
-                out.append((int(parts[position]), "/".join(parts[position + 1 :])))
-    return out
-
-
-def claim_actor_id(
-    session: zenoh.Session, config: Config, preferred: int | None
-) -> tuple[int, zenoh.LivelinessToken]:
-    """Claim a free actor id: ``preferred`` if free, else the lowest free one; returns it and
-    the claim token (hold it for the process's life).
-
-    An id is taken while a claim token ``claim/actor/<id>/<nonce>`` or an ``alive/actor/<id>``
-    token exists. The claimer declares its token and waits :data:`CLAIM_SETTLE_S` (far longer
-    than a token takes to reach every session); of the claims it then sees on that id, the
-    smallest nonce keeps it and the others try again (the winner's token now marks it taken).
-    The replay's refusal of a second live process under one id is the last guard.
-
-    Raises:
-        RuntimeError: no id up to ``replay.max_actor_id`` is free.
-    """
-    keys = Keys(config.run.name)
-    nonce = new_incarnation()
-    rng = np.random.default_rng(nonce)
-    _wait_connected(session, config.network.timeout_s)
-    while True:
-        taken = {i for i, _ in _ids(session, keys.claim("actor", "*", "*"), 4)}
-        taken |= {i for i, _ in _ids(session, keys.alive("actor", "*"), 4)}
-        free = [i for i in range(config.replay.max_actor_id + 1) if i not in taken]
-        if not free:
-            raise RuntimeError(f"no free actor id up to replay.max_actor_id in run {keys.run!r}")
-        ident = preferred if preferred in free else free[0]
-        token = session.liveliness().declare_token(keys.claim("actor", ident, nonce))
-        time.sleep(CLAIM_SETTLE_S)
-        rivals = [
-            int(n) for _, n in _ids(session, keys.claim("actor", ident, "*"), 4) if n.isdigit()
-        ]
-        if min(rivals, default=nonce) >= nonce:
-            return ident, token
-        del token  # a dropped token is undeclared
-        log.info("actor id %d claimed by another process at once: trying another", ident)
-        time.sleep(float(rng.uniform(0, CLAIM_SETTLE_S / 2)))
-
-
-def _wait_connected(session: zenoh.Session, timeout_s: float) -> bool:
-    """Until the session has a router or a peer (at most ``timeout_s``); whether it has."""
-    info = session.info
-    deadline = time.monotonic() + timeout_s
-    while not (list(info.routers_zid()) or list(info.peers_zid())):
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(POLL_S)
-    return True
 
 
 def main_auto(config: Config, slot: int | None, max_env_steps: int | None = None) -> int:
