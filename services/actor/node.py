@@ -63,13 +63,13 @@ from common.wire import (
 )
 from services.actor.chunker import ChunkBuilder, ChunkSink
 from services.actor.claim import ActorIdTakenError, check_id_free, claim_actor_id
+from services.actor.delivery import Delivery
 from services.actor.env import MultiRobotEnv, Simulator
 from services.actor.halfopen import HalfOpenDetector
 from services.actor.outbox import Outbox, OutboxCounters
 from services.actor.policy import assemble_policy
 from services.actor.rollout import Rollout
 from services.actor.simproc import SimProcess
-from services.actor.spool import Spool, recover
 from services.actor.telemetry import TelemetrySink
 from services.actor.vector import Rollouts, forward_batches, overlap_on
 from services.actor.weights_in import WeightsIn
@@ -160,9 +160,7 @@ class ActorNode(ServiceNode):
                  self.precision.describe())  # fmt: skip
         self.incarnation = new_incarnation()  # names this process's chunks, and sends them
         self.chunks = ChunkBuilder(actor_id, robots * ac.envs, ac.chunk_steps, self.incarnation)
-        self.outbox: Outbox | None = None  # made with the session's replay client
-        self.spool: Spool | None = None
-        self._halt = threading.Event()  # ends the sender, after the outbox is drained
+        self.delivery: Delivery | None = None  # opened in the first session
         self.counters = ActorCounters()
         self.weights = WeightsIn(  # publications load into the spare copy of the pair
             ready.nets, self.precision.precision == "bf16", config.learner.variant, self.keys,
@@ -172,9 +170,7 @@ class ActorNode(ServiceNode):
         self._session: zenoh.Session | None = None  # of the loop now, for _idle's asks
         self._replay: ReplayClient | None = None  # of the session open now
         self._telemetry: list[TelemetrySink] = []
-        self._sender: threading.Thread | None = None
         self._nice = nice_now()  # the step loop's goes actor.step_nice above it (common.cpu)
-        self._drain_until: float | None = None  # once the stop's drain began
         self._replay_steps = 0  # the replay's count of env steps at its last stats...
         self._steps_then = 0  # ... and this actor's env steps when they arrived
         self.rollout = self._rollouts()
@@ -353,10 +349,16 @@ class ActorNode(ServiceNode):
         for env in self.envs:
             env.close()
 
+    @property
+    def outbox(self) -> Outbox | None:
+        """The outbox, once the first session opened it."""
+        return self.delivery.outbox if self.delivery is not None else None
+
     def _begin(self, publishers: _Publishers) -> None:
-        """In the first session: the outbox and its sender (what an earlier run spooled goes
-        first), telemetry for each simulator, the first episodes."""
-        outbox, spooled = self._open_outbox()
+        """In the first session: the delivery (what an earlier run spooled goes first),
+        telemetry for each simulator, the first episodes."""
+        path = RunPaths.of(self.config.run).actor_spool(self.ident)
+        self.delivery = Delivery(self.config.actor, path, self.incarnation, self._insert)
         period = self.config.actor.image_period_s
         self._telemetry = [  # the viewer draws each simulator as an arena of its own
             TelemetrySink(r.env, self.ident, publishers, _Every(period), k)
@@ -364,30 +366,13 @@ class ActorNode(ServiceNode):
         ]
         for r, sink in zip(self.rollout.rollouts, self._telemetry, strict=True):
             r.sinks.append(sink)
-        self._sender = threading.Thread(target=outbox.run, args=(self._halt,), daemon=True)
-        self._sender.start()
-        for chunk in spooled:
-            outbox.put(dataclasses.replace(chunk, sender=self.incarnation), self.stop, True)
+        self.delivery.start(self.stop)
         self.rollout.begin()
         log.info(
             "actor %d (incarnation %#x) of run %r stepping",
             self.ident, self.incarnation, self.config.run.name,
         )  # fmt: skip
         self._started = time.monotonic()  # steps/s counts the stepping only
-
-    def _drain(self) -> bool:
-        """At the stop: deliver what is buffered, for ``actor.drain_s`` in all (the rest stays
-        in the spool); True if the session is to be reopened first."""
-        outbox = self.outbox
-        assert outbox is not None
-        if self._drain_until is None:
-            self._drain_until = time.monotonic() + self.config.actor.drain_s
-        while outbox.conflict is None and time.monotonic() < self._drain_until:
-            if not outbox.drain(min(1.0, self._drain_until - time.monotonic())):
-                break
-            if self._stuck() or self._split():
-                return True
-        return False
 
     def _stuck(self) -> bool:
         """Chunks wait and the replay has not answered through this session for too long
@@ -411,19 +396,17 @@ class ActorNode(ServiceNode):
             reopen = reopen or finding.reopen
         return reopen
 
+    def _drain(self) -> bool:
+        """At the stop: deliver what is buffered (:meth:`Delivery.drain`); True if the session
+        is to be reopened first."""
+        assert self.delivery is not None
+        return self.delivery.drain(lambda: self._stuck() or self._split())
+
     def _finish(self) -> None:
-        """At the stop, in the last session: stop the sender, close the spool (what is still
-        unacknowledged stays in it), take the telemetry off."""
-        outbox, spool = self.outbox, self.spool
-        assert outbox is not None and spool is not None
-        left = len(outbox)
-        if left:
-            log.warning("%d chunks unacknowledged: kept in %s for the next start",
-                        left, spool.path)  # fmt: skip
-        self._halt.set()
-        if self._sender is not None:
-            self._sender.join(timeout=5)
-        spool.close()
+        """At the stop, in the last session: the delivery finished (what is unacknowledged
+        stays spooled), the telemetry taken off."""
+        assert self.delivery is not None
+        self.delivery.finish()
         for r, sink in zip(self.rollout.rollouts, self._telemetry, strict=True):
             r.sinks.remove(sink)
 
@@ -447,21 +430,6 @@ class ActorNode(ServiceNode):
             self._step()
         self.counters.stepping_s = time.monotonic() - self._started
         return False
-
-    def _open_outbox(self) -> tuple[Outbox, list[Chunk]]:
-        """The outbox (with its spool), and the chunks an earlier run spooled and never
-        delivered (to be sent before anything new)."""
-        path = RunPaths.of(self.config.run).actor_spool(self.ident)
-        spooled = recover(path)
-        if spooled:
-            log.info("%d chunks an earlier run left undelivered: sending them first", len(spooled))
-        self.spool = Spool(path, spooled)
-        ac = self.config.actor
-        self.outbox = Outbox(
-            self._insert, ac.max_inflight_chunks, ac.outage_buffer_chunks, ac.outage_buffer_s,
-            ac.retry_s, spool=self.spool,
-        )  # fmt: skip
-        return self.outbox, spooled
 
     def _insert(self, chunk: Chunk) -> Ack:
         """The outbox's insert: through the session open now. One caught by the session's
