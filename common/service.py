@@ -14,7 +14,11 @@ subclasses :class:`ServiceNode` for the rest, so the shell is written once:
   which counts one that fails validation per key (``rejected`` in the node's status), logs it
   rate-limited and goes on: nothing a peer sends ends a process;
 - a stop flag, :attr:`ServiceNode.stop`, set by SIGTERM and Ctrl-C (:meth:`handle_signals`) or
-  by :meth:`request_stop`; the node's ``serve`` loop ends on it and then saves what it must.
+  by :meth:`request_stop`; the node's ``serve`` loop ends on it and then saves what it must;
+- one lifecycle, :meth:`ServiceNode.run`: open a session, declare the node's endpoints,
+  announce, serve; a session that went silent or is half there (:attr:`Outcome.REOPEN`) is
+  closed and a new one opened, the node's state going on; once served, drain (in the last
+  session) and stop. Every node's run ends in one :class:`Served`.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import abc
 import collections
 import contextlib
 import dataclasses
+import enum
 import json
 import logging
 import signal
@@ -30,7 +35,10 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager
+from dataclasses import dataclass, field
 from types import FrameType
+from typing import Any
 
 import zenoh
 
@@ -99,6 +107,22 @@ class Rejections:
             return dict(self._counts)
 
 
+class Outcome(enum.Enum):
+    """How one session of a node's :meth:`ServiceNode.run` ended."""
+
+    DONE = "done"  # stopped (asked to, or the work is done): drain, then stop
+    REOPEN = "reopen"  # silent or half there: close it and open a new one
+
+
+@dataclass(frozen=True)
+class Served:
+    """What a node's run ends in: its exit status (0: stopped as asked) and its final
+    figures (printed as JSON by ``tfd actor``, counted by the tests)."""
+
+    status: int = 0
+    figures: dict[str, Any] = field(default_factory=dict)
+
+
 def close_session(session: zenoh.Session, retry_s: float = CLOSE_RETRY_S) -> None:
     """Close ``session``. While a call of another thread's on it is under way, Zenoh's Python
     binding refuses ("Already borrowed": seen once, as an actor reopened its session just
@@ -151,6 +175,7 @@ class ServiceNode(abc.ABC):
         self.host = socket.gethostname()
         self.address = ""  # known once connected: the address it reaches the router from
         self._token: zenoh.LivelinessToken | None = None
+        self.sessions_reopened = 0  # sessions closed and opened anew by run()
 
     def decode(self, key: object, payload: bytes, expected: type[M]) -> M | None:
         """``payload`` from a peer, received on ``key``, as an ``expected`` message; ``None``
@@ -160,6 +185,58 @@ class ServiceNode(abc.ABC):
         except WireError as exc:
             self.rejected.count(str(key), exc)
             return None
+
+    # ------------------------------------------------------------- the lifecycle
+    def run(self) -> Served:
+        """Open a session, :meth:`declare`, announce, :meth:`serve_session`; on
+        :attr:`Outcome.REOPEN` close it (counted in :attr:`sessions_reopened`) and open a new
+        one; on :attr:`Outcome.DONE` :meth:`drain` in the same session (which may still ask for
+        a reopen); then :meth:`stopped`. :meth:`running` wraps it all."""
+        first = True
+        with self.running():
+            while True:
+                with self.open_session(self.status_handler()) as session:
+                    held = self.declare(session, first)
+                    self.announce(session)
+                    outcome = self.serve_session(session, first)
+                    if outcome is Outcome.DONE:
+                        outcome = self.drain(session)
+                    self.session_ended(session)
+                    del held  # undeclared before the session closes
+                first = False
+                if outcome is Outcome.DONE:
+                    break
+                self.sessions_reopened += 1
+        return self.stopped()
+
+    def running(self) -> AbstractContextManager[None]:
+        """What lives across every session of :meth:`run` (a thread, say); none by default."""
+        return contextlib.nullcontext()
+
+    def status_handler(self) -> Callable[[zenoh.Query], None] | None:
+        """How status queries are answered (:meth:`open_session`'s ``on_status``)."""
+        return None
+
+    def declare(self, session: zenoh.Session, first: bool) -> list[object]:
+        """Declare the node's endpoints on ``session`` (the first one, or a reopened one);
+        returns what must be held until the session ends."""
+        return []
+
+    def serve_session(self, session: zenoh.Session, first: bool) -> Outcome:
+        """The node's work in one session, after its token is announced."""
+        raise NotImplementedError(f"{type(self).__name__} runs no sessions of its own")
+
+    def drain(self, session: zenoh.Session) -> Outcome:
+        """After the work, in the session still open: deliver or save what must be."""
+        return Outcome.DONE
+
+    def session_ended(self, session: zenoh.Session) -> None:
+        """A session's work and drain are over; it closes next (nothing to do by default)."""
+        return
+
+    def stopped(self) -> Served:
+        """After the last session: close what the node holds; its final status and figures."""
+        return Served()
 
     @abc.abstractmethod
     def status(self) -> Status:

@@ -31,6 +31,7 @@ import math
 import sys
 import threading
 import time
+from contextlib import AbstractContextManager
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -49,7 +50,7 @@ from common.model import QNetwork, build_network
 from common.precision import torch_device
 from common.run_record import RunPaths, new_incarnation
 from common.seeds import policy_seed, simulator_seed
-from common.service import ServiceNode
+from common.service import Outcome, Served, ServiceNode
 from common.wire import (
     Ack,
     ActorStatus,
@@ -88,7 +89,6 @@ class ActorCounters:
     weights_version: int = -1
     weights_applied_at: float = math.nan  # time.time() when it was applied
     weights_arrived_at: float = math.nan  # time.time() when that publication reached this actor
-    sessions_reopened: int = 0  # after the replay went unanswered through one (see serve)
     learner_restarts: int = 0  # weights taken below the version held, from a new learner
     stepping_s: float = 0.0
 
@@ -168,6 +168,8 @@ class ActorNode(ServiceNode):
         )  # fmt: skip
         self.half_open = HalfOpenDetector(config.network.timeout_s)  # when it reopens a session
         self._session: zenoh.Session | None = None  # of the loop now, for _idle's asks
+        self._stats_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]] | None = None
+        self.max_env_steps: int | None = None  # serve()'s
         self._replay: ReplayClient | None = None  # of the session open now
         self._telemetry: list[TelemetrySink] = []
         self._nice = nice_now()  # the step loop's goes actor.step_nice above it (common.cpu)
@@ -273,75 +275,89 @@ class ActorNode(ServiceNode):
             env_ms_per_step=1e3 * r.env_s / max(r.env_steps, 1), rejected=self.rejected.counts(),
             precision=f"{self.precision.describe()}; forward {self.compiled.describe()}",
             weights_applied_at=c.weights_applied_at,
-            sessions_reopened=c.sessions_reopened,
+            sessions_reopened=self.sessions_reopened,
             weights_arrived_at=c.weights_arrived_at,
             last_delivered_s=(self.outbox.clock() if self.outbox is not None else math.nan)
             - o.last_ack_at,
         )  # fmt: skip
 
-    def serve(self, max_env_steps: int | None = None) -> dict[str, float]:
-        """Step until ``max_env_steps``, SIGTERM or Ctrl-C; then deliver what is buffered.
-        Returns the final counters (the rollout's and the actor's).
+    def serve(self, max_env_steps: int | None = None) -> Served:
+        """Step until ``max_env_steps``, SIGTERM or Ctrl-C; then deliver what is buffered
+        (:meth:`~common.service.ServiceNode.run`). Its figures: the final counters (the
+        rollout's, the outbox's and the actor's).
 
         A session the replay has not answered through for three ``network.timeout_s`` (while the
-        actor kept asking) is closed and a new one opened, the outbox, its spool and the
-        simulators going on as they were: after a partition heals, a Zenoh client session can
-        come back with its token seen but no query reaching it or its replies reaching it, and
-        only a new session (a new Zenoh id, fresh routes at the router) mends that."""
-        first, reopen, weights = True, True, self.weights
-        with weights.thread():  # one for every session
-            while reopen:
-                with self.open_session() as session:
-                    if first:
-                        check_id_free(
-                            session, self.keys, self.ident, self.config.network.timeout_s
-                        )  # before the spool, which is this id's
-                    claim = self.keys.claim("actor", self.ident, self.incarnation)
-                    claim_token = session.liveliness().declare_token(claim)  # seen by --id auto
-                    self._replay = ReplayClient(
-                        session, self.keys, self.config.network.timeout_s, self.rejected.count,
-                        droppable=True,
-                    )  # fmt: skip
-                    weights_sub = session.declare_subscriber(weights.key, weights.inbox.put)
-                    stats_sub = session.declare_subscriber(
-                        self.keys.stats, zenoh.handlers.RingChannel(1)
-                    )
-                    learner_sub = session.liveliness().declare_subscriber(  # history: as below
-                        self.keys.alive("learner", "*"), weights.on_learner_token, history=True
-                    )
-                    replay_sub = session.liveliness().declare_subscriber(  # history: the token
-                        self.keys.alive("replay", "*"), self._on_replay_token, history=True
-                    )  # seen by this session, also one it finds at its start
-                    self.half_open.session_opened()
-                    transports = session.info.declare_transport_events_listener(self._on_transport)
-                    publishers = _Publishers(session, self.keys)
-                    if first:
-                        self._begin(publishers)
-                    for sink in self._telemetry:
-                        sink.recorder = publishers
-                    self.announce(session)
-                    self._session = session
-                    weights.session_opened()
-                    weights.fetch_at_start(session, reopened=not first)
-                    first = False
-                    reopen = self._loop(session, stats_sub, max_env_steps) or self._drain()
-                    if not reopen:
-                        self._finish()
-                    self._session = None
-                    del weights_sub, stats_sub, learner_sub, replay_sub, transports
-                    del publishers, claim_token
-                self.counters.sessions_reopened += reopen
+        actor kept asking), or one half there (:mod:`services.actor.halfopen`), is closed and a
+        new one opened, the outbox, its spool and the simulators going on as they were: only a
+        new session (a new Zenoh id, fresh routes at the router) mends a half-open one.
+
+        Raises:
+            ActorIdTakenError: another live process holds this actor's id.
+        """
+        self.max_env_steps = max_env_steps
+        return self.run()
+
+    def running(self) -> AbstractContextManager[None]:
+        return self.weights.thread()  # one for every session
+
+    def declare(self, session: zenoh.Session, first: bool) -> list[object]:
+        if first:  # before the spool, which is this id's
+            check_id_free(session, self.keys, self.ident, self.config.network.timeout_s)
+        claim = self.keys.claim("actor", self.ident, self.incarnation)
+        weights, liveliness = self.weights, session.liveliness()
+        self._replay = ReplayClient(
+            session, self.keys, self.config.network.timeout_s, self.rejected.count,
+            droppable=True,
+        )  # fmt: skip
+        self._stats_sub = session.declare_subscriber(self.keys.stats, zenoh.handlers.RingChannel(1))
+        self.half_open.session_opened()
+        held: list[object] = [
+            liveliness.declare_token(claim),  # seen by --id auto
+            session.declare_subscriber(weights.key, weights.inbox.put),
+            # history: a token this session finds at its start counts as one that appeared
+            liveliness.declare_subscriber(
+                self.keys.alive("learner", "*"), weights.on_learner_token, history=True
+            ),
+            liveliness.declare_subscriber(
+                self.keys.alive("replay", "*"), self._on_replay_token, history=True
+            ),
+            session.info.declare_transport_events_listener(self._on_transport),
+        ]
+        publishers = _Publishers(session, self.keys)
+        if first:
+            self._begin(publishers)
+        for sink in self._telemetry:
+            sink.recorder = publishers
+        return [*held, publishers]
+
+    def serve_session(self, session: zenoh.Session, first: bool) -> Outcome:
+        self._session = session
+        self.weights.session_opened()
+        self.weights.fetch_at_start(session, reopened=not first)
+        return Outcome.REOPEN if self._loop(session) else Outcome.DONE
+
+    def drain(self, session: zenoh.Session) -> Outcome:
+        if self._drain():
+            return Outcome.REOPEN
+        self._finish()
+        return Outcome.DONE
+
+    def session_ended(self, session: zenoh.Session) -> None:
+        self._session = self._stats_sub = None
+
+    def stopped(self) -> Served:
         self.close()
         assert self.outbox is not None
         if self.outbox.conflict is not None:
             raise ActorIdTakenError(f"actor id {self.ident} is taken: {self.outbox.conflict}")
-        return {
+        return Served(0, {
             **asdict(self.rollout.counters),
             **asdict(self.outbox.counters),
             **asdict(self.counters),
+            "sessions_reopened": self.sessions_reopened,
             "overlap": self.rollout.overlap,  # the simulators stepped while the policy ran
             "compiled": self.compiled.precision == "compiled",  # the policy's forward
-        }
+        })  # fmt: skip
 
     def close(self) -> None:
         """Close the rollouts and the simulators (:meth:`serve` does at its end)."""
@@ -410,23 +426,21 @@ class ActorNode(ServiceNode):
         for r, sink in zip(self.rollout.rollouts, self._telemetry, strict=True):
             r.sinks.remove(sink)
 
-    def _loop(
-        self,
-        session: zenoh.Session,
-        stats_sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]],
-        max_env_steps: int | None,
-    ) -> bool:
+    def _loop(self, session: zenoh.Session) -> bool:
         """Step until ``max_env_steps``, :attr:`stop`, or the replay refusing this process
         (False), or until the session is to be reopened (True)."""
         assert self.outbox is not None
         lower_priority(self._nice, self.config.actor.step_nice, "the step loop")
         while not self.stop.is_set() and self.outbox.conflict is None:
-            if max_env_steps is not None and self.rollout.counters.env_steps >= max_env_steps:
+            if (
+                self.max_env_steps is not None
+                and self.rollout.counters.env_steps >= self.max_env_steps
+            ):
                 break
             if self._stuck() or self._split():
                 return True
             self.weights.refresh(session, self._in_outage())
-            self._poll_stats(stats_sub)
+            self._poll_stats()
             self._step()
         self.counters.stepping_s = time.monotonic() - self._started
         return False
@@ -440,8 +454,8 @@ class ActorNode(ServiceNode):
         except zenoh.ZError as exc:
             raise ReplayError(f"chunk {chunk.seq} not sent: {exc}", timed_out=True) from exc
 
-    def _poll_stats(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]]) -> None:
-        sample = sub.try_recv()
+    def _poll_stats(self) -> None:
+        sample = self._stats_sub.try_recv() if self._stats_sub is not None else None
         if sample is not None:
             msg = self.decode(sample.key_expr, sample.payload.to_bytes(), ReplayStatus)
             if msg is not None:
@@ -474,11 +488,10 @@ def main(config: Config, actor_id: int, max_env_steps: int | None = None) -> int
     node = ActorNode(config, actor_id, ServiceNode.stop_on_signals())  # before its slow start
     node.handle_signals()
     try:
-        counters = node.serve(max_env_steps)
+        served = node.serve(max_env_steps)
     except ActorIdTakenError as exc:
-        for env in node.envs:
-            env.close()
+        node.close()
         log.error("%s", exc)
         return 2
-    print(json.dumps(counters), flush=True)
-    return 0
+    print(json.dumps(served.figures), flush=True)
+    return served.status
