@@ -40,7 +40,7 @@ import zenoh
 
 from common.bus import ask_status
 from common.config import Config, ViewerConfig
-from common.service import ServiceNode
+from common.service import Outcome, Served, ServiceNode
 from common.wire import (
     STATUS_TYPES,
     EpisodeEnd,
@@ -259,6 +259,9 @@ class ViewerNode(ServiceNode):
         self.recorder: RerunDrawer | None = None  # made once the sinks are set
         self.server: RerunServer | None = None  # serving the web viewer, from serve() on
         self.failure: str | None = None  # why the node stopped on its own: the server exited
+        self._deadline: float | None = None  # serve()'s max_seconds, from its start
+        self._subs: list[object] = []  # the telemetry subscribers of the session
+        self._poller: threading.Thread | None = None  # status polls, for the plots
         self.key_of = {  # the key each kind of message is received on, for draw() calls
             "poses": self.keys.telemetry_poses,
             "frames": self.keys.telemetry_frames,
@@ -354,9 +357,10 @@ class ViewerNode(ServiceNode):
     def status(self) -> ViewerStatus:
         return ViewerStatus(drawn=self.drawn, dropped=self.dropped, rejected=self.rejected.counts())
 
-    def serve(self, max_seconds: float | None = None) -> int:
+    def serve(self, max_seconds: float | None = None) -> Served:
         """Draw until SIGTERM, Ctrl-C, ``max_seconds`` or the Rerun server's exit; then flush
-        the recording and stop the server. 0, or 1 if the server exited on its own."""
+        the recording and stop the server. Status 0, 1 if the server exited on its own, 2 if
+        its ports are taken."""
         vc = self.config.viewer
         if self.serve_web:
             busy = port_in_use(vc.host, vc.grpc_port, "grpc_port") or port_in_use(
@@ -364,7 +368,7 @@ class ViewerNode(ServiceNode):
             )
             if busy:
                 print(f"tfd viewer: {busy}", file=sys.stderr, flush=True)
-                return 2
+                return Served(2)
             self.server = RerunServer(vc)
         try:
             return self._serve(max_seconds)
@@ -373,13 +377,13 @@ class ViewerNode(ServiceNode):
             if self.server is not None:
                 self.server.stop()
 
-    def _serve(self, max_seconds: float | None) -> int:
+    def _serve(self, max_seconds: float | None) -> Served:
         vc = self.config.viewer
         if self.server is not None:
             why = self.server.start(self.stop)
             if why is not None:
                 print(f"tfd viewer: {why}", file=sys.stderr, flush=True)
-                return 1
+                return Served(1)
             watcher = threading.Thread(target=self._watch, args=(self.server,), daemon=True)
             watcher.start()
         self.rec.set_sinks(*self._sinks())
@@ -390,9 +394,9 @@ class ViewerNode(ServiceNode):
             print(f"tfd viewer: open {vc.url}", flush=True)
         if self.save is not None:
             print(f"tfd viewer: recording to {self.save}", flush=True)
-        deadline = None if max_seconds is None else time.monotonic() + max_seconds
+        self._deadline = None if max_seconds is None else time.monotonic() + max_seconds
         try:
-            self._run(deadline)
+            self.run()
         except SystemExit:  # stopped before the router was ever reached
             if self.failure is None:
                 raise
@@ -401,36 +405,44 @@ class ViewerNode(ServiceNode):
             self.recorder.close()
             self.recorder = None
         log.info("viewer stopped: %d drawn, %d dropped", self.drawn, self.dropped)
-        return 0 if self.failure is None else 1
+        figures = {"drawn": self.drawn, "dropped": self.dropped}
+        return Served(0 if self.failure is None else 1, figures)
 
-    def _run(self, deadline: float | None) -> None:
-        with self.open_session() as session:
-            subs = [
-                session.declare_subscriber(key, functools.partial(self._put, kind))
-                for kind, key in self.key_of.items()
-                if kind != "status"  # status replies come from polling
-            ]
-            self.announce(session)  # alive: subscribed
-            poller = threading.Thread(target=self._poll, args=(session,), daemon=True)
-            poller.start()
-            log.info("viewer of run %r drawing", self.config.run.name)
-            while not self.stop.is_set():
-                if deadline is not None and time.monotonic() >= deadline:
-                    break
-                item = self.inbox.get(timeout_s=0.2)
-                if item is not None:
-                    self.draw(*item)
-            self.stop.set()
-            del subs  # nothing new comes in; what is queued is still drawn, for a while
-            until = time.monotonic() + DRAIN_S
-            while time.monotonic() < until and (item := self.inbox.get(timeout_s=0.0)):
+    def declare(self, session: zenoh.Session, first: bool) -> list[object]:
+        self._subs = [
+            session.declare_subscriber(key, functools.partial(self._put, kind))
+            for kind, key in self.key_of.items()
+            if kind != "status"  # status replies come from polling
+        ]
+        return []
+
+    def serve_session(self, session: zenoh.Session, first: bool) -> Outcome:
+        self._poller = threading.Thread(target=self._poll, args=(session,), daemon=True)
+        self._poller.start()
+        log.info("viewer of run %r drawing", self.config.run.name)
+        while not self.stop.is_set():
+            if self._deadline is not None and time.monotonic() >= self._deadline:
+                break
+            item = self.inbox.get(timeout_s=0.2)
+            if item is not None:
                 self.draw(*item)
-            self.unsaid = len(self.inbox)
-            poller.join(timeout=self.config.viewer.poll_s + 1)
+        return Outcome.DONE
+
+    def drain(self, session: zenoh.Session) -> Outcome:
+        """Nothing new comes in; what is queued is still drawn, for :data:`DRAIN_S`."""
+        self.stop.set()
+        self._subs = []
+        until = time.monotonic() + DRAIN_S
+        while time.monotonic() < until and (item := self.inbox.get(timeout_s=0.0)):
+            self.draw(*item)
+        self.unsaid = len(self.inbox)
+        if self._poller is not None:
+            self._poller.join(timeout=self.config.viewer.poll_s + 1)
+        return Outcome.DONE
 
 
 def main(config: Config, save: Path | None, serve: bool, max_seconds: float | None) -> int:
     """``tfd viewer``: draw the run until SIGTERM or Ctrl-C."""
     node = ViewerNode(config, save, serve)
     node.handle_signals()
-    return node.serve(max_seconds)
+    return node.serve(max_seconds).status
