@@ -557,7 +557,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "process's CPUs, the actors on the rest, in both layouts (namespaces do not split CPUs; "
         "separate machines would not share them)",
     )  # fmt: skip
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    harness.add_json_args(parser)
     add_config_args(parser)
 
 
@@ -595,7 +595,10 @@ def run(args: argparse.Namespace) -> int:
         config, config_flags(args), args.steps, args.updates, args.lag_seconds, envs,
         args.weights_trials,
     )  # fmt: skip
-    print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
+    if args.json:
+        harness.print_json(result.as_dict(), args)
+    else:
+        print(format_report(result))
     return 0
 
 
@@ -619,5 +622,8 @@ def run_hosts(args: argparse.Namespace) -> int:
         config, config_flags(args), args.hosts, args.actors_per_host,
         args.steps, args.updates, args.weights_trials, split,
     )  # fmt: skip
-    print(json.dumps(result.as_dict(), indent=2) if args.json else e2e_hosts.format_report(result))
+    if args.json:
+        harness.print_json(result.as_dict(), args)
+    else:
+        print(e2e_hosts.format_report(result))
     return 0

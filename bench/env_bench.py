@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from dataclasses import dataclass, field
@@ -21,6 +20,7 @@ import numpy as np
 import numpy.typing as npt
 import pybullet as p
 
+from bench import harness
 from common.cliargs import add_config_args, resolve
 from common.config import MAX_ROBOTS, ConfigError, RewardConfig, WorldConfig
 from services.actor.camera import render_rgba
@@ -156,7 +156,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--steps", type=int, default=200, help="steps per timed block (200)")
     parser.add_argument("--rounds", type=int, default=5, help="alternating blocks per loop (5)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    harness.add_json_args(parser)
     add_config_args(parser)
 
 
@@ -172,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
             "robots": {str(r.robots): r.as_dict() for r in results},
             "settings": {"steps": args.steps, "rounds": args.rounds},
         }
-        print(json.dumps(out, indent=2))
+        harness.print_json(out, args)
     else:
         print(format_table(results))
     return 0

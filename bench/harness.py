@@ -4,16 +4,28 @@ Ports are free ones the OS hands out, services are started as ``tfd`` subprocess
 by their liveliness tokens (never by sleeping), and stopped with SIGTERM so they write their
 snapshot or checkpoint. The experience fed to a replay is made of frames rendered by the real
 simulator, compressed once, in chunks shaped like an actor's.
+
+Every bench's ``--json`` object starts with a ``meta`` block (:func:`run_meta`): the commit, the
+machine and the command line of the run, so a figure kept in ``bench/results/`` and cited in
+``docs/benchmarks.md`` always says where it came from.
 """
 
 from __future__ import annotations
 
+import argparse
+import datetime
+import importlib.metadata
+import json
+import os
+import platform
+import shlex
 import signal
 import socket
 import subprocess
 import sys
 import time
 from collections.abc import Iterable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,6 +40,80 @@ from common.wire import Chunk, M, decode
 CHUNK_STEPS = 32
 EPISODE_CHUNKS = 4  # 128 steps: within world.max_steps of every preset
 FramePair = tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]  # (top, fpv)
+REPO = Path(__file__).resolve().parents[1]
+# the CPU flags that decide a precision's speed (common/precision.py): bf16 needs AMX to be fast
+FLAG_PREFIXES = ("avx512", "amx")
+
+
+def add_json_args(parser: argparse.ArgumentParser) -> None:
+    """``--json`` and ``--note``, the same for every bench."""
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
+        "--note", default="", metavar="TEXT",
+        help="with --json: a remark kept in the result's meta block (e.g. that the machine was "
+        "shared with other work)",
+    )  # fmt: skip
+
+
+def print_json(result: dict[str, Any], args: argparse.Namespace) -> None:
+    """``result`` as one JSON object, led by this run's :func:`run_meta`."""
+    print(json.dumps({"meta": run_meta(args.note), **result}, indent=2))
+
+
+def run_meta(note: str = "") -> dict[str, Any]:
+    """Where a bench's figures come from: the commit, the machine (host name, CPU model, the
+    flags of :data:`FLAG_PREFIXES`, cores), torch's version, the UTC date and the exact command
+    line; ``note`` is kept when given."""
+    model, flags = cpu_model_and_flags()
+    meta: dict[str, Any] = {
+        "commit": git_commit(),
+        "host": socket.gethostname(),
+        "cpu": model,
+        "cpu_flags": flags,
+        "cores": len(os.sched_getaffinity(0)),
+        "torch": _version("torch"),
+        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "command": shlex.join(["tfd", *sys.argv[1:]]),
+    }
+    if note:
+        meta["note"] = note
+    return meta
+
+
+def git_commit() -> str:
+    """``git describe --always --dirty`` of the checkout this code runs from, else "unknown"
+    (an installed copy, no git)."""
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty"], cwd=REPO, capture_output=True,
+            text=True, timeout=10, check=True,
+        )  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() or "unknown"
+
+
+def cpu_model_and_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> tuple[str, list[str]]:
+    """The CPU's model name and its flags that start with one of :data:`FLAG_PREFIXES`, from
+    ``cpuinfo`` (Linux); elsewhere :func:`platform.processor` and no flags."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return platform.processor() or "unknown", []
+    fields: dict[str, str] = {}
+    for line in text.splitlines():
+        name, sep, value = line.partition(":")
+        if sep and name.strip() not in fields:
+            fields[name.strip()] = value.strip()
+    flags = sorted(f for f in fields.get("flags", "").split() if f.startswith(FLAG_PREFIXES))
+    return fields.get("model name", platform.processor() or "unknown"), flags
+
+
+def _version(package: str) -> str:
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return "not installed"
 
 
 def free_port() -> int:

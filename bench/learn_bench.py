@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import math
 import os
 import sys
@@ -27,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench import learn_ablation, learn_services
+from bench import harness, learn_ablation, learn_services
 from bench.learn_curves import TrainingCurve, plot_curves
 from bench.learn_target import MIN_RATE, RANDOM_FACTOR, meets, ratio
 from common import config as cfgmod
@@ -287,7 +286,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--epsilon", type=float,
         help="exploration of the test episodes (default: the config's exploration.eval_epsilon)",
     )  # fmt: skip
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    harness.add_json_args(parser)
     add_config_args(parser)
 
 
@@ -340,7 +339,10 @@ def run(args: argparse.Namespace) -> int:
         config, config_flags(args), budget_of(args), Protocol(args.episodes, eps), sides, png,
         test_random=not args.no_random,
     )  # fmt: skip
-    print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
+    if args.json:
+        harness.print_json(result.as_dict(), args)
+    else:
+        print(format_report(result))
     return 0
 
 
@@ -359,9 +361,8 @@ def run_ablation(args: argparse.Namespace, config: Config, protocol: Protocol) -
     png = args.out or root / "curves.png"
     random = functools.partial(protocol.test, None, config)
     result = learn_ablation.measure(config, plan, args.seeds, random, png, arms)
-    print(
-        json.dumps(result.as_dict(), indent=2)
-        if args.json
-        else learn_ablation.format_report(result)
-    )
+    if args.json:
+        harness.print_json(result.as_dict(), args)
+    else:
+        print(learn_ablation.format_report(result))
     return 0

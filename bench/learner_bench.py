@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from dataclasses import dataclass
@@ -18,6 +17,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from bench import harness
 from common.batch import Batch, to_batch
 from common.cliargs import add_config_args, resolve
 from common.codec import compress
@@ -194,7 +194,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="more batch sizes to time each variant at, besides learner.batch_size (e.g. 256 on "
         "a GPU); the rest is timed at learner.batch_size",
     )  # fmt: skip
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    harness.add_json_args(parser)
     add_config_args(parser)
 
 
@@ -231,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
             "bare_update_per_s": round(result.bare_update_per_s, 3),
             "ratio": round(result.ratio, 4),
         }
-        print(json.dumps(out, indent=2))
+        harness.print_json(out, args)
     else:
         print(format_report(result, config.learner.device))
     return 0

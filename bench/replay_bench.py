@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
 import sys
 import tempfile
@@ -242,11 +241,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--transitions", type=int, default=400_000,
         help="store size for memory, snapshots and the log's replay (400000)",
     )  # fmt: skip
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    harness.add_json_args(parser)
     add_config_args(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     result = measure(resolve(args), args.transitions)
-    print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
+    if args.json:
+        harness.print_json(result.as_dict(), args)
+    else:
+        print(format_report(result))
     return 0

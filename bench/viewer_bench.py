@@ -14,7 +14,6 @@ server child together (the server holds the data for the browser: it must level 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import subprocess
@@ -253,11 +252,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--actors", type=int, default=8, help="simulated actors (8)")
     parser.add_argument("--rate", type=float, default=100.0, help="steps/s of each (100)")
     parser.add_argument("--seconds", type=float, default=60.0, help="seconds each way (60)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    harness.add_json_args(parser)
     add_config_args(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     result = measure(resolve(args), args.actors, args.rate, args.seconds)
-    print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
+    if args.json:
+        harness.print_json(result.as_dict(), args)
+    else:
+        print(format_report(result))
     return 0
