@@ -1,5 +1,6 @@
 """``tfd bench``: benchmarks. Each measures the system and, in the same run, a baseline on the same
-machine, and reports the ratio: shared machines are noisy, ratios much less so.
+machine, and reports the ratio: shared machines are noisy, ratios much less so. ``tfd bench docs``
+turns the results kept in bench/results/ into docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ viewer   bench.viewer_bench   the live view under a flood of telemetry: actor pu
                               memory
 learn    bench.learn_bench    train the smoke preset for N env steps (with --services through
                               tfd up too), then test it against random
+docs     bench.docs           docs/benchmarks.md from the results kept in bench/results/
 """)
 
 

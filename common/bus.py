@@ -1,7 +1,10 @@
 """Zenoh plumbing shared by the services' nodes: session configuration, the replay client
 (acknowledged inserts, sample queries, priority updates, status) and the learner's prefetcher.
 
-Only node modules and this one import zenoh. Example::
+Zenoh is imported only where a session is opened or configured: the service nodes, this
+module, :mod:`common.service` and :mod:`common.auth`, and the commands and benches that open a
+session of their own (``tfd up``, ``tfd status``, ``tfd join``, the benches that start
+services). Example::
 
     with zenoh.open(session_config(config.network)) as session:
         replay = ReplayClient(session, Keys(config.run.name), timeout_s=10)

@@ -1,10 +1,10 @@
 """Frame codecs: every frame is compressed once, by whoever rendered it, and decompressed only by
 the learner side. Frames are grayscale uint8 ``[64, 64]`` (4,096 bytes raw).
 
-``zstd`` is the smaller, ``lz4`` the faster (``tfd bench replay`` measures both on real frames:
-a top + first-person pair of the default world is ~1,005 B with zstd, ~1,400 B with lz4), and only
-zstd keeps a stored transition under 1,500 B, so ``replay.codec`` defaults to zstd. Every call
-names its codec, the run's ``replay.codec``: a blob does not say which one made it.
+``zstd`` makes the smaller blobs, ``lz4`` the faster ones (``tfd bench replay`` measures both on
+real frames; docs/benchmarks.md). The replay's memory per transition is what bounds its
+capacity, so ``replay.codec`` defaults to zstd. Every call names its codec, the run's
+``replay.codec``: a blob does not say which one made it.
 """
 
 from __future__ import annotations

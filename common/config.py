@@ -212,8 +212,9 @@ class ReplayConfig(Section):
     capacity_transitions: int = knob(400_000, "Transitions kept; the oldest are evicted first.")
     min_size_transitions: int = knob(50_000, "Transitions stored before learning starts.")
     codec: Literal["lz4", "zstd"] = knob(
-        "zstd", "Frame compression: zstd is ~30 % smaller on our frames, lz4 faster."
-    )
+        "zstd", "Frame compression: zstd makes the smaller blobs, lz4 the faster ones to "
+        "compress and decompress (tfd bench replay measures both).",
+    )  # fmt: skip
     sampler: Literal["uniform", "prioritized"] = knob(
         "uniform", "'uniform' (the paper) or proportional prioritised replay."
     )
@@ -367,7 +368,7 @@ class ExplorationConfig(Section):
 
 @dataclass(frozen=True)
 class ActorConfig(Section):
-    """An actor service: one simulator, a CPU copy of the network."""
+    """An actor service: ``envs`` simulators and a copy of the network on ``device``."""
 
     section_name = "actor"
     actors: int = knob(1, "Actors in the run (for the Ape-X epsilon ladder).")
@@ -392,16 +393,15 @@ class ActorConfig(Section):
         "go first (0: the same priority).",
     )  # fmt: skip
     envs: int = knob(
-        8, "Simulators one actor steps, its policy acting for all their robots in one forward "
-        "(on one core, without overlap: 8: 0.79-0.83 of the bare simulator's robot steps/s, "
-        "4: 0.76, 1: 0.70, measured beside it on a 2-core box, tfd bench e2e --envs; ~31 MB "
-        "each).",
+        8, "Simulators one actor steps, its policy acting for all their robots in one forward: "
+        "a larger batch costs less per robot, and each simulator adds its own memory (tfd "
+        "bench e2e --envs measures both).",
     )  # fmt: skip
     overlap: Literal["auto", "on", "off"] = knob(
         "auto", "Step the simulators in a process of their own, half of them while the policy "
-        "runs for the other half ('auto': where its CPU affinity has 2+ cores; never with one "
-        "simulator). 8 simulators: 0.96-1.03 of the bare simulator on (2 cores), 0.79-0.83 off "
-        "(one core) on a 2-core box (tfd bench e2e --envs).",
+        "runs for the other half, so a step costs about the larger of the two instead of their "
+        "sum ('auto': on where the actor's CPU affinity has 2+ cores; never with one "
+        "simulator).",
     )  # fmt: skip
     device: str = knob("cpu", "Torch device of the actor's policy forward: 'cpu' or 'cuda[:N]'.")
     precision: Literal["auto", "fp32", "bf16"] = knob(
@@ -409,10 +409,10 @@ class ActorConfig(Section):
         "(bf16 while within 1.25x of fp32: a bf16 actor takes weights of half the bytes).",
     )  # fmt: skip
     compile: Literal["auto", "on", "off"] = knob(
-        "auto", "Compile the policy forward with torch.compile (inductor) at start, seconds "
-        "per batch size ('auto': then time it against the eager forward and keep the faster; "
-        "eager, with a warning, where it cannot compile). An actor of 8 simulators on one "
-        "core, bf16: 0.70-0.76 ms of forward per simulator step compiled, 0.88-0.93 eager.",
+        "auto", "Compile the policy forward with torch.compile (inductor) at start, for each "
+        "batch size it runs ('auto': then time it against the eager forward and keep the "
+        "faster, and runs eagerly, with a warning, where compiling fails, e.g. without a C++ "
+        "compiler; 'on': such a failure is a configuration error).",
     )  # fmt: skip
     drain_s: float = knob(
         5.0, "On stop, how long the actor still tries to deliver its buffered chunks."

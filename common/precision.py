@@ -1,9 +1,9 @@
 """Devices and precisions, chosen where the code runs.
 
 ``precision = "auto"`` (``learner.precision``, ``actor.precision``) times each candidate of
-:data:`CANDIDATES` on the actual device at start and keeps the fastest: bf16 autocast is ~1.7x
-faster than fp32 for the learner's update on a CPU with AMX, but about half as fast on one with
-AVX-512 only, so no fixed choice is right for every machine. :func:`choose` runs a timer over
+:data:`CANDIDATES` on the actual device at start and keeps the fastest: bf16 autocast is faster
+than fp32 for the learner's update on a CPU with AMX, but slower on one with AVX-512 only, so no
+fixed choice is right for every machine. :func:`choose` runs a timer over
 the candidates in alternation (two rounds, the better round of each counts, so a noisy moment
 on a shared machine does not decide; the second only when the first took under
 :data:`ROUNDS_WITHIN_S`, so a loaded machine still starts in seconds) and remembers its

@@ -34,20 +34,8 @@ import numpy.typing as npt
 from common.config import MAX_ROBOTS
 from common.framestack import FRAME_STACK
 
-SCHEMA_VERSION = 8  # 2: poses carry movers and targets; frames for the viewer
-# 3: typed status messages per service (ReplayStatus, ...) instead of Stats
-# 4: chunks carry their acting weights version and a final flag; the Throttled reply
-#    also: samples carry each row's acting weights version; the learner status, its lag
-#    also: weights carry the publishing learner's incarnation
-#    also: chunks carry their actor's incarnation and their sender (duplicates by (actor,
-#    incarnation, seq), no clocks); the refusals "stale" and "incarnation"
-# 5: every status counts the peer messages it refused per key (``rejected``); the learner's,
-#    its skipped updates and bad samples; the refusal "range"
-# 6: the learner's and each actor's status say the precision they run and how it was chosen
-# 7: an actor's status says when (its wall clock) it applied the weights it holds; poses,
-#    frames and episode ends say which of the actor's simulators (``env``) they come from;
-#    the learner's and each actor's status, how often it reopened its session
-# 8: an actor's status also says when the weights it holds reached it (``weights_arrived_at``)
+# bump when a message's fields change; a peer of another version is refused with reason "version"
+SCHEMA_VERSION = 8
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_FRAME_BYTES = 64 * 1024
 MAX_SAMPLE_ROWS = 4096

@@ -1,0 +1,84 @@
+"""docs/benchmarks.md is data: exactly what ``tfd bench docs`` makes of bench/results/, every row
+from a kept ``--json`` result whose ``meta`` block says where it came from."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from bench import docs
+from tests.conftest import tfd
+
+
+def test_the_benchmarks_page_is_what_the_kept_results_make() -> None:
+    results = docs.read_results(docs.RESULTS)
+    assert {r.bench for r in results} >= {"env", "learner", "replay"}
+    assert docs.PAGE.read_text() == docs.render(results), (
+        "docs/benchmarks.md has drifted from bench/results/: run `tfd bench docs`"
+    )
+
+
+def test_a_result_without_meta_is_refused_naming_the_file(tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    results.mkdir()
+    bare = results / "env-2026-01-01-abc1234.json"
+    bare.write_text(json.dumps({"robots": {"2": {"steps_per_s": 50.0}}}))
+    out = tfd("bench", "docs", "--results", str(results), "--out", str(tmp_path / "page.md"))
+    assert out.returncode == 2
+    assert str(bare) in out.stderr and "no `meta` block" in out.stderr
+    assert not (tmp_path / "page.md").exists()
+
+
+def test_a_result_is_kept_only_under_the_name_its_meta_makes(tmp_path: Path) -> None:
+    meta = {k: "x" for k in docs.META_KEYS} | {
+        "commit": "abc1234", "date": "2026-01-02T03:04:05Z", "command": "tfd bench e2e --hosts 3"
+    }  # fmt: skip
+    wrong = tmp_path / "e2e-2026-01-02-abc1234.json"
+    wrong.write_text(json.dumps({"meta": meta}))
+    with pytest.raises(docs.ResultError, match=r"e2e-2026-01-02-abc1234\.json.*e2e-hosts-"):
+        docs.read_result(wrong)
+    kept = docs.add(wrong, tmp_path / "results")
+    assert kept.name == "e2e-hosts-2026-01-02-abc1234.json"
+    assert docs.add(wrong, tmp_path / "results").name == "e2e-hosts-2026-01-02-abc1234-2.json"
+    assert [r.bench for r in docs.read_results(tmp_path / "results")] == ["e2e-hosts"] * 2
+
+
+def test_a_bench_run_is_kept_and_cited_with_its_command_and_machine(tmp_path: Path) -> None:
+    note = "a test run"
+    out = tfd(
+        "bench", "env", "--robots", "2", "--steps", "3", "--rounds", "1", "--json",
+        "--note", note,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    run = tmp_path / "run.json"
+    run.write_text(out.stdout)
+    data = json.loads(out.stdout)
+    meta = data["meta"]
+    assert set(docs.META_KEYS) <= set(meta) and meta["note"] == note
+    shown = "tfd bench env --robots 2 --steps 3 --rounds 1 --json"  # the note is listed apart
+    assert meta["command"] == f"{shown} --note '{note}'"
+    assert re.fullmatch(r"\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}Z", meta["date"])
+    assert meta["cores"] >= 1 and meta["commit"]
+
+    results, page = tmp_path / "results", tmp_path / "page.md"
+    out = tfd("bench", "docs", "--add", str(run), "--results", str(results), "--out", str(page))
+    assert out.returncode == 0, out.stderr
+    kept = results / f"env-{meta['date'][:10]}-{meta['commit']}.json"
+    assert kept.read_text() == run.read_text()
+    text = page.read_text()
+    row = next(line for line in text.splitlines() if line.startswith(f"| [{kept.stem}]"))
+    two = data["robots"]["2"]
+    figure = f"{two['steps_per_s']:,.1f} vs {two['bare_steps_per_s']:,.1f} ({two['ratio']:.3f})"
+    assert figure in row
+    assert f"`{shown}`" in row and f"`{meta['host']}`" in row
+    assert f"`{meta['commit']}`" in row and meta["date"][:10] in row
+    assert f": {note}" in text and f"- `{meta['host']}`: {meta['cpu']}" in text
+
+    check = ("bench", "docs", "--check", "--results", str(results), "--out", str(page))
+    assert tfd(*check).returncode == 0
+    page.write_text(text.replace(kept.stem, "edited by hand", 1))
+    stale = tfd(*check)
+    assert stale.returncode == 1 and str(page) in stale.stderr
