@@ -90,13 +90,17 @@ def e2e(d: Mapping[str, Any]) -> list[tuple[str, str]]:
         for n, r in d["actor_ratio"].items()
     ]
     cells.append(("learner fed vs resident updates/s (ratio)", _of(
-        d["learner_fed_updates_per_s"], d["learner_resident_updates_per_s"], d["learner_ratio"],
+        d["learner_fed_updates_per_s"], d["learner_resident_updates_per_s"], d["learner_ratio"], 2,
     )))  # fmt: skip
     trials = d["weights_ms"]
     if trials:
         cells.append(("weights publish → applied ms: median (max)",
                       f"{_f(statistics.median(trials))} ({_f(max(trials))})"))  # fmt: skip
-    cells += [(f"{k}: robot steps/s / bare", _f(r, 3)) for k, r in d["envs_ratio"].items()]
+    for key, r in d["envs_ratio"].items():
+        sims, _, overlap = key.partition("/")
+        how = d.get("envs_baseline", {}).get(key)
+        label = f"{sims} simulators, overlap {overlap}: robot steps/s / bare"
+        cells.append((label, _f(r, 3) + (f" (bare {how})" if how else "")))
     return cells
 
 
