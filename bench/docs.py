@@ -45,7 +45,7 @@ class Result:
 
     @property
     def bench(self) -> str:
-        return bench_of(self.meta["command"])
+        return bench_of(str(self.meta["command"]))
 
 
 def bench_of(command: str) -> str:
