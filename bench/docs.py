@@ -1,7 +1,7 @@
 """``tfd bench docs``: docs/benchmarks.md, generated from the bench results kept in bench/results/.
 
 A figure in the docs is data: each file of ``bench/results/`` is the ``--json`` output of one
-bench run, led by its ``meta`` block (:func:`bench.harness.run_meta`: commit, host, CPU, cores,
+bench run, led by its ``meta`` block (``bench.harness.run_meta``: commit, host, CPU, cores,
 torch, UTC date, command line, note), and named ``<bench>-<date>-<commit>.json`` (``-2``, ``-3``
 ... for a second run of one day and commit). This command writes one table per bench, a row per
 run with the figures that matter, its command, commit, machine and date, so the page never
