@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from bench import docs
+from bench import docs, harness
 from tests.conftest import tfd
 
 
@@ -19,6 +19,21 @@ def test_the_benchmarks_page_is_what_the_kept_results_make() -> None:
     assert docs.PAGE.read_text() == docs.render(results), (
         "docs/benchmarks.md has drifted from bench/results/: run `tfd bench docs`"
     )
+    out = tfd("bench", "docs", "--check")
+    assert out.returncode == 0, out.stderr
+
+
+def test_the_meta_block_names_the_cpu_flags_that_decide_a_precision(tmp_path: Path) -> None:
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text(
+        "processor\t: 0\nmodel name\t: Example CPU @ 2.0GHz\n"
+        "flags\t\t: fpu sse2 avx2 avx512f avx512_bf16 amx_tile amx_bf16\n\n"
+        "processor\t: 1\nmodel name\t: Example CPU @ 2.0GHz\nflags\t\t: fpu\n"
+    )
+    model, flags = harness.cpu_model_and_flags(cpuinfo)
+    assert model == "Example CPU @ 2.0GHz"
+    assert flags == ["amx_bf16", "amx_tile", "avx512_bf16", "avx512f"]
+    assert harness.cpu_model_and_flags(tmp_path / "missing")[1] == []
 
 
 def test_a_result_without_meta_is_refused_naming_the_file(tmp_path: Path) -> None:
