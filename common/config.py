@@ -395,7 +395,7 @@ class ActorConfig(Section):
     envs: int = knob(
         8, "Simulators one actor steps, its policy acting for all their robots in one forward: "
         "a larger batch costs less per robot, and each simulator adds its own memory (tfd "
-        "bench e2e --envs measures both).",
+        "bench e2e --envs measures the rates).",
     )  # fmt: skip
     overlap: Literal["auto", "on", "off"] = knob(
         "auto", "Step the simulators in a process of their own, half of them while the policy "
@@ -411,8 +411,8 @@ class ActorConfig(Section):
     compile: Literal["auto", "on", "off"] = knob(
         "auto", "Compile the policy forward with torch.compile (inductor) at start, for each "
         "batch size it runs ('auto': then time it against the eager forward and keep the "
-        "faster, and runs eagerly, with a warning, where compiling fails, e.g. without a C++ "
-        "compiler; 'on': such a failure is a configuration error).",
+        "faster). Where compiling fails, e.g. without a C++ compiler, 'auto' runs eagerly "
+        "with a warning and 'on' is a configuration error.",
     )  # fmt: skip
     drain_s: float = knob(
         5.0, "On stop, how long the actor still tries to deliver its buffered chunks."
