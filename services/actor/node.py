@@ -1,24 +1,20 @@
-"""The actor service: one simulator, a CPU copy of the network, experience to the replay.
+"""The actor service: its simulators, its copy of the network, experience to the replay.
 
-The only actor module that touches Zenoh. The step loop acts epsilon-greedily on the robots'
-stacks, cuts each robot's steps into chunks (:mod:`services.actor.chunker`) and puts them into
-the outbox (:mod:`services.actor.outbox`); a sender thread inserts them one by one with
-acknowledged queries and keeps each (spooled) until it is acknowledged. Under back-pressure the
-step loop runs at most ``actor.max_inflight_chunks`` ahead of the replay; while the replay does
-not answer it buffers up to ``actor.outage_buffer_chunks`` / ``outage_buffer_s`` and then drops
-the oldest unsent chunks, counted. New weights (``tfd/<run>/weights``, or ``weights/bf16``
-where the policy runs in bf16; the learner's ``weights/latest`` at start) are applied as they
-arrive, on a thread of their own and never during a forward; the step loop runs at a lower CPU
-priority than that thread (``actor.step_nice``, :mod:`common.cpu`). Every payload from a peer
-is decoded through :meth:`~common.service.ServiceNode.decode`, and weights that are not
-float32 (or bfloat16, for a bf16 policy), not finite, of another variant or shape, or too far
-ahead in version are refused and counted (``rejected``): the actor keeps the last good ones.
+The actor's node wires its parts onto the Zenoh session through
+:meth:`~common.service.ServiceNode.run`: the step loop acts epsilon-greedily on the robots'
+stacks (:mod:`services.actor.policy`, :mod:`services.actor.rollout`), cuts each robot's steps
+into chunks (:mod:`services.actor.chunker`) and hands them to the delivery
+(:mod:`services.actor.delivery`: the outbox, its spool and sender); new weights come through
+:mod:`services.actor.weights_in`, on a thread of their own and never during a forward; a
+session found half there (:mod:`services.actor.halfopen`) or one the replay stopped answering
+through is reopened. Every payload from a peer is decoded through
+:meth:`~common.service.ServiceNode.decode`; a bad one is counted (``rejected``) and refused.
 
-One process per actor id: at start the actor draws its incarnation (a random 63-bit id; its
-chunks are named ``(actor, incarnation, seq)`` with ``seq`` from 0) and, before it touches its
-spool or steps, looks for the id's liveliness token; if another process holds it, the actor
-exits with status 2 (:class:`ActorIdTakenError`). Two started at the same moment both pass that
-check; the replay then refuses the second one's chunks (``incarnation``) and it exits the same way.
+One process per actor id (:mod:`services.actor.claim`): before it touches its spool or steps,
+the actor looks for the id's liveliness token; if another process holds it, the actor exits with
+status 2 (:class:`~services.actor.claim.ActorIdTakenError`). Two started at the same moment both
+pass that check; the replay then refuses the second one's chunks (``incarnation``) and it exits
+the same way.
 """
 
 from __future__ import annotations
