@@ -1,12 +1,13 @@
 # The two commands a newcomer needs: `make run` and `make test`. Both create the virtual
 # environment on first use. `make test` also installs Debian's chromium when it is missing (the
-# viewer test loads the web viewer in a real headless browser); nothing else outside this folder.
+# viewer test loads the web viewer in a real headless browser) and Debian's Slurm and munge (the
+# Slurm tests start a private cluster of their own); nothing else outside this folder.
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run install test lint typecheck pytest browser preview bench clean
+.PHONY: run install test lint typecheck pytest browser slurm preview bench clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python >= 3.11 is required (set PYTHON=...)")'
@@ -37,7 +38,7 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-pytest: $(STAMP) browser
+pytest: $(STAMP) browser slurm
 	$(BIN)/pytest
 
 ## A headless browser for the viewer test: Debian's chromium, installed when missing.
@@ -47,6 +48,17 @@ browser:
 	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
 	  $$SUDO apt-get update -qq && \
 	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq chromium >/dev/null; }
+
+## Slurm's daemons, client and munge for tests/slurm (a private cluster the tests start and stop
+## themselves; no system service is started), installed with apt-get when missing.
+slurm:
+	@{ [ -x /usr/sbin/slurmctld ] && [ -x /usr/sbin/slurmd ] && command -v sbatch >/dev/null && \
+	  [ -x /usr/sbin/munged ]; } || { \
+	  echo "installing slurmctld, slurmd, slurm-client and munge (apt-get) for the Slurm tests"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq \
+	    slurmctld slurmd slurm-client munge >/dev/null; }
 
 bench: $(STAMP)
 	$(BIN)/tfd bench env
