@@ -70,7 +70,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    log_to_stderr()
+    if args.slurm_command in ("actor", "job"):  # inside the job: log lines, stacks on SIGUSR1
+        log_to_stderr()
     if args.slurm_command == "actor":
         from services.slurm import task
 
