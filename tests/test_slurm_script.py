@@ -121,3 +121,13 @@ def test_a_task_restarts_a_dying_process_up_to_its_retries(
     assert starts.read_text() == "xxx"  # the first start and two restarts
     assert "task 0: the process was killed by SIGKILL; gave up after 2 restarts" in caplog.text
     assert keep([sys.executable, "-c", "pass"], RestartPolicy(2), "task 1") == 0
+
+
+def test_the_deploy_example_is_what_the_generator_prints() -> None:
+    example = Path(__file__).parent.parent / "deploy" / "slurm" / "exp1.sbatch"
+    made = spec(
+        run="exp1", actors=16, actor_nodes=4, shared_dir="/shared/tfd", gpu=True,
+        time="24:00:00", partition="gpu", actor_partition="cpu", head_cpus=8,
+        config_flags=("--preset", "paper-4"), python="/shared/tfd/tfdueling/.venv/bin/python",
+    )  # fmt: skip
+    assert example.read_text() == render(made)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import re
 import shlex
 import sys
+import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -141,12 +142,18 @@ def render(spec: JobSpec) -> str:
         f"# Run {spec.run!r} of tfdueling as one heterogeneous job (`tfd slurm script`).",
         *sbatch_lines(spec),
         "",
-        "# The batch step runs on component 0's node: it writes the credentials and the",
-        f"# configuration into {spec.run_dir}, starts the router, the replay and the",
-        "# learner, then `srun --het-group=1` with one `tfd actor --id auto` per task (each",
-        f"# restarted up to {spec.retries} times if it dies). On SIGTERM it stops the actors",
-        "# first (they deliver or spool their chunks), then the learner (its checkpoint) and",
-        "# the replay (its snapshot).",
+        *textwrap.wrap(
+            "The batch step runs on component 0's node: it writes the credentials and the "
+            f"configuration into {spec.run_dir}, starts the router, the replay and the learner, "
+            "then `srun --het-group=1` with one `tfd actor --id auto` per task (each started "
+            f"again up to {spec.retries} times if it dies). On SIGTERM it stops the actors first "
+            "(they deliver or spool their chunks), then the learner (its checkpoint) and the "
+            "replay (its snapshot).",
+            width=92,
+            initial_indent="# ",
+            subsequent_indent="# ",
+            break_on_hyphens=False,
+        ),
         f"exec {shlex.join(job_argv(spec))}",
         "",
     ]
