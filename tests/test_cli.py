@@ -45,7 +45,9 @@ def test_the_walk_reaches_every_command_and_sub_command() -> None:
     benches = {"bench env", "bench learner", "bench replay", "bench e2e", "bench viewer"}
     assert benches | {"bench learn"} <= names
     assert "auth init" in names
-    assert len(names) == 1 + 15 + 2 + 6 + 1  # tfd, its commands, config's, bench's, auth's
+    assert {"slurm script", "slurm submit", "slurm job", "slurm actor"} <= names
+    assert len(names) == 1 + 16 + 2 + 6 + 1 + 4  # tfd, its commands, config's, bench's, auth's,
+    # slurm's
 
 
 @pytest.mark.parametrize("path", list(PARSERS), ids=lambda path: " ".join(path) or "tfd")
