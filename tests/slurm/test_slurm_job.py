@@ -12,9 +12,9 @@ steps, to keep the time down):
    learner's update count and weights version go on above what they were;
 4. the job's time limit, brought near with ``scontrol update``: the batch step's warning
    (``--signal=B:TERM@N``) stops the run cleanly, checkpoint first, before the limit;
-5. the same script submitted again resumes the run; ``scancel`` stops it with the checkpoint
-   written and nothing left running on any node; then every chunk an actor was acknowledged
-   for is in the replay, each stored once, or still in its spool.
+5. the same job submitted again (``tfd slurm submit``) resumes the run; ``scancel`` stops it
+   with the checkpoint written and nothing left running on any node; then every chunk an
+   actor was acknowledged for is in the replay, each stored once, or still in its spool.
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ import math
 import os
 import re
 import signal
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +53,7 @@ SETTINGS = (
     "replay.samples_per_insert=0.25",
 )  # fmt: skip
 STARTED = re.compile(r"actor task (\d+) on (n\d): the process was killed by SIGKILL; starting it")
+TERM = "SIGTERM: stopping the actors, then the learner and the replay"
 STOPPED = re.compile(r"stopped at update (\d+); checkpoint written")
 
 
@@ -98,10 +98,34 @@ class Run:
         return "\n".join([*tails, self.slurm.logs()])
 
     def submit(self) -> str:
+        """The script as ``tfd slurm script`` printed it, given to ``sbatch``."""
         done = self.slurm.run("sbatch", "--parsable", str(self.script))
         assert done.returncode == 0, done.stderr
         self.job = done.stdout.strip().split(";")[0]
         return self.job
+
+    def tfd_submit(self) -> str:
+        """``tfd slurm submit`` with the same options: it writes the script into the run
+        folder and gives it to ``sbatch`` itself."""
+        done = self.slurm.run(
+            *tfd_argv("slurm", "submit", *job_options(self.shared)), timeout_s=120
+        )
+        assert done.returncode == 0, done.stderr
+        found = re.search(r"tfd slurm submit: job (\d+) ", done.stdout)
+        assert found, done.stdout
+        assert (self.dir / "job.sbatch").read_text() == self.script.read_text()
+        self.job = found[1]
+        return self.job
+
+
+def job_options(shared: Path) -> list[str]:
+    """The options of this run's job (small: one CPU per task, few retries, a 2-minute margin)."""
+    return [
+        "--run", RUN, "--actors", str(ACTORS), "--actor-nodes", "2", "--shared", str(shared),
+        "--time", "00:10:00", "--signal-margin", str(MARGIN_S), "--head-cpus", "1",
+        "--actor-cpus", "1", "--retries", "3", "--preset", "smoke",
+        *[arg for item in SETTINGS for arg in ("--set", item)],
+    ]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -109,13 +133,7 @@ def run(slurm: SlurmCluster) -> Iterator[Run]:
     shared = slurm.tmp / "shared"  # every node sees this machine's file system
     shared.mkdir()
     script = shared / "job.sbatch"
-    made = slurm.run(
-        *tfd_argv("slurm", "script", "--run", RUN, "--actors", str(ACTORS), "--actor-nodes", "2",
-                  "--shared", str(shared), "--time", "00:10:00", "--signal-margin", str(MARGIN_S),
-                  "--head-cpus", "1", "--actor-cpus", "1", "--retries", "3", "--preset", "smoke",
-                  *[arg for item in SETTINGS for arg in ("--set", item)]),
-        timeout_s=120,
-    )  # fmt: skip
+    made = slurm.run(*tfd_argv("slurm", "script", *job_options(shared)), timeout_s=120)
     assert made.returncode == 0, made.stderr
     script.write_text(made.stdout)
     state = Run(slurm, shared, script)
@@ -167,9 +185,8 @@ def test_the_script_trains_with_actors_on_two_nodes(run: Run) -> None:
         hosts = {a["host"] for a in s["actors"]}
         assert hosts == {"host-n2", "host-n3"}, s["actors"]
         assert (run.dir / "auth").stat().st_mode & 0o777 == 0o700
-        assert all(e.startswith("tls/") for e in re.findall(
-            r'"(\w+/[^"]+:\d+)"', (run.dir / "auth" / "router.json5").read_text()
-        ))  # fmt: skip
+        listening = re.findall(r"tfd router: listening on (.+)", run.log("router.log"))
+        assert listening and all(e.startswith("tls/") for e in listening[-1].split(", "))
         # tfd status from an actor's node, with the same folder
         shown = run.slurm.hosts["n3"].run(
             tfd_argv("status", "--run", RUN, "--set", f"network.auth_dir={run.dir / 'auth'}",
@@ -236,19 +253,20 @@ def test_scontrol_requeue_resumes_the_run(run: Run) -> None:
 
 def test_a_job_reaching_its_time_limit_checkpoints_first(run: Run) -> None:
     """Slurm's time limits are whole minutes and it checks them every 30 s or so: a limit at
-    the next minute that leaves 50-120 s from now (possible with a 120 s margin) has its
-    warning due at once, and leaves the stop time before the limit."""
+    the first whole minute at least 70 s from now (so 70-129 s from now) has its warning (120 s
+    before it) due within 10 s, and leaves a minute for the check and the stop."""
     try:
         elapsed = int(run.slurm.job(run.job)["RunTime"].split(":")[-2]) * 60 + int(
             run.slurm.job(run.job)["RunTime"].split(":")[-1]
         )
-        minutes = math.ceil((elapsed + 50) / 60)
+        minutes = math.ceil((elapsed + 70) / 60)
         done = run.slurm.run("scontrol", "update", f"JobId={run.job}", f"TimeLimit={minutes}")
         assert done.returncode == 0, done.stderr
         stopped_before = len(stops(run))
+        warned = run.log(f"job-{run.job}.out").count(TERM)  # the requeue's stop said it too
         ended = wait_gone(run, 240)
         assert ended.get("JobState") == "COMPLETED", ended  # it ended itself, before the limit
-        assert "SIGTERM: stopping the actors" in run.log(f"job-{run.job}.out")
+        assert run.log(f"job-{run.job}.out").count(TERM) == warned + 1
         assert len(stops(run)) == stopped_before + 1
         saved = checkpoint.read_info(run.dir / "checkpoint.safetensors").counters
         assert saved["updates"] == stops(run)[-1] >= run.before["updates"]
@@ -260,12 +278,17 @@ def test_a_job_reaching_its_time_limit_checkpoints_first(run: Run) -> None:
 def test_scancel_stops_it_cleanly_and_nothing_acknowledged_is_lost(run: Run) -> None:
     try:
         last = stops(run)[-1]
-        run.submit()
-        wait_for(
+        run.tfd_submit()
+        s = wait_for(
             run.status, lambda s: trained(s) and s["learner"]["updates"] > last, 240,
             "the job submitted again training on from the checkpoint",
         )  # fmt: skip
-        time.sleep(2.0)  # a few more chunks in flight when it is cancelled
+        sent = {a["id"]: a["chunks_sent"] for a in s["actors"]}
+        wait_for(
+            run.status, lambda s: len(s.get("actors", [])) == ACTORS and all(
+                a["chunks_sent"] > sent.get(a["id"], 0) for a in s["actors"]
+            ), 120, "every actor delivering more",
+        )  # fmt: skip
         assert run.slurm.run("scancel", run.job).returncode == 0
         assert wait_gone(run).get("JobState") == "CANCELLED"
         wait_for(run.slurm.node_processes, lambda p: not p, 60, "no process left on any node")
