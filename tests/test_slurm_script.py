@@ -11,7 +11,9 @@ from pathlib import Path
 
 import pytest
 
+from common import config as cfgmod
 from services.cli import main
+from services.slurm.job import Head, actor_endpoint, credentials
 from services.slurm.restart import RestartPolicy, describe
 from services.slurm.script import JobSpec, render, time_s
 from services.slurm.task import keep
@@ -131,3 +133,19 @@ def test_the_deploy_example_is_what_the_generator_prints() -> None:
         config_flags=("--preset", "paper-4"), python="/shared/tfd/tfdueling/.venv/bin/python",
     )  # fmt: skip
     assert example.read_text() == render(made)
+
+
+def test_the_job_writes_its_credentials_or_takes_a_given_folder(tmp_path: Path) -> None:
+    head = Head("node7", "10.1.2.7")
+    folder, listen = credentials(tmp_path / "exp1", "", head, 7555)
+    assert folder == tmp_path / "exp1" / "auth" and folder.stat().st_mode & 0o777 == 0o700
+    assert listen == "tls/0.0.0.0:7555"  # the router on TLS only, every interface
+    actor = (folder / "actor.json5").read_text()
+    assert '"tls/10.1.2.7:7555"' in actor  # the actors reach the head at its NodeAddr
+    config = cfgmod.load("smoke", None, [f"network.auth_dir={folder}"])
+    assert actor_endpoint(config) == "tls/10.1.2.7:7555"
+    again, _ = credentials(tmp_path / "exp1", "", Head("node9", "10.1.2.9"), 0)  # a requeue
+    assert '"tls/10.1.2.9:' in (again / "actor.json5").read_text()
+    given, listen = credentials(tmp_path / "other", str(folder), head, 0)
+    assert (given, listen) == (folder, "")  # as it is: its router.json5 says where to listen
+    assert not (tmp_path / "other").exists()
