@@ -125,14 +125,16 @@ def actor_endpoint(config: Config) -> str:
     return str(json.loads(session_config(net, "actor").get_json("connect/endpoints"))[0])
 
 
-def wait_port(port: int, proc: subprocess.Popen[bytes], timeout_s: float) -> None:
-    """Until ``port`` on this node accepts a TCP connection.
+def wait_port(
+    port: int, proc: subprocess.Popen[bytes], timeout_s: float, stop: threading.Event
+) -> None:
+    """Until ``port`` on this node accepts a TCP connection (or ``stop`` is set).
 
     Raises:
         ConfigError: ``proc`` (the head) ended first, or ``timeout_s`` passed.
     """
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and not stop.is_set():
         if proc.poll() is not None:
             raise ConfigError(f"the head's services ended ({proc.returncode}): see logs/*.log")
         with socket.socket() as s:
@@ -140,7 +142,8 @@ def wait_port(port: int, proc: subprocess.Popen[bytes], timeout_s: float) -> Non
             if s.connect_ex(("127.0.0.1", port)) == 0:
                 return
         time.sleep(0.2)
-    raise ConfigError(f"the router's port {port} did not open within {timeout_s:g} s")
+    if not stop.is_set():
+        raise ConfigError(f"the router's port {port} did not open within {timeout_s:g} s")
 
 
 class JobStep:
@@ -152,13 +155,16 @@ class JobStep:
         self.head: subprocess.Popen[bytes] | None = None
         self.srun: subprocess.Popen[bytes] | None = None
 
-    def start(self) -> None:
+    def start(self, stop: threading.Event) -> None:
+        """The head, then (once its router listens, unless ``stop`` came first) the actors."""
         tfd = [sys.executable, "-m", "services.cli"]
         up = [*tfd, "up", "--config", str(self.paths.config), "--actors", "0"]
         up += ["--set", f"actor.actors={self.actors}"]
         self.head = subprocess.Popen([*up, *(["--connect", self.listen] if self.listen else [])])
         port = router_port(self.config, self.listen)
-        wait_port(port, self.head, ROUTER_WAIT_S)
+        wait_port(port, self.head, ROUTER_WAIT_S, stop)
+        if stop.is_set():
+            return
         log.info("router listening on port %d; starting %d actor tasks", port, self.actors)
         self.srun = subprocess.Popen([
             "srun", "--het-group=1", "--kill-on-bad-exit=0", "--open-mode=append",
@@ -232,7 +238,7 @@ def main(
     step, failed = JobStep(config, actors, retries, listen), False
     try:
         if not stop.is_set():
-            step.start()
+            step.start(stop)
         while not stop.wait(1.0):
             if why := step.ended():
                 log.error("%s: stopping the run", why)
