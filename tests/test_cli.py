@@ -43,10 +43,10 @@ def test_the_walk_reaches_every_command_and_sub_command() -> None:
     assert {"preview", "up", "router", "status", "replay", "actor", "learner", "viewer"} <= names
     assert {"train", "eval", "report", "config show", "config presets"} <= names
     benches = {"bench env", "bench learner", "bench replay", "bench e2e", "bench viewer"}
-    assert benches | {"bench learn"} <= names
+    assert benches | {"bench learn", "bench docs"} <= names
     assert "auth init" in names
     assert {"slurm script", "slurm submit", "slurm job", "slurm actor"} <= names
-    assert len(names) == 1 + 16 + 2 + 6 + 1 + 4  # tfd, its commands, config's, bench's, auth's,
+    assert len(names) == 1 + 16 + 2 + 7 + 1 + 4  # tfd, its commands, config's, bench's, auth's,
     # slurm's
 
 
