@@ -89,6 +89,14 @@ def add_run_arg(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", metavar="NAME", help="run name (default: the config's run.name)")
 
 
+def add_quiet_arg(parser: argparse.ArgumentParser) -> None:
+    """``--quiet``: no progress line on the console (``tfd up``, ``tfd join``)."""
+    parser.add_argument(
+        "--quiet", action="store_true",
+        help="no progress line (exits, restarts and the stop are still said)",
+    )  # fmt: skip
+
+
 def run_override(args: argparse.Namespace) -> list[str]:
     return [f"run.name={args.run}"] if args.run else []
 

@@ -101,10 +101,17 @@ class RunConfig(Section):
     section_name = "run"
     name: str = knob("default", "Run name: the folder under root_dir and the Zenoh namespace.")
     root_dir: str = knob("runs", "Folder holding one sub-folder per run.")
+    progress_s: float = knob(
+        5.0,
+        "Seconds between the progress lines of `tfd up` and `tfd join` in the foreground, and "
+        "between redraws of `tfd status --watch`: each is one status ask of every service, so "
+        "a shorter period asks them more often (--quiet turns the line off).",
+    )
 
     def validate(self) -> None:
         ok = bool(self.name) and all(c.isalnum() or c in "-_" for c in self.name)
         self._require(ok, "name", "letters, digits, '-' or '_'")
+        self._require(self.progress_s >= 0.5, "progress_s", ">= 0.5")
 
 
 @dataclass(frozen=True)

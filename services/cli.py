@@ -27,6 +27,7 @@ join     services.join_command     add this host's actors to a run that is up el
 router   services.router_command   a Zenoh router that every service connects to
 auth     services.auth_command     TLS, a password per role and access control, for several hosts
 status   services.status_command   who is alive in a run and each service's figures
+logs     services.logs_command     a run's service logs, one or all interleaved (-f follows)
 replay   services.replay.command   the replay service: stores experience, answers sample queries
                                    over Zenoh
 actor    services.actor.command    an actor service: its simulators sending experience to the replay

@@ -78,9 +78,16 @@ def joined_config(served: RunConfigText, local: Config, overrides: Sequence[str]
     return cfgmod.from_layers(layers)
 
 
-def join(local: Config, run: str, actors: int, overrides: Sequence[str], timeout_s: float) -> int:
-    """Fetch the run's configuration and replace this process with supervisord running
-    ``actors`` actors with claimed ids."""
+def join(
+    local: Config,
+    run: str,
+    actors: int,
+    overrides: Sequence[str],
+    timeout_s: float,
+    quiet: bool = False,
+) -> int:
+    """Fetch the run's configuration and run ``actors`` actors with claimed ids under
+    supervisord in the foreground, with the console of ``tfd up`` for them."""
     served = fetch(local, run, timeout_s)
     config = joined_config(served, local, overrides)
     print(
@@ -89,4 +96,4 @@ def join(local: Config, run: str, actors: int, overrides: Sequence[str], timeout
         file=sys.stderr,
         flush=True,
     )
-    return up.up(config, "actors", actors, 0, local.network.connect, auto_ids=True)
+    return up.up(config, "actors", actors, 0, local.network.connect, auto_ids=True, quiet=quiet)

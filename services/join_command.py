@@ -1,13 +1,14 @@
 """``tfd join``: start this host's actors in a run that is up elsewhere: fetch the run's
 configuration from its learner, write it under runs/<run>/, and run N actors under supervisord
-with ids they claim themselves (never two hosts on one id). See docs/operations.md.
+with ids they claim themselves (never two hosts on one id); the console shows this host's actors
+as `tfd up` shows the run. See docs/operations.md.
 """
 
 from __future__ import annotations
 
 import argparse
 
-from common.cliargs import add_config_args, resolve
+from common.cliargs import add_config_args, add_quiet_arg, resolve
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--wait", type=float, default=120.0, metavar="S",
         help="how long to wait for the run's learner to answer (default 120 s)",
     )  # fmt: skip
+    add_quiet_arg(parser)
     parser.epilog = (
         "The run's configuration comes from its learner; this host's --set network.* (e.g. "
         "network.auth_dir, written by `tfd auth init`) and run.root_dir apply on top, and "
@@ -36,4 +38,4 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("tfd join: --actors must be >= 1")
     local = resolve(args, f"network.connect={args.connect}", f"run.name={args.run}")
     overrides = [*args.overrides, f"network.connect={args.connect}"]
-    return join(local, args.run, args.actors, overrides, args.wait)
+    return join(local, args.run, args.actors, overrides, args.wait, args.quiet)

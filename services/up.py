@@ -3,8 +3,9 @@
 ``tfd up`` resolves the configuration once into ``runs/<run>/config.toml``, writes
 ``runs/<run>/supervisord.conf`` with one program per service (router, replay, learner, N actors,
 viewer, each ``tfd <service> --config runs/<run>/config.toml`` plus its network flags) and runs
-supervisord in the foreground in its place: Ctrl-C or SIGTERM stops every service with SIGTERM
-(the replay writes its snapshot, the learner its checkpoint), and a service that dies is
+supervisord as its child, with the console around it (:mod:`services.foreground`: the progress
+line, exits and restarts, the stop): Ctrl-C or SIGTERM stops every service with SIGTERM (the
+replay writes its snapshot, the learner its checkpoint), and a service that dies is
 restarted. ``--role actors --connect tcp/HOST:7447`` runs only actors, for a second machine."""
 
 from __future__ import annotations
@@ -12,11 +13,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import shlex
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import FrameType
@@ -57,6 +58,7 @@ stdout_logfile_backups=3
 HEADER = """; written by `tfd up`; edit the run's config.toml instead and start again
 [supervisord]
 nodaemon=true
+silent=true
 logfile={dir}/supervisord.log
 pidfile={dir}/supervisord.pid
 childlogdir={dir}/logs
@@ -141,26 +143,62 @@ def write_supervisor_config(
 
 
 def up(
-    config: Config, role: str, actors: int, first_actor: int, router: str, auto_ids: bool = False
+    config: Config,
+    role: str,
+    actors: int,
+    first_actor: int,
+    router: str,
+    auto_ids: bool = False,
+    quiet: bool = False,
 ) -> int:
-    """Replace this process with supervisord running the run's services in the foreground.
+    """Run supervisord with the run's services in the foreground, the console around it
+    (:mod:`services.foreground`), until Ctrl-C or SIGTERM; returns its exit status.
 
     Raises:
         ConfigError: the router's endpoint is refused (beyond loopback without TLS and
             authentication): said now, not in a log after supervisord's restarts.
     """
+    from services import foreground
+
     if role == "all":
         session_config(dataclasses.replace(config.network, listen=router), "router")
     path = write_supervisor_config(config, role, actors, first_actor, router, auto_ids)
-    count = len(services(role, actors, first_actor, router, config.viewer.enabled, auto_ids))
-    print(f"tfd up: {count} services of run {config.run.name!r}; logs in {path.parent / 'logs'}; "
-          "Ctrl-C stops them all", file=sys.stderr, flush=True)  # fmt: skip
+    programs = services(role, actors, first_actor, router, config.viewer.enabled, auto_ids)
+    paths = RunPaths(path.parent)
+    header = [
+        f"tfd up: {len(programs)} services of run {config.run.name!r} "
+        f"({', '.join(p.name for p in programs)}); logs in {paths.logs} (`tfd logs`); "
+        "Ctrl-C stops them all"
+    ]
     if role == "all" and config.viewer.enabled:
-        print(f"tfd up: live view at {config.viewer.url}", file=sys.stderr, flush=True)
-    os.execv(
-        sys.executable, [sys.executable, "-m", "supervisor.supervisord", "-n", "-c", str(path)]
-    )
-    return 0  # not reached
+        header.append(f"tfd up: live view at {config.viewer.url}")
+    network = config.network
+    if router:
+        network = dataclasses.replace(network, connect=local_endpoint(router), listen="")
+    console = foreground.Console(
+        paths, network, config.run.name, {p.name: p.priority for p in programs},
+        STOP_WAIT_S, config.run.progress_s, quiet, own_actors(paths, role, actors, first_actor,
+        auto_ids), header,
+    )  # fmt: skip
+    return foreground.run(console, path)
+
+
+def own_actors(
+    paths: RunPaths, role: str, actors: int, first_actor: int, auto_ids: bool
+) -> Callable[[], set[int] | None]:
+    """The ids of this host's actors, as the console asks for them: every actor of the run
+    (``None``) with ``--role all``; else the fixed ids, or those the actors claimed (each
+    writes its slot's ``actor-slot-K.id``)."""
+    if role == "all":
+        return lambda: None
+    if not auto_ids:
+        return lambda: set(range(first_actor, first_actor + actors))
+
+    def claimed() -> set[int]:
+        files = (paths.dir / f"actor-slot-{k}.id" for k in range(actors))
+        return {int(t) for f in files if f.is_file() and (t := f.read_text().strip()).isdigit()}
+
+    return claimed
 
 
 def router(net: NetworkConfig) -> int:
@@ -184,44 +222,52 @@ def router(net: NetworkConfig) -> int:
 
 
 def status(config: Config, timeout_s: float = 3.0) -> dict[str, Any]:
-    """Who is alive in the run and each service's figures; ``silent``: the alive services that
-    sent no status in time, ``unreadable``: status replies that failed validation (key: why)."""
-    keys = Keys(config.run.name)
-    out: dict[str, Any] = {"run": config.run.name, "alive": [], "actors": []}
-    answered: set[str] = set()
-    unreadable: list[str] = []
+    """Who is alive in the run and each service's figures (:func:`read_status`), asked through
+    a session of its own."""
     with zenoh.open(session_config(config.network)) as session:
-        alive: set[str] = set()
+        return read_status(session, Keys(config.run.name), timeout_s)
 
-        def read_alive() -> None:
-            for reply in session.liveliness().get(f"{keys.prefix}/alive/**", timeout=1.0):
-                if reply.ok is not None:
-                    alive.add(str(reply.ok.key_expr).removeprefix(f"{keys.prefix}/alive/"))
 
-        deadline = time.monotonic() + timeout_s  # the session connects in the background
-        while not alive and time.monotonic() < deadline:
-            read_alive()
-            if not alive:
-                time.sleep(0.2)
-        for reply in bus.ask_status(session, f"{keys.prefix}/status/**", timeout_s):
-            if reply.ok is None:
-                continue
-            key = str(reply.ok.key_expr)
-            answered.add(key.removeprefix(f"{keys.prefix}/status/"))
-            try:
-                msg = decode_status(reply.ok.payload.to_bytes())
-            except WireError as exc:
-                unreadable.append(f"{key}: {exc}")
-                continue
-            if isinstance(msg, ActorStatus):
-                out["actors"].append(figures(msg))
-            else:
-                out[msg.service] = figures(msg)
-        read_alive()  # again, now that the session has seen every token
-        out["alive"] = sorted(alive)
-    out["silent"] = sorted(alive - answered)
+def read_status(session: zenoh.Session, keys: Keys, timeout_s: float = 3.0) -> dict[str, Any]:
+    """Who is alive in the run and each service's figures; ``silent``: the alive services that
+    sent no status in time, ``unreadable``: status replies that failed validation (key: why),
+    ``heard_s``: per service that answered, the seconds from its reply to the end of the ask."""
+    out: dict[str, Any] = {"run": keys.run, "alive": [], "actors": []}
+    answered: dict[str, float] = {}  # name: when its reply came (monotonic)
+    unreadable: list[str] = []
+    alive: set[str] = set()
+
+    def read_alive() -> None:
+        for reply in session.liveliness().get(f"{keys.prefix}/alive/**", timeout=1.0):
+            if reply.ok is not None:
+                alive.add(str(reply.ok.key_expr).removeprefix(f"{keys.prefix}/alive/"))
+
+    deadline = time.monotonic() + timeout_s  # the session connects in the background
+    while not alive and time.monotonic() < deadline:
+        read_alive()
+        if not alive:
+            time.sleep(0.2)
+    for reply in bus.ask_status(session, f"{keys.prefix}/status/**", timeout_s):
+        if reply.ok is None:
+            continue
+        key = str(reply.ok.key_expr)
+        answered[key.removeprefix(f"{keys.prefix}/status/")] = time.monotonic()
+        try:
+            msg = decode_status(reply.ok.payload.to_bytes())
+        except WireError as exc:
+            unreadable.append(f"{key}: {exc}")
+            continue
+        if isinstance(msg, ActorStatus):
+            out["actors"].append(figures(msg))
+        else:
+            out[msg.service] = figures(msg)
+    read_alive()  # again, now that the session has seen every token
+    out["alive"] = sorted(alive)
+    out["silent"] = sorted(alive - set(answered))
     out["unreadable"] = unreadable
     out["actors"].sort(key=lambda a: a.get("id", 0))
+    end = time.monotonic()
+    out["heard_s"] = {name: round(end - at, 1) for name, at in sorted(answered.items())}
     return out
 
 
@@ -263,23 +309,36 @@ def hosts(s: dict[str, Any]) -> dict[str, list[str]]:
     return out
 
 
+def heard_texts(s: dict[str, Any]) -> dict[str, str]:
+    """Each service's ``heard 0.4 s ago`` (``replay/0``: text): a watch's own (``heard``,
+    :class:`services.heard.Hearing`), else this ask's replies (``heard_s``)."""
+    if "heard" in s:
+        return dict(s["heard"])
+    return {name: f"heard {ago:.1f} s ago" for name, ago in s.get("heard_s", {}).items()}
+
+
 def format_status(s: dict[str, Any]) -> str:
+    heard = heard_texts(s)
     lines = [f"run {s['run']}: alive {', '.join(s['alive']) or 'nobody'}"]
+
+    def row(name: str, text: str) -> None:
+        lines.append(f"{text}; {heard[name]}" if name in heard else text)
+
     if "replay" in s:
         r = s["replay"]
-        lines.append(
+        row("replay/0",
             f"replay: size {r['size']}, inserted {r['inserted']}, sampled {r['sampled']}; "
-            f"arriving experience {lag_text(r, 'insert_lag_versions_p95', 'insert_lag_s_p95')}"
-        )
+            f"arriving experience {lag_text(r, 'insert_lag_versions_p95', 'insert_lag_s_p95')}",
+        )  # fmt: skip
     if "learner" in s:
         ln = s["learner"]
-        lines.append(
+        row("learner/0",
             f"learner: updates {ln['updates']}, weights v{ln['weights_version']}, {policy_lag(ln)}"
-            f"{reopened(ln)}"
-        )
+            f"{reopened(ln)}",
+        )  # fmt: skip
     if "viewer" in s:
         v = s["viewer"]
-        lines.append(f"viewer: {v['drawn']} messages drawn, {v['dropped']} dropped")
+        row("viewer/0", f"viewer: {v['drawn']} messages drawn, {v['dropped']} dropped")
     refusals = [
         f"{name} {sum(s[name]['rejected'].values())}"
         for name in ("replay", "learner", "viewer")
@@ -290,16 +349,18 @@ def format_status(s: dict[str, Any]) -> str:
             f"refused peer messages (tfd status --json for the keys): {', '.join(refusals)}"
         )
     for a in s["actors"]:
-        lines.append(
+        row(f"actor/{a['id']}",
             f"actor {a['id']}: {a['env_steps']} env steps ({a['steps_per_s']:.1f}/s), "
             f"{a['episodes']} episodes, weights v{a['weights_version']}; sender {a['state']}, "
             f"{a['buffered']} buffered, last delivered {delivered(a)}, "
             f"waited {a['throttled_s']:.0f} s on the limiter and "
             f"{a['outage_s']:.0f} s on outages, {a['dropped']} dropped; replay answered "
             f"{a['duplicates']} duplicates, refused {a['refused']} and {a['stale']} stale"
-            f"{reopened(a)}"
-        )
+            f"{reopened(a)}",
+        )  # fmt: skip
     lines += [f"host {where}: {', '.join(names)}" for where, names in hosts(s).items()]
+    shown = {"replay/0", "learner/0", "viewer/0", *(f"actor/{a['id']}" for a in s["actors"])}
+    lines += [f"{name}: {text}" for name, text in heard.items() if name not in shown]
     if s.get("silent"):
         lines.append(f"alive but sent no status in time: {', '.join(s['silent'])}")
     lines += [f"unreadable status reply {why}" for why in s.get("unreadable", ())]

@@ -1,5 +1,8 @@
 """``tfd up``: write runs/<run>/supervisord.conf for the router, the replay, the learner, the
-viewer (when viewer.enabled) and N actors, and run supervisord in the foreground. Ctrl-C or
+viewer (when viewer.enabled) and N actors, and run supervisord in the foreground; the console
+shows a progress line every run.progress_s (env steps, replay, learner, weights, episodes, any
+service not well), each exit and restart, and at Ctrl-C what the stop waits for and what it
+kept. Ctrl-C or
 SIGTERM stops every service with SIGTERM (replay snapshot and learner checkpoint written); a
 crashed service is restarted. --role actors runs only actors, e.g. on a second machine with
 --connect tcp/HOST:7447 (see docs/operations.md).
@@ -9,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from common.cliargs import add_config_args, add_run_arg, resolve, run_override
+from common.cliargs import add_config_args, add_quiet_arg, add_run_arg, resolve, run_override
 from services import up
 
 
@@ -28,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"network.connect, else the auth file's, else {up.ROUTER_ENDPOINT}",
     )  # fmt: skip
     parser.add_argument("--first-actor", type=int, default=0, help="id of this host's first actor")
+    add_quiet_arg(parser)
     add_config_args(parser)
 
 
@@ -40,5 +44,10 @@ def run(args: argparse.Namespace) -> int:
         extra = [*extra, f"actor.actors={max(args.first_actor + args.actors, 1)}"]
     config = resolve(args, *extra)
     return up.up(
-        config, args.role, args.actors, args.first_actor, args.connect or config.network.connect
+        config,
+        args.role,
+        args.actors,
+        args.first_actor,
+        args.connect or config.network.connect,
+        quiet=args.quiet,
     )
