@@ -82,7 +82,8 @@ class Programs:
         if self.all_running_said or not self.running >= set(self.priority):
             return []
         self.all_running_said = True
-        return [f"all {len(self.priority)} services running"]
+        n = len(self.priority)
+        return [f"all {n} services running" if n > 1 else f"{m['running']} running"]
 
     def _exited(self, now: float, m: re.Match[str]) -> list[str]:
         name = m["exited"]

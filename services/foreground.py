@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import ctypes
 import json
+import os
 import queue
-import shutil
 import signal
 import subprocess
 import sys
@@ -145,8 +145,16 @@ class Shell:
             troubles += crash_loops(s)
             if self.refused:
                 troubles.append(f"{self.refused} malformed episode messages refused")
-            self.screen.width = shutil.get_terminal_size().columns
+            self.screen.width = columns()
             self.screen.progress(self.progress.lines(now - self.started, s, self.window, troubles))
+
+
+def columns() -> int:
+    """The terminal's width (0: not a terminal, nothing is cut)."""
+    try:
+        return os.get_terminal_size(sys.stdout.fileno()).columns
+    except OSError:
+        return 0
 
 
 def _ours(name: str, own: set[int] | None) -> bool:

@@ -165,13 +165,14 @@ def up(
     path = write_supervisor_config(config, role, actors, first_actor, router, auto_ids)
     programs = services(role, actors, first_actor, router, config.viewer.enabled, auto_ids)
     paths = RunPaths(path.parent)
+    who, n = "tfd join" if auto_ids else "tfd up", len(programs)
     header = [
-        f"tfd up: {len(programs)} services of run {config.run.name!r} "
+        f"{who}: {n} service{'s' * (n != 1)} of run {config.run.name!r} "
         f"({', '.join(p.name for p in programs)}); logs in {paths.logs} (`tfd logs`); "
-        "Ctrl-C stops them all"
+        f"Ctrl-C stops {'them all' if n != 1 else 'it'}"
     ]
     if role == "all" and config.viewer.enabled:
-        header.append(f"tfd up: live view at {config.viewer.url}")
+        header.append(f"{who}: live view at {config.viewer.url}")
     network = config.network
     if router:
         network = dataclasses.replace(network, connect=local_endpoint(router), listen="")
