@@ -197,7 +197,8 @@ def run(console: Console, conf: Path) -> int:
     inbox: queue.Queue[Any] = queue.Queue()
     halt = threading.Event()
     poller = threading.Thread(target=poll_status, args=(console, inbox, halt), daemon=True)
-    poller.start()
+    if not console.quiet:  # the status and the episodes are for the progress line only
+        poller.start()
     since_stop: dict[str, LogFollower] | None = None
     while proc.poll() is None:
         for line in supervisor_log.lines():
@@ -227,5 +228,6 @@ def run(console: Console, conf: Path) -> int:
             f"supervisord exited by itself (status {proc.returncode}); the last lines of "
             f"{supervisor_log.path}:", *(f"  | {t}" for t in tail(supervisor_log.path)),
         ])  # fmt: skip
-    poller.join(timeout=5)
+    if poller.is_alive():
+        poller.join(timeout=5)
     return proc.returncode if since_stop is not None else (proc.returncode or 1)

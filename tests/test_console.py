@@ -23,10 +23,14 @@ import pytest
 
 from bench.harness import free_port
 from common.run_record import RunPaths
+from common.wire import LearnerStatus
 from services.console import EpisodeWindow, Progress, Screen
 from services.console_events import Programs, stop_summary
 from services.heard import Hearing, Row
 from services.logs import interleave
+from services.status_watch import watched
+from services.up import figures, format_status
+from tests.conftest import actor_status, tfd
 from tests.test_fuzz import supervised_pids
 from tests.test_up import QUICK, wait_for
 
@@ -312,3 +316,39 @@ def test_tfd_up_on_a_terminal_shows_progress_a_killed_actor_and_the_stop(tmp_pat
     steps = own_steps(plain)
     assert steps == sorted(steps), steps
     assert "stopped; kept:" in text and re.search(r"actor-0: [\d,]+ chunks delivered", text)
+
+
+def test_a_watch_names_each_row_by_when_it_was_last_heard() -> None:
+    s: dict[str, Any] = {
+        "run": "r", "alive": ["actor/0", "learner/0"], "silent": [], "unreadable": [],
+        "actors": [figures(actor_status(0, 10, 1, 1, 1.0))],
+        "learner": figures(LearnerStatus(120, 4, 2.0, 3, 0.5, 1.0)),
+        "heard_s": {"actor/0": 0.2, "learner/0": 0.3},
+    }  # fmt: skip
+    h = Hearing(lease_s=10.0)
+    watched(s, h, 100.0)
+    # 12 s on: the actor's host was cut off; its token went at the lease, its figures with it
+    later = {**s, "alive": ["learner/0"], "actors": [], "heard_s": {"learner/0": 0.1}}
+    lines = format_status(watched(later, h, 112.0)).splitlines()
+    assert lines[1].endswith("policy lag not measured yet; heard 0.1 s ago"), lines
+    assert "actor/0: unreachable, last heard 12 s ago" in lines
+    once = format_status(s).splitlines()  # a one-shot tfd status: this ask's reply times
+    assert once[1].endswith("; heard 0.3 s ago") and once[2].endswith("; heard 0.2 s ago")
+
+
+def test_tfd_logs_prints_one_log_or_all_and_names_a_missing_one(tmp_path: Path) -> None:
+    run = tmp_path / "r"
+    (run / "logs").mkdir(parents=True)
+    (run / "logs" / "learner.log").write_text(f"{T0} learner line\n")
+    (run / "supervisord.log").write_text("2026-01-02 03:04:04,000 INFO spawned\n")
+    where = ["--run", "r", "--set", f"run.root_dir={tmp_path}"]
+    both = tfd("logs", *where, timeout=60)
+    assert both.returncode == 0, both.stderr
+    assert both.stdout.splitlines() == [
+        "supervisord | 2026-01-02 03:04:04,000 INFO spawned",
+        f"learner     | {T0} learner line",
+    ]
+    assert tfd("logs", "learner", *where, timeout=60).stdout == f"{T0} learner line\n"
+    missing = tfd("logs", "actor-7", *where, timeout=60)
+    assert missing.returncode != 0
+    assert "has no log of 'actor-7'; it has: learner, supervisord" in missing.stderr
