@@ -62,6 +62,7 @@ class RunPaths:
     replay_log = _File("replay")  # the replay's log segments (services/replay/log.py)
     replay_damaged = _File("replay-damaged")  # set aside by `tfd replay --start-empty`
     supervisord_conf = _File("supervisord.conf")
+    supervisord_log = _File("supervisord.log")  # supervisord's own lines (the console reads them)
     logs = _File("logs")  # one <service>.log per service started by `tfd up`
 
     def actor_spool(self, actor: int) -> Path:

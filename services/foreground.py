@@ -107,7 +107,10 @@ def poll_status(console: Console, inbox: queue.Queue[Any], halt: threading.Event
             next_at = time.monotonic()
             while not halt.wait(max(0.0, next_at - time.monotonic())):
                 next_at = max(next_at + console.progress_s, time.monotonic())
-                inbox.put(("status", time.monotonic(), read_status(session, keys)))
+                try:
+                    inbox.put(("status", time.monotonic(), read_status(session, keys)))
+                except zenoh.ZError:  # the router went (it stops last): a new session
+                    break
             del sub  # undeclared with the session
 
 
@@ -171,17 +174,34 @@ def crash_loops(s: dict[str, Any]) -> list[str]:
     return [f"{n} crash-looping: {f['crash_loop']}" for n, f in named if f.get("crash_loop")]
 
 
-def run(console: Console, conf: Path) -> int:
-    """Run supervisord with ``conf`` until it exits; stop it on Ctrl-C or SIGTERM, saying what
-    the stop waits for and, at the end, what it kept. Returns supervisord's exit status."""
-    paths = console.paths
-    supervisor_log = LogFollower(paths.dir / "supervisord.log")
-    with open(supervisor_log.path, "ab") as sink:  # no thread of ours runs yet (preexec_fn)
-        proc = subprocess.Popen(
+def start_supervisord(conf: Path, log: Path) -> subprocess.Popen[bytes]:
+    """supervisord in the foreground of a session of its own, its output appended to ``log``;
+    it gets SIGTERM should this process die."""
+    with open(log, "ab") as sink:  # no thread of ours runs yet (preexec_fn)
+        return subprocess.Popen(
             [sys.executable, "-m", "supervisor.supervisord", "-n", "-c", str(conf)],
             stdin=subprocess.DEVNULL, stdout=sink, stderr=sink, start_new_session=True,
             preexec_fn=_die_with_parent,  # noqa: PLW1509
         )  # fmt: skip
+
+
+def begin_stop(console: Console, screen: Screen) -> dict[str, LogFollower]:
+    """Say the stop; each program's log from here on (what the stop summary reads)."""
+    screen.close()
+    screen.event([
+        f"stopping: SIGTERM to every service, each given up to {console.stop_wait_s:.0f} s "
+        "(actors deliver what they hold, the learner writes its checkpoint, the replay its "
+        "snapshot)"
+    ])  # fmt: skip
+    return {n: LogFollower(console.paths.logs / f"{n}.log") for n in console.programs}
+
+
+def run(console: Console, conf: Path) -> int:
+    """Run supervisord with ``conf`` until it exits; stop it on Ctrl-C or SIGTERM, saying what
+    the stop waits for and, at the end, what it kept. Returns supervisord's exit status."""
+    paths = console.paths
+    supervisor_log = LogFollower(paths.supervisord_log)
+    proc = start_supervisord(conf, supervisor_log.path)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -191,7 +211,7 @@ def run(console: Console, conf: Path) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     screen = Screen(sys.stdout, sys.stdout.isatty())
     shell = Shell(console, screen, time.monotonic())
-    if (paths.dir / "episodes.jsonl").exists() and console.own_actors() is None:
+    if paths.episodes.exists() and console.own_actors() is None:
         seed_window(paths, shell.window)
     screen.event(console.header)
     inbox: queue.Queue[Any] = queue.Queue()
@@ -204,16 +224,12 @@ def run(console: Console, conf: Path) -> int:
         for line in supervisor_log.lines():
             screen.event(shell.programs.on_line(time.monotonic(), line))
         while not inbox.empty():
-            shell.on_item(inbox.get_nowait())
+            item = inbox.get_nowait()
+            if since_stop is None:  # no progress line below the stop's lines
+                shell.on_item(item)
         if stop.is_set() and since_stop is None:
             halt.set()
-            screen.close()
-            since_stop = {n: LogFollower(paths.logs / f"{n}.log") for n in console.programs}
-            screen.event([
-                f"stopping: SIGTERM to every service, each given up to {console.stop_wait_s:.0f} s "
-                "(actors deliver what they hold, the learner writes its checkpoint, the replay "
-                "its snapshot)"
-            ])  # fmt: skip
+            since_stop = begin_stop(console, screen)
             proc.send_signal(signal.SIGTERM)
         time.sleep(TICK_S)
     for line in supervisor_log.lines():
@@ -221,8 +237,7 @@ def run(console: Console, conf: Path) -> int:
     halt.set()
     screen.close()
     if since_stop is not None:
-        written = {n: "\n".join(f.lines()) for n, f in since_stop.items()}
-        screen.event(stop_summary(paths, written))
+        screen.event(stop_summary(paths, {n: "\n".join(f.lines()) for n, f in since_stop.items()}))
     else:
         screen.event([
             f"supervisord exited by itself (status {proc.returncode}); the last lines of "

@@ -51,7 +51,7 @@ class LogFollower:
 def log_files(paths: RunPaths) -> dict[str, Path]:
     """Every log of the run this host holds, by service name (``supervisord`` for its own)."""
     out = {p.stem: p for p in sorted(paths.logs.glob("*.log"))} if paths.logs.is_dir() else {}
-    supervisord = paths.dir / "supervisord.log"
+    supervisord = paths.supervisord_log
     if supervisord.exists():
         out[SUPERVISORD] = supervisord
     return out

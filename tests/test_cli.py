@@ -41,11 +41,11 @@ PARSERS = dict(command_parsers(build_parser()))
 def test_the_walk_reaches_every_command_and_sub_command() -> None:
     names = {" ".join(path) for path in PARSERS}
     assert {"preview", "up", "router", "status", "replay", "actor", "learner", "viewer"} <= names
-    assert {"train", "eval", "report", "config show", "config presets"} <= names
+    assert {"train", "eval", "report", "logs", "config show", "config presets"} <= names
     benches = {"bench env", "bench learner", "bench replay", "bench e2e", "bench viewer"}
     assert benches | {"bench learn"} <= names
     assert "auth init" in names
-    assert len(names) == 1 + 15 + 2 + 6 + 1  # tfd, its commands, config's, bench's, auth's
+    assert len(names) == 1 + 16 + 2 + 6 + 1  # tfd, its commands, config's, bench's, auth's
 
 
 @pytest.mark.parametrize("path", list(PARSERS), ids=lambda path: " ".join(path) or "tfd")
