@@ -28,8 +28,6 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
-from services.up import policy_lag
-
 WINDOW = 100  # the paper's "number of successes": among the last 100 training episodes
 
 
@@ -50,6 +48,21 @@ class EpisodeWindow:
             return "no episode ended yet"
         won = sum(self.successes)
         return f"{won} success{'' if won == 1 else 'es'} in the last {n}"
+
+
+def lag_text(figures: dict[str, Any], versions_key: str, seconds_key: str) -> str:
+    """A p95 policy lag, in versions and seconds, as `tfd status` and the progress line say."""
+    versions = float(figures.get(versions_key, math.nan))
+    seconds = float(figures.get(seconds_key, math.nan))
+    if not math.isfinite(versions):
+        return "policy lag not measured yet"
+    timed = f", {seconds:.1f} s" if math.isfinite(seconds) else ""
+    return f"policy lag p95 {versions:.1f} versions{timed}"
+
+
+def policy_lag(learner: dict[str, Any]) -> str:
+    """The learner's: the age of the rows it trains on."""
+    return lag_text(learner, "lag_versions_p95", "lag_s_p95")
 
 
 def count(n: float) -> str:

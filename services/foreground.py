@@ -36,7 +36,6 @@ from services.console import EpisodeWindow, Progress, Screen
 from services.console_events import TAIL_LINES, Programs, stop_summary
 from services.heard import Hearing
 from services.logs import LogFollower
-from services.up import read_status
 
 TICK_S = 0.25  # how often the console reads supervisord's log
 PR_SET_PDEATHSIG = 1
@@ -52,6 +51,9 @@ class Console:
     programs: dict[str, int]  # name: supervisord priority
     stop_wait_s: float
     progress_s: float
+    # services.up.read_status, given (this module is below the command's): (session, keys) ->
+    # the status dict of ``tfd status --json``
+    read_status: Callable[[zenoh.Session, Keys], dict[str, Any]]
     quiet: bool = False
     own_actors: Callable[[], set[int] | None] = lambda: None  # None: every actor of the run
     header: list[str] = field(default_factory=list)
@@ -108,7 +110,7 @@ def poll_status(console: Console, inbox: queue.Queue[Any], halt: threading.Event
             while not halt.wait(max(0.0, next_at - time.monotonic())):
                 next_at = max(next_at + console.progress_s, time.monotonic())
                 try:
-                    inbox.put(("status", time.monotonic(), read_status(session, keys)))
+                    inbox.put(("status", time.monotonic(), console.read_status(session, keys)))
                 except zenoh.ZError:  # the router went (it stops last): a new session
                     break
             del sub  # undeclared with the session

@@ -31,6 +31,7 @@ from common.cliargs import stacks_on_sigusr1
 from common.config import Config, NetworkConfig
 from common.run_record import RunPaths, write_config
 from common.wire import ActorStatus, Keys, Status, WireError, decode_status
+from services.console import lag_text, policy_lag
 
 STOP_WAIT_S = 60
 # Where the router listens unless network.listen says otherwise: where every service looks for it.
@@ -178,8 +179,8 @@ def up(
         network = dataclasses.replace(network, connect=local_endpoint(router), listen="")
     console = foreground.Console(
         paths, network, config.run.name, {p.name: p.priority for p in programs},
-        STOP_WAIT_S, config.run.progress_s, quiet, own_actors(paths, role, actors, first_actor,
-        auto_ids), header,
+        STOP_WAIT_S, config.run.progress_s, read_status, quiet,
+        own_actors(paths, role, actors, first_actor, auto_ids), header,
     )  # fmt: skip
     return foreground.run(console, path)
 
@@ -282,21 +283,6 @@ def figures(msg: Status) -> dict[str, Any]:
         k: int(v) if isinstance(v, int | float) and float(v).is_integer() else v
         for k, v in named.items()
     }
-
-
-def lag_text(figures: dict[str, Any], versions_key: str, seconds_key: str) -> str:
-    """A p95 policy lag, in versions and seconds, as ``tfd status`` shows it."""
-    versions = float(figures.get(versions_key, math.nan))
-    seconds = float(figures.get(seconds_key, math.nan))
-    if not math.isfinite(versions):
-        return "policy lag not measured yet"
-    timed = f", {seconds:.1f} s" if math.isfinite(seconds) else ""
-    return f"policy lag p95 {versions:.1f} versions{timed}"
-
-
-def policy_lag(learner: dict[str, Any]) -> str:
-    """The learner's: the age of the rows it trains on."""
-    return lag_text(learner, "lag_versions_p95", "lag_s_p95")
 
 
 def hosts(s: dict[str, Any]) -> dict[str, list[str]]:
