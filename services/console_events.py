@@ -58,7 +58,8 @@ class Programs:
     exited: set[str] = field(default_factory=set)  # exited, to be started again
     fatal: set[str] = field(default_factory=set)
     all_running_said: bool = False
-    _head: tuple[frozenset[str], float] | None = None  # the programs stopped now, since when
+    _head: frozenset[str] = frozenset()  # the programs being stopped now
+    _signalled: dict[str, float] = field(default_factory=dict)  # since when each is stopped
 
     def on_line(self, now: float, line: str) -> list[str]:
         """The console lines for one line of supervisord's log (none for most)."""
@@ -115,20 +116,23 @@ class Programs:
         return [f"{name} stopped" + ("" if how == "exit status 0" else f" ({how_text(how)})")]
 
     def _waiting(self, now: float, m: re.Match[str]) -> list[str]:
-        """``waiting for learner (at most 60 s, then killed); then replay, router``, once for
+        """``waiting for learner (at most 60 s more, then killed); then replay, router``, once for
         each programs being stopped: those of the highest priority left (supervisord says
         every 3 s whom it waits for; the console says it when that changes)."""
         names = [n.strip() for n in m["waiting"].split(",")]
         top = max(self.priority.get(n, 0) for n in names)
         head = frozenset(n for n in names if self.priority.get(n, 0) == top)
-        if self._head is not None and self._head[0] == head:
+        if head == self._head:
             return []  # said when these began to be waited for
-        self._head = (head, now)
+        self._head = head
+        for name in head:  # its SIGTERM went when it was first among those stopped
+            self._signalled.setdefault(name, now)
+        left = self.stop_wait_s - (now - min(self._signalled[n] for n in head))
         rest = sorted((n for n in names if n not in head), key=lambda n: -self.priority.get(n, 0))
         then = f"; then {', '.join(rest)}" if rest else ""
         return [
-            f"stopping: waiting for {', '.join(sorted(head))} (at most {self.stop_wait_s:.0f} s, "
-            f"then killed){then}"
+            f"stopping: waiting for {', '.join(sorted(head))} (at most {max(0.0, left):.0f} s "
+            f"more, then killed){then}"
         ]
 
     def troubles(self) -> list[str]:

@@ -121,6 +121,7 @@ def test_supervisords_lines_become_exits_restarts_and_the_stop_in_our_words(
         p.on_line(4, f"{T0} INFO waiting for actor-0, router, replay, learner to die"),
         p.on_line(5, f"{T0} INFO stopped: actor-0 (terminated by SIGKILL)"),
         p.on_line(6, f"{T0} INFO waiting for router, replay, learner to die"),
+        p.on_line(9, f"{T0} INFO waiting for router, replay to die"),  # learner stopped at once
     ]  # fmt: skip
     log = tmp_path / "r" / "logs" / "actor-0.log"
     assert [line for lines in said for line in lines] == [
@@ -130,9 +131,11 @@ def test_supervisords_lines_become_exits_restarts_and_the_stop_in_our_words(
         "  | last of actor-0",
         "  the whole log: tfd logs actor-0 --run r",
         "actor-0 restarted (pid 12)",
-        "stopping: waiting for actor-0 (at most 60 s, then killed); then learner, replay, router",
+        "stopping: waiting for actor-0 (at most 60 s more, then killed); then learner, replay, "
+        "router",
         "actor-0 stopped (killed by SIGKILL)",
-        "stopping: waiting for learner (at most 60 s, then killed); then replay, router",
+        "stopping: waiting for learner (at most 60 s more, then killed); then replay, router",
+        "stopping: waiting for replay (at most 60 s more, then killed); then router",
     ]
     assert p.troubles() == ["actor-0 restarting"]  # spawned, not yet RUNNING
     p.on_line(7, f"{T0} INFO success: actor-0 entered RUNNING state, process has stayed up")
@@ -352,3 +355,14 @@ def test_tfd_logs_prints_one_log_or_all_and_names_a_missing_one(tmp_path: Path) 
     missing = tfd("logs", "actor-7", *where, timeout=60)
     assert missing.returncode != 0
     assert "has no log of 'actor-7'; it has: learner, supervisord" in missing.stderr
+
+
+def test_a_stop_counts_each_services_wait_from_its_own_sigterm(tmp_path: Path) -> None:
+    names = {"actor-0": 40, "actor-1": 40, "learner": 30}
+    p = Programs(RunPaths(tmp_path), names, lambda n: [], 60.0)
+    said = p.on_line(1, f"{T0} INFO waiting for actor-0, actor-1, learner to die")
+    assert said == [
+        "stopping: waiting for actor-0, actor-1 (at most 60 s more, then killed); then learner"
+    ]
+    said = p.on_line(20, f"{T0} INFO waiting for actor-0, learner to die")  # actor-1 stopped
+    assert said == ["stopping: waiting for actor-0 (at most 41 s more, then killed); then learner"]
