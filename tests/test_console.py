@@ -297,9 +297,9 @@ def test_tfd_up_on_a_terminal_shows_progress_a_killed_actor_and_the_stop(tmp_pat
             lambda: joined.read_text(errors="replace"), lambda t: len(own_steps(t)) >= 2, 90,
             "tfd join printed no progress lines of its actor stepping",
         )  # fmt: skip
-        join.send_signal(signal.SIGTERM)
-        assert join.wait(timeout=90) == 0
+        join.send_signal(signal.SIGTERM)  # both stops at once: the join's actor goes first
         term.ctrl_c()
+        assert join.wait(timeout=90) == 0
         assert term.proc.wait(timeout=120) == 0
         summary = wait_for(term.text, lambda t: "stopped; kept:" in t, 10, "no stop summary")
     finally:
