@@ -20,10 +20,13 @@ from typing import Any
 
 import pyte
 import pytest
+import zenoh
 
 from bench.harness import free_port
+from common import config as cfgmod
+from common.bus import session_config
 from common.run_record import RunPaths
-from common.wire import LearnerStatus
+from common.wire import Keys, LearnerStatus, encode
 from services.console import EpisodeWindow, Progress, Screen
 from services.console_events import Programs, stop_summary
 from services.heard import Hearing, Row
@@ -366,3 +369,47 @@ def test_a_stop_counts_each_services_wait_from_its_own_sigterm(tmp_path: Path) -
     ]
     said = p.on_line(20, f"{T0} INFO waiting for actor-0, learner to die")  # actor-1 stopped
     assert said == ["stopping: waiting for actor-0 (at most 41 s more, then killed); then learner"]
+
+
+def test_tfd_status_watch_redraws_and_names_a_service_that_stopped_answering(
+    tmp_path: Path,
+) -> None:
+    """A peer on a real router holds actor 9's token and answers its status, then stops
+    answering (the token stays, as a cut-off host's does until the lease): the watch, piped,
+    prints blocks, first with the actor's row heard, then naming it not answering."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "router", "--set", f"network.listen={endpoint}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    config = cfgmod.load("smoke", None, [f"run.name={RUN}", f"network.connect={endpoint}"])
+    keys, out = Keys(RUN), tmp_path / "watch.out"
+    argv = [sys.executable, "-m", "services.cli", "status", "--watch", "--every", "1"]
+    argv += ["--run", RUN, "--connect", endpoint]
+    watch: subprocess.Popen[bytes] | None = None
+    try:
+        with zenoh.open(session_config(config.network)) as peer:
+            token = peer.liveliness().declare_token(keys.alive("actor", 9))
+            reply = encode(actor_status(9, 5, 0, 1, 2.0))
+            answers = peer.declare_queryable(
+                keys.status("actor", 9), lambda q: q.reply(keys.status("actor", 9), reply)
+            )
+            with open(out, "wb") as sink:
+                watch = subprocess.Popen(argv, stdout=sink, stderr=subprocess.STDOUT)
+            wait_for(out.read_text, lambda t: "actor 9: 5 env steps" in t, 60, "no actor row")
+            answers.undeclare()  # type: ignore[no-untyped-call]  # zenoh's stub; the token stays
+            said = wait_for(out.read_text, lambda t: "actor/9: not answering" in t, 30,
+                            "the watch did not name the silent actor")  # fmt: skip
+            del token
+        watch.send_signal(signal.SIGINT)
+        assert watch.wait(timeout=30) == 0
+    finally:
+        if watch is not None and watch.poll() is None:
+            watch.kill()
+        router.terminate()
+        router.wait(timeout=30)
+    blocks = said.split("--- ")[1:]
+    assert len(blocks) >= 2 and "\x1b" not in said
+    row = next(line for line in said.splitlines() if line.startswith("actor 9: 5 env steps"))
+    assert re.search(r"; heard \d+\.\d s ago$", row), row
+    assert re.search(r"^actor/9: not answering, last heard \d+\.\d s ago$", said, re.M), said
