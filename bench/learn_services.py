@@ -156,8 +156,9 @@ def _follow(
 
 
 def _stop_up(proc: subprocess.Popen[bytes]) -> int:
-    """SIGTERM to supervisord (each service gets its clean stop); its exit code. If it outlives
-    ``STOP_S``, it and the services it started are killed and -9 is returned."""
+    """SIGTERM to ``tfd up`` (it stops supervisord, and each service gets its clean stop); its
+    exit code. If it outlives ``STOP_S``, it, supervisord and the services are killed and -9 is
+    returned."""
     children = _children(proc.pid)  # each service is its own process group: ask now
     proc.send_signal(signal.SIGTERM)
     try:
@@ -172,11 +173,13 @@ def _stop_up(proc: subprocess.Popen[bytes]) -> int:
 
 
 def _children(pid: int) -> list[int]:
-    """The direct children of process ``pid`` (Linux ``/proc``; none elsewhere)."""
+    """Every process below ``pid``: ``tfd up``'s supervisord and its services (Linux
+    ``/proc``; none elsewhere)."""
     try:
-        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+        direct = [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
     except (OSError, ValueError):
         return []
+    return [p for child in direct for p in (child, *_children(child))]
 
 
 def _tail(paths: RunPaths, lines: int = 20) -> str:

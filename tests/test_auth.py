@@ -349,16 +349,19 @@ def test_wrong_or_missing_credentials_cannot_connect(
 
 # ------------------------------------------------------------------ the whole stack
 def children(pid: int) -> list[int]:
-    """The processes whose parent is ``pid`` (supervisord's services), from /proc."""
-    out = []
+    """Every process below ``pid`` (``tfd up``'s supervisord and its services), from /proc."""
+    parents: dict[int, list[int]] = {}
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
             try:
                 fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
             except OSError:
                 continue
-            if int(fields[1]) == pid:
-                out.append(int(entry.name))
+            parents.setdefault(int(fields[1]), []).append(int(entry.name))
+    out, todo = [], list(parents.get(pid, []))
+    while todo:
+        out.append(child := todo.pop())
+        todo += parents.get(child, [])
     return out
 
 
