@@ -284,22 +284,29 @@ def test_tfd_up_on_a_terminal_shows_progress_a_killed_actor_and_the_stop(tmp_pat
     try:
         wait_for(term.rows, progress_rows, 30, "no progress line within 30 s of the start")
         assert time.monotonic() - started < 30
-        first = wait_for(term.rows, lambda r: progress_rows(r) and progress_rows(r)[0] > 0, 120,
+        # (a screen read between a redraw's erase and its new line shows no progress line)
+        first = wait_for(term.rows, lambda r: max(progress_rows(r), default=0) > 0, 120,
                          "the progress line's env steps stayed at 0")  # fmt: skip
-        before = progress_rows(first)[0]
-        grown = wait_for(term.rows, lambda r: progress_rows(r)[0] > before, 60,
+        before = max(progress_rows(first))
+        grown = wait_for(term.rows, lambda r: max(progress_rows(r), default=0) > before, 60,
                          "the progress line's env steps did not grow")  # fmt: skip
         assert len(progress_rows(grown)) == 1, "the progress line is redrawn in place"
+        # the joined actor claims its id first: the lowest free one, 0 while actor-0 is down
+        plain = wait_for(
+            lambda: joined.read_text(errors="replace"), lambda t: len(own_steps(t)) >= 2, 90,
+            "tfd join printed no progress lines of its actor stepping",
+        )  # fmt: skip
         pids = supervised_pids(conf)
         os.kill(int(pids["actor-0"]), signal.SIGKILL)
         said = wait_for(term.text, lambda t: "actor-0 restarted (pid" in t, 60,
                         "the console did not say the killed actor's restart")  # fmt: skip
         assert "actor-0 exited (killed by SIGKILL); supervisord starts it again" in said
         assert f"the whole log: tfd logs actor-0 --run {RUN}" in said
-        plain = wait_for(
-            lambda: joined.read_text(errors="replace"), lambda t: len(own_steps(t)) >= 2, 90,
-            "tfd join printed no progress lines of its actor stepping",
-        )  # fmt: skip
+        wait_for(term.rows, lambda r: any(x.startswith("  not well: ") and (
+                 "actor-0 restarting" in x or "actor/0 gone" in x) for x in r), 30,
+                 "the progress block did not name the restarting actor")  # fmt: skip
+        wait_for(term.rows, lambda r: progress_rows(r) and not any("not well" in x for x in r),
+                 60, "the restarted actor did not answer again")  # fmt: skip
         join.send_signal(signal.SIGTERM)  # both stops at once: the join's actor goes first
         term.ctrl_c()
         assert join.wait(timeout=90) == 0
