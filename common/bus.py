@@ -245,11 +245,12 @@ class ReplayError(RuntimeError):
 
 
 class ThrottledError(ReplayError):
-    """The replay's rate limiter held an insert back (nothing stored): send it again after
-    ``retry_after_s``. Back-pressure, not an outage."""
+    """The replay held an insert back (nothing stored): send it again after ``retry_after_s``.
+    Back-pressure, not an outage; ``reason`` is the :class:`~common.wire.Throttled` reply's
+    ("disk": the replay's disk is full)."""
 
-    def __init__(self, message: str, retry_after_s: float) -> None:
-        super().__init__(message)
+    def __init__(self, message: str, retry_after_s: float, reason: str = "rate") -> None:
+        super().__init__(message, reason=reason)
         self.retry_after_s = retry_after_s
 
 
@@ -340,7 +341,10 @@ class ReplayClient:
         else:
             self.answered_at = time.monotonic()
             wait = held.retry_after_ms / 1000
-            raise ThrottledError(f"{key}: throttled, retry after {wait:g} s", wait)
+            why = " (the replay's disk is full)" if held.reason == "disk" else ""
+            raise ThrottledError(
+                f"{key}: throttled{why}, retry after {wait:g} s", wait, held.reason
+            )
         try:
             err = decode_message(raw, ErrorReply)
         except WireError as exc:

@@ -27,9 +27,10 @@ import os
 import secrets
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 from common.config import Config, RunConfig, to_toml
+from common.diskspace import is_disk_full
 from common.wire import EpisodeEnd
 
 
@@ -61,6 +62,7 @@ class RunPaths:
     replay_snapshot = _File("replay.snap")
     replay_log = _File("replay")  # the replay's log segments (services/replay/log.py)
     replay_damaged = _File("replay-damaged")  # set aside by `tfd replay --start-empty`
+    weights_version = _File("weights.version")  # the highest version ever published (ceiling)
     supervisord_conf = _File("supervisord.conf")
     logs = _File("logs")  # one <service>.log per service started by `tfd up`
 
@@ -171,16 +173,48 @@ def last_row(path: Path, key: str) -> dict[str, Any] | None:
             block *= 4
 
 
-def _append(path: Path) -> TextIO:
-    """``path`` opened for appending, a last line cut short first ended with a newline."""
-    handle = open(path, "a", encoding="utf-8")  # noqa: SIM115 - the record closes it
-    if handle.tell() > 0:
-        with open(path, "rb") as f:
-            f.seek(-1, os.SEEK_END)
-            if f.read(1) != b"\n":
-                handle.write("\n")
-                handle.flush()
-    return handle
+class _Lines:
+    """One JSON-lines file of the record, appended to with one unbuffered write per line.
+
+    A last line cut short (by a kill, or by a write a full disk refused halfway) is ended with a
+    newline before the next line, so it stays one unreadable line, which readers skip, and
+    never swallows the next row. A line the disk has no space for is not written (counted in
+    :attr:`lost`) and :meth:`write` says so; the next one is tried again."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_CLOEXEC, 0o644)
+        self._cut = False
+        self.lost = 0
+        size = os.fstat(self._fd).st_size
+        if size > 0:
+            with open(path, "rb") as f:
+                f.seek(size - 1)
+                self._cut = f.read(1) != b"\n"
+
+    def write(self, line: str) -> bool:
+        """Append ``line`` (ending in a newline); False when the disk is full (nothing kept
+        of it but, at worst, a cut line).
+
+        Raises:
+            OSError: the write failed for another reason than a full disk.
+        """
+        data = (("\n" if self._cut else "") + line).encode()
+        try:
+            written = os.write(self._fd, data)
+        except OSError as exc:
+            if not is_disk_full(exc):
+                raise
+            written = -1
+        if written == len(data):
+            self._cut = False
+            return True
+        self._cut = self._cut or written > 0
+        self.lost += 1
+        return False
+
+    def close(self) -> None:
+        os.close(self._fd)
 
 
 class RunRecord:
@@ -189,7 +223,9 @@ class RunRecord:
 
     At opening it reads where the files ended: :attr:`last_episode`, the ``episode`` of the last
     readable line of ``episodes.jsonl`` (0 when none), from which the writer numbers on, and
-    :attr:`last_learner`, the last readable line of ``learner.jsonl`` (None when none)."""
+    :attr:`last_learner`, the last readable line of ``learner.jsonl`` (None when none). A row
+    a full disk refuses is not written and :meth:`episode` or :meth:`learner` returns False
+    (the caller says so in its status); nothing stops."""
 
     def __init__(self, config: Config, fresh: bool, incarnation: int) -> None:
         self.paths = RunPaths.of(config.run)
@@ -201,22 +237,29 @@ class RunRecord:
             p = self.paths
             for path in (p.episodes, p.learner, p.checkpoint, p.checkpoint_prev):
                 path.unlink(missing_ok=True)
-        write_config(self.paths, config)
+        self.config_written = True  # False: a full disk kept config.toml from being rewritten
+        try:
+            write_config(self.paths, config)
+        except OSError as exc:
+            if not is_disk_full(exc):
+                raise
+            self.config_written = False
         last = last_row(self.paths.episodes, "episode")
         self.last_episode = int(last["episode"]) if last is not None else 0
         self.last_learner = last_row(self.paths.learner, "update")
-        self._episodes = _append(self.paths.episodes)
-        self._learner = _append(self.paths.learner)
+        self._episodes = _Lines(self.paths.episodes)
+        self._learner = _Lines(self.paths.learner)
 
-    def episode(self, row: EpisodeRow) -> None:
-        self._write(self._episodes, row)
+    def episode(self, row: EpisodeRow) -> bool:
+        return self._episodes.write(_line(row, self.incarnation))
 
-    def learner(self, row: LearnerRow) -> None:
-        self._write(self._learner, row)
+    def learner(self, row: LearnerRow) -> bool:
+        return self._learner.write(_line(row, self.incarnation))
 
-    def _write(self, handle: TextIO, row: EpisodeRow | LearnerRow) -> None:
-        handle.write(_line(row, self.incarnation))
-        handle.flush()
+    @property
+    def lost(self) -> int:
+        """Rows a full disk kept from being written, since this writer opened."""
+        return self._episodes.lost + self._learner.lost
 
     def close(self) -> None:
         self._episodes.close()
@@ -225,9 +268,17 @@ class RunRecord:
 
 def write_config(paths: RunPaths, config: Config) -> Path:
     """Write the resolved config whole (other services may be reading it: swap, never
-    truncate); returns its path."""
+    truncate); returns its path. A write that fails leaves no temporary file behind.
+
+    Raises:
+        OSError: it could not be written (e.g. a full disk); the previous file is kept.
+    """
     paths.dir.mkdir(parents=True, exist_ok=True)
     tmp = paths.config.with_name(paths.config.name + ".tmp")
-    tmp.write_text(to_toml(config))
-    tmp.replace(paths.config)
+    try:
+        tmp.write_text(to_toml(config))
+        tmp.replace(paths.config)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
     return paths.config

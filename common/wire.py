@@ -34,7 +34,7 @@ import numpy.typing as npt
 from common.config import MAX_ROBOTS
 from common.framestack import FRAME_STACK
 
-SCHEMA_VERSION = 8  # 2: poses carry movers and targets; frames for the viewer
+SCHEMA_VERSION = 9  # 2: poses carry movers and targets; frames for the viewer
 # 3: typed status messages per service (ReplayStatus, ...) instead of Stats
 # 4: chunks carry their acting weights version and a final flag; the Throttled reply
 #    also: samples carry each row's acting weights version; the learner status, its lag
@@ -48,6 +48,10 @@ SCHEMA_VERSION = 8  # 2: poses carry movers and targets; frames for the viewer
 #    frames and episode ends say which of the actor's simulators (``env``) they come from;
 #    the learner's and each actor's status, how often it reopened its session
 # 8: an actor's status also says when the weights it holds reached it (``weights_arrived_at``)
+# 9: a Throttled reply says why (``reason``: "rate", "queue" or "disk": the replay cannot log the
+#    chunk, wait and resend); the replay's, the learner's and each actor's status say what they
+#    cannot write for want of space (``disk_full``) and the bytes free there; the sender state
+#    "disk"
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_FRAME_BYTES = 64 * 1024
 MAX_SAMPLE_ROWS = 4096
@@ -64,6 +68,7 @@ REASONS = (
     "oversized", "malformed", "version", "kind", "field", "dtype", "shape", "stale", "incarnation",
     "range",
 )  # fmt: skip
+THROTTLE_REASONS = ("rate", "queue", "disk")
 NAMESPACE = "tfd"
 
 
@@ -176,12 +181,15 @@ class Ack:
 
 @dataclass(frozen=True)
 class Throttled:
-    """The replay's answer to an insert the rate limiter holds back: nothing was stored; send the
-    same chunk again after ``retry_after_ms`` (back-pressure, not an outage)."""
+    """The replay's answer to an insert it holds back: nothing was stored; send the same chunk
+    again after ``retry_after_ms`` (back-pressure, not an outage). ``reason`` says why: "rate"
+    (the rate limiter waits for the learner), "queue" (its insert queue is full) or "disk" (its
+    log cannot take the chunk for want of space: it is taken again once space is back)."""
 
     actor: int
     seq: int
     retry_after_ms: int
+    reason: str = "rate"
 
 
 @dataclass(frozen=True)
@@ -252,6 +260,8 @@ class ReplayStatus:
     rejected: dict[str, int] = field(default_factory=dict)  # refused payloads by key
     host: str = ""  # the host name of the service's machine
     address: str = ""  # the address it reaches the router from
+    disk_full: str = ""  # what it cannot write for want of space, comma-separated (diskspace)
+    free_bytes: int = -1  # free on the run folder's disk at the last such failure; -1 unknown
 
 
 @dataclass(frozen=True)
@@ -281,6 +291,8 @@ class LearnerStatus:
     address: str = ""  # the address it reaches the router from
     precision: str = ""  # of its forward passes, and how it was chosen
     sessions_reopened: int = 0  # the replay unanswered through one (docs/operations.md)
+    disk_full: str = ""  # what it cannot write for want of space, comma-separated (diskspace)
+    free_bytes: int = -1  # free on the run folder's disk at the last such failure; -1 unknown
 
 
 @dataclass(frozen=True)
@@ -321,6 +333,8 @@ class ActorStatus:
     # when its step loop took it), on the same clock: publish -> arrived is the network's
     # share, arrived -> applied the actor's decode and load
     weights_arrived_at: float = math.nan
+    disk_full: str = ""  # what it cannot write for want of space, comma-separated (diskspace)
+    free_bytes: int = -1  # free on the run folder's disk at the last such failure; -1 unknown
 
 
 @dataclass(frozen=True)
@@ -721,7 +735,7 @@ def _replay_status(r: _Reader) -> ReplayStatus:
         insert_lag_versions_mean=r.number("insert_lag_versions_mean"),
         insert_lag_versions_p95=r.number("insert_lag_versions_p95"),
         insert_lag_s_mean=r.number("insert_lag_s_mean"),
-        insert_lag_s_p95=r.number("insert_lag_s_p95"),
+        insert_lag_s_p95=r.number("insert_lag_s_p95"), **_disk(r),
     )  # fmt: skip
 
 
@@ -735,11 +749,23 @@ def _learner_status(r: _Reader) -> LearnerStatus:
         precision=r.text("precision"), lag_versions_mean=r.number("lag_versions_mean"),
         lag_versions_p95=r.number("lag_versions_p95"),
         lag_s_mean=r.number("lag_s_mean"), lag_s_p95=r.number("lag_s_p95"),
-        sessions_reopened=r.integer("sessions_reopened"),
+        sessions_reopened=r.integer("sessions_reopened"), **_disk(r),
     )  # fmt: skip
 
 
-SENDER_STATES = ("ok", "throttled", "outage")
+def _disk(r: _Reader) -> dict[str, Any]:
+    """A status's ``disk_full`` and ``free_bytes``."""
+    return {"disk_full": r.text("disk_full"), "free_bytes": r.integer("free_bytes", minimum=-1)}
+
+
+def _throttled(r: _Reader) -> Throttled:
+    reason = r.text("reason")
+    if reason not in THROTTLE_REASONS:
+        raise WireError("field", f"throttled.reason: {reason!r} is not one of {THROTTLE_REASONS}")
+    return Throttled(r.integer("actor"), r.integer("seq"), r.integer("retry_after_ms"), reason)
+
+
+SENDER_STATES = ("ok", "throttled", "disk", "outage")
 
 
 def _sender_state(r: _Reader) -> str:
@@ -764,7 +790,7 @@ def _actor_status(r: _Reader) -> ActorStatus:
         host=r.text("host"), address=r.text("address"), precision=r.text("precision"),
         weights_applied_at=r.number("weights_applied_at"),
         sessions_reopened=r.integer("sessions_reopened"),
-        weights_arrived_at=r.number("weights_arrived_at"),
+        weights_arrived_at=r.number("weights_arrived_at"), **_disk(r),
     )  # fmt: skip
 
 
@@ -775,9 +801,7 @@ _PARSERS: dict[str, Callable[[_Reader], Message]] = {
     "ack": lambda r: Ack(
         r.integer("actor"), r.integer("seq"), r.integer("stored"), r.boolean("duplicate")
     ),
-    "throttled": lambda r: Throttled(
-        r.integer("actor"), r.integer("seq"), r.integer("retry_after_ms")
-    ),
+    "throttled": _throttled,
     "sample_request": _sample_request,
     "replay_status": _replay_status,
     "learner_status": _learner_status,

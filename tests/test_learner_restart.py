@@ -18,7 +18,7 @@ from common.config import NetworkConfig
 from common.run_record import RunPaths, last_row
 from common.wire import ActorStatus, Keys, LearnerStatus
 from services.learner import checkpoint
-from services.learner.node import first_version
+from services.learner.versions import read_ceiling
 from tests.test_actor_service import actor_args
 from tests.test_learner_service import learner_args, status_of, stop_all, wait_for
 from tests.test_replay_service import RUN, Service, wait_alive
@@ -71,8 +71,9 @@ def test_a_killed_learner_resumes_above_its_versions_and_keeps_every_episode(
             wait_for(lambda: learner_status(s) is not None, 90, "the learner did not come back")
             seen, first = time.monotonic(), learner_status(s)
             assert first is not None and first.updates >= saved["updates"]
-            floor = first_version(saved["weights_version"], logged["weights_version"], 5)
-            assert first.weights_version >= floor > max(held, saved["weights_version"])
+            ceiling = read_ceiling(paths.weights_version)  # made durable before publishing
+            assert ceiling is not None and ceiling >= max(held, logged["weights_version"])
+            assert first.weights_version == ceiling + 1 > saved["weights_version"]
             while actor_version(s) < first.weights_version and time.monotonic() - seen < 10:
                 time.sleep(0.05)
             applied_s = time.monotonic() - seen

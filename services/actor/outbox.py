@@ -10,6 +10,9 @@ the replay answers:
   after the wait it names. Meanwhile the step loop may run at most ``max_inflight`` chunks ahead
   of what the replay has accepted: ``put`` blocks, so the actor steps no faster than the learner
   learns and every transition reaches the replay with the weights that just acted;
+- **disk** (the replay's disk is full: it answers :class:`~common.wire.Throttled` with reason
+  ``"disk"``): as throttled, the same chunk is sent again after the wait, with the step loop
+  held to ``max_inflight``; the time counts as throttled. Not an outage: the session is kept;
 - **no answer** (``outage``: the replay is down or cut off): chunks are kept for resending and
   the step loop goes on, so a short outage loses nothing; the buffer is bounded in chunks and in
   age, and past either bound the *oldest unsent* chunks are dropped and counted. Experience that
@@ -93,7 +96,7 @@ class Outbox:
         self.retry_s = retry_s
         self.clock = clock
         self.counters = OutboxCounters()
-        self.state = "ok"  # "ok", "throttled" or "outage"
+        self.state = "ok"  # "ok", "throttled", "disk" or "outage"
         self.conflict: str | None = None  # why sending stopped: another process holds the id
         self._entries: collections.deque[_Entry] = collections.deque()
         self._cond = threading.Condition()
@@ -165,7 +168,7 @@ class Outbox:
             now, c = self.clock(), dataclasses.replace(self.counters)
             if self._waiting_since is not None:
                 c.waited_s += now - self._waiting_since
-            if self.state == "throttled":
+            if self.state in ("throttled", "disk"):
                 c.throttled_s += now - self._since
             elif self.state == "outage":
                 c.outage_s += now - self._since
@@ -206,7 +209,7 @@ class Outbox:
             ack = self.insert(chunk)
         except ThrottledError as exc:
             self.counters.throttled += 1
-            self._enter("throttled")
+            self._enter("disk" if exc.reason == "disk" else "throttled")
             return min(max(exc.retry_after_s, RETRY_BOUNDS_S[0]), RETRY_BOUNDS_S[1])
         except ReplayError as exc:
             if not exc.timed_out:  # refused: resending the same bytes would be refused again
@@ -260,7 +263,7 @@ class Outbox:
         now = self.clock()
         with self._cond:
             old, elapsed = self.state, now - self._since
-            if old == "throttled":
+            if old in ("throttled", "disk"):
                 self.counters.throttled_s += elapsed
             elif old == "outage":
                 self.counters.outage_s += elapsed
@@ -276,6 +279,8 @@ class Outbox:
                 log.info("replay accepting again after %.1f s %s", lasted, old)
             elif state == "throttled":
                 log.info("replay throttling inserts: waiting for the learner")
+            elif state == "disk":
+                log.warning("replay's disk full: sending the chunk again until it has space")
             return True
         if state != "ok" and now - self._summary >= SUMMARY_EVERY_S:
             self._summary = now

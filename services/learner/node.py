@@ -9,10 +9,12 @@ while subscribed, :class:`~common.bus.WeightsOut`) and answered in float32 on
 ``target_sync_updates``; a checkpoint is written every ``checkpoint_interval_s`` and on SIGTERM
 and resumed at start (the newest that verifies, else the one before). Versions never go back
 across restarts (:func:`first_version`) and every message carries this process's
-``incarnation``. ``learner.jsonl`` and ``episodes.jsonl`` (from the actors' episode
-telemetry) are written to the run record. The time of every publication is kept, so the policy
-lag of the trained rows (:mod:`common.policy_lag`) is measured in versions and seconds; each
-window's figures go into ``learner.jsonl`` and the latest measured into the status.
+``incarnation``; a version is made durable (:mod:`services.learner.versions`) before it is
+published, so a restart starts above every version ever published. ``learner.jsonl`` and
+``episodes.jsonl`` (from the actors' episode telemetry) are written to the run record. The time
+of every publication is kept, so the policy lag of the trained rows (:mod:`common.policy_lag`)
+is measured in versions and seconds; each window's figures go into ``learner.jsonl`` and the
+latest measured into the status.
 
 Nothing a peer sends ends the learner: an episode message that fails validation is refused
 (:meth:`~common.service.ServiceNode.decode`, ``rejected`` in the status), and one that finds
@@ -21,6 +23,11 @@ sample reply that fails to decode or holds a frame that does not decompress is s
 (``bad_samples``); an update with a non-finite loss or gradient is skipped (``skipped_updates``,
 neither published nor checkpointed) and ``learner.max_bad_updates`` of them in a row stop the
 learner without a checkpoint, so the last good one stays (:mod:`services.learner.update`).
+
+Nor does a full disk (:mod:`common.diskspace`): a checkpoint, a record row or the weights
+ceiling that cannot be written is named in the status (``disk_full``) and the log, training goes
+on, and the write is tried again (the next checkpoint, row or publication). A version whose
+ceiling cannot be written is not published: the actors keep the weights they hold.
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ import zenoh
 
 from common.bus import Prefetcher, ReplayClient, WeightsOut
 from common.config import Config, to_toml
+from common.diskspace import DiskState, free_bytes, is_disk_full
 from common.model import weights_to_bytes
 from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import EpisodeRow, LearnerRow, RunRecord, new_incarnation
@@ -55,6 +63,7 @@ from common.wire import (
 from services.learner import checkpoint
 from services.learner.checkpoint import CheckpointError
 from services.learner.update import BadUpdatesError, Learner, stop_message
+from services.learner.versions import CeilingError, VersionCeiling, read_ceiling, write_ceiling
 
 log = logging.getLogger("tfd.learner")
 LOG_EVERY = 100
@@ -97,6 +106,8 @@ class LearnerNode(ServiceNode):
         self.recent = (0.0, 0.0)  # loss and mean Q of the last update, for the viewer
         self.lag = PolicyLag()
         self.lag_figures = LagFigures(rows=0, timed=0)  # the latest window that measured any
+        self.disk = DiskState()
+        self.ceiling = VersionCeiling(None)
         self.version = self._resume()
         self.latest = self._weights()
         self.latest_bf16: bytes | None = None  # the same in bfloat16, once a publication made it
@@ -105,6 +116,7 @@ class LearnerNode(ServiceNode):
         self._bad_samples = Rejections(log, self.keys.prefix)  # skipped sample replies, by key
         self._started = time.monotonic()
         self._start_updates = self.learner.updates
+        self._losses: list[float] = []  # since the last learner.jsonl row, across reopens
 
     def _resume(self) -> int:
         """Restore the newest checkpoint that verifies and count episodes on from the record;
@@ -119,7 +131,16 @@ class LearnerNode(ServiceNode):
             saved = int(resumed.counters.get("weights_version", self.learner.updates // every))
         self.episodes = max(self.episodes, self.record.last_episode)
         logged = (self.record.last_learner or {}).get("weights_version")
-        version = first_version(saved, logged if isinstance(logged, int) else None, every)
+        logged = logged if isinstance(logged, int) else None
+        try:
+            self.ceiling = VersionCeiling(read_ceiling(paths.weights_version))
+        except CeilingError as exc:
+            log.warning("%s: numbering from the checkpoint and the record instead", exc)
+        version = self.ceiling.first(saved, logged)
+        if version is None:  # a run from before the ceiling, or a new one
+            version = first_version(saved, logged, every)
+        if not self.record.config_written:
+            self._disk_failed("config")
         source = f"resumed {resumed.path}" if resumed is not None else "no checkpoint to resume"
         log.info(
             "%s: update %d, episode %d, weights version %d",
@@ -147,6 +168,47 @@ class LearnerNode(ServiceNode):
         except CheckpointError as exc:
             log.error("%s", exc)
             return False
+        except OSError as exc:
+            if is_disk_full(exc):
+                self._disk_failed("checkpoint")
+            else:
+                log.error("checkpoint not written (%s); trying again at the next", exc)
+            return False
+        self._disk_written("checkpoint")
+        return True
+
+    def _disk_failed(self, what: str) -> None:
+        line = self.disk.failed(time.monotonic(), what, free_bytes(self.record.dir))
+        if line is not None:
+            log.error("%s", line)
+
+    def _disk_written(self, what: str) -> None:
+        line = self.disk.written(time.monotonic(), what)
+        if line is not None:
+            log.info("%s", line)
+
+    def _recorded(self, written: bool) -> None:
+        """A record row was written, or (False) a full disk refused it."""
+        if written:
+            self._disk_written("record")
+        else:
+            self._disk_failed("record")
+
+    def _reserve(self, version: int) -> bool:
+        """Make ``version`` durable before it is published (:mod:`services.learner.versions`);
+        False (said in the status and the log) when the ceiling cannot be written."""
+        ceiling = self.ceiling.to_write(version)
+        if ceiling is None:
+            return True
+        try:
+            write_ceiling(self.record.paths.weights_version, ceiling)
+        except OSError as exc:
+            if not is_disk_full(exc):
+                raise
+            self._disk_failed("weights version")
+            return False
+        self.ceiling.written(ceiling)
+        self._disk_written("weights version")
         return True
 
     @property
@@ -170,12 +232,15 @@ class LearnerNode(ServiceNode):
             lag_s_mean=self.lag_figures.lag_s_mean, lag_s_p95=self.lag_figures.lag_s_p95,
             skipped_updates=self.learner.skipped_updates, bad_samples=self.bad_samples,
             rejected=self.rejected.counts(), precision=self.learner.precision.describe(),
-            sessions_reopened=self.sessions_reopened,
+            sessions_reopened=self.sessions_reopened, disk_full=self.disk.full,
+            free_bytes=free_bytes(self.record.dir),
         )  # fmt: skip
 
     def _publish(self, pub: WeightsOut) -> None:
         """Put the latest weights, in float32 and, for actors acting in bf16, in bfloat16,
-        remembering when (for the lag in seconds)."""
+        remembering when (for the lag in seconds); not while the version is not durable."""
+        if not self._reserve(self.version):
+            return
         pub.put(self.latest, self._latest_bf16)
         self.lag.published(self.version, time.monotonic())
 
@@ -190,7 +255,9 @@ class LearnerNode(ServiceNode):
         """A ``learner.jsonl`` line with the first version, written before any actor can see
         it, so that the next learner numbers above it even if this one dies before its first
         window (:func:`first_version`)."""
-        self.record.learner(LearnerRow(self.learner.updates, weights_version=self.version))
+        self._recorded(
+            self.record.learner(LearnerRow(self.learner.updates, weights_version=self.version))
+        )
 
     def _on_latest(self, query: zenoh.Query) -> None:
         """``weights/latest``: the newest weights, in bfloat16 for an ask with ``dtype=bf16``
@@ -202,6 +269,8 @@ class LearnerNode(ServiceNode):
                 why = f"{LATEST_DTYPE}={dtype[:MAX_SHOWN]!r}: not bf16 or float32"
                 self.rejected.count(self.keys.weights_latest, why)
                 return
+            if not self.ceiling.covers(self.version):
+                return  # not durable yet (a full disk): published once it is
             bf16 = self.latest_bf16 if dtype == "bf16" else None  # read once: a Zenoh thread
             query.reply(self.keys.weights_latest, bf16 if bf16 is not None else self.latest)
 
@@ -230,7 +299,7 @@ class LearnerNode(ServiceNode):
                 return
             self.episodes += 1
             elapsed = time.monotonic() - self._started
-            self.record.episode(EpisodeRow(self.episodes, ep, elapsed))
+            self._recorded(self.record.episode(EpisodeRow(self.episodes, ep, elapsed)))
 
     def serve(self, max_updates: int | None = None) -> int:
         """Train until ``max_updates`` more updates, SIGTERM or Ctrl-C; returns updates done
@@ -312,7 +381,7 @@ class LearnerNode(ServiceNode):
         lc = self.config.learner
         prioritized = self.config.replay.sampler == "prioritized"
         last_checkpoint = time.monotonic()
-        losses: list[float] = []
+        losses = self._losses
         done = 0
         while not self.stop.is_set() and (max_updates is None or done < max_updates):
             if (silent := replay.silent_s()) is not None:
@@ -338,7 +407,9 @@ class LearnerNode(ServiceNode):
             losses.append(result.loss)
             if prioritized:
                 replay.update_priorities(batch.ids.numpy(), result.td_error)
-            if self.learner.updates % lc.publish_every_updates == 0:
+            if self.learner.updates % lc.publish_every_updates == 0 and self._reserve(
+                self.version + 1
+            ):
                 self.version += 1
                 self.latest, self.latest_bf16 = self._weights(), None
                 self._publish(weights_pub)
@@ -363,7 +434,7 @@ class LearnerNode(ServiceNode):
             lag_s_p50=lag.get("lag_s_p50"), lag_s_p95=lag.get("lag_s_p95"),
             skipped_updates=self.learner.skipped_updates, bad_samples=self.bad_samples,
         )  # fmt: skip
-        self.record.learner(row)
+        self._recorded(self.record.learner(row))
 
 
 def main(config: Config, max_updates: int | None = None) -> int:

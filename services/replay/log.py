@@ -218,11 +218,13 @@ class SegmentWriter:
 
     def _create(self, number: int) -> int:
         flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND | os.O_CLOEXEC
-        fd = os.open(segment_path(self.folder, number), flags, 0o644)
+        path = segment_path(self.folder, number)
+        fd = os.open(path, flags, 0o644)
         try:
             _write_all(fd, [SEGMENT_HEADER.pack(MAGIC, number)])
         except OSError:
             os.close(fd)
+            path.unlink(missing_ok=True)  # an empty segment would block the next try (EEXIST)
             raise
         self._new_files = True
         return fd

@@ -46,6 +46,7 @@ import zenoh
 
 from common.codec import CodecError, decompress_into
 from common.config import Config
+from common.diskspace import DiskState, free_bytes, is_disk_full
 from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import RunPaths
 from common.service import ServiceNode
@@ -76,6 +77,7 @@ IDLE_CHECK_S = 1.0
 # about two minutes with two actors on 2 cores) a learner heard nothing, took the replay for
 # unreachable and reopened its session every 30 s.
 SAMPLE_HOLD_FRACTION = 0.5
+DISK_RETRY_MS = 1000  # a chunk the log had no space for is sent again after this
 
 
 @dataclass
@@ -197,6 +199,7 @@ class ReplayNode(ServiceNode):
         self._rates = (time.monotonic(), self.store.inserted, 0)
         self._sample_rate = _Rate()
         self.freshness = Freshness()
+        self.disk = DiskState()  # what a full disk keeps from being written (diskspace)
 
     # ----------------------------------------------------------------- handlers
     def _reject(self, query: zenoh.Query, exc: WireError) -> None:
@@ -256,7 +259,8 @@ class ReplayNode(ServiceNode):
                         return
                 if self.stop.is_set():
                     return  # unacknowledged: the actor resends after a restart
-                self.durability.append(_payload(query))  # raises: nothing stored, no ack
+                if not self._logged(query, chunk):
+                    return
                 ids = store_chunk(self.store, self.sampler, chunk)
                 self._stream_seen[(chunk.actor, chunk.incarnation, chunk.robot)] = time.monotonic()
                 if ids is None:
@@ -267,6 +271,31 @@ class ReplayNode(ServiceNode):
             self.durability.commit()
             ack = Ack(chunk.actor, chunk.seq, len(ids or []), ids is None)
             query.reply(query.key_expr, encode(ack))
+
+    def _logged(self, query: zenoh.Query, chunk: Chunk) -> bool:
+        """Under the lock: append the chunk to the log; on a full disk answer
+        :class:`Throttled` with reason ``"disk"`` (nothing stored: the actor sends it again)
+        and return False. Another write error propagates (no ack)."""
+        try:
+            self.durability.append(_payload(query))
+        except OSError as exc:
+            if not is_disk_full(exc):
+                raise
+            self._disk_failed("log")
+            query.reply_err(encode(Throttled(chunk.actor, chunk.seq, DISK_RETRY_MS, "disk")))
+            return False
+        self._disk_written("log")
+        return True
+
+    def _disk_failed(self, what: str) -> None:
+        line = self.disk.failed(time.monotonic(), what, free_bytes(self.paths.dir))
+        if line is not None:
+            log.error("%s", line)
+
+    def _disk_written(self, what: str) -> None:
+        line = self.disk.written(time.monotonic(), what)
+        if line is not None:
+            log.info("%s", line)
 
     def _refusal(self, chunk: Chunk) -> ErrorReply | None:
         """Under the lock, before the rate limiter and the log: why a valid chunk is refused
@@ -413,6 +442,7 @@ class ReplayNode(ServiceNode):
                 insert_lag_versions_p95=self.freshness.figures.lag_versions_p95,
                 insert_lag_s_mean=self.freshness.figures.lag_s_mean,
                 insert_lag_s_p95=self.freshness.figures.lag_s_p95,
+                disk_full=self.disk.full, free_bytes=free_bytes(self.paths.dir),
             )  # fmt: skip
 
     def write_snapshot(self) -> float:
@@ -441,7 +471,12 @@ class ReplayNode(ServiceNode):
         try:
             self.write_snapshot()
         except OSError as exc:  # e.g. a full disk: keep serving, try again later
-            log.error("snapshot failed: %s", exc)
+            if is_disk_full(exc):
+                self._disk_failed("snapshot")
+            else:
+                log.error("snapshot failed: %s", exc)
+        else:
+            self._disk_written("snapshot")
 
     def _close_idle_streams(self, now: float) -> None:
         """Close the streams without a chunk for ``replay.stream_idle_s`` (frames freed); looks
@@ -465,6 +500,8 @@ class ReplayNode(ServiceNode):
         self._close_idle_streams(now)
         piled = 0 < cfg.snapshot_log_bytes <= self.durability.log_bytes
         due = now - self._last_snapshot >= cfg.snapshot_interval_s or piled
+        if self.disk.full and now - self._last_snapshot < DISK_RETRY_MS / 1000 * 5:
+            due = False  # a full disk: a copy of the whole state at most every 5 s
         if due and (self._snapshotter is None or not self._snapshotter.is_alive()):
             self._snapshotter = threading.Thread(target=self._snapshot_job, daemon=True)
             self._snapshotter.start()
@@ -498,7 +535,7 @@ class ReplayNode(ServiceNode):
         except queue.Full:
             self._full(query.key_expr, "insert")
             with query:
-                query.reply_err(encode(Throttled(0, 0, 1000)))
+                query.reply_err(encode(Throttled(0, 0, 1000, "queue")))
 
     def _enqueue_sample(self, query: zenoh.Query) -> None:
         try:

@@ -171,7 +171,8 @@ def write_state(
 
     Raises:
         ValueError: an ``extra`` name is one of :data:`SAMPLER_ARRAYS`.
-        OSError: the file cannot be written (the previous snapshot is kept).
+        OSError: the file cannot be written (the previous snapshot is kept, the temporary
+            file removed).
     """
     arrays = _arrays(state, sampler, extra)
     header = _header(state, arrays)
@@ -179,20 +180,24 @@ def write_state(
     header["sha256"] = "0" * digest.digest_size * 2  # its place, filled in after the body
     tmp = path.with_name(path.name + ".tmp")
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(tmp, "wb") as f:
-        head = json.dumps(header).encode()
-        f.write(MAGIC + struct.pack("<Q", len(head)) + head)
-        size = len(MAGIC) + 8 + len(head)
-        for part in _body(state, arrays):
-            digest.update(part)
-            f.write(part)
-            size += len(part)
-        header["sha256"] = digest.hexdigest()
-        f.seek(len(MAGIC) + 8)
-        f.write(json.dumps(header).encode())  # as long as the placeholder was
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            head = json.dumps(header).encode()
+            f.write(MAGIC + struct.pack("<Q", len(head)) + head)
+            size = len(MAGIC) + 8 + len(head)
+            for part in _body(state, arrays):
+                digest.update(part)
+                f.write(part)
+                size += len(part)
+            header["sha256"] = digest.hexdigest()
+            f.seek(len(MAGIC) + 8)
+            f.write(json.dumps(header).encode())  # as long as the placeholder was
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError:
+        tmp.unlink(missing_ok=True)  # a half-written snapshot would hold the space it took
+        raise
     fsync_dir(path.parent)
     return size
 

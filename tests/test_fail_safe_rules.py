@@ -1,0 +1,72 @@
+"""The fail-safe rules by value: the weights version ceiling, the full-disk state."""
+
+from __future__ import annotations
+
+import errno
+from pathlib import Path
+
+import msgpack
+import pytest
+
+from common.diskspace import DiskState, free_bytes, is_disk_full
+from common.wire import SCHEMA_VERSION, Throttled, WireError, decode, encode
+from services.learner.versions import (
+    CeilingError,
+    VersionCeiling,
+    read_ceiling,
+    write_ceiling,
+)
+
+
+def test_the_ceiling_is_written_a_block_ahead_and_a_start_goes_above_it() -> None:
+    rule = VersionCeiling(None, block=4)
+    assert rule.first(saved=7, logged=9) is None  # no file: the caller estimates
+    assert rule.to_write(0) == 3 and not rule.covers(0)
+    rule.written(3)
+    assert [rule.to_write(v) for v in (1, 2, 3)] == [None, None, None]
+    assert rule.to_write(4) == 7
+    assert VersionCeiling(7).first(saved=3, logged=None) == 8
+    assert VersionCeiling(7).first(saved=12, logged=9) == 13  # a checkpoint above it (old run)
+
+
+def test_the_ceiling_file_round_trips_and_a_damaged_one_is_named(tmp_path: Path) -> None:
+    path = tmp_path / "weights.version"
+    assert read_ceiling(path) is None
+    write_ceiling(path, 41)
+    assert read_ceiling(path) == 41 and not path.with_name("weights.version.tmp").exists()
+    path.write_bytes(b"4\x001")
+    with pytest.raises(CeilingError, match="weights.version"):
+        read_ceiling(path)
+
+
+def test_a_full_disk_is_said_once_a_minute_and_once_when_it_is_over() -> None:
+    disk = DiskState(log_every_s=60)
+    assert disk.full == ""
+    first = disk.failed(0.0, "snapshot", free=4096)
+    assert first is not None and "snapshot" in first and "4096" in first
+    assert disk.failed(30.0, "snapshot", free=0) is None
+    assert disk.failed(31.0, "log", free=0) is not None  # another writer: its own line
+    assert disk.full == "log,snapshot" and disk.free == 0
+    again = disk.failed(61.0, "snapshot", free=0)
+    assert again is not None and "still" in again
+    assert disk.written(62.0, "snapshot") is not None
+    assert disk.written(63.0, "snapshot") is None
+    assert disk.full == "log"
+
+
+def test_disk_full_errors_and_free_bytes(tmp_path: Path) -> None:
+    assert is_disk_full(OSError(errno.ENOSPC, "No space left on device"))
+    assert not is_disk_full(OSError(errno.EACCES, "Permission denied"))
+    assert not is_disk_full(ValueError("no"))
+    assert free_bytes(tmp_path / "not" / "yet") > 0  # its nearest existing parent
+
+
+def test_a_throttled_reply_says_why_and_a_reason_it_does_not_know_is_refused() -> None:
+    held = Throttled(1, 2, 1000, "disk")
+    assert decode(encode(held), Throttled) == held
+    body = msgpack.unpackb(encode(held))
+    with pytest.raises(WireError, match="throttled.reason"):
+        decode(msgpack.packb({**body, "reason": "tired"}), Throttled)
+    old = msgpack.packb({**body, "v": SCHEMA_VERSION - 1})
+    with pytest.raises(WireError, match="schema version"):  # an older peer: refused, named
+        decode(old, Throttled)
