@@ -417,6 +417,11 @@ class ActorConfig(Section):
     drain_s: float = knob(
         5.0, "On stop, how long the actor still tries to deliver its buffered chunks."
     )
+    spool_max_bytes: int = knob(
+        256 * 1024 * 1024, "Undelivered chunks an earlier run left in the spool that a start "
+        "sends first (they wait on disk, never dropped by the outage buffer); past this the "
+        "oldest are dropped (counted).",
+    )  # fmt: skip
     image_period_s: float = knob(
         1.0, "Seconds between observation images sent to the viewer (0: never)."
     )
@@ -433,6 +438,7 @@ class ActorConfig(Section):
         self._require(1 <= self.envs <= 64, "envs", "between 1 and 64")
         self._require(self.device.split(":")[0] in ("cpu", "cuda"), "device", "'cpu' or 'cuda[:N]'")
         self._require(self.drain_s >= 0, "drain_s", ">= 0")
+        self._require(self.spool_max_bytes >= 0, "spool_max_bytes", ">= 0")
         self._require(self.image_period_s >= 0, "image_period_s", ">= 0")
 
 

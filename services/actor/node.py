@@ -49,6 +49,7 @@ from common.bus import (
 )
 from common.config import Config
 from common.cpu import lower_priority, nice_now
+from common.diskspace import free_bytes
 from common.exploration import epsilon
 from common.model import QNetwork, build_network, load_weights, to_bf16, weights_to_bytes
 from common.precision import Choice, torch_device
@@ -579,6 +580,8 @@ class ActorNode(ServiceNode):
             weights_applied_at=c.weights_applied_at,
             sessions_reopened=c.sessions_reopened,
             weights_arrived_at=c.weights_arrived_at,
+            disk_full=self.spool.disk.full if self.spool is not None else "",
+            free_bytes=free_bytes(RunPaths.of(self.config.run).dir),
             last_delivered_s=(self.outbox.clock() if self.outbox is not None else math.nan)
             - o.last_ack_at,
         )  # fmt: skip
@@ -660,8 +663,7 @@ class ActorNode(ServiceNode):
             r.sinks.append(sink)
         self._sender = threading.Thread(target=outbox.run, args=(self._halt,), daemon=True)
         self._sender.start()
-        for chunk in spooled:
-            outbox.put(dataclasses.replace(chunk, sender=self.incarnation), self.stop, True)
+        outbox.resume([dataclasses.replace(c, sender=self.incarnation) for c in spooled])
         self.rollout.begin()
         log.info(
             "actor %d (incarnation %#x) of run %r stepping",
@@ -800,7 +802,7 @@ class ActorNode(ServiceNode):
         """The outbox (with its spool), and the chunks an earlier run spooled and never
         delivered (to be sent before anything new)."""
         path = RunPaths.of(self.config.run).actor_spool(self.ident)
-        spooled = recover(path)
+        spooled = recover(path, self.config.actor.spool_max_bytes)
         if spooled:
             log.info("%d chunks an earlier run left undelivered: sending them first", len(spooled))
         self.spool = Spool(path, spooled)

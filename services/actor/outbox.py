@@ -73,6 +73,7 @@ class OutboxCounters:
 class _Entry:
     chunk: Chunk
     born: float  # monotonic time it was put
+    kept: bool = False  # from an earlier run's spool: never dropped, never back-pressure
 
 
 class Outbox:
@@ -99,6 +100,7 @@ class Outbox:
         self.state = "ok"  # "ok", "throttled", "disk" or "outage"
         self.conflict: str | None = None  # why sending stopped: another process holds the id
         self._entries: collections.deque[_Entry] = collections.deque()
+        self._kept = 0  # entries from an earlier run's spool (see resume)
         self._cond = threading.Condition()
         self._final = False
         self._since = clock()  # when the state's time was last accounted
@@ -111,6 +113,16 @@ class Outbox:
         return len(self._entries)
 
     # ----------------------------------------------------------------- the step loop's side
+    def resume(self, chunks: list[Chunk]) -> None:
+        """Queue the chunks an earlier run left in the spool, first and without waiting: they
+        are already on disk, so they are never dropped by the outage buffer and do not count
+        against ``max_inflight`` (the step loop steps while they drain)."""
+        with self._cond:
+            now = self.clock()
+            self._entries.extendleft(_Entry(c, now, kept=True) for c in reversed(chunks))
+            self._kept += len(chunks)
+            self._cond.notify_all()
+
     def put(
         self,
         chunk: Chunk,
@@ -128,7 +140,7 @@ class Outbox:
         with self._cond:
             self._waiting_since = start = self.clock()
             while (
-                len(self._entries) >= self.max_inflight
+                len(self._entries) - self._kept >= self.max_inflight
                 and self.state != "outage"
                 and self.conflict is None
                 and not stop.is_set()
@@ -148,13 +160,20 @@ class Outbox:
             self._cond.notify_all()
 
     def _trim(self) -> None:
-        """Drop the oldest unsent chunks (the head may be on the wire) past the bounds."""
+        """Drop the oldest unsent chunks (the head may be on the wire) past the bounds; those
+        from an earlier run's spool stay."""
         now = self.clock()
-        while len(self._entries) > 1 and (
-            len(self._entries) > self.outage_chunks or now - self._entries[1].born > self.outage_s
-        ):
-            self._forget(self._entries[1].chunk)
-            del self._entries[1]
+        while True:
+            oldest = next(
+                (k for k in range(1, len(self._entries)) if not self._entries[k].kept), None
+            )
+            fresh = len(self._entries) - self._kept
+            if oldest is None or not (
+                fresh > self.outage_chunks or now - self._entries[oldest].born > self.outage_s
+            ):
+                return
+            self._forget(self._entries[oldest].chunk)
+            del self._entries[oldest]
             self.counters.dropped += 1
             if self.counters.dropped in (1, 10, 100) or self.counters.dropped % 1000 == 0:
                 log.warning(
@@ -249,7 +268,9 @@ class Outbox:
 
     def _pop(self) -> None:
         with self._cond:
-            self._forget(self._entries.popleft().chunk)
+            entry = self._entries.popleft()
+            self._kept -= entry.kept
+            self._forget(entry.chunk)
             self._cond.notify_all()
 
     def _forget(self, chunk: Chunk) -> None:

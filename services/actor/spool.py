@@ -10,18 +10,23 @@ it returns; a torn last record (a power loss, a kill mid-write) fails its length
 is ignored — it was never sent. When nothing is pending the file is truncated, so it stays
 small. On start, :func:`recover` returns the chunks that were never marked done, oldest first:
 the actor sends them before anything new (with their own incarnation and sequence numbers, so
-the replay's duplicate filter recognises any it had already stored).
+the replay's duplicate filter recognises any it had already stored). A record a full disk
+refuses is cut off again and the chunk is sent from memory only; the spool says so in
+:attr:`Spool.disk` (the actor's status) and takes records again once there is space.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import struct
 import threading
+import time
 import zlib
 from pathlib import Path
 
+from common.diskspace import DiskState, free_bytes, is_disk_full
 from common.wire import Chunk, WireError, decode, encode
 
 log = logging.getLogger("tfd.actor")
@@ -48,13 +53,15 @@ def _records(data: bytes) -> list[tuple[bytes, bytes]]:
     return out
 
 
-def recover(path: Path) -> list[Chunk]:
-    """The chunks spooled at ``path`` and never marked done, oldest first (none if no file)."""
+def recover(path: Path, max_bytes: int | None = None) -> list[Chunk]:
+    """The chunks spooled at ``path`` and never marked done, oldest first (none if no file);
+    past ``max_bytes`` of them (``actor.spool_max_bytes``) the oldest are dropped, counted in
+    one log line."""
     try:
         data = path.read_bytes()
     except FileNotFoundError:
         return []
-    pending: dict[ChunkId, Chunk] = {}
+    pending: dict[ChunkId, tuple[Chunk, int]] = {}
     for kind, body in _records(data):
         if kind == b"C":
             try:
@@ -62,10 +69,20 @@ def recover(path: Path) -> list[Chunk]:
             except WireError as exc:  # written by another version: nothing to resend
                 log.warning("%s: a spooled chunk cannot be read (%s); skipped", path, exc)
                 continue
-            pending[_id(chunk)] = chunk
+            pending[_id(chunk)] = (chunk, len(body))
         elif kind == b"D" and len(body) == DONE.size:
             pending.pop(DONE.unpack(body), None)
-    return list(pending.values())
+    kept = list(pending.values())
+    total, dropped = sum(size for _, size in kept), 0
+    while max_bytes is not None and kept and total > max_bytes:
+        total -= kept.pop(0)[1]
+        dropped += 1
+    if dropped:
+        log.warning(
+            "%s: %d oldest undelivered chunks dropped (the spool keeps at most %d bytes: "
+            "actor.spool_max_bytes)", path, dropped, max_bytes,
+        )  # fmt: skip
+    return [chunk for chunk, _ in kept]
 
 
 class Spool:
@@ -77,21 +94,47 @@ class Spool:
         self._lock = threading.Lock()
         self._pending = {_id(c) for c in pending or []}
         self._file = open(path, "ab", buffering=0)  # noqa: SIM115 - held for the actor's life
+        self.disk = DiskState()  # "spool" while a full disk refuses its records
         if not self._pending:
             self._file.truncate(0)
 
-    def _write(self, kind: bytes, body: bytes) -> None:
-        self._file.write(HEADER.pack(kind, len(body), zlib.crc32(body)) + body)
+    def _write(self, kind: bytes, body: bytes) -> bool:
+        """Append one record; False when the disk is full (said once a minute; the partial
+        record cut off again, so none is left between whole ones)."""
+        data = HEADER.pack(kind, len(body), zlib.crc32(body)) + body
+        fd = self._file.fileno()
+        start = os.lseek(fd, 0, os.SEEK_END)
+        try:
+            done = 0
+            while done < len(data):
+                done += os.write(fd, data[done:])
+        except OSError as exc:
+            if not is_disk_full(exc):
+                raise
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, start)
+            line = self.disk.failed(time.monotonic(), "spool", free_bytes(self.path.parent))
+            if line is not None:
+                log.error("%s: the chunk is sent from memory only", line)
+            return False
+        line = self.disk.written(time.monotonic(), "spool")
+        if line is not None:
+            log.info("%s", line)
+        return True
 
     def add(self, chunk: Chunk) -> None:
-        """Record ``chunk`` before it is sent."""
+        """Record ``chunk`` before it is sent (on a full disk it is sent without; see
+        :attr:`disk`)."""
         with self._lock:
-            self._write(b"C", encode(chunk))
-            self._pending.add(_id(chunk))
+            if self._write(b"C", encode(chunk)):
+                self._pending.add(_id(chunk))
 
     def done(self, chunk: Chunk) -> None:
-        """``chunk`` was acknowledged (or refused, or dropped): it need never be sent again."""
+        """``chunk`` was acknowledged (or refused, or dropped): it need never be sent again (a
+        mark a full disk refuses costs at most a resend the replay sees as a duplicate)."""
         with self._lock:
+            if _id(chunk) not in self._pending:
+                return
             self._pending.discard(_id(chunk))
             if self._pending:
                 self._write(b"D", DONE.pack(*_id(chunk)))
