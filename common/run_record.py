@@ -22,6 +22,7 @@ Readers (``tfd report``) use :class:`RunPaths` and the row field names too.
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import secrets
@@ -32,6 +33,8 @@ from typing import Any
 from common.config import Config, RunConfig, to_toml
 from common.diskspace import is_disk_full
 from common.wire import EpisodeEnd
+
+HELD_LINES = 10_000  # rows of one file waiting on a full disk; more drop the oldest (counted)
 
 
 class _File:
@@ -178,13 +181,15 @@ class _Lines:
 
     A last line cut short (by a kill, or by a write a full disk refused halfway) is ended with a
     newline before the next line, so it stays one unreadable line, which readers skip, and
-    never swallows the next row. A line the disk has no space for is not written (counted in
-    :attr:`lost`) and :meth:`write` says so; the next one is tried again."""
+    never swallows the next row. A line the disk has no space for waits, in order, to be
+    written before the next one (or at :meth:`flush`); past :data:`HELD_LINES` waiting the
+    oldest is dropped (counted in :attr:`lost`)."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_CLOEXEC, 0o644)
         self._cut = False
+        self._held: collections.deque[str] = collections.deque()
         self.lost = 0
         size = os.fstat(self._fd).st_size
         if size > 0:
@@ -193,27 +198,37 @@ class _Lines:
                 self._cut = f.read(1) != b"\n"
 
     def write(self, line: str) -> bool:
-        """Append ``line`` (ending in a newline); False when the disk is full (nothing kept
-        of it but, at worst, a cut line).
+        """Append ``line`` (ending in a newline) after the lines still waiting; False when the
+        disk is full (the line waits).
 
         Raises:
             OSError: the write failed for another reason than a full disk.
         """
-        data = (("\n" if self._cut else "") + line).encode()
-        try:
-            written = os.write(self._fd, data)
-        except OSError as exc:
-            if not is_disk_full(exc):
-                raise
-            written = -1
-        if written == len(data):
+        self._held.append(line)
+        if len(self._held) > HELD_LINES:
+            self._held.popleft()
+            self.lost += 1
+        return self.flush()
+
+    def flush(self) -> bool:
+        """Write the lines waiting; False while the disk refuses them."""
+        while self._held:
+            data = (("\n" if self._cut else "") + self._held[0]).encode()
+            try:
+                written = os.write(self._fd, data)
+            except OSError as exc:
+                if not is_disk_full(exc):
+                    raise
+                written = -1
+            if written != len(data):
+                self._cut = self._cut or written > 0
+                return False
             self._cut = False
-            return True
-        self._cut = self._cut or written > 0
-        self.lost += 1
-        return False
+            self._held.popleft()
+        return True
 
     def close(self) -> None:
+        self.flush()
         os.close(self._fd)
 
 
@@ -225,7 +240,8 @@ class RunRecord:
     readable line of ``episodes.jsonl`` (0 when none), from which the writer numbers on, and
     :attr:`last_learner`, the last readable line of ``learner.jsonl`` (None when none). A row
     a full disk refuses is not written and :meth:`episode` or :meth:`learner` returns False
-    (the caller says so in its status); nothing stops."""
+    (the caller says so in its status): it waits to be written (:meth:`flush`); nothing
+    stops."""
 
     def __init__(self, config: Config, fresh: bool, incarnation: int) -> None:
         self.paths = RunPaths.of(config.run)
@@ -256,9 +272,14 @@ class RunRecord:
     def learner(self, row: LearnerRow) -> bool:
         return self._learner.write(_line(row, self.incarnation))
 
+    def flush(self) -> bool:
+        """Write the rows a full disk held back; False while it still refuses them."""
+        return self._episodes.flush() and self._learner.flush()
+
     @property
     def lost(self) -> int:
-        """Rows a full disk kept from being written, since this writer opened."""
+        """Rows dropped since this writer opened: more than :data:`HELD_LINES` waited on a full
+        disk."""
         return self._episodes.lost + self._learner.lost
 
     def close(self) -> None:

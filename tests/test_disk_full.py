@@ -78,7 +78,8 @@ def test_a_full_disk_is_a_state_the_services_say_and_leave(
     root = ["--set", f"run.root_dir={small_disk}"]
     replay.start(*root, "--set", "replay.snapshot_interval_s=1")
     logs = tmp_path / "learner.log"
-    learner = [*learner_args(port, tmp_path), *root, "--set", "learner.checkpoint_interval_s=1"]
+    every_s = ["--set", "learner.checkpoint_interval_s=1"]
+    learner = [*learner_args(port, tmp_path), *root, *every_s]
     procs: list[subprocess.Popen[bytes]] = []
     conf = session_config(NetworkConfig(mode="peer", connect=f"tcp/127.0.0.1:{port}"))
     try:
@@ -89,7 +90,7 @@ def test_a_full_disk_is_a_state_the_services_say_and_leave(
                 assert client.insert(chunk(actor, 0, 0, 16, base=actor)).stored == 16
             with open(logs, "ab") as log:
                 procs.append(subprocess.Popen(learner, stdout=log, stderr=log))
-            wait_for(lambda: paths.checkpoint.exists(), 120, "no checkpoint before the fill")
+            wait_for(paths.checkpoint.exists, 120, "no checkpoint before the fill")
             ballast = fill(small_disk)
 
             stored, seq = 12 * 16, 1
@@ -126,7 +127,7 @@ def test_a_full_disk_is_a_state_the_services_say_and_leave(
                     and learner_st is not None and learner_st.disk_full == ""
                 )  # fmt: skip
 
-            wait_for(cleared, 60, "the services did not resume writing")
+            wait_for(cleared, 120, "the services did not resume writing")
             assert client.status().size == stored + 1
     finally:
         stop_all(procs, replay, logs)

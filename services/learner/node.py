@@ -68,6 +68,7 @@ from services.learner.versions import CeilingError, VersionCeiling, read_ceiling
 log = logging.getLogger("tfd.learner")
 LOG_EVERY = 100
 EPISODE_QUEUE = 10_000  # episode messages waiting to be written; more are dropped (counted)
+DISK_RETRY_S = 1.0  # a full disk: how often the held-back writes are tried again
 MAX_SHOWN = 40  # characters of a refused weights/latest parameter that its count shows
 
 
@@ -117,6 +118,7 @@ class LearnerNode(ServiceNode):
         self._started = time.monotonic()
         self._start_updates = self.learner.updates
         self._losses: list[float] = []  # since the last learner.jsonl row, across reopens
+        self._disk_retried = -math.inf
 
     def _resume(self) -> int:
         """Restore the newest checkpoint that verifies and count episodes on from the record;
@@ -193,6 +195,19 @@ class LearnerNode(ServiceNode):
             self._disk_written("record")
         else:
             self._disk_failed("record")
+
+    def _retry_writes(self) -> None:
+        """On a full disk, at most once a :data:`DISK_RETRY_S`: write the record rows held
+        back and the weights ceiling for the next publication, so the status clears once
+        space is back (a checkpoint is tried again at its interval)."""
+        full, now = self.disk.full, time.monotonic()
+        if not full or now - self._disk_retried < DISK_RETRY_S:
+            return
+        self._disk_retried = now
+        if "record" in full:
+            self._recorded(self.record.flush())
+        if "weights version" in full:
+            self._reserve(self.version + 1)
 
     def _reserve(self, version: int) -> bool:
         """Make ``version`` durable before it is published (:mod:`services.learner.versions`);
@@ -391,6 +406,7 @@ class LearnerNode(ServiceNode):
                 )
                 return done, True
             self._drain_episodes()
+            self._retry_writes()
             if time.monotonic() - last_checkpoint >= lc.checkpoint_interval_s:
                 self.save()
                 last_checkpoint = time.monotonic()
