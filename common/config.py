@@ -101,10 +101,15 @@ class RunConfig(Section):
     section_name = "run"
     name: str = knob("default", "Run name: the folder under root_dir and the Zenoh namespace.")
     root_dir: str = knob("runs", "Folder holding one sub-folder per run.")
+    min_free_bytes: int = knob(
+        2 * 1024**3, "`tfd up` warns at start when the run folder's disk has less free space "
+        "than this (a full disk stops the writes, not the services: tfd status says disk_full).",
+    )  # fmt: skip
 
     def validate(self) -> None:
         ok = bool(self.name) and all(c.isalnum() or c in "-_" for c in self.name)
         self._require(ok, "name", "letters, digits, '-' or '_'")
+        self._require(self.min_free_bytes >= 0, "min_free_bytes", ">= 0")
 
 
 @dataclass(frozen=True)

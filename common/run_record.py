@@ -67,6 +67,8 @@ class RunPaths:
     replay_damaged = _File("replay-damaged")  # set aside by `tfd replay --start-empty`
     weights_version = _File("weights.version")  # the highest version ever published (ceiling)
     supervisord_conf = _File("supervisord.conf")
+    supervisord_pid = _File("supervisord.pid")  # while `tfd up` runs the stack
+    crash_loops = _File("crash-loops.json")  # the services in a crash loop (services.crashloop)
     logs = _File("logs")  # one <service>.log per service started by `tfd up`
 
     def actor_spool(self, actor: int) -> Path:

@@ -14,7 +14,9 @@ subclasses :class:`ServiceNode` for the rest, so the shell is written once:
   which counts one that fails validation per key (``rejected`` in the node's status), logs it
   rate-limited and goes on: nothing a peer sends ends a process;
 - a stop flag, :attr:`ServiceNode.stop`, set by SIGTERM and Ctrl-C (:meth:`handle_signals`) or
-  by :meth:`request_stop`; the node's ``serve`` loop ends on it and then saves what it must.
+  by :meth:`request_stop`; the node's ``serve`` loop ends on it and then saves what it must;
+- :meth:`ServiceNode.claim_sole`: the replay and the learner refuse to start while another
+  process of the run holds their token (one run, one set of services).
 """
 
 from __future__ import annotations
@@ -44,6 +46,12 @@ MAX_KEY_CHARS = 200
 OTHER_KEYS = "(other keys)"
 LOG_EVERY_S = 60.0
 CLOSE_RETRY_S = 5.0  # close_session: how long a refused close is tried again
+SOLE_CONNECT_S = 1.0  # claim_sole: how long it waits for a router or peer to ask
+SOLE_WAIT_S = 12.0  # ... and how long a token must stay to be another live process's (a lease)
+
+
+class SoleServiceError(RuntimeError):
+    """Another live process already serves this run as this service (its token is held)."""
 
 
 def source_address(endpoints: list[str]) -> str:
@@ -235,6 +243,31 @@ class ServiceNode(abc.ABC):
                         "cannot connect (%s); retrying every %g s", exc, CONNECT_RETRY_S
                     )
                 self.stop.wait(CONNECT_RETRY_S)
+
+    def claim_sole(self, session: zenoh.Session) -> None:
+        """Refuse to be a second one of this service in the run (the replay, the learner): if
+        ``alive/<service>/<id>`` is held, and stays held for :data:`SOLE_WAIT_S` (a token of
+        a killed process can linger until its lease ends), raise :class:`SoleServiceError`.
+        Without a router or peer within :data:`SOLE_CONNECT_S` there is nobody to ask.
+
+        Raises:
+            SoleServiceError: another process holds the token; the message names the key.
+        """
+        key = self.keys.alive(self.service, self.ident)
+        info = session.info
+        deadline = time.monotonic() + SOLE_CONNECT_S
+        while not (list(info.routers_zid()) or list(info.peers_zid())):
+            if time.monotonic() >= deadline:
+                return
+            time.sleep(0.05)
+        held_until = time.monotonic() + SOLE_WAIT_S
+        while any(r.ok is not None for r in session.liveliness().get(key, timeout=1.0)):
+            if time.monotonic() >= held_until or self.stop.is_set():
+                raise SoleServiceError(
+                    f"another {self.service} of run {self.config.run.name!r} is alive (it holds "
+                    f"{key}): a run has one {self.service}; stop that one first"
+                )
+            time.sleep(1.0)
 
     def announce(self, session: zenoh.Session) -> None:
         """Declare the liveliness token ``alive/<service>/<id>``: call it once the node's

@@ -5,7 +5,13 @@
 viewer, each ``tfd <service> --config runs/<run>/config.toml`` plus its network flags) and runs
 supervisord in the foreground in its place: Ctrl-C or SIGTERM stops every service with SIGTERM
 (the replay writes its snapshot, the learner its checkpoint), and a service that dies is
-restarted. ``--role actors --connect tcp/HOST:7447`` runs only actors, for a second machine."""
+restarted. ``--role actors --connect tcp/HOST:7447`` runs only actors, for a second machine.
+
+Before anything is written, :func:`services.upguard.check_start` refuses a second set of the
+run's services. The actors form one supervisord group, so a stop signals them all at once
+(supervisord stops one group at a time, waiting for each). A crash-loop watcher
+(:mod:`services.crashwatch`) runs beside the services and names a service that keeps exiting
+on the console and in ``tfd status``."""
 
 from __future__ import annotations
 
@@ -30,6 +36,8 @@ from common.cliargs import stacks_on_sigusr1
 from common.config import Config, NetworkConfig
 from common.run_record import RunPaths, write_config
 from common.wire import ActorStatus, Keys, Status, WireError, decode_status
+from services import crashloop, upguard
+from services.crashwatch import EVENTS
 
 STOP_WAIT_S = 60
 # Where the router listens unless network.listen says otherwise: where every service looks for it.
@@ -71,6 +79,25 @@ supervisor.rpcinterface_factory = supervisor.rpcinterface:make_main_rpcinterface
 serverurl=unix://{dir}/supervisor.sock
 """
 
+# the crash-loop watcher: its stderr is supervisord's own, the console of `tfd up`
+WATCHER = """
+[eventlistener:crashwatch]
+command={command}
+events={events}
+priority=1
+autorestart=true
+stdout_logfile=NONE
+stderr_logfile=/dev/fd/2
+stderr_logfile_maxbytes=0
+"""
+
+# one group for every actor: a stop signals them together (one group at a time otherwise)
+ACTORS_GROUP = """
+[group:actors]
+programs={programs}
+priority=40
+"""
+
 
 @dataclass(frozen=True)
 class Service:
@@ -86,15 +113,18 @@ def services(
     router: str,
     viewer: bool = True,
     auto_ids: bool = False,
+    start_empty: bool = False,
 ) -> list[Service]:
-    """What runs on this host: everything (``all``, with the viewer if asked) or only actors."""
+    """What runs on this host: everything (``all``, with the viewer if asked) or only actors;
+    ``start_empty``: the replay sets damaged files aside (``tfd replay --start-empty``)."""
     # empty (--role actors without --connect): network.connect, else the auth file's endpoint
     connect = ["--set", f"network.connect={local_endpoint(router)}"] if router else []
     out: list[Service] = []
     if role == "all":
         listen = ["--set", f"network.listen={router}"] if router else []
         out.append(Service("router", ["router", *listen], 10))
-        out.append(Service("replay", ["replay", *connect], 20))
+        empty = ["--start-empty"] if start_empty else []
+        out.append(Service("replay", ["replay", *connect, *empty], 20))
         out.append(Service("learner", ["learner", *connect], 30))
         if viewer:
             out.append(Service("viewer", ["viewer", *connect], 50))
@@ -118,14 +148,27 @@ def local_endpoint(endpoint: str) -> str:
 
 
 def write_supervisor_config(
-    config: Config, role: str, actors: int, first_actor: int, router: str, auto_ids: bool = False
+    config: Config,
+    role: str,
+    actors: int,
+    first_actor: int,
+    router: str,
+    auto_ids: bool = False,
+    start_empty: bool = False,
 ) -> Path:
     """Write ``config.toml`` and ``supervisord.conf`` into the run folder; returns the latter."""
     paths = RunPaths(RunPaths.of(config.run).dir.resolve())
     paths.logs.mkdir(parents=True, exist_ok=True)
     config_file = write_config(paths, config)
     parts = [HEADER.format(dir=paths.dir)]
-    for svc in services(role, actors, first_actor, router, config.viewer.enabled, auto_ids):
+    watcher = [sys.executable, "-m", "services.crashwatch", str(paths.dir)]
+    parts.append(WATCHER.format(command=shlex.join(watcher), events=EVENTS))
+    viewer = config.viewer.enabled
+    listed = services(role, actors, first_actor, router, viewer, auto_ids, start_empty)
+    actor_names = [svc.name for svc in listed if svc.args[0] == "actor"]
+    if actor_names:
+        parts.append(ACTORS_GROUP.format(programs=",".join(actor_names)))
+    for svc in listed:
         argv = [sys.executable, "-m", "services.cli", *svc.args, "--config", str(config_file)]
         parts.append(
             PROGRAM.format(
@@ -141,9 +184,17 @@ def write_supervisor_config(
 
 
 def up(
-    config: Config, role: str, actors: int, first_actor: int, router: str, auto_ids: bool = False
+    config: Config,
+    role: str,
+    actors: int,
+    first_actor: int,
+    router: str,
+    auto_ids: bool = False,
+    start_empty: bool = False,
 ) -> int:
-    """Replace this process with supervisord running the run's services in the foreground.
+    """Replace this process with supervisord running the run's services in the foreground;
+    1 (said on stderr, nothing written) when the run's services are up already or the
+    router's port is taken (:func:`services.upguard.check_start`).
 
     Raises:
         ConfigError: the router's endpoint is refused (beyond loopback without TLS and
@@ -151,7 +202,15 @@ def up(
     """
     if role == "all":
         session_config(dataclasses.replace(config.network, listen=router), "router")
-    path = write_supervisor_config(config, role, actors, first_actor, router, auto_ids)
+    endpoint = router or ROUTER_ENDPOINT
+    try:
+        upguard.check_start(config, role, endpoint, local_endpoint(endpoint))
+    except upguard.StartRefusedError as exc:
+        print(f"tfd: {exc}", file=sys.stderr, flush=True)
+        return 1
+    if (warning := upguard.free_space_warning(config)) is not None:
+        print(f"tfd up: warning: {warning}", file=sys.stderr, flush=True)
+    path = write_supervisor_config(config, role, actors, first_actor, router, auto_ids, start_empty)
     count = len(services(role, actors, first_actor, router, config.viewer.enabled, auto_ids))
     print(f"tfd up: {count} services of run {config.run.name!r}; logs in {path.parent / 'logs'}; "
           "Ctrl-C stops them all", file=sys.stderr, flush=True)  # fmt: skip
@@ -221,6 +280,9 @@ def status(config: Config, timeout_s: float = 3.0) -> dict[str, Any]:
         out["alive"] = sorted(alive)
     out["silent"] = sorted(alive - answered)
     out["unreadable"] = unreadable
+    # kept by the run's crash-loop watcher (tfd up on this host): service -> exits, fatal,
+    # last_error
+    out["crash_loops"] = crashloop.read_loops(RunPaths.of(config.run).crash_loops)
     out["actors"].sort(key=lambda a: a.get("id", 0))
     return out
 
@@ -265,6 +327,7 @@ def hosts(s: dict[str, Any]) -> dict[str, list[str]]:
 
 def format_status(s: dict[str, Any]) -> str:
     lines = [f"run {s['run']}: alive {', '.join(s['alive']) or 'nobody'}"]
+    lines += crash_loop_lines(s.get("crash_loops", {}))
     if "replay" in s:
         r = s["replay"]
         lines.append(
@@ -299,11 +362,36 @@ def format_status(s: dict[str, Any]) -> str:
             f"{a['duplicates']} duplicates, refused {a['refused']} and {a['stale']} stale"
             f"{reopened(a)}"
         )
+    lines += disk_lines(s)
     lines += [f"host {where}: {', '.join(names)}" for where, names in hosts(s).items()]
     if s.get("silent"):
         lines.append(f"alive but sent no status in time: {', '.join(s['silent'])}")
     lines += [f"unreadable status reply {why}" for why in s.get("unreadable", ())]
     return "\n".join(lines)
+
+
+def crash_loop_lines(loops: dict[str, dict[str, Any]]) -> list[str]:
+    """One line per service in a crash loop (``tfd status``'s ``crash_loops``)."""
+    return [
+        crashloop.crash_loop_line(
+            name,
+            crashloop.Loop(int(v.get("exits", 0)), bool(v.get("fatal"))),
+            str(v.get("last_error", "")),
+        )
+        for name, v in sorted(loops.items())
+    ]
+
+
+def disk_lines(s: dict[str, Any]) -> list[str]:
+    """One line per service that cannot write for want of space (``disk_full``)."""
+    named: list[tuple[str, Any]] = [(n, s[n]) for n in ("replay", "learner") if n in s]
+    named += [(f"actor {a['id']}", a) for a in s["actors"]]
+    return [
+        f"{name}: disk full, cannot write its {figs['disk_full'].replace(',', ', ')} "
+        f"({int(figs.get('free_bytes', -1))} bytes free)"
+        for name, figs in named
+        if figs.get("disk_full")
+    ]
 
 
 def reopened(figures: dict[str, Any]) -> str:

@@ -1,7 +1,10 @@
 """``tfd up``: write runs/<run>/supervisord.conf for the router, the replay, the learner, the
 viewer (when viewer.enabled) and N actors, and run supervisord in the foreground. Ctrl-C or
 SIGTERM stops every service with SIGTERM (replay snapshot and learner checkpoint written); a
-crashed service is restarted. --role actors runs only actors, e.g. on a second machine with
+crashed service is restarted, and one that keeps exiting is named on the console and in
+`tfd status` (a crash loop). --start-empty: the replay sets damaged files aside. A run whose
+services are up already, or a router port that is taken, is refused before anything is
+written. --role actors runs only actors, e.g. on a second machine with
 --connect tcp/HOST:7447 (see docs/operations.md).
 """
 
@@ -28,6 +31,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"network.connect, else the auth file's, else {up.ROUTER_ENDPOINT}",
     )  # fmt: skip
     parser.add_argument("--first-actor", type=int, default=0, help="id of this host's first actor")
+    parser.add_argument(
+        "--start-empty", action="store_true",
+        help="the replay sets a damaged snapshot or log aside (in the run's replay-damaged/) "
+        "and starts empty, as `tfd replay --start-empty` does",
+    )  # fmt: skip
     add_config_args(parser)
 
 
@@ -40,5 +48,6 @@ def run(args: argparse.Namespace) -> int:
         extra = [*extra, f"actor.actors={max(args.first_actor + args.actors, 1)}"]
     config = resolve(args, *extra)
     return up.up(
-        config, args.role, args.actors, args.first_actor, args.connect or config.network.connect
-    )
+        config, args.role, args.actors, args.first_actor, args.connect or config.network.connect,
+        start_empty=args.start_empty,
+    )  # fmt: skip

@@ -10,6 +10,7 @@ import pytest
 
 from common.diskspace import DiskState, free_bytes, is_disk_full
 from common.wire import SCHEMA_VERSION, Throttled, WireError, decode, encode
+from services.crashloop import CrashLoops, Loop, crash_loop_line, last_error_line
 from services.learner.versions import (
     CeilingError,
     VersionCeiling,
@@ -70,3 +71,26 @@ def test_a_throttled_reply_says_why_and_a_reason_it_does_not_know_is_refused() -
     old = msgpack.packb({**body, "v": SCHEMA_VERSION - 1})
     with pytest.raises(WireError, match="schema version"):  # an older peer: refused, named
         decode(old, Throttled)
+
+
+def test_a_crash_loop_is_three_exits_in_the_window_however_long_each_run_lasted() -> None:
+    loops = CrashLoops(exits=3, window_s=600)
+    assert [loops.on_exit(t, "replay") for t in (0.0, 200.0, 400.0)] == [False, False, True]
+    assert not loops.on_exit(450.0, "replay")  # the same loop: said once
+    assert loops.current(450.0) == {"replay": Loop(exits=4, fatal=False)}
+    assert loops.current(1051.0) == {}  # a whole window without an exit: over
+    assert not loops.on_exit(0.0, "learner") and loops.current(1.0) == {}
+    assert loops.on_fatal(5.0, "router") and loops.current(5.0)["router"].fatal
+
+
+def test_the_last_error_line_of_a_log(tmp_path: Path) -> None:
+    log = tmp_path / "replay.log"
+    assert last_error_line(log) == ""
+    log.write_text(
+        "2026 tfd.replay INFO restored 10 transitions\n"
+        "tfd replay: replay.snap: record at offset 35054 fails its checksum\n"
+        "(the files are kept; pass --start-empty to start without them)\n"
+    )
+    assert "fails its checksum" in last_error_line(log)
+    line = crash_loop_line("replay", Loop(3, False), last_error_line(log))
+    assert line.startswith("replay is in a crash loop: it exited 3 times") and "35054" in line

@@ -50,7 +50,7 @@ from common.diskspace import DiskState, free_bytes, is_disk_full
 from common.model import weights_to_bytes
 from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import EpisodeRow, LearnerRow, RunRecord, new_incarnation
-from common.service import Rejections, ServiceNode
+from common.service import Rejections, ServiceNode, SoleServiceError
 from common.wire import (
     LATEST_DTYPE,
     EpisodeEnd,
@@ -331,6 +331,8 @@ class LearnerNode(ServiceNode):
         failed: BadUpdatesError | None = None
         while reopen:
             with self.open_session() as session:
+                if self.sessions_reopened == 0:
+                    self.claim_sole(session)  # a run has one learner
                 replay = ReplayClient(
                     session, self.keys, cfg.network.timeout_s, on_bad_reply=self._on_bad_sample
                 )
@@ -462,5 +464,8 @@ def main(config: Config, max_updates: int | None = None) -> int:
         node.serve(max_updates)
     except BadUpdatesError as exc:
         log.error("%s", exc)
+        return 1
+    except SoleServiceError as exc:
+        log.error("tfd learner: %s", exc)
         return 1
     return 0
