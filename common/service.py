@@ -15,8 +15,8 @@ subclasses :class:`ServiceNode` for the rest, so the shell is written once:
   rate-limited and goes on: nothing a peer sends ends a process;
 - a stop flag, :attr:`ServiceNode.stop`, set by SIGTERM and Ctrl-C (:meth:`handle_signals`) or
   by :meth:`request_stop`; the node's ``serve`` loop ends on it and then saves what it must;
-- :meth:`ServiceNode.claim_sole`: the replay and the learner refuse to start while another
-  process of the run holds their token (one run, one set of services).
+- :func:`refuse_second`: the replay and the learner refuse to start while another process of
+  the run holds their token (one run, one set of services).
 """
 
 from __future__ import annotations
@@ -120,6 +120,40 @@ def close_session(session: zenoh.Session, retry_s: float = CLOSE_RETRY_S) -> Non
             if "borrowed" not in str(exc) or time.monotonic() >= deadline:
                 raise
             time.sleep(0.01)
+
+
+def refuse_second(config: Config, service: str, ident: int = 0) -> None:
+    """Refuse to be a second one of ``service`` in the run (the replay, the learner), before
+    anything is read or built: if ``alive/<service>/<id>`` is held, and stays held for
+    :data:`SOLE_WAIT_S` (a killed process's token can linger until its lease ends), raise
+    :class:`SoleServiceError`. Without a router or peer within :data:`SOLE_CONNECT_S` there is
+    nobody to ask, and nothing is refused.
+
+    Raises:
+        SoleServiceError: another process holds the token; the message names the key.
+    """
+    key = Keys(config.run.name).alive(service, ident)
+    try:
+        session = zenoh.open(session_config(config.network, service))
+    except zenoh.ZError:
+        return  # no router yet: the service's own start waits for it
+    try:
+        info = session.info
+        deadline = time.monotonic() + SOLE_CONNECT_S
+        while not (list(info.routers_zid()) or list(info.peers_zid())):
+            if time.monotonic() >= deadline:
+                return
+            time.sleep(0.05)
+        held_until = time.monotonic() + SOLE_WAIT_S
+        while any(r.ok is not None for r in session.liveliness().get(key, timeout=1.0)):
+            if time.monotonic() >= held_until:
+                raise SoleServiceError(
+                    f"another {service} of run {config.run.name!r} is alive (it holds {key}): "
+                    f"a run has one {service}; stop that one first"
+                )
+            time.sleep(1.0)
+    finally:
+        close_session(session)
 
 
 class ServiceNode(abc.ABC):
@@ -243,31 +277,6 @@ class ServiceNode(abc.ABC):
                         "cannot connect (%s); retrying every %g s", exc, CONNECT_RETRY_S
                     )
                 self.stop.wait(CONNECT_RETRY_S)
-
-    def claim_sole(self, session: zenoh.Session) -> None:
-        """Refuse to be a second one of this service in the run (the replay, the learner): if
-        ``alive/<service>/<id>`` is held, and stays held for :data:`SOLE_WAIT_S` (a token of
-        a killed process can linger until its lease ends), raise :class:`SoleServiceError`.
-        Without a router or peer within :data:`SOLE_CONNECT_S` there is nobody to ask.
-
-        Raises:
-            SoleServiceError: another process holds the token; the message names the key.
-        """
-        key = self.keys.alive(self.service, self.ident)
-        info = session.info
-        deadline = time.monotonic() + SOLE_CONNECT_S
-        while not (list(info.routers_zid()) or list(info.peers_zid())):
-            if time.monotonic() >= deadline:
-                return
-            time.sleep(0.05)
-        held_until = time.monotonic() + SOLE_WAIT_S
-        while any(r.ok is not None for r in session.liveliness().get(key, timeout=1.0)):
-            if time.monotonic() >= held_until or self.stop.is_set():
-                raise SoleServiceError(
-                    f"another {self.service} of run {self.config.run.name!r} is alive (it holds "
-                    f"{key}): a run has one {self.service}; stop that one first"
-                )
-            time.sleep(1.0)
 
     def announce(self, session: zenoh.Session) -> None:
         """Declare the liveliness token ``alive/<service>/<id>``: call it once the node's

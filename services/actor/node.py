@@ -678,6 +678,10 @@ class ActorNode(ServiceNode):
         assert outbox is not None
         if self._drain_until is None:
             self._drain_until = time.monotonic() + self.config.actor.drain_s
+            log.info(
+                "stopping: delivering %d buffered chunks (at most %g s)",
+                len(outbox), self.config.actor.drain_s,
+            )  # fmt: skip
         while outbox.conflict is None and time.monotonic() < self._drain_until:
             if not outbox.drain(min(1.0, self._drain_until - time.monotonic())):
                 break

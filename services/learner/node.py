@@ -50,7 +50,7 @@ from common.diskspace import DiskState, free_bytes, is_disk_full
 from common.model import weights_to_bytes
 from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import EpisodeRow, LearnerRow, RunRecord, new_incarnation
-from common.service import Rejections, ServiceNode, SoleServiceError
+from common.service import Rejections, ServiceNode, SoleServiceError, refuse_second
 from common.wire import (
     LATEST_DTYPE,
     EpisodeEnd,
@@ -331,8 +331,6 @@ class LearnerNode(ServiceNode):
         failed: BadUpdatesError | None = None
         while reopen:
             with self.open_session() as session:
-                if self.sessions_reopened == 0:
-                    self.claim_sole(session)  # a run has one learner
                 replay = ReplayClient(
                     session, self.keys, cfg.network.timeout_s, on_bad_reply=self._on_bad_sample
                 )
@@ -458,14 +456,16 @@ class LearnerNode(ServiceNode):
 def main(config: Config, max_updates: int | None = None) -> int:
     """``tfd learner``: train until SIGTERM or Ctrl-C, then checkpoint; 1 (the reason logged)
     after ``learner.max_bad_updates`` skipped updates in a row."""
+    try:
+        refuse_second(config, "learner")  # before the networks are built: a run has one learner
+    except SoleServiceError as exc:
+        log.error("tfd learner: %s", exc)
+        return 1
     node = LearnerNode(config, ServiceNode.stop_on_signals())  # before the precision timing
     node.handle_signals()
     try:
         node.serve(max_updates)
     except BadUpdatesError as exc:
         log.error("%s", exc)
-        return 1
-    except SoleServiceError as exc:
-        log.error("tfd learner: %s", exc)
         return 1
     return 0

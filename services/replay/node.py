@@ -49,7 +49,7 @@ from common.config import Config
 from common.diskspace import DiskState, free_bytes, is_disk_full
 from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import RunPaths
-from common.service import ServiceNode, SoleServiceError
+from common.service import ServiceNode, SoleServiceError, refuse_second
 from common.wire import (
     Ack,
     Chunk,
@@ -591,7 +591,6 @@ class ReplayNode(ServiceNode):
             )
             jobs = [(self._inserts, self.on_insert), (self._samples, self.on_sample)]
             jobs.append((self._status, self.reply_status))
-            self.claim_sole(session)  # before any insert is taken: a run has one replay
             threads = [threading.Thread(target=self._worker, args=job, daemon=True) for job in jobs]
             threads.append(threading.Thread(target=self._priority_worker, daemon=True))
             for t in threads:
@@ -623,11 +622,12 @@ def _payload(query: zenoh.Query) -> bytes:
 
 def main(config: Config, start_empty: bool = False) -> int:
     """``tfd replay``: serve until SIGTERM or Ctrl-C, then snapshot and exit."""
-    node = ReplayNode(config, RunPaths.of(config.run), start_empty)
-    node.handle_signals()
     try:
-        node.serve()
+        refuse_second(config, "replay")  # before the snapshot is read: a run has one replay
     except SoleServiceError as exc:
         log.error("tfd replay: %s", exc)
         return 1
+    node = ReplayNode(config, RunPaths.of(config.run), start_empty)
+    node.handle_signals()
+    node.serve()
     return 0
