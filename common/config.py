@@ -34,9 +34,10 @@ MAX_ROBOTS = 8
 class ConfigError(ValueError):
     """A configuration value that cannot be used; the message names the key and its source."""
 
-    def __init__(self, message: str, key: str | None = None) -> None:
+    def __init__(self, message: str, key: str | None = None, related: tuple[str, ...] = ()) -> None:
         super().__init__(message)
         self.key = key
+        self.related = related  # other keys the rule ties ``key`` to
 
 
 def knob(default: T, help: str) -> T:
@@ -88,10 +89,13 @@ class Section:
     def validate(self) -> None:
         """Range checks of a section; raise :class:`ConfigError` naming the key."""
 
-    def _require(self, ok: bool, name: str, rule: str) -> None:
+    def _require(self, ok: bool, name: str, rule: str, related: tuple[str, ...] = ()) -> None:
+        """Raise naming ``name`` unless ``ok``; ``related``: the other fields of this section
+        the rule ties it to (the error then blames whichever of them was set last)."""
         if not ok:
             key = f"{self.section_name}.{name}"
-            raise ConfigError(f"{key} must be {rule}, got {getattr(self, name)!r}", key)
+            keys = tuple(f"{self.section_name}.{r}" for r in related)
+            raise ConfigError(f"{key} must be {rule}, got {getattr(self, name)!r}", key, keys)
 
 
 @dataclass(frozen=True)
@@ -284,7 +288,8 @@ class ReplayConfig(Section):
         self._require(
             0 < self.min_size_transitions <= self.capacity_transitions,
             "min_size_transitions",
-            "between 1 and capacity_transitions",
+            f"between 1 and capacity_transitions ({self.capacity_transitions})",
+            related=("capacity_transitions",),
         )
 
 
@@ -614,7 +619,7 @@ def _merge(
     """Merge tables in order; returns values per section and the source of every key."""
     sections = section_types()
     values: dict[str, dict[str, Any]] = {name: {} for name in sections}
-    sources: dict[str, str] = {}
+    sources: dict[str, str] = {}  # in the order the keys were last set (see _blame)
     for source, table in layers:
         for section, body in table.items():
             if section not in sections:
@@ -629,6 +634,7 @@ def _merge(
                         f"{source}: unknown key {section}.{key}; known: {', '.join(sorted(names))}"
                     )
                 values[section][key] = value
+                sources.pop(f"{section}.{key}", None)
                 sources[f"{section}.{key}"] = source
     return values, sources
 
@@ -641,8 +647,7 @@ def from_layers(layers: Sequence[tuple[str, Mapping[str, Any]]]) -> Config:
         try:
             built[name] = kind(**values[name])
         except ConfigError as exc:
-            where = sources.get(exc.key or "")
-            raise ConfigError(f"{where}: {exc}" if where else str(exc)) from None
+            raise _blame(exc, sources) from None
     config = Config(**built)  # type: ignore[arg-type]
     _check_across(config, sources)
     return config
@@ -668,8 +673,23 @@ def _check_across(config: Config, sources: dict[str, str]) -> None:
 
 def _refuse(key: str, other: str, sources: dict[str, str], rule: str) -> None:
     """A cross-section rule broken: name where ``key`` (or ``other``) was set."""
-    where = sources.get(key) or sources.get(other) or "config"
-    raise ConfigError(f"{where}: {key} {rule}", key)
+    raise _blame(ConfigError(f"{key} {rule}", key, (other,)), sources)
+
+
+def _blame(exc: ConfigError, sources: dict[str, str]) -> ConfigError:
+    """``exc`` with where it came from: of the keys its rule ties together, the one set last
+    (a ``--set`` over a preset), so the message names the key the user set and where; the
+    rule's own key when none of them was set."""
+    keys = [k for k in (exc.key, *exc.related) if k]
+    order = list(sources)
+    set_keys = [k for k in keys if k in sources]
+    if not set_keys:
+        return ConfigError(str(exc), exc.key)
+    blamed = max(set_keys, key=order.index)
+    where = sources[blamed]
+    if blamed == exc.key:
+        return ConfigError(f"{where}: {exc}", blamed)
+    return ConfigError(f"{where}: {blamed} breaks a rule: {exc}", blamed)
 
 
 def load(

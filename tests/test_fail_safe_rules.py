@@ -17,6 +17,7 @@ from services.learner.versions import (
     read_ceiling,
     write_ceiling,
 )
+from tests.conftest import tfd
 
 
 def test_the_ceiling_is_written_a_block_ahead_and_a_start_goes_above_it() -> None:
@@ -94,3 +95,11 @@ def test_the_last_error_line_of_a_log(tmp_path: Path) -> None:
     assert "fails its checksum" in last_error_line(log)
     line = crash_loop_line("replay", Loop(3, False), last_error_line(log))
     assert line.startswith("replay is in a crash loop: it exited 3 times") and "35054" in line
+
+
+def test_a_config_error_names_the_key_the_user_set_and_where() -> None:
+    out = tfd("config", "show", "--preset", "smoke", "--set", "replay.capacity_transitions=10")
+    assert out.returncode != 0
+    said = out.stderr.strip().splitlines()[-1]
+    assert "--set replay.capacity_transitions=10: replay.capacity_transitions breaks" in said
+    assert "preset smoke:" not in said
