@@ -250,6 +250,12 @@ class ReplayConfig(Section):
         "A written record survives a crash of the replay in every mode.",
     )  # fmt: skip
     fsync_interval_s: float = knob(1.0, "Seconds between log fsyncs when fsync = 'interval'.")
+    log_recovery: Literal["strict", "keep-before-damage"] = knob(
+        "strict", "A log record damaged in the middle of a segment: 'strict' stops the start "
+        "(the replay names the file and offset; tfd up --start-empty sets everything aside), "
+        "'keep-before-damage' restores every record before the damage, moves the damaged "
+        "segment and the later ones aside and says what is lost.",
+    )  # fmt: skip
     snapshot_log_bytes: int = knob(
         512 * 1024 * 1024, "A snapshot also starts once the log holds this many bytes since the "
         "last one; bounds the log's disk use and its replay at start (0: by time only).",

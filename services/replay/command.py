@@ -34,8 +34,15 @@ def run(args: argparse.Namespace) -> int:
     try:
         return node.main(config, start_empty=args.start_empty)
     except (SnapshotError, LogError) as exc:
+        lesser = (
+            ", or --set replay.log_recovery=keep-before-damage to keep the records before the "
+            "damage"
+            if isinstance(exc, LogError)
+            else ""
+        )
         print(
-            f"tfd replay: {exc}\n(the files are kept; pass --start-empty to start without them)",
+            f"tfd replay: {exc}\n(the files are kept; pass --start-empty to start without "
+            f"them{lesser})",
             file=sys.stderr,
         )
         return 2

@@ -16,7 +16,11 @@
 
 Damage (:class:`~services.replay.snapshot.SnapshotError`, :class:`~services.replay.log.LogError`)
 stops the start, unless ``start_empty``: then the snapshot and the log are moved into
-``replay-damaged/<time>-<pid>/`` (kept, out of the way) and the replay starts empty.
+``replay-damaged/<time>-<pid>/`` (kept, out of the way) and the replay starts empty. For a log
+segment damaged in the middle there is a lesser remedy, asked for explicitly with
+``replay.log_recovery = "keep-before-damage"`` (as Redis's ``aof-load-truncated``): the snapshot
+and every record before the damage are restored, the damaged segment and the later ones are
+moved aside, and the loss is said in an ERROR line.
 """
 
 from __future__ import annotations
@@ -35,7 +39,15 @@ from common.config import Config
 from common.run_record import RunPaths
 from common.wire import Chunk, WireError, decode
 from services.replay import snapshot
-from services.replay.log import LogError, LogReader, SegmentWriter, delete_segments, segment_numbers
+from services.replay.log import (
+    SUFFIX,
+    LogError,
+    LogReader,
+    SegmentWriter,
+    delete_segments,
+    segment_numbers,
+    segment_path,
+)
 from services.replay.sampler import Sampler, SamplerState, make_sampler
 from services.replay.storage import FrameStore, StoreState
 
@@ -125,16 +137,23 @@ class Durability:
         """Insert the chunks of segments ``first`` and up, in the order they were inserted."""
         start, before = time.monotonic(), store.inserted
         reader = LogReader(self.paths.replay_log, first)
-        for record in reader:
-            try:
-                chunk = decode(record.payload, Chunk)
-            except WireError as exc:
-                where = f"{record.path}: record at offset {record.offset}"
-                raise LogError(f"{where} is not a chunk of this version ({exc})") from exc
-            try:
-                store_chunk(store, sampler, chunk)
-            except Exception:  # fails as it failed when it arrived (and was not acknowledged)
-                log.exception("%s: record at offset %d failed", record.path, record.offset)
+        try:
+            for record in reader:
+                try:
+                    chunk = decode(record.payload, Chunk)
+                except WireError as exc:
+                    where = f"{record.path}: record at offset {record.offset}"
+                    raise LogError(
+                        f"{where} is not a chunk of this version ({exc})", record.path
+                    ) from exc
+                try:
+                    store_chunk(store, sampler, chunk)
+                except Exception:  # fails as it failed when it arrived (was not acknowledged)
+                    log.exception("%s: record at offset %d failed", record.path, record.offset)
+        except LogError as exc:
+            if self.config.replay.log_recovery != "keep-before-damage" or exc.path is None:
+                raise
+            self._keep_before(exc, exc.path, reader.records)
         if reader.records or reader.torn:
             log.info(
                 "replayed %d chunks (%d transitions) from %s in %.2f s; %d torn records dropped",
@@ -142,9 +161,28 @@ class Durability:
                 time.monotonic() - start, len(reader.torn),
             )  # fmt: skip
 
+    def _keep_before(self, exc: LogError, damaged: Path, kept: int) -> None:
+        """``replay.log_recovery = "keep-before-damage"``: every record before the damage is
+        restored already; the damaged segment and every later one are moved aside, said
+        loudly (what they held after the damage is lost, acknowledged or not)."""
+        number = int(damaged.name.removesuffix(SUFFIX))
+        aside = self._aside_folder() / self.paths.replay_log.name
+        aside.mkdir(parents=True, exist_ok=True)
+        moved = [n for n in segment_numbers(self.paths.replay_log) if n >= number]
+        for n in moved:
+            segment_path(self.paths.replay_log, n).rename(aside / segment_path(aside, n).name)
+        log.error(
+            "%s; replay.log_recovery = keep-before-damage: kept the %d records before it, "
+            "LOST what the damaged segment held after it and %d later segments (moved to %s)",
+            exc, kept, len(moved) - 1, aside,
+        )  # fmt: skip
+
+    def _aside_folder(self) -> Path:
+        return self.paths.replay_damaged / f"{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
+
     def _set_aside(self) -> Path:
         """Move the snapshot and the log into a new folder under ``replay-damaged/``."""
-        aside = self.paths.replay_damaged / f"{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
+        aside = self._aside_folder()
         aside.mkdir(parents=True, exist_ok=True)
         for path in (self.paths.replay_snapshot, self.paths.replay_log):
             if path.exists():

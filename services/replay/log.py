@@ -50,7 +50,12 @@ _READ_BUFFER = 1 << 20
 
 
 class LogError(ValueError):
-    """A damaged log record that is not a torn tail; the message names the file and offset."""
+    """A damaged log record that is not a torn tail; the message names the file and offset,
+    ``path`` the segment (None where no one segment is at fault)."""
+
+    def __init__(self, message: str, path: Path | None = None) -> None:
+        super().__init__(message)
+        self.path = path
 
 
 def segment_path(folder: Path, number: int) -> Path:
@@ -132,7 +137,9 @@ class LogReader:
                 return
             magic, found = SEGMENT_HEADER.unpack(head)
             if magic != MAGIC or found != number:
-                raise LogError(f"{path}: not replay log segment {number} (bad header at offset 0)")
+                raise LogError(
+                    f"{path}: not replay log segment {number} (bad header at offset 0)", path
+                )
             at = SEGMENT_HEADER.size
             while at < size:
                 payload = self._record(f, path, at, size)
@@ -154,9 +161,9 @@ class LogReader:
             if head.count(0) == len(head) and _only_zeros(f):
                 self._torn(path, at, "zero bytes after the last record")
                 return None
-            raise LogError(f"{path}: corrupt record header at offset {at}")
+            raise LogError(f"{path}: corrupt record header at offset {at}", path)
         if not 0 < length <= MAX_RECORD:
-            raise LogError(f"{path}: record at offset {at} claims {length} bytes")
+            raise LogError(f"{path}: record at offset {at} claims {length} bytes", path)
         end = at + RECORD_HEADER + length
         if end > size:
             self._torn(path, at, f"a record of {length} bytes cut short")
@@ -166,7 +173,7 @@ class LogReader:
             if end == size:
                 self._torn(path, at, "a last record failing its checksum")
                 return None
-            raise LogError(f"{path}: record at offset {at} fails its checksum")
+            raise LogError(f"{path}: record at offset {at} fails its checksum", path)
         return payload
 
     def _torn(self, path: Path, at: int, what: str) -> None:
