@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import errno
+import socket
 from pathlib import Path
 
 import msgpack
 import pytest
 
+from bench.harness import free_port
+from common import config as cfgmod
 from common.diskspace import DiskState, free_bytes, is_disk_full
 from common.wire import SCHEMA_VERSION, Throttled, WireError, decode, encode
 from services.crashloop import CrashLoops, Loop, crash_loop_line, last_error_line
@@ -17,6 +20,7 @@ from services.learner.versions import (
     read_ceiling,
     write_ceiling,
 )
+from services.upguard import free_space_warning, port_taken
 from tests.conftest import tfd
 
 
@@ -103,3 +107,20 @@ def test_a_config_error_names_the_key_the_user_set_and_where() -> None:
     said = out.stderr.strip().splitlines()[-1]
     assert "--set replay.capacity_transitions=10: replay.capacity_transitions breaks" in said
     assert "preset smoke:" not in said
+
+
+def test_tfd_up_warns_below_the_free_space_margin(tmp_path: Path) -> None:
+    roomy = cfgmod.load(None, None, [f"run.root_dir={tmp_path}", "run.min_free_bytes=0"])
+    assert free_space_warning(roomy) is None
+    tight = cfgmod.load(None, None, [f"run.root_dir={tmp_path}", f"run.min_free_bytes={2**62}"])
+    warning = free_space_warning(tight)
+    assert warning is not None and "run.min_free_bytes" in warning
+
+
+def test_a_taken_port_is_told_apart_from_a_free_one() -> None:
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        assert port_taken(f"tcp/127.0.0.1:{port}")
+    assert not port_taken(f"tcp/127.0.0.1:{free_port()}")
