@@ -133,8 +133,8 @@ def supervised_pids(conf: Path) -> dict[str, str]:
     pids = {}
     for line in out.splitlines():
         parts = line.split()
-        if len(parts) >= 4 and parts[1] == "RUNNING":
-            pids[parts[0]] = parts[3].rstrip(",")
+        if len(parts) >= 4 and parts[1] == "RUNNING" and parts[0] != "crashwatch":
+            pids[parts[0].rpartition(":")[2]] = parts[3].rstrip(",")  # actors:actor-0
     return pids
 
 

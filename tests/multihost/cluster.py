@@ -150,8 +150,9 @@ class Supervised:
         pids: dict[str, int] = {}
         for line in shown.splitlines():
             parts = line.split()
-            if len(parts) >= 4 and parts[1] == "RUNNING" and parts[2] == "pid":
-                pids[parts[0]] = int(parts[3].rstrip(","))
+            service = len(parts) >= 4 and parts[0] != "crashwatch"  # the watcher is not one
+            if service and parts[1] == "RUNNING" and parts[2] == "pid":
+                pids[parts[0].rpartition(":")[2]] = int(parts[3].rstrip(","))  # actors:actor-0
         return pids
 
     def wait_running(self, programs: int, timeout_s: float = 120) -> dict[str, int]:
