@@ -78,6 +78,7 @@ IDLE_CHECK_S = 1.0
 # unreachable and reopened its session every 30 s.
 SAMPLE_HOLD_FRACTION = 0.5
 DISK_RETRY_MS = 1000  # a chunk the log had no space for is sent again after this
+DISK_SNAPSHOT_RETRY_S = 5.0  # a snapshot a full disk refused is tried again after this
 
 
 @dataclass
@@ -500,8 +501,8 @@ class ReplayNode(ServiceNode):
         self._close_idle_streams(now)
         piled = 0 < cfg.snapshot_log_bytes <= self.durability.log_bytes
         due = now - self._last_snapshot >= cfg.snapshot_interval_s or piled
-        if self.disk.full and now - self._last_snapshot < DISK_RETRY_MS / 1000 * 5:
-            due = False  # a full disk: a copy of the whole state at most every 5 s
+        if self.disk.full and now - self._last_snapshot < DISK_SNAPSHOT_RETRY_S:
+            due = False  # a full disk: a copy of the whole state at most this often
         if due and (self._snapshotter is None or not self._snapshotter.is_alive()):
             self._snapshotter = threading.Thread(target=self._snapshot_job, daemon=True)
             self._snapshotter.start()
