@@ -28,6 +28,12 @@ acknowledged only after that (and an fsync with ``replay.fsync = "always"``). A 
 every ``snapshot_interval_s``, once ``snapshot_log_bytes`` of log have piled up, and on SIGTERM:
 the lock is held only to start a new log segment and copy the state; a snapshot thread writes
 it while inserts and samples go on. A start restores the snapshot and replays the log after it.
+
+A full disk (:mod:`common.diskspace`) is a state: an insert the log has no space for is answered
+:class:`Throttled` with reason ``"disk"`` (nothing stored; the actor sends it again), a snapshot
+that does not fit leaves no file behind and is tried again every
+:data:`DISK_SNAPSHOT_RETRY_S`, and the status says ``disk_full`` until the writes succeed.
+A second replay of a run refuses to start (:func:`~common.service.refuse_second`).
 """
 
 from __future__ import annotations
