@@ -66,12 +66,12 @@ def test_a_killed_learner_resumes_above_its_versions_and_keeps_every_episode(
             assert logged is not None
             held = actor_version(s)
             before = episodes(paths)
+            ceiling = read_ceiling(paths.weights_version)  # made durable before publishing
             with open(logs, "ab") as log:
                 procs.append(subprocess.Popen(learner, stdout=log, stderr=log))
             wait_for(lambda: learner_status(s) is not None, 90, "the learner did not come back")
             seen, first = time.monotonic(), learner_status(s)
             assert first is not None and first.updates >= saved["updates"]
-            ceiling = read_ceiling(paths.weights_version)  # made durable before publishing
             assert ceiling is not None and ceiling >= max(held, logged["weights_version"])
             assert first.weights_version == ceiling + 1 > saved["weights_version"]
             while actor_version(s) < first.weights_version and time.monotonic() - seen < 10:
