@@ -25,7 +25,7 @@ from tests.test_learner_service import learner_args, status_of, stop_all, wait_f
 from tests.test_replay_service import RUN, Service, chunk, wait_alive
 
 KEYS = Keys(RUN)
-TMPFS_MB = 48
+TMPFS_MB = 128  # room for three checkpoints (previous, current, the next one written)
 
 
 @pytest.fixture

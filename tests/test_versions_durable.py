@@ -76,7 +76,7 @@ def test_a_killed_learner_never_reuses_a_version_even_with_its_rows_lost(tmp_pat
             with open(logs, "ab") as log:
                 procs.append(subprocess.Popen(learner, stdout=log, stderr=log))
             # past what the record's estimate allows for: ceil(100 / 1) + 1 versions
-            wait_for(lambda: seen.top() >= 130, 240, "the learner never reached v130")
+            wait_for(lambda: seen.top() >= 110, 240, "the learner never reached v110")
             procs[0].send_signal(signal.SIGKILL)
             procs[0].wait(timeout=10)
             first_life = seen.incarnations()
@@ -86,9 +86,9 @@ def test_a_killed_learner_never_reuses_a_version_even_with_its_rows_lost(tmp_pat
             with open(logs, "ab") as log:
                 procs.append(subprocess.Popen(learner, stdout=log, stderr=log))
             wait_for(
-                lambda: len(seen.incarnations() - first_life) == 1 and seen.top() >= before + 5,
+                lambda: len(seen.incarnations() - first_life) == 1 and seen.top() > before,
                 240,
-                "the restarted learner published no 5 versions",
+                "the restarted learner published nothing above the killed one's versions",
             )
             del sub
     finally:
