@@ -20,6 +20,7 @@ Example::
 from __future__ import annotations
 
 import errno
+import logging
 import shutil
 import threading
 from pathlib import Path
@@ -72,6 +73,18 @@ class DiskState:
             if self._failing.pop(what, None) is None:
                 return None
         return f"disk space again: the {what} is written"
+
+    def say_failed(self, log: logging.Logger, now: float, what: str, folder: Path) -> None:
+        """:meth:`failed`, with the bytes free on ``folder``'s disk, logged as an ERROR."""
+        line = self.failed(now, what, free_bytes(folder))
+        if line is not None:
+            log.error("%s", line)
+
+    def say_written(self, log: logging.Logger, now: float, what: str) -> None:
+        """:meth:`written`, logged when it ends a failure."""
+        line = self.written(now, what)
+        if line is not None:
+            log.info("%s", line)
 
     @property
     def full(self) -> str:

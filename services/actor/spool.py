@@ -26,7 +26,7 @@ import time
 import zlib
 from pathlib import Path
 
-from common.diskspace import DiskState, free_bytes, is_disk_full
+from common.diskspace import DiskState, is_disk_full
 from common.wire import Chunk, WireError, decode, encode
 
 log = logging.getLogger("tfd.actor")
@@ -113,13 +113,9 @@ class Spool:
                 raise
             with contextlib.suppress(OSError):
                 os.ftruncate(fd, start)
-            line = self.disk.failed(time.monotonic(), "spool", free_bytes(self.path.parent))
-            if line is not None:
-                log.error("%s: the chunk is sent from memory only", line)
-            return False
-        line = self.disk.written(time.monotonic(), "spool")
-        if line is not None:
-            log.info("%s", line)
+            self.disk.say_failed(log, time.monotonic(), "spool", self.path.parent)
+            return False  # the chunk is sent from memory only
+        self.disk.say_written(log, time.monotonic(), "spool")
         return True
 
     def add(self, chunk: Chunk) -> None:

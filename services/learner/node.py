@@ -180,14 +180,10 @@ class LearnerNode(ServiceNode):
         return True
 
     def _disk_failed(self, what: str) -> None:
-        line = self.disk.failed(time.monotonic(), what, free_bytes(self.record.dir))
-        if line is not None:
-            log.error("%s", line)
+        self.disk.say_failed(log, time.monotonic(), what, self.record.dir)
 
     def _disk_written(self, what: str) -> None:
-        line = self.disk.written(time.monotonic(), what)
-        if line is not None:
-            log.info("%s", line)
+        self.disk.say_written(log, time.monotonic(), what)
 
     def _recorded(self, written: bool) -> None:
         """A record row was written, or (False) a full disk refused it."""

@@ -288,21 +288,11 @@ class ReplayNode(ServiceNode):
         except OSError as exc:
             if not is_disk_full(exc):
                 raise
-            self._disk_failed("log")
+            self.disk.say_failed(log, time.monotonic(), "log", self.paths.dir)
             query.reply_err(encode(Throttled(chunk.actor, chunk.seq, DISK_RETRY_MS, "disk")))
             return False
-        self._disk_written("log")
+        self.disk.say_written(log, time.monotonic(), "log")
         return True
-
-    def _disk_failed(self, what: str) -> None:
-        line = self.disk.failed(time.monotonic(), what, free_bytes(self.paths.dir))
-        if line is not None:
-            log.error("%s", line)
-
-    def _disk_written(self, what: str) -> None:
-        line = self.disk.written(time.monotonic(), what)
-        if line is not None:
-            log.info("%s", line)
 
     def _refusal(self, chunk: Chunk) -> ErrorReply | None:
         """Under the lock, before the rate limiter and the log: why a valid chunk is refused
@@ -479,11 +469,11 @@ class ReplayNode(ServiceNode):
             self.write_snapshot()
         except OSError as exc:  # e.g. a full disk: keep serving, try again later
             if is_disk_full(exc):
-                self._disk_failed("snapshot")
+                self.disk.say_failed(log, time.monotonic(), "snapshot", self.paths.dir)
             else:
                 log.error("snapshot failed: %s", exc)
         else:
-            self._disk_written("snapshot")
+            self.disk.say_written(log, time.monotonic(), "snapshot")
 
     def _close_idle_streams(self, now: float) -> None:
         """Close the streams without a chunk for ``replay.stream_idle_s`` (frames freed); looks
