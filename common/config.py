@@ -34,9 +34,10 @@ MAX_ROBOTS = 8
 class ConfigError(ValueError):
     """A configuration value that cannot be used; the message names the key and its source."""
 
-    def __init__(self, message: str, key: str | None = None) -> None:
+    def __init__(self, message: str, key: str | None = None, related: tuple[str, ...] = ()) -> None:
         super().__init__(message)
         self.key = key
+        self.related = related  # other keys the rule ties ``key`` to
 
 
 def knob(default: T, help: str) -> T:
@@ -88,10 +89,13 @@ class Section:
     def validate(self) -> None:
         """Range checks of a section; raise :class:`ConfigError` naming the key."""
 
-    def _require(self, ok: bool, name: str, rule: str) -> None:
+    def _require(self, ok: bool, name: str, rule: str, related: tuple[str, ...] = ()) -> None:
+        """Raise naming ``name`` unless ``ok``; ``related``: the other fields of this section
+        the rule ties it to (the error then blames whichever of them was set last)."""
         if not ok:
             key = f"{self.section_name}.{name}"
-            raise ConfigError(f"{key} must be {rule}, got {getattr(self, name)!r}", key)
+            keys = tuple(f"{self.section_name}.{r}" for r in related)
+            raise ConfigError(f"{key} must be {rule}, got {getattr(self, name)!r}", key, keys)
 
 
 @dataclass(frozen=True)
@@ -107,11 +111,16 @@ class RunConfig(Section):
         "between redraws of `tfd status --watch`: each is one status ask of every service, so "
         "a shorter period asks them more often (--quiet turns the line off).",
     )
+    min_free_bytes: int = knob(
+        2 * 1024**3, "`tfd up` warns at start when the run folder's disk has less free space "
+        "than this (a full disk stops the writes, not the services: tfd status says disk_full).",
+    )  # fmt: skip
 
     def validate(self) -> None:
         ok = bool(self.name) and all(c.isalnum() or c in "-_" for c in self.name)
         self._require(ok, "name", "letters, digits, '-' or '_'")
         self._require(self.progress_s >= 0.5, "progress_s", ">= 0.5")
+        self._require(self.min_free_bytes >= 0, "min_free_bytes", ">= 0")
 
 
 @dataclass(frozen=True)
@@ -249,6 +258,12 @@ class ReplayConfig(Section):
         "A written record survives a crash of the replay in every mode.",
     )  # fmt: skip
     fsync_interval_s: float = knob(1.0, "Seconds between log fsyncs when fsync = 'interval'.")
+    log_recovery: Literal["strict", "keep-before-damage"] = knob(
+        "strict", "A log record damaged in the middle of a segment: 'strict' stops the start "
+        "(the replay names the file and offset; tfd up --start-empty sets everything aside), "
+        "'keep-before-damage' restores every record before the damage, moves the damaged "
+        "segment and the later ones aside and says what is lost.",
+    )  # fmt: skip
     snapshot_log_bytes: int = knob(
         512 * 1024 * 1024, "A snapshot also starts once the log holds this many bytes since the "
         "last one; bounds the log's disk use and its replay at start (0: by time only).",
@@ -287,7 +302,8 @@ class ReplayConfig(Section):
         self._require(
             0 < self.min_size_transitions <= self.capacity_transitions,
             "min_size_transitions",
-            "between 1 and capacity_transitions",
+            f"between 1 and capacity_transitions ({self.capacity_transitions})",
+            related=("capacity_transitions",),
         )
 
 
@@ -424,6 +440,11 @@ class ActorConfig(Section):
     drain_s: float = knob(
         5.0, "On stop, how long the actor still tries to deliver its buffered chunks."
     )
+    spool_max_bytes: int = knob(
+        256 * 1024 * 1024, "Undelivered chunks an earlier run left in the spool that a start "
+        "sends first (they wait on disk, never dropped by the outage buffer); past this the "
+        "oldest are dropped (counted).",
+    )  # fmt: skip
     image_period_s: float = knob(
         1.0, "Seconds between observation images sent to the viewer (0: never)."
     )
@@ -440,6 +461,7 @@ class ActorConfig(Section):
         self._require(1 <= self.envs <= 64, "envs", "between 1 and 64")
         self._require(self.device.split(":")[0] in ("cpu", "cuda"), "device", "'cpu' or 'cuda[:N]'")
         self._require(self.drain_s >= 0, "drain_s", ">= 0")
+        self._require(self.spool_max_bytes >= 0, "spool_max_bytes", ">= 0")
         self._require(self.image_period_s >= 0, "image_period_s", ">= 0")
 
 
@@ -610,7 +632,7 @@ def _merge(
     """Merge tables in order; returns values per section and the source of every key."""
     sections = section_types()
     values: dict[str, dict[str, Any]] = {name: {} for name in sections}
-    sources: dict[str, str] = {}
+    sources: dict[str, str] = {}  # in the order the keys were last set (see _blame)
     for source, table in layers:
         for section, body in table.items():
             if section not in sections:
@@ -625,6 +647,7 @@ def _merge(
                         f"{source}: unknown key {section}.{key}; known: {', '.join(sorted(names))}"
                     )
                 values[section][key] = value
+                sources.pop(f"{section}.{key}", None)
                 sources[f"{section}.{key}"] = source
     return values, sources
 
@@ -637,8 +660,7 @@ def from_layers(layers: Sequence[tuple[str, Mapping[str, Any]]]) -> Config:
         try:
             built[name] = kind(**values[name])
         except ConfigError as exc:
-            where = sources.get(exc.key or "")
-            raise ConfigError(f"{where}: {exc}" if where else str(exc)) from None
+            raise _blame(exc, sources) from None
     config = Config(**built)  # type: ignore[arg-type]
     _check_across(config, sources)
     return config
@@ -664,8 +686,23 @@ def _check_across(config: Config, sources: dict[str, str]) -> None:
 
 def _refuse(key: str, other: str, sources: dict[str, str], rule: str) -> None:
     """A cross-section rule broken: name where ``key`` (or ``other``) was set."""
-    where = sources.get(key) or sources.get(other) or "config"
-    raise ConfigError(f"{where}: {key} {rule}", key)
+    raise _blame(ConfigError(f"{key} {rule}", key, (other,)), sources)
+
+
+def _blame(exc: ConfigError, sources: dict[str, str]) -> ConfigError:
+    """``exc`` with where it came from: of the keys its rule ties together, the one set last
+    (a ``--set`` over a preset), so the message names the key the user set and where; the
+    rule's own key when none of them was set."""
+    keys = [k for k in (exc.key, *exc.related) if k]
+    order = list(sources)
+    set_keys = [k for k in keys if k in sources]
+    if not set_keys:
+        return ConfigError(str(exc), exc.key)
+    blamed = max(set_keys, key=order.index)
+    where = sources[blamed]
+    if blamed == exc.key:
+        return ConfigError(f"{where}: {exc}", blamed)
+    return ConfigError(f"{where}: {blamed} breaks a rule: {exc}", blamed)
 
 
 def load(

@@ -19,6 +19,8 @@ subclasses :class:`ServiceNode` for the rest, so the shell is written once:
   announce, serve; a session that went silent or is half there (:attr:`Outcome.REOPEN`) is
   closed and a new one opened, the node's state going on; once served, drain (in the last
   session) and stop. Every node's run ends in one :class:`Served`.
+- :func:`refuse_second`: the replay and the learner refuse to start while another process of
+  the run holds their token (one run, one set of services).
 """
 
 from __future__ import annotations
@@ -52,6 +54,12 @@ MAX_KEY_CHARS = 200
 OTHER_KEYS = "(other keys)"
 LOG_EVERY_S = 60.0
 CLOSE_RETRY_S = 5.0  # close_session: how long a refused close is tried again
+SOLE_CONNECT_S = 1.0  # claim_sole: how long it waits for a router or peer to ask
+SOLE_WAIT_S = 12.0  # ... and how long a token must stay to be another live process's (a lease)
+
+
+class SoleServiceError(RuntimeError):
+    """Another live process already serves this run as this service (its token is held)."""
 
 
 def source_address(endpoints: list[str]) -> str:
@@ -136,6 +144,40 @@ def close_session(session: zenoh.Session, retry_s: float = CLOSE_RETRY_S) -> Non
             if "borrowed" not in str(exc) or time.monotonic() >= deadline:
                 raise
             time.sleep(0.01)
+
+
+def refuse_second(config: Config, service: str, ident: int = 0) -> None:
+    """Refuse to be a second one of ``service`` in the run (the replay, the learner), before
+    anything is read or built: if ``alive/<service>/<id>`` is held, and stays held for
+    :data:`SOLE_WAIT_S` (a killed process's token can linger until its lease ends), raise
+    :class:`SoleServiceError`. Without a router or peer within :data:`SOLE_CONNECT_S` there is
+    nobody to ask, and nothing is refused.
+
+    Raises:
+        SoleServiceError: another process holds the token; the message names the key.
+    """
+    key = Keys(config.run.name).alive(service, ident)
+    try:
+        session = zenoh.open(session_config(config.network, service))
+    except zenoh.ZError:
+        return  # no router yet: the service's own start waits for it
+    try:
+        info = session.info
+        deadline = time.monotonic() + SOLE_CONNECT_S
+        while not (list(info.routers_zid()) or list(info.peers_zid())):
+            if time.monotonic() >= deadline:
+                return
+            time.sleep(0.05)
+        held_until = time.monotonic() + SOLE_WAIT_S
+        while any(r.ok is not None for r in session.liveliness().get(key, timeout=1.0)):
+            if time.monotonic() >= held_until:
+                raise SoleServiceError(
+                    f"another {service} of run {config.run.name!r} is alive (it holds {key}): "
+                    f"a run has one {service}; stop that one first"
+                )
+            time.sleep(1.0)
+    finally:
+        close_session(session)
 
 
 class ServiceNode(abc.ABC):

@@ -4,7 +4,10 @@ shows a progress line every run.progress_s (env steps, replay, learner, weights,
 service not well), each exit and restart, and at Ctrl-C what the stop waits for and what it
 kept. Ctrl-C or
 SIGTERM stops every service with SIGTERM (replay snapshot and learner checkpoint written); a
-crashed service is restarted. --role actors runs only actors, e.g. on a second machine with
+crashed service is restarted, and one that keeps exiting is named on the console and in
+`tfd status` (a crash loop). --start-empty: the replay sets damaged files aside. A run whose
+services are up already, or a router port that is taken, is refused before anything is
+written. --role actors runs only actors, e.g. on a second machine with
 --connect tcp/HOST:7447 (see docs/operations.md).
 """
 
@@ -32,6 +35,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument("--first-actor", type=int, default=0, help="id of this host's first actor")
     add_quiet_arg(parser)
+    parser.add_argument(
+        "--start-empty", action="store_true",
+        help="the replay sets a damaged snapshot or log aside (in the run's replay-damaged/) "
+        "and starts empty, as `tfd replay --start-empty` does",
+    )  # fmt: skip
     add_config_args(parser)
 
 
@@ -44,10 +52,6 @@ def run(args: argparse.Namespace) -> int:
         extra = [*extra, f"actor.actors={max(args.first_actor + args.actors, 1)}"]
     config = resolve(args, *extra)
     return up.up(
-        config,
-        args.role,
-        args.actors,
-        args.first_actor,
-        args.connect or config.network.connect,
-        quiet=args.quiet,
-    )
+        config, args.role, args.actors, args.first_actor, args.connect or config.network.connect,
+        quiet=args.quiet, start_empty=args.start_empty,
+    )  # fmt: skip

@@ -34,7 +34,7 @@ class Delivery:
     ) -> None:  # fmt: skip
         self.config = config
         self.incarnation = incarnation
-        spooled = recover(spool_path)
+        spooled = recover(spool_path, config.spool_max_bytes)
         if spooled:
             log.info("%d chunks an earlier run left undelivered: sending them first", len(spooled))
         self.spool = Spool(spool_path, spooled)
@@ -47,12 +47,11 @@ class Delivery:
         self._sender: threading.Thread | None = None
         self._drain_until: float | None = None  # once the stop's drain began
 
-    def start(self, stop: threading.Event) -> None:
+    def start(self) -> None:
         """Start the sender; what an earlier process spooled is queued first."""
         self._sender = threading.Thread(target=self.outbox.run, args=(self._halt,), daemon=True)
         self._sender.start()
-        for chunk in self._spooled:
-            self.outbox.put(dataclasses.replace(chunk, sender=self.incarnation), stop, True)
+        self.outbox.resume([dataclasses.replace(c, sender=self.incarnation) for c in self._spooled])
         self._spooled = []
 
     def drain(self, reopen: Callable[[], bool]) -> bool:
@@ -62,6 +61,8 @@ class Delivery:
         outbox = self.outbox
         if self._drain_until is None:
             self._drain_until = time.monotonic() + self.config.drain_s
+            log.info("stopping: delivering %d buffered chunks (at most %g s)",
+                     len(outbox), self.config.drain_s)  # fmt: skip
         while outbox.conflict is None and time.monotonic() < self._drain_until:
             if not outbox.drain(min(DRAIN_STEP_S, self._drain_until - time.monotonic())):
                 break

@@ -41,6 +41,7 @@ from common.bus import (
 )
 from common.config import Config
 from common.cpu import lower_priority, nice_now
+from common.diskspace import free_bytes
 from common.exploration import epsilon
 from common.model import QNetwork, build_network
 from common.precision import torch_device
@@ -273,6 +274,8 @@ class ActorNode(ServiceNode):
             weights_applied_at=c.weights_applied_at,
             sessions_reopened=self.sessions_reopened,
             weights_arrived_at=c.weights_arrived_at,
+            disk_full=self.delivery.spool.disk.full if self.delivery is not None else "",
+            free_bytes=free_bytes(RunPaths.of(self.config.run).dir),
             last_delivered_s=(self.outbox.clock() if self.outbox is not None else math.nan)
             - o.last_ack_at,
         )  # fmt: skip
@@ -378,7 +381,7 @@ class ActorNode(ServiceNode):
         ]
         for r, sink in zip(self.rollout.rollouts, self._telemetry, strict=True):
             r.sinks.append(sink)
-        self.delivery.start(self.stop)
+        self.delivery.start()
         self.rollout.begin()
         log.info(
             "actor %d (incarnation %#x) of run %r stepping",

@@ -10,6 +10,9 @@ the replay answers:
   after the wait it names. Meanwhile the step loop may run at most ``max_inflight`` chunks ahead
   of what the replay has accepted: ``put`` blocks, so the actor steps no faster than the learner
   learns and every transition reaches the replay with the weights that just acted;
+- **disk** (the replay's disk is full: it answers :class:`~common.wire.Throttled` with reason
+  ``"disk"``): as throttled, the same chunk is sent again after the wait, with the step loop
+  held to ``max_inflight``; the time counts as throttled. Not an outage: the session is kept;
 - **no answer** (``outage``: the replay is down or cut off): chunks are kept for resending and
   the step loop goes on, so a short outage loses nothing; the buffer is bounded in chunks and in
   age, and past either bound the *oldest unsent* chunks are dropped and counted. Experience that
@@ -70,6 +73,7 @@ class OutboxCounters:
 class _Entry:
     chunk: Chunk
     born: float  # monotonic time it was put
+    kept: bool = False  # from an earlier run's spool: never dropped, never back-pressure
 
 
 class Outbox:
@@ -93,9 +97,10 @@ class Outbox:
         self.retry_s = retry_s
         self.clock = clock
         self.counters = OutboxCounters()
-        self.state = "ok"  # "ok", "throttled" or "outage"
+        self.state = "ok"  # "ok", "throttled", "disk" or "outage"
         self.conflict: str | None = None  # why sending stopped: another process holds the id
         self._entries: collections.deque[_Entry] = collections.deque()
+        self._kept = 0  # entries from an earlier run's spool (see resume)
         self._cond = threading.Condition()
         self._final = False
         self._since = clock()  # when the state's time was last accounted
@@ -108,6 +113,16 @@ class Outbox:
         return len(self._entries)
 
     # ----------------------------------------------------------------- the step loop's side
+    def resume(self, chunks: list[Chunk]) -> None:
+        """Queue the chunks an earlier run left in the spool, first and without waiting: they
+        are already on disk, so they are never dropped by the outage buffer and do not count
+        against ``max_inflight`` (the step loop steps while they drain)."""
+        with self._cond:
+            now = self.clock()
+            self._entries.extendleft(_Entry(c, now, kept=True) for c in reversed(chunks))
+            self._kept += len(chunks)
+            self._cond.notify_all()
+
     def put(
         self,
         chunk: Chunk,
@@ -125,7 +140,7 @@ class Outbox:
         with self._cond:
             self._waiting_since = start = self.clock()
             while (
-                len(self._entries) >= self.max_inflight
+                len(self._entries) - self._kept >= self.max_inflight
                 and self.state != "outage"
                 and self.conflict is None
                 and not stop.is_set()
@@ -145,13 +160,20 @@ class Outbox:
             self._cond.notify_all()
 
     def _trim(self) -> None:
-        """Drop the oldest unsent chunks (the head may be on the wire) past the bounds."""
+        """Drop the oldest unsent chunks (the head may be on the wire) past the bounds; those
+        from an earlier run's spool stay."""
         now = self.clock()
-        while len(self._entries) > 1 and (
-            len(self._entries) > self.outage_chunks or now - self._entries[1].born > self.outage_s
-        ):
-            self._forget(self._entries[1].chunk)
-            del self._entries[1]
+        while True:
+            oldest = next(
+                (k for k in range(1, len(self._entries)) if not self._entries[k].kept), None
+            )
+            fresh = len(self._entries) - self._kept
+            if oldest is None or not (
+                fresh > self.outage_chunks or now - self._entries[oldest].born > self.outage_s
+            ):
+                return
+            self._forget(self._entries[oldest].chunk)
+            del self._entries[oldest]
             self.counters.dropped += 1
             if self.counters.dropped in (1, 10, 100) or self.counters.dropped % 1000 == 0:
                 log.warning(
@@ -165,7 +187,7 @@ class Outbox:
             now, c = self.clock(), dataclasses.replace(self.counters)
             if self._waiting_since is not None:
                 c.waited_s += now - self._waiting_since
-            if self.state == "throttled":
+            if self.state in ("throttled", "disk"):
                 c.throttled_s += now - self._since
             elif self.state == "outage":
                 c.outage_s += now - self._since
@@ -206,7 +228,7 @@ class Outbox:
             ack = self.insert(chunk)
         except ThrottledError as exc:
             self.counters.throttled += 1
-            self._enter("throttled")
+            self._enter("disk" if exc.reason == "disk" else "throttled")
             return min(max(exc.retry_after_s, RETRY_BOUNDS_S[0]), RETRY_BOUNDS_S[1])
         except ReplayError as exc:
             if not exc.timed_out:  # refused: resending the same bytes would be refused again
@@ -246,7 +268,9 @@ class Outbox:
 
     def _pop(self) -> None:
         with self._cond:
-            self._forget(self._entries.popleft().chunk)
+            entry = self._entries.popleft()
+            self._kept -= entry.kept
+            self._forget(entry.chunk)
             self._cond.notify_all()
 
     def _forget(self, chunk: Chunk) -> None:
@@ -260,7 +284,7 @@ class Outbox:
         now = self.clock()
         with self._cond:
             old, elapsed = self.state, now - self._since
-            if old == "throttled":
+            if old in ("throttled", "disk"):
                 self.counters.throttled_s += elapsed
             elif old == "outage":
                 self.counters.outage_s += elapsed
@@ -276,6 +300,8 @@ class Outbox:
                 log.info("replay accepting again after %.1f s %s", lasted, old)
             elif state == "throttled":
                 log.info("replay throttling inserts: waiting for the learner")
+            elif state == "disk":
+                log.warning("replay's disk full: sending the chunk again until it has space")
             return True
         if state != "ok" and now - self._summary >= SUMMARY_EVERY_S:
             self._summary = now

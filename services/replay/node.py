@@ -28,6 +28,12 @@ acknowledged only after that (and an fsync with ``replay.fsync = "always"``). A 
 every ``snapshot_interval_s``, once ``snapshot_log_bytes`` of log have piled up, and on SIGTERM:
 the lock is held only to start a new log segment and copy the state; a snapshot thread writes
 it while inserts and samples go on. A start restores the snapshot and replays the log after it.
+
+A full disk (:mod:`common.diskspace`) is a state: an insert the log has no space for is answered
+:class:`Throttled` with reason ``"disk"`` (nothing stored; the actor sends it again), a snapshot
+that does not fit leaves no file behind and is tried again every
+:data:`DISK_SNAPSHOT_RETRY_S`, and the status says ``disk_full`` until the writes succeed.
+A second replay of a run refuses to start (:func:`~common.service.refuse_second`).
 """
 
 from __future__ import annotations
@@ -46,9 +52,10 @@ import zenoh
 
 from common.codec import CodecError, decompress_into
 from common.config import Config
+from common.diskspace import DiskState, free_bytes, is_disk_full
 from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import RunPaths
-from common.service import ServiceNode
+from common.service import ServiceNode, SoleServiceError, refuse_second
 from common.wire import (
     Ack,
     Chunk,
@@ -76,6 +83,8 @@ IDLE_CHECK_S = 1.0
 # about two minutes with two actors on 2 cores) a learner heard nothing, took the replay for
 # unreachable and reopened its session every 30 s.
 SAMPLE_HOLD_FRACTION = 0.5
+DISK_RETRY_MS = 1000  # a chunk the log had no space for is sent again after this
+DISK_SNAPSHOT_RETRY_S = 5.0  # a snapshot a full disk refused is tried again after this
 
 
 @dataclass
@@ -197,6 +206,7 @@ class ReplayNode(ServiceNode):
         self._rates = (time.monotonic(), self.store.inserted, 0)
         self._sample_rate = _Rate()
         self.freshness = Freshness()
+        self.disk = DiskState()  # what a full disk keeps from being written (diskspace)
 
     # ----------------------------------------------------------------- handlers
     def _reject(self, query: zenoh.Query, exc: WireError) -> None:
@@ -256,7 +266,8 @@ class ReplayNode(ServiceNode):
                         return
                 if self.stop.is_set():
                     return  # unacknowledged: the actor resends after a restart
-                self.durability.append(_payload(query))  # raises: nothing stored, no ack
+                if not self._logged(query, chunk):
+                    return
                 ids = store_chunk(self.store, self.sampler, chunk)
                 self._stream_seen[(chunk.actor, chunk.incarnation, chunk.robot)] = time.monotonic()
                 if ids is None:
@@ -267,6 +278,21 @@ class ReplayNode(ServiceNode):
             self.durability.commit()
             ack = Ack(chunk.actor, chunk.seq, len(ids or []), ids is None)
             query.reply(query.key_expr, encode(ack))
+
+    def _logged(self, query: zenoh.Query, chunk: Chunk) -> bool:
+        """Under the lock: append the chunk to the log; on a full disk answer
+        :class:`Throttled` with reason ``"disk"`` (nothing stored: the actor sends it again)
+        and return False. Another write error propagates (no ack)."""
+        try:
+            self.durability.append(_payload(query))
+        except OSError as exc:
+            if not is_disk_full(exc):
+                raise
+            self.disk.say_failed(log, time.monotonic(), "log", self.paths.dir)
+            query.reply_err(encode(Throttled(chunk.actor, chunk.seq, DISK_RETRY_MS, "disk")))
+            return False
+        self.disk.say_written(log, time.monotonic(), "log")
+        return True
 
     def _refusal(self, chunk: Chunk) -> ErrorReply | None:
         """Under the lock, before the rate limiter and the log: why a valid chunk is refused
@@ -413,6 +439,7 @@ class ReplayNode(ServiceNode):
                 insert_lag_versions_p95=self.freshness.figures.lag_versions_p95,
                 insert_lag_s_mean=self.freshness.figures.lag_s_mean,
                 insert_lag_s_p95=self.freshness.figures.lag_s_p95,
+                disk_full=self.disk.full, free_bytes=free_bytes(self.paths.dir),
             )  # fmt: skip
 
     def write_snapshot(self) -> float:
@@ -441,7 +468,12 @@ class ReplayNode(ServiceNode):
         try:
             self.write_snapshot()
         except OSError as exc:  # e.g. a full disk: keep serving, try again later
-            log.error("snapshot failed: %s", exc)
+            if is_disk_full(exc):
+                self.disk.say_failed(log, time.monotonic(), "snapshot", self.paths.dir)
+            else:
+                log.error("snapshot failed: %s", exc)
+        else:
+            self.disk.say_written(log, time.monotonic(), "snapshot")
 
     def _close_idle_streams(self, now: float) -> None:
         """Close the streams without a chunk for ``replay.stream_idle_s`` (frames freed); looks
@@ -465,6 +497,8 @@ class ReplayNode(ServiceNode):
         self._close_idle_streams(now)
         piled = 0 < cfg.snapshot_log_bytes <= self.durability.log_bytes
         due = now - self._last_snapshot >= cfg.snapshot_interval_s or piled
+        if self.disk.full and now - self._last_snapshot < DISK_SNAPSHOT_RETRY_S:
+            due = False  # a full disk: a copy of the whole state at most this often
         if due and (self._snapshotter is None or not self._snapshotter.is_alive()):
             self._snapshotter = threading.Thread(target=self._snapshot_job, daemon=True)
             self._snapshotter.start()
@@ -498,7 +532,7 @@ class ReplayNode(ServiceNode):
         except queue.Full:
             self._full(query.key_expr, "insert")
             with query:
-                query.reply_err(encode(Throttled(0, 0, 1000)))
+                query.reply_err(encode(Throttled(0, 0, 1000, "queue")))
 
     def _enqueue_sample(self, query: zenoh.Query) -> None:
         try:
@@ -585,6 +619,11 @@ def _payload(query: zenoh.Query) -> bytes:
 
 def main(config: Config, start_empty: bool = False) -> int:
     """``tfd replay``: serve until SIGTERM or Ctrl-C, then snapshot and exit."""
+    try:
+        refuse_second(config, "replay")  # before the snapshot is read: a run has one replay
+    except SoleServiceError as exc:
+        log.error("tfd replay: %s", exc)
+        return 1
     node = ReplayNode(config, RunPaths.of(config.run), start_empty)
     node.handle_signals()
     node.serve()
