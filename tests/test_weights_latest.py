@@ -30,10 +30,12 @@ def test_the_learner_answers_bf16_to_who_asks_for_it_and_refuses_other_dtypes(
 ) -> None:
     node = LearnerNode(_config(tmp_path))
     key = node.keys.weights_latest
-    queryable = lone.declare_queryable(key, node._on_latest)
+    queryable = lone.declare_queryable(key, node.on_latest)
+    assert _ask(lone, key) == [], "a version not yet durable is not answered"
+    assert node.reserve(node.version)  # as its first publication does
     assert _ask(lone, key) == [node.latest]
     assert _ask(lone, f"{key}?{LATEST_DTYPE}=bf16") == [node.latest], "none made yet: float32"
-    bf16 = node._latest_bf16()  # as the training loop's publication makes it
+    bf16 = node.make_bf16()  # as the training loop's publication makes it
     assert _ask(lone, f"{key}?{LATEST_DTYPE}=bf16") == [bf16]
     assert _ask(lone, f"{key}?{LATEST_DTYPE}=float32") == [node.latest]
     assert len(bf16) < 0.6 * len(node.latest)
@@ -51,10 +53,11 @@ def test_a_bf16_actor_asks_for_bf16_and_takes_them(tmp_path: Path, lone: zenoh.S
 
         def on_latest(query: zenoh.Query) -> None:
             asked.append(query.parameters.get(LATEST_DTYPE))
-            learner._on_latest(query)
+            learner.on_latest(query)
 
         queryable = lone.declare_queryable(learner.keys.weights_latest, on_latest)
-        learner._latest_bf16()
+        assert learner.reserve(learner.version)  # as its first publication does
+        learner.make_bf16()
         replies = list(actor.weights.ask(lone))
         assert asked == ["bf16"]
         assert len(replies) == 1 and actor.weights.take_reply(replies[0])

@@ -50,7 +50,14 @@ from common.diskspace import DiskState, free_bytes, is_disk_full
 from common.model import weights_to_bytes
 from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import EpisodeRow, LearnerRow, RunRecord, new_incarnation
-from common.service import Rejections, ServiceNode, SoleServiceError, refuse_second
+from common.service import (
+    Outcome,
+    Rejections,
+    Served,
+    ServiceNode,
+    SoleServiceError,
+    refuse_second,
+)
 from common.wire import (
     LATEST_DTYPE,
     EpisodeEnd,
@@ -112,7 +119,11 @@ class LearnerNode(ServiceNode):
         self.version = self._resume()
         self.latest = self._weights()
         self.latest_bf16: bytes | None = None  # the same in bfloat16, once a publication made it
-        self.sessions_reopened = 0  # after the replay went unanswered through one (see _train)
+        self._max_updates: int | None = None  # serve()'s
+        self._done = 0  # updates serve() applied
+        self._failed: BadUpdatesError | None = None
+        self._weights_pub: WeightsOut | None = None  # of the session open now
+        self._session_parts: tuple[ReplayClient, Prefetcher] | None = None
         self._episode_queue: queue.Queue[EpisodeEnd] = queue.Queue(maxsize=EPISODE_QUEUE)
         self._bad_samples = Rejections(log, self.keys.prefix)  # skipped sample replies, by key
         self._started = time.monotonic()
@@ -203,9 +214,9 @@ class LearnerNode(ServiceNode):
         if "record" in full:
             self._recorded(self.record.flush())
         if "weights version" in full:
-            self._reserve(self.version + 1)
+            self.reserve(self.version + 1)
 
-    def _reserve(self, version: int) -> bool:
+    def reserve(self, version: int) -> bool:
         """Make ``version`` durable before it is published (:mod:`services.learner.versions`);
         False (said in the status and the log) when the ceiling cannot be written."""
         ceiling = self.ceiling.to_write(version)
@@ -250,12 +261,12 @@ class LearnerNode(ServiceNode):
     def _publish(self, pub: WeightsOut) -> None:
         """Put the latest weights, in float32 and, for actors acting in bf16, in bfloat16,
         remembering when (for the lag in seconds); not while the version is not durable."""
-        if not self._reserve(self.version):
+        if not self.reserve(self.version):
             return
-        pub.put(self.latest, self._latest_bf16)
+        pub.put(self.latest, self.make_bf16)
         self.lag.published(self.version, time.monotonic())
 
-    def _latest_bf16(self) -> bytes:
+    def make_bf16(self) -> bytes:
         """The latest weights in bfloat16, made once per version (by the training loop, never
         by a Zenoh thread: the network may be mid-update there) and kept for weights/latest."""
         if self.latest_bf16 is None:
@@ -270,7 +281,7 @@ class LearnerNode(ServiceNode):
             self.record.learner(LearnerRow(self.learner.updates, weights_version=self.version))
         )
 
-    def _on_latest(self, query: zenoh.Query) -> None:
+    def on_latest(self, query: zenoh.Query) -> None:
         """``weights/latest``: the newest weights, in bfloat16 for an ask with ``dtype=bf16``
         once a publication made them (else float32, which a bf16 actor takes too). Another
         dtype is refused, counted, unanswered."""
@@ -285,12 +296,12 @@ class LearnerNode(ServiceNode):
             bf16 = self.latest_bf16 if dtype == "bf16" else None  # read once: a Zenoh thread
             query.reply(self.keys.weights_latest, bf16 if bf16 is not None else self.latest)
 
-    def _on_config(self, query: zenoh.Query) -> None:
+    def on_config(self, query: zenoh.Query) -> None:
         """The run's resolved configuration, for a host that joins (``tfd join``)."""
         with query:
             query.reply(self.keys.config, self._config_reply)
 
-    def _on_episode(self, sample: zenoh.Sample) -> None:
+    def on_episode(self, sample: zenoh.Sample) -> None:
         """An actor's finished episode (on Zenoh's thread): checked, then queued for the
         training loop to write; refused when invalid or when the queue is full."""
         key = str(sample.key_expr)
@@ -312,67 +323,77 @@ class LearnerNode(ServiceNode):
             elapsed = time.monotonic() - self._started
             self._recorded(self.record.episode(EpisodeRow(self.episodes, ep, elapsed)))
 
-    def serve(self, max_updates: int | None = None) -> int:
-        """Train until ``max_updates`` more updates, SIGTERM or Ctrl-C; returns updates done
-        (skipped ones not counted).
+    def serve(self, max_updates: int | None = None) -> Served:
+        """Train until ``max_updates`` more updates, SIGTERM or Ctrl-C, then checkpoint
+        (:meth:`~common.service.ServiceNode.run`); its figures: ``updates``, those done (skipped
+        ones not counted).
 
         Raises:
             BadUpdatesError: ``learner.max_bad_updates`` updates in a row were skipped; the
                 learner stopped without writing a checkpoint (the message names the last good
                 one).
         """
-        cfg, lc = self.config, self.config.learner
+        self._max_updates, self._done, self._failed = max_updates, 0, None
         self._record_start()
-        done, reopen = 0, True
-        failed: BadUpdatesError | None = None
-        while reopen:
-            with self.open_session() as session:
-                replay = ReplayClient(
-                    session, self.keys, cfg.network.timeout_s, on_bad_reply=self._on_bad_sample
-                )
-                # DROP: with BLOCK one cut-off host's full queue at the router holds back every
-                # other host's messages; an actor that missed a publication asks weights/latest
-                weights_pub = WeightsOut(session, self.keys)
-                latest_q = session.declare_queryable(self.keys.weights_latest, self._on_latest)
-                text = to_toml(cfg, comments=False)
-                digest = hashlib.sha256(text.encode()).hexdigest()
-                self._config_reply = encode(RunConfigText(text, digest))
-                config_q = session.declare_queryable(self.keys.config, self._on_config)
-                episodes_sub = session.declare_subscriber(
-                    self.keys.telemetry_episodes, self._on_episode
-                )
-                prefetch = Prefetcher(
-                    functools.partial(self._sample, replay),
-                    lc.batch_size, lc.gamma, cfg.world.image_px, cfg.replay.codec,
-                    lc.prefetch_depth, lc.batches_per_request,
-                    on_bad=lambda exc: self._on_bad_sample(self.keys.sample, exc),
-                    nice=lc.prefetch_nice,
-                )  # fmt: skip
-                self.announce(session)
-                self._publish(weights_pub)
-                log.info("learner of run %r at update %d", cfg.run.name, self.learner.updates)
-                left = None if max_updates is None else max_updates - done
-                reopen = False
-                try:
-                    applied, reopen = self._train(prefetch, replay, weights_pub, left)
-                    done += applied
-                except BadUpdatesError as exc:
-                    failed = exc
-                finally:
-                    prefetch.close()
-                    if not reopen:
-                        self._drain_episodes()
-                        if failed is None and self.save():
-                            log.info(
-                                "stopped at update %d; checkpoint written", self.learner.updates
-                            )
-                del latest_q, config_q, episodes_sub, weights_pub
-            self.sessions_reopened += reopen
+        return self.run()
+
+    def declare(self, session: zenoh.Session, first: bool) -> list[object]:
+        cfg, lc = self.config, self.config.learner
+        replay = ReplayClient(
+            session, self.keys, cfg.network.timeout_s, on_bad_reply=self._on_bad_sample
+        )
+        # DROP: with BLOCK one cut-off host's full queue at the router holds back every other
+        # host's messages; an actor that missed a publication asks weights/latest
+        self._weights_pub = WeightsOut(session, self.keys)
+        text = to_toml(cfg, comments=False)
+        self._config_reply = encode(RunConfigText(text, hashlib.sha256(text.encode()).hexdigest()))
+        self._session_parts = (replay, Prefetcher(
+            functools.partial(self._sample, replay),
+            lc.batch_size, lc.gamma, cfg.world.image_px, cfg.replay.codec,
+            lc.prefetch_depth, lc.batches_per_request,
+            on_bad=lambda exc: self._on_bad_sample(self.keys.sample, exc),
+            nice=lc.prefetch_nice,
+        ))  # fmt: skip
+        return [
+            session.declare_queryable(self.keys.weights_latest, self.on_latest),
+            session.declare_queryable(self.keys.config, self.on_config),
+            session.declare_subscriber(self.keys.telemetry_episodes, self.on_episode),
+        ]
+
+    def serve_session(self, session: zenoh.Session, first: bool) -> Outcome:
+        assert self._weights_pub is not None and self._session_parts is not None
+        replay, prefetch = self._session_parts
+        self._publish(self._weights_pub)
+        log.info("learner of run %r at update %d", self.config.run.name, self.learner.updates)
+        left = None if self._max_updates is None else self._max_updates - self._done
+        reopen = False
+        try:
+            applied, reopen = self._train(prefetch, replay, self._weights_pub, left)
+            self._done += applied
+        except BadUpdatesError as exc:
+            self._failed = exc
+        except BaseException:
+            prefetch.close()
+            self.drain(session)  # a checkpoint, whatever ended the training
+            raise
+        prefetch.close()
+        return Outcome.REOPEN if reopen else Outcome.DONE
+
+    def drain(self, session: zenoh.Session) -> Outcome:
+        self._drain_episodes()
+        if self._failed is None and self.save():
+            log.info("stopped at update %d; checkpoint written", self.learner.updates)
+        return Outcome.DONE
+
+    def session_ended(self, session: zenoh.Session) -> None:
+        self._weights_pub, self._session_parts = None, None
+
+    def stopped(self) -> Served:
         self.record.close()
-        if failed is not None:
+        if self._failed is not None:
             path = self.record.paths.checkpoint
-            raise BadUpdatesError(stop_message(failed, path, path.exists())) from failed
-        return done
+            raise BadUpdatesError(stop_message(self._failed, path, path.exists())) from self._failed
+        return Served(0, {"updates": self._done})
 
     def _sample(self, replay: ReplayClient, rows: int) -> Sample:
         return replay.sample(rows, weights_version=self.version)
@@ -419,7 +440,7 @@ class LearnerNode(ServiceNode):
             losses.append(result.loss)
             if prioritized:
                 replay.update_priorities(batch.ids.numpy(), result.td_error)
-            if self.learner.updates % lc.publish_every_updates == 0 and self._reserve(
+            if self.learner.updates % lc.publish_every_updates == 0 and self.reserve(
                 self.version + 1
             ):
                 self.version += 1

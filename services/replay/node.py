@@ -44,6 +44,7 @@ import math
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -55,7 +56,7 @@ from common.config import Config
 from common.diskspace import DiskState, free_bytes, is_disk_full
 from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import RunPaths
-from common.service import ServiceNode, SoleServiceError, refuse_second
+from common.service import Outcome, Served, ServiceNode, SoleServiceError, refuse_second
 from common.wire import (
     Ack,
     Chunk,
@@ -193,6 +194,9 @@ class ReplayNode(ServiceNode):
         self._snapshot_lock = threading.Lock()  # one snapshot at a time
         self._snapshotter: threading.Thread | None = None
         self._last_snapshot = time.monotonic()
+        self._ready: threading.Event | None = None  # serve()'s
+        self._stats_pub: zenoh.Publisher | None = None  # of the session open now
+        self._threads: list[threading.Thread] = []  # the workers
         limit = cfg.queue_limit
         self._inserts: queue.Queue[zenoh.Query] = queue.Queue(limit)
         self._samples: queue.Queue[tuple[float, zenoh.Query]] = queue.Queue(limit)
@@ -575,42 +579,60 @@ class ReplayNode(ServiceNode):
             except queue.Empty:
                 continue
 
-    def serve(self, ready: threading.Event | None = None) -> None:
-        """Run until :attr:`stop` is set (SIGTERM/SIGINT when run by :func:`main`)."""
-        cfg = self.config.replay
-        with self.open_session(on_status=self._enqueue_status) as session:
-            insert_q = session.declare_queryable(self.keys.insert, self._enqueue_insert)
-            sample_q = session.declare_queryable(self.keys.sample, self._enqueue_sample)
-            prio_sub = session.declare_subscriber(self.keys.priorities, self._enqueue_priorities)
-            stats_pub = session.declare_publisher(self.keys.stats)
-            tokens_sub = session.liveliness().declare_subscriber(
+    def serve(self, ready: threading.Event | None = None) -> Served:
+        """Run until :attr:`stop` is set (SIGTERM/SIGINT when run by :func:`main`), then write
+        the last snapshot (:meth:`~common.service.ServiceNode.run`); ``ready`` is set once it
+        serves. Its figures: the transitions stored and inserted."""
+        self._ready = ready
+        return self.run()
+
+    def status_handler(self) -> Callable[[zenoh.Query], None]:
+        return self._enqueue_status  # answered by a worker, with the store's lock
+
+    def declare(self, session: zenoh.Session, first: bool) -> list[object]:
+        self._stats_pub = session.declare_publisher(self.keys.stats)
+        jobs = [(self._inserts, self.on_insert), (self._samples, self.on_sample)]
+        jobs.append((self._status, self.reply_status))
+        self._threads = [threading.Thread(target=self._worker, args=j, daemon=True) for j in jobs]
+        self._threads.append(threading.Thread(target=self._priority_worker, daemon=True))
+        for t in self._threads:
+            t.start()
+        return [
+            session.declare_queryable(self.keys.insert, self._enqueue_insert),
+            session.declare_queryable(self.keys.sample, self._enqueue_sample),
+            session.declare_subscriber(self.keys.priorities, self._enqueue_priorities),
+            session.liveliness().declare_subscriber(
                 self.keys.alive("actor", "*"), self.on_token, history=True
-            )
-            jobs = [(self._inserts, self.on_insert), (self._samples, self.on_sample)]
-            jobs.append((self._status, self.reply_status))
-            threads = [threading.Thread(target=self._worker, args=job, daemon=True) for job in jobs]
-            threads.append(threading.Thread(target=self._priority_worker, daemon=True))
-            for t in threads:
-                t.start()
-            self.announce(session)
-            log.info("replay of run %r serving (%d stored)", self.config.run.name, self.store.size)
-            if ready is not None:
-                ready.set()
-            last_stats = self._last_snapshot = time.monotonic()
-            while not self.stop.wait(POLL_S):
-                now = time.monotonic()
-                if now - last_stats >= cfg.stats_interval_s:
-                    with self.lock:
-                        self.freshness.window()
-                    stats_pub.put(encode(self.status()))
-                    last_stats = now
-                self._housekeeping(now)
-            with self.lock:
-                self.lock.notify_all()
-            for t in threads:
-                t.join(timeout=5)
-            self._finish()
-            del insert_q, sample_q, prio_sub, stats_pub, tokens_sub  # closed with the session
+            ),
+        ]
+
+    def serve_session(self, session: zenoh.Session, first: bool) -> Outcome:
+        assert self._stats_pub is not None
+        log.info("replay of run %r serving (%d stored)", self.config.run.name, self.store.size)
+        if self._ready is not None:
+            self._ready.set()
+        last_stats = self._last_snapshot = time.monotonic()
+        while not self.stop.wait(POLL_S):
+            now = time.monotonic()
+            if now - last_stats >= self.config.replay.stats_interval_s:
+                with self.lock:
+                    self.freshness.window()
+                self._stats_pub.put(encode(self.status()))
+                last_stats = now
+            self._housekeeping(now)
+        return Outcome.DONE
+
+    def drain(self, session: zenoh.Session) -> Outcome:
+        with self.lock:
+            self.lock.notify_all()
+        for t in self._threads:
+            t.join(timeout=5)
+        self._finish()
+        self._stats_pub = None  # closed with the session
+        return Outcome.DONE
+
+    def stopped(self) -> Served:
+        return Served(0, {"stored": self.store.size, "inserted": self.store.inserted})
 
 
 def _payload(query: zenoh.Query) -> bytes:
