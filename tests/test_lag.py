@@ -65,7 +65,7 @@ def test_only_the_newest_publication_times_are_kept() -> None:
 
 
 def test_the_replay_measures_the_freshness_of_arriving_chunks() -> None:
-    from services.replay.node import Freshness
+    from services.replay.flow import Freshness
     from tests.test_outbox import chunk
 
     fresh = Freshness()

@@ -23,7 +23,7 @@ from common.codec import compress
 from common.config import NetworkConfig
 from common.wire import Ack, Chunk, ErrorReply, Keys, Sample, decode, encode
 from services.replay.duplicates import WINDOW_SEQS
-from services.replay.node import RateLimiter
+from services.replay.flow import RateLimiter
 
 RUN = "svc-test"
 
