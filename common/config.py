@@ -527,6 +527,33 @@ class ViewerConfig(Section):
 
 
 @dataclass(frozen=True)
+class RayConfig(Section):
+    """Where ``tfd ray up`` places each service on a Ray cluster (see docs/operations.md, "On a
+    Ray cluster"): Ray's resources per service, so the scheduler puts them where they fit."""
+
+    section_name = "ray"
+    run_folder_resource: str = knob(
+        "tfd_run_folder",
+        "Custom Ray resource of the node that holds the run folder (ray start --resources): "
+        "the router, the replay and the viewer run there, so the replay's disk outlives its "
+        "restarts.",
+    )
+    router_port: int = knob(7447, "Port the router listens on, on its node's Ray address.")
+    actor_cpus: float = knob(1.0, "Ray CPUs each actor asks for (actors spread across nodes).")
+    learner_cpus: float = knob(1.0, "Ray CPUs the learner asks for (and one GPU on cuda).")
+    replay_cpus: float = knob(1.0, "Ray CPUs the replay asks for.")
+    router_cpus: float = knob(0.0, "Ray CPUs the router (and the viewer) ask for.")
+
+    def validate(self) -> None:
+        name = self.run_folder_resource
+        ok = bool(name) and all(c.isalnum() or c in "_-" for c in name)
+        self._require(ok, "run_folder_resource", "letters, digits, '_' or '-'")
+        self._require(1 <= self.router_port <= 65535, "router_port", "a port number")
+        for key in ("actor_cpus", "learner_cpus", "replay_cpus", "router_cpus"):
+            self._require(getattr(self, key) >= 0, key, ">= 0")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration of a run, one attribute per TOML section."""
 
@@ -539,6 +566,7 @@ class Config:
     actor: ActorConfig = field(default_factory=ActorConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     viewer: ViewerConfig = field(default_factory=ViewerConfig)
+    ray: RayConfig = field(default_factory=RayConfig)
 
 
 def section_types() -> dict[str, type[Section]]:

@@ -24,6 +24,7 @@ config   services.config_command   show the resolved configuration or the preset
 up       services.up_command       start the whole system under supervisord (Ctrl-C stops it
                                    cleanly)
 join     services.join_command     add this host's actors to a run that is up elsewhere
+ray      services.ray.command      the whole run on a Ray cluster: tfd ray up, scale, down
 router   services.router_command   a Zenoh router that every service connects to
 auth     services.auth_command     TLS, a password per role and access control, for several hosts
 status   services.status_command   who is alive in a run and each service's figures
