@@ -539,6 +539,11 @@ class RayConfig(Section):
         "restarts.",
     )
     router_port: int = knob(7447, "Port the router listens on, on its node's Ray address.")
+    learner_with_run_folder: bool = knob(
+        True,
+        "The learner runs on the run folder's node too, so a restarted learner finds its "
+        "checkpoint; false: on any node with its CPUs (and GPU), run.root_dir then shared.",
+    )
     actor_cpus: float = knob(1.0, "Ray CPUs each actor asks for (actors spread across nodes).")
     learner_cpus: float = knob(1.0, "Ray CPUs the learner asks for (and one GPU on cuda).")
     replay_cpus: float = knob(1.0, "Ray CPUs the replay asks for.")

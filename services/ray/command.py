@@ -23,7 +23,8 @@ def _cluster_args(parser: argparse.ArgumentParser) -> None:
         "~/.ray/auth_token or RAY_AUTH_TOKEN_PATH, as for `ray start`)",
     )  # fmt: skip
     parser.add_argument(
-        "--node-ip-address", metavar="ADDRESS",
+        "--node-ip-address",
+        metavar="ADDRESS",
         help="this node's address in the cluster, where Ray cannot find it by itself",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")

@@ -8,9 +8,10 @@ namespace), and take the run's configuration and router address from its router'
 
 from __future__ import annotations
 
+import logging
 import time
 import tomllib
-from typing import Any
+from typing import Any, cast
 
 import ray
 from ray.actor import ActorHandle
@@ -25,23 +26,25 @@ from services.ray.placement import NAMESPACE, ServiceSpec, actor_name, actor_slo
 READY_S = 120.0  # for every owner to be placed and its service started
 STOP_S = 25.0  # tfd ray down: the SIGTERM of every stage together, within Ray's 30 s
 
+Handle = ActorHandle[Any]
+
 
 def connect(address: str, node_ip: str | None = None) -> None:
     """Join the cluster at ``address`` (``HOST:6379``) as a driver in the ``tfd`` namespace."""
     ray.init(
         address=address, namespace=NAMESPACE, log_to_driver=False, _node_ip_address=node_ip,
-        logging_level="WARNING",
+        logging_level=logging.WARNING,
     )  # fmt: skip
 
 
-def owners(run: str) -> dict[str, ActorHandle]:
+def owners(run: str) -> dict[str, Handle]:
     """The run's owners by service name."""
     prefix = actor_name(run, "")
     names = [n for n in ray.util.list_named_actors() if n.startswith(prefix)]
     return {n.removeprefix(prefix): ray.get_actor(n, namespace=NAMESPACE) for n in names}
 
 
-def start(spec: ServiceSpec, config: Config, toml: str) -> ActorHandle:
+def start(spec: ServiceSpec, config: Config, toml: str) -> Handle:
     """The owner of ``spec``'s service: detached, restarted by Ray without end."""
     run_dir = str(RunPaths.of(config.run).dir)
     options: dict[str, Any] = {
@@ -51,24 +54,27 @@ def start(spec: ServiceSpec, config: Config, toml: str) -> ActorHandle:
     }  # fmt: skip
     if spec.spread:
         options["scheduling_strategy"] = "SPREAD"
-    return ServiceOwner.options(**options).remote(run_dir, spec.service, list(spec.args), toml)
+    owner: Any = ServiceOwner  # Ray's decorator makes the class an actor class
+    return cast(
+        Handle, owner.options(**options).remote(run_dir, spec.service, list(spec.args), toml)
+    )
 
 
-def ready(handles: dict[str, ActorHandle], timeout_s: float = READY_S) -> dict[str, Any]:
+def ready(handles: dict[str, Handle], timeout_s: float = READY_S) -> dict[str, Any]:
     """Each owner's :meth:`~ServiceOwner.where`, once placed and started.
 
     Raises:
         ConfigError: some were not placed in time (no node has what they ask for).
     """
-    refs = {name: h.where.remote() for name, h in handles.items()}
-    done, pending = ray.wait(list(refs.values()), num_returns=len(refs), timeout=timeout_s)
+    refs: dict[str, Any] = {name: h.where.remote() for name, h in handles.items()}
+    _, pending = ray.wait(list(refs.values()), num_returns=len(refs), timeout=timeout_s)
     if pending:
         late = sorted(n for n, r in refs.items() if r in pending)
         raise ConfigError(
             f"tfd ray: {', '.join(late)} not started within {timeout_s:g} s: no node has the "
             "resources they ask for (`ray status`; see [ray] in `tfd config show`)"
         )
-    return {name: ray.get(ref) for name, ref in refs.items()}
+    return {name: ray.get(refs[name]) for name in refs}
 
 
 def check_cluster(config: Config) -> None:
@@ -115,7 +121,8 @@ def scale(run: str, actors: int) -> dict[str, Any]:
     if "router" not in found:
         raise ConfigError(f"tfd ray: run {run!r} is not up on this cluster (no router)")
     router = found["router"]
-    table = tomllib.loads(ray.get(router.config.remote()))
+    text = cast(str, ray.get(router.config.remote()))
+    table = tomllib.loads(text)
     config = cfgmod.from_layers([("the run's configuration (its router's owner)", table)])
     endpoint = placement.router_endpoint(config, ray.get(router.where.remote())["node_ip"])
     slots = sorted(s for s in (actor_slot(n) for n in found) if s is not None)
@@ -127,11 +134,11 @@ def scale(run: str, actors: int) -> dict[str, Any]:
     return {"started": where, "stopped": stopped}
 
 
-def _stop(handles: dict[str, ActorHandle], deadline: float) -> dict[str, Any]:
+def _stop(handles: dict[str, Handle], deadline: float) -> dict[str, Any]:
     """SIGTERM each service, wait for them together until ``deadline``, then end the owners
     (no restart). Each one's exit status, or why there is none."""
     timeout = max(deadline - time.monotonic(), 1.0)
-    refs = {name: h.stop.remote(timeout) for name, h in handles.items()}
+    refs: dict[str, Any] = {name: h.stop.remote(timeout) for name, h in handles.items()}
     out: dict[str, Any] = {}
     for name, ref in refs.items():
         try:

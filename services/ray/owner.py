@@ -53,7 +53,7 @@ class ServiceOwner:
 
     def __init__(self, run_dir: str, service: str, args: list[str], config_toml: str) -> None:
         self.service = service
-        self.node_ip = ray.util.get_node_ip_address()
+        self.node_ip: str = ray.util.get_node_ip_address()  # type: ignore[no-untyped-call]
         self.restarted = bool(ray.get_runtime_context().was_current_actor_reconstructed)
         folder = Path(run_dir)
         (folder / "logs").mkdir(parents=True, exist_ok=True)

@@ -3,7 +3,9 @@
 - The router, the replay and the viewer ask for a sliver of ``ray.run_folder_resource``, a
   custom resource only the node holding the run folder has: a restarted replay finds its log
   and snapshot on the same disk, and the router's address (which its certificate names) stays.
-- The learner asks for ``ray.learner_cpus`` and, with ``learner.device`` on CUDA, one GPU.
+- The learner asks for ``ray.learner_cpus`` and, with ``learner.device`` on CUDA, one GPU; and
+  for the run folder's node too unless ``ray.learner_with_run_folder`` is false (its
+  checkpoint is on that disk; elsewhere ``run.root_dir`` must be shared to resume from it).
 - Each actor asks for ``ray.actor_cpus`` and is spread across nodes (Ray's ``SPREAD``); it
   claims its id as under ``tfd join`` (``--id auto``, its slot ``k``).
 
@@ -93,9 +95,16 @@ def service_specs(config: Config, endpoint: str) -> list[ServiceSpec]:
     connect = ("--set", f"network.connect={endpoint}")
     folder = {config.ray.run_folder_resource: RESOURCE_SHARE}
     gpus = 1.0 if config.learner.device.startswith("cuda") else 0.0
+    beside = folder if config.ray.learner_with_run_folder else {}
     out = [
         ServiceSpec("replay", ("replay", *connect), config.ray.replay_cpus, resources=folder),
-        ServiceSpec("learner", ("learner", *connect), config.ray.learner_cpus, num_gpus=gpus),
+        ServiceSpec(
+            "learner",
+            ("learner", *connect),
+            config.ray.learner_cpus,
+            num_gpus=gpus,
+            resources=beside,
+        ),
     ]
     if config.viewer.enabled:
         out.append(ServiceSpec("viewer", ("viewer", *connect), config.ray.router_cpus,
