@@ -13,6 +13,8 @@ acknowledged for, each once (the multi-host tests' accounting).
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -159,7 +161,7 @@ def actor_hosts(s: dict[str, Any]) -> dict[int, str]:
 
 
 def test_ray_cluster_trains_scales_survives_a_lost_node_and_stops(ray_run: RayRun) -> None:
-    run, figures = ray_run, {}
+    run, figures = ray_run, dict[str, Any]()
     w1, w2 = run.workers["w1"].host.address, run.workers["w2"].host.address
     try:
         started = time.monotonic()
@@ -183,6 +185,15 @@ def test_ray_cluster_trains_scales_survives_a_lost_node_and_stops(ray_run: RayRu
         third = wait_for(run.status, lambda s: trained(s, 3), STEP_S, "3 actors trained", 1.0)
         fresh = set(actors_by_id(third)) - old
         assert len(fresh) == 1 and fresh.isdisjoint(old), (old, actors_by_id(third))
+
+        # ---- the learner's process killed: its Ray actor dies with it, Ray starts both again
+        pid = _pid_of(run, "learner")
+        os.kill(pid, signal.SIGKILL)
+        log = run.run_dir / "logs" / "learner.log"
+        wait_for(log.read_text, lambda t: "learner starting again" in t, STEP_S,
+                 "Ray did not start the killed learner again", 1.0)  # fmt: skip
+        third = wait_for(run.status, lambda s: trained(s, 3), STEP_S, "no training after it")
+        assert _pid_of(run, "learner") != pid
 
         # ---- w1 stopped hard: its actors start again on w2, training goes on
         lost = {i for i, address in actor_hosts(third).items() if address == w1}
@@ -225,6 +236,15 @@ def test_ray_cluster_trains_scales_survives_a_lost_node_and_stops(ray_run: RayRu
     except BaseException:
         print(run.logs())
         raise
+
+
+def _pid_of(run: RayRun, service: str) -> int:
+    """The pid of ``service``'s process (``tfd <service>`` under its owner) on the head."""
+    for pid in run.head.host.pids():
+        argv = _cmdline(pid).split()
+        if "services.cli" in argv and service in argv:
+            return pid
+    raise AssertionError(f"no {service} process on the head")
 
 
 def _cmdline(pid: int) -> str:
