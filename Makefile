@@ -1,18 +1,20 @@
 # The two commands a newcomer needs: `make run` and `make test`. Both create the virtual
-# environment on first use. `make test` also installs Debian's chromium when it is missing (the
-# viewer test loads the web viewer in a real headless browser); nothing else outside this folder.
+# environment on first use (with the `ray` extra: the Ray cluster test). `make test` also installs
+# Debian's chromium when it is missing (the viewer test loads the web viewer in a real headless
+# browser) and Debian's kubernetes-client (`kubectl kustomize` renders deploy/kubernetes/);
+# nothing else outside this folder.
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run install test lint typecheck pytest browser preview bench clean
+.PHONY: run install test lint typecheck pytest browser kubectl preview bench clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python >= 3.11 is required (set PYTHON=...)")'
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,ray]'
 	@touch $(STAMP)
 
 ## Create the virtual environment and install tfdueling (e.g. on an actor host; no tests run).
@@ -37,7 +39,7 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-pytest: $(STAMP) browser
+pytest: $(STAMP) browser kubectl
 	$(BIN)/pytest
 
 ## A headless browser for the viewer test: Debian's chromium, installed when missing.
@@ -47,6 +49,14 @@ browser:
 	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
 	  $$SUDO apt-get update -qq && \
 	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq chromium >/dev/null; }
+
+## kubectl for the Kubernetes manifests' test: Debian's kubernetes-client, installed when missing.
+kubectl:
+	@command -v kubectl >/dev/null || { \
+	  echo "installing kubernetes-client (apt-get) for the Kubernetes manifests' test"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq kubernetes-client >/dev/null; }
 
 bench: $(STAMP)
 	$(BIN)/tfd bench env

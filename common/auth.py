@@ -334,7 +334,11 @@ def _certificates(
 
 
 def init(
-    directory: str | Path, hosts: list[str], port: int = 7447, force: bool = False
+    directory: str | Path,
+    hosts: list[str],
+    port: int = 7447,
+    force: bool = False,
+    mounted_at: str | Path | None = None,
 ) -> list[Path]:
     """Write the folder ``network.auth_dir`` names (``tfd auth init``): a CA (``ca.key``,
     ``ca.crt``), the router's key and certificate for ``hosts`` (``router.key``,
@@ -368,6 +372,7 @@ def init(
     folder.mkdir(mode=DIR_MODE, parents=True, exist_ok=True)
     folder.chmod(DIR_MODE)
     passwords = {role: secrets.token_urlsafe(24) for role in ROLES}
+    read_at = Path(mounted_at) if mounted_at else folder
     files: dict[str, tuple[str | bytes, int]] = {}
     pems = _certificates(parsed)
     for file_name, pem in pems.items():
@@ -380,16 +385,16 @@ def init(
         "transport": {
             "link": {
                 "tls": {
-                    "listen_private_key": str(folder / "router.key"),
-                    "listen_certificate": str(folder / "router.crt"),
-                    "root_ca_certificate": str(folder / "ca.crt"),
+                    "listen_private_key": str(read_at / "router.key"),
+                    "listen_certificate": str(read_at / "router.crt"),
+                    "root_ca_certificate": str(read_at / "ca.crt"),
                 }
             },
             "auth": {
                 "usrpwd": {
                     "user": "router",
                     "password": passwords["router"],
-                    "dictionary_file": str(folder / "users.txt"),
+                    "dictionary_file": str(read_at / "users.txt"),
                 }
             },
         },

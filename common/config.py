@@ -539,6 +539,11 @@ class RayConfig(Section):
         "restarts.",
     )
     router_port: int = knob(7447, "Port the router listens on, on its node's Ray address.")
+    router_host: str = knob(
+        "",
+        "Name or address the services reach the router at, one its certificate names (a "
+        "Kubernetes Service's DNS name); empty: the router's node address.",
+    )
     learner_with_run_folder: bool = knob(
         True,
         "The learner runs on the run folder's node too, so a restarted learner finds its "

@@ -52,13 +52,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     init.add_argument(
         "--force", action="store_true", help="replace the credentials DIR already holds"
     )
+    init.add_argument(
+        "--mounted-at", metavar="PATH",
+        help="where the router will read the folder, if not at DIR (e.g. /etc/tfd/auth, a "
+        "Kubernetes Secret's mount): router.json5 names its files there",
+    )  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
     from common import auth
 
     try:
-        written = auth.init(args.dir, args.host, port=args.port, force=args.force)
+        written = auth.init(
+            args.dir, args.host, port=args.port, force=args.force, mounted_at=args.mounted_at
+        )
     except (ValueError, FileExistsError) as exc:
         print(f"tfd auth init: {exc}", file=sys.stderr)
         return 1

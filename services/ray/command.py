@@ -18,9 +18,10 @@ from common.cliargs import add_config_args, add_run_arg, resolve, run_override
 
 def _cluster_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--address", required=True, metavar="HOST:PORT",
-        help="the Ray cluster's GCS, e.g. HEAD:6379 (Ray's token: RAY_AUTH_MODE=token and "
-        "~/.ray/auth_token or RAY_AUTH_TOKEN_PATH, as for `ray start`)",
+        "--address", default="auto", metavar="HOST:PORT",
+        help="the Ray cluster's GCS, e.g. HEAD:6379; default auto: RAY_ADDRESS (set for a "
+        "`ray job submit` entrypoint) or this node's cluster. Ray's token: RAY_AUTH_MODE=token "
+        "and ~/.ray/auth_token or RAY_AUTH_TOKEN_PATH, as for `ray start`",
     )  # fmt: skip
     parser.add_argument(
         "--node-ip-address",

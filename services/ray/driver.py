@@ -105,7 +105,7 @@ def up(config: Config, actors: int) -> dict[str, Any]:
     toml = to_toml(config)
     router = {"router": start(placement.router_spec(config), config, toml)}
     where = ready(router)
-    endpoint = placement.router_endpoint(config, where["router"]["node_ip"])
+    endpoint = placement.connect_endpoint(config, where["router"]["node_ip"])
     rest = placement.plan(config, actors, endpoint)[1:]
     where |= ready({s.service: start(s, config, toml) for s in rest})
     return {"endpoint": endpoint, "services": where}
@@ -124,7 +124,7 @@ def scale(run: str, actors: int) -> dict[str, Any]:
     text = cast(str, ray.get(router.config.remote()))
     table = tomllib.loads(text)
     config = cfgmod.from_layers([("the run's configuration (its router's owner)", table)])
-    endpoint = placement.router_endpoint(config, ray.get(router.where.remote())["node_ip"])
+    endpoint = placement.connect_endpoint(config, ray.get(router.where.remote())["node_ip"])
     slots = sorted(s for s in (actor_slot(n) for n in found) if s is not None)
     added = [k for k in range(len(slots) + actors) if k not in slots][: max(actors - len(slots), 0)]
     specs = [placement.actor_spec(config, k, endpoint) for k in added]

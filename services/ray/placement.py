@@ -81,6 +81,12 @@ def router_endpoint(config: Config, address: str) -> str:
     return f"{proto}/{address}:{config.ray.router_port}"
 
 
+def connect_endpoint(config: Config, router_node_ip: str) -> str:
+    """Where the other services reach the router: ``ray.router_host`` (a name its certificate
+    names, e.g. a Kubernetes Service's), else its node's address."""
+    return router_endpoint(config, config.ray.router_host or router_node_ip)
+
+
 def router_spec(config: Config) -> ServiceSpec:
     folder = {config.ray.run_folder_resource: RESOURCE_SHARE}
     listen = router_endpoint(config, NODE_IP)

@@ -1,0 +1,16 @@
+# The run as one KubeRay RayJob running `tfd ray up`: `kubectl apply -k deploy/kubernetes/rayjob`
+# (needs the KubeRay operator). The router runs on the Ray head, reached through tfd-router.
+apiVersion: kustomize.config.k8s.io/v1beta1
+kind: Kustomization
+namespace: tfd
+labels:
+  - pairs:
+      app.kubernetes.io/name: tfdueling
+    includeSelectors: true
+resources:
+  - ../common
+  - rayjob.yaml
+  - router-service.yaml
+images:
+  - name: tfdueling-ray  # the Ray image with this repository and its [ray] extra installed
+    newTag: 0.1.0
