@@ -2,12 +2,11 @@
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 namespace: tfd
-labels:
-  - pairs:
-      app.kubernetes.io/name: tfdueling
-    includeSelectors: true
-resources:
+commonLabels:  # on every object and every selector
+  app.kubernetes.io/name: tfdueling
+bases:  # `bases`, `commonLabels`: what the kustomize of kubectl 1.20 (Debian 12) reads too
   - ../common
+resources:
   - router.yaml
   - replay.yaml
   - learner.yaml
