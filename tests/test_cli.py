@@ -45,7 +45,9 @@ def test_the_walk_reaches_every_command_and_sub_command() -> None:
     benches = {"bench env", "bench learner", "bench replay", "bench e2e", "bench viewer"}
     assert benches | {"bench learn"} <= names
     assert "auth init" in names
-    assert len(names) == 1 + 15 + 2 + 6 + 1  # tfd, its commands, config's, bench's, auth's
+    assert {"ray up", "ray scale", "ray down"} <= names
+    # tfd, its commands, config's, bench's, auth's, ray's
+    assert len(names) == 1 + 16 + 2 + 6 + 1 + 3
 
 
 @pytest.mark.parametrize("path", list(PARSERS), ids=lambda path: " ".join(path) or "tfd")
