@@ -54,7 +54,7 @@ from bench.e2e_parts import (
     weights_text,
 )
 from common.bus import ReplayClient
-from common.cliargs import add_config_args, config_flags, resolve
+from common.cliargs import add_config_args, config_flags, config_given, resolve
 from common.config import Config
 from common.cpu import lower_priority, nice_now
 from common.model import QNetwork, build_network
@@ -557,6 +557,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "process's CPUs, the actors on the rest, in both layouts (namespaces do not split CPUs; "
         "separate machines would not share them)",
     )  # fmt: skip
+    parser.add_argument(
+        "--engine", choices=["ray"],
+        help="instead: the whole run (one actor) as Ray actors (tfd ray up, a one-node Ray "
+        "cluster) against the same run under tfd up, one after the other (needs root and the "
+        "ray extra; the smoke preset unless a configuration is given)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--window-s", type=float, default=30.0, metavar="S",
+        help="with --engine: seconds of status read once the run trains (default 30)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--rounds", type=int, default=1, metavar="N",
+        help="with --engine: rounds of tfd up then Ray (default 1)",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_config_args(parser)
 
@@ -580,6 +594,12 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.hosts is not None:
         return run_hosts(args)
+    if args.engine == "ray":
+        from bench import e2e_ray
+
+        if not config_given(args):
+            args.preset = "smoke"
+        return e2e_ray.run(args, resolve(args), config_flags(args))
     if args.split_cpus:
         print("tfd bench e2e: --split-cpus is only for --hosts", file=sys.stderr)
         return 2
