@@ -126,11 +126,14 @@ class RayNode:
         """``argv`` as run on this node: in its network, PID, mount and UTS namespaces."""
         return ["nsenter", "-t", str(self.init_pid()), "-n", "-p", "-m", "-u", "--", *argv]
 
-    def run(self, argv: Sequence[str], timeout_s: float = 180) -> subprocess.CompletedProcess[str]:
-        """Run ``argv`` on this node to its end, with the node's environment (Ray's token)."""
+    def run(
+        self, argv: Sequence[str], timeout_s: float = 180, env: dict[str, str] | None = None
+    ) -> subprocess.CompletedProcess[str]:
+        """Run ``argv`` on this node to its end, with the node's environment (Ray's token) or
+        ``env``."""
         return subprocess.run(
             self.argv(argv), capture_output=True, text=True, timeout=timeout_s, check=False,
-            env=self.env,
+            env=self.env if env is None else env,
         )  # fmt: skip
 
     def nodes_alive(self) -> int:

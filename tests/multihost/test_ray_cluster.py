@@ -162,80 +162,107 @@ def actor_hosts(s: dict[str, Any]) -> dict[int, str]:
 
 def test_ray_cluster_trains_scales_survives_a_lost_node_and_stops(ray_run: RayRun) -> None:
     run, figures = ray_run, dict[str, Any]()
-    w1, w2 = run.workers["w1"].host.address, run.workers["w2"].host.address
     try:
-        started = time.monotonic()
-        up = run.tfd("up", "--run", RUN, "--actors", "2", "--preset", "smoke",
-                     *sets([*SETTINGS, f"run.root_dir={run.tmp / 'runs'}",
-                            f"network.auth_dir={run.tmp / 'auth'}"]))  # fmt: skip
-        assert up["endpoint"] == f"tls/{run.head.host.address}:{ROUTER_PORT}", up
-        where = up["services"]
-        assert {where[s]["node_ip"] for s in ("router", "replay", "learner")} == {
-            run.head.host.address
-        }, where
-        first = wait_for(run.status, lambda s: trained(s, 2), STARTUP_S, "2 actors trained", 1.0)
-        figures["trained_after_s"] = round(time.monotonic() - started, 1)
-        assert sorted(actor_hosts(first).values()) == sorted([w1, w2]), first["actors"]
-        assert first["replay"]["size"] > 0 and learner(first)["updates"] > 0
-        figures["listening"] = check_listeners(run)
-
-        # ---- scale to three: a fresh id
-        old = set(actors_by_id(first))
-        run.tfd("scale", "--run", RUN, "--actors", "3")
-        third = wait_for(run.status, lambda s: trained(s, 3), STEP_S, "3 actors trained", 1.0)
-        fresh = set(actors_by_id(third)) - old
-        assert len(fresh) == 1 and fresh.isdisjoint(old), (old, actors_by_id(third))
-
-        # ---- the learner's process killed: its Ray actor dies with it, Ray starts both again
-        pid = _pid_of(run, "learner")
-        os.kill(pid, signal.SIGKILL)
-        log = run.run_dir / "logs" / "learner.log"
-        wait_for(log.read_text, lambda t: "learner starting again" in t, STEP_S,
-                 "Ray did not start the killed learner again", 1.0)  # fmt: skip
-        third = wait_for(run.status, lambda s: trained(s, 3), STEP_S, "no training after it")
-        assert _pid_of(run, "learner") != pid
-
-        # ---- w1 stopped hard: its actors start again on w2, training goes on
-        lost = {i for i, address in actor_hosts(third).items() if address == w1}
-        assert lost, f"no actor on w1: {actor_hosts(third)}"
-        acked_before = {int(a["id"]): int(a["chunks_sent"]) for a in third["actors"]}
-        stopped = run.workers["w1"].stop_hard()
-        # -9: it ended `ray start --block` too, the node's first process, and the kernel then
-        # ended everything in its PID namespace, `ray stop` with it
-        assert stopped.returncode in (0, -9), stopped.stderr
-        run.workers["w1"].proc.wait(timeout=30)
-        wait_for(
-            run.workers["w1"].host.pids,
-            lambda p: not any("services.cli" in _cmdline(pid) for pid in p),
-            30,
-            "a service outlived w1's Ray",
-        )
-        updates = learner(third)["updates"]
-        back = wait_for(
-            run.status,
-            lambda s: trained(s, 3) and set(actor_hosts(s).values()) == {w2}
-            and learner(s).get("updates", 0) > updates
-            and all(a["chunks_sent"] > 0 for a in s["actors"] if int(a["id"]) in lost),
-            STEP_S, "w1's actors did not start again on w2 and train",
-        )  # fmt: skip
-        figures["lost_actors"] = sorted(lost)
-        figures["after_loss"] = actor_hosts(back)
-
-        # ---- down: everything stops within 30 s, no service left on any node
-        t0 = time.monotonic()
-        down = run.tfd("down", "--run", RUN)
-        figures["down_s"] = round(time.monotonic() - t0, 1)
-        assert figures["down_s"] <= DOWN_S, figures
-        assert down["replay"] == 0 and down["learner"] == 0, down
-        for node in run.nodes():
-            left = [pid for pid in node.host.pids() if "services.cli" in _cmdline(pid)]
-            assert not left, f"{node.host.name}: {[_cmdline(p) for p in left]}"
-        assert "stopped: snapshot of" in (run.run_dir / "logs" / "replay.log").read_text()
+        first = up_and_train(run, figures)
+        scale_to_three(run, first)
+        third = learner_killed(run)
+        lost, acked_before = w1_stopped_hard(run, third, figures)
+        down(run, figures)
         figures |= account(run, lost, acked_before)
         report("ray-cluster", figures)
     except BaseException:
         print(run.logs())
         raise
+
+
+def up_and_train(run: RayRun, figures: dict[str, Any]) -> dict[str, Any]:
+    """``tfd ray up --actors 2``: router, replay and learner on the head, one actor on each
+    worker, training; nothing listens beyond the ports named."""
+    started = time.monotonic()
+    up = run.tfd("up", "--run", RUN, "--actors", "2", "--preset", "smoke",
+                 *sets([*SETTINGS, f"run.root_dir={run.tmp / 'runs'}",
+                        f"network.auth_dir={run.tmp / 'auth'}"]))  # fmt: skip
+    assert up["endpoint"] == f"tls/{run.head.host.address}:{ROUTER_PORT}", up
+    where = up["services"]
+    on_head = {where[s]["node_ip"] for s in ("router", "replay", "learner")}
+    assert on_head == {run.head.host.address}, where
+    first = wait_for(run.status, lambda s: trained(s, 2), STARTUP_S, "2 actors trained", 1.0)
+    figures["trained_after_s"] = round(time.monotonic() - started, 1)
+    workers = sorted(w.host.address for w in run.workers.values())
+    assert sorted(actor_hosts(first).values()) == workers, first["actors"]
+    assert first["replay"]["size"] > 0 and learner(first)["updates"] > 0
+    figures["listening"] = check_listeners(run)
+    wrong = {**run.head.env, "RAY_AUTH_TOKEN": "0" * 64}
+    wrong.pop("RAY_AUTH_TOKEN_PATH")
+    refused = run.head.run([str(Path(sys.executable).parent / "ray"), "status"], 60, wrong)
+    assert refused.returncode != 0, f"a wrong Ray token was let in: {refused.stdout[-500:]}"
+    return first
+
+
+def scale_to_three(run: RayRun, first: dict[str, Any]) -> dict[str, Any]:
+    """``tfd ray scale --actors 3``: one more actor, with a fresh id, training."""
+    old = set(actors_by_id(first))
+    run.tfd("scale", "--run", RUN, "--actors", "3")
+    third = wait_for(run.status, lambda s: trained(s, 3), STEP_S, "3 actors trained", 1.0)
+    fresh = set(actors_by_id(third)) - old
+    assert len(fresh) == 1 and fresh.isdisjoint(old), (old, actors_by_id(third))
+    return third
+
+
+def learner_killed(run: RayRun) -> dict[str, Any]:
+    """The learner's process SIGKILLed: its Ray actor dies with it, Ray starts both again."""
+    pid = _pid_of(run, "learner")
+    os.kill(pid, signal.SIGKILL)
+    log = run.run_dir / "logs" / "learner.log"
+    wait_for(log.read_text, lambda t: "learner starting again" in t, STEP_S,
+             "Ray did not start the killed learner again", 1.0)  # fmt: skip
+    after = wait_for(run.status, lambda s: trained(s, 3), STEP_S, "no training after it")
+    assert _pid_of(run, "learner") != pid
+    return after
+
+
+def w1_stopped_hard(
+    run: RayRun, third: dict[str, Any], figures: dict[str, Any]
+) -> tuple[set[int], dict[int, int]]:
+    """``ray stop --force`` on w1: no service left there, its actors start again on w2 and
+    training goes on. The actors lost, and what each had been acknowledged for before."""
+    w1, w2 = run.workers["w1"].host.address, run.workers["w2"].host.address
+    lost = {i for i, address in actor_hosts(third).items() if address == w1}
+    assert lost, f"no actor on w1: {actor_hosts(third)}"
+    acked_before = {int(a["id"]): int(a["chunks_sent"]) for a in third["actors"]}
+    stopped = run.workers["w1"].stop_hard()
+    # -9: it ended `ray start --block` too, the node's first process, and the kernel then
+    # ended everything in its PID namespace, `ray stop` with it
+    assert stopped.returncode in (0, -9), stopped.stderr
+    run.workers["w1"].proc.wait(timeout=30)
+    wait_for(run.workers["w1"].host.pids,
+             lambda p: not any("services.cli" in _cmdline(pid) for pid in p),
+             30, "a service outlived w1's Ray")  # fmt: skip
+    updates = learner(third)["updates"]
+    back = wait_for(
+        run.status,
+        lambda s: trained(s, 3) and set(actor_hosts(s).values()) == {w2}
+        and learner(s).get("updates", 0) > updates
+        and all(a["chunks_sent"] > 0 for a in s["actors"] if int(a["id"]) in lost),
+        STEP_S, "w1's actors did not start again on w2 and train",
+    )  # fmt: skip
+    figures["lost_actors"] = sorted(lost)
+    figures["after_loss"] = actor_hosts(back)
+    return lost, acked_before
+
+
+def down(run: RayRun, figures: dict[str, Any]) -> None:
+    """``tfd ray down``: every service stops within 30 s, none is left on any node, the
+    replay wrote its snapshot."""
+    t0 = time.monotonic()
+    stopped = run.tfd("down", "--run", RUN)
+    figures["down_s"] = round(time.monotonic() - t0, 1)
+    assert figures["down_s"] <= DOWN_S, figures
+    assert stopped["replay"] == 0 and stopped["learner"] == 0, stopped
+    for node in run.nodes():
+        left = [pid for pid in node.host.pids() if "services.cli" in _cmdline(pid)]
+        assert not left, f"{node.host.name}: {[_cmdline(p) for p in left]}"
+    assert "stopped: snapshot of" in (run.run_dir / "logs" / "replay.log").read_text()
 
 
 def _pid_of(run: RayRun, service: str) -> int:
