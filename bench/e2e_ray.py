@@ -11,9 +11,10 @@ layout this process times the learner's update on resident tensors, the baseline
 figure is a fraction of (fed/resident). Reported: each figure under Ray over its figure under
 ``tfd up`` (targets >= 0.95).
 
-Ray gives a service ``OMP_NUM_THREADS`` = the CPUs it asks for (``[ray]``): the learner's
-``torch`` then uses that many threads. The bench asks for this machine's CPUs for the learner,
-as ``tfd up`` leaves it all of them. Needs root (namespaces) and the ``ray`` extra.
+Ray gives a service ``OMP_NUM_THREADS`` = the CPUs it asks for (``[ray]``): its ``torch`` then
+uses that many threads. The bench asks for this machine's CPUs for the learner and for the
+actor, as ``tfd up`` leaves each all of them, so both layouts run the same threads. Needs root
+(namespaces) and the ``ray`` extra.
 """
 
 from __future__ import annotations
@@ -133,10 +134,10 @@ def under_ray(tmp: Path, host: Host, flags: list[str]) -> Iterator[None]:
     from bench.raynodes import RayNode
 
     cpus = os.cpu_count() or 2
-    node = RayNode.start(host, tmp, None, cpus + 2)  # the learner's CPUs, the actor, the replay
+    node = RayNode.start(host, tmp, None, 2 * cpus + 1)  # the learner's, the actor's, the replay's
     address = ["--address", f"{host.address}:6379", "--node-ip-address", host.address]
     try:
-        ray = [*(f"ray.{k}_cpus={v}" for k, v in (("learner", cpus), ("actor", 1), ("replay", 1)))]
+        ray = [f"ray.{k}_cpus={v}" for k, v in (("learner", cpus), ("actor", cpus), ("replay", 1))]
         up = node.run(harness.tfd_argv("ray", "up", "--actors", "1", *address,
                                        *run_flags(tmp, host, flags),
                                        *(a for s in ray for a in ("--set", s))))  # fmt: skip

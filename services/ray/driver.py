@@ -103,11 +103,16 @@ def up(config: Config, actors: int) -> dict[str, Any]:
         raise ConfigError(f"tfd ray: run {config.run.name!r} is up already (tfd ray down first)")
     check_cluster(config)
     toml = to_toml(config)
-    router = {"router": start(placement.router_spec(config), config, toml)}
-    where = ready(router)
-    endpoint = placement.connect_endpoint(config, where["router"]["node_ip"])
-    rest = placement.plan(config, actors, endpoint)[1:]
-    where |= ready({s.service: start(s, config, toml) for s in rest})
+    started = {"router": start(placement.router_spec(config), config, toml)}
+    try:
+        where = ready(started)
+        endpoint = placement.connect_endpoint(config, where["router"]["node_ip"])
+        rest = placement.plan(config, actors, endpoint)[1:]
+        started |= {s.service: start(s, config, toml) for s in rest}
+        where |= ready(started)
+    except ConfigError:  # nothing of a run that cannot be placed is left behind
+        _stop(started, time.monotonic() + STOP_S)
+        raise
     return {"endpoint": endpoint, "services": where}
 
 
