@@ -34,6 +34,9 @@ spec:
           containers:
             - name: ray-head
               image: tfdueling-ray
+              env:
+                - name: RAY_JOB_STOP_WAIT_TIME_S  # a stopped job's `tfd ray down` takes up to 30 s
+                  value: "40"
               ports:
                 - {name: gcs, containerPort: 6379}
                 - {name: dashboard, containerPort: 8265}
