@@ -59,7 +59,8 @@ def node_flags(address: str, cpus: int, temp_dir: Path) -> list[str]:
 
 def token_env(folder: Path) -> dict[str, str]:
     """The environment of every Ray process here: token auth on, the token in a 0600 file
-    (made once per folder), the venv's commands first on PATH."""
+    (made once per folder), Ray's workers at the node's priority (Ray's default is nice +15,
+    which would flatten the services' own priorities), the venv's commands first on PATH."""
     token = folder / "ray-token"
     if not token.exists():
         folder.mkdir(parents=True, exist_ok=True)
@@ -69,7 +70,7 @@ def token_env(folder: Path) -> dict[str, str]:
     bin_dir = str(Path(sys.executable).parent)
     return {
         **os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token),
-        "RAY_DEDUP_LOGS": "0", "RAY_USAGE_STATS_ENABLED": "0",
+        "RAY_DEDUP_LOGS": "0", "RAY_USAGE_STATS_ENABLED": "0", "RAY_worker_niceness": "0",
         "PATH": f"{bin_dir}:{os.environ.get('PATH', '')}",
     }  # fmt: skip
 

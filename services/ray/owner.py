@@ -78,7 +78,13 @@ class ServiceOwner:
     def _banner(self) -> str:
         again = " again (its Ray actor restarted)" if self.restarted else ""
         when = time.strftime("%Y-%m-%d %H:%M:%S")
-        return f"{when} tfd ray: {self.service} starting{again} on {self.node_ip}\n"
+        line = f"{when} tfd ray: {self.service} starting{again} on {self.node_ip}\n"
+        above = os.getpriority(os.PRIO_PROCESS, 0) - os.getpriority(os.PRIO_PROCESS, os.getppid())
+        if above > 0:  # the raylet's RAY_worker_niceness (Ray's default: 15)
+            line += (f"tfd ray: warning: {self.service} runs at nice +{above} against its node "
+                     "(start the node with RAY_worker_niceness=0, or the services' own priorities "
+                     "are flattened)\n")  # fmt: skip
+        return line
 
     def _watch(self) -> None:
         """The service ended without :meth:`stop`: end the actor, for Ray to restart it."""

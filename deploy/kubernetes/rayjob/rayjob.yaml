@@ -37,6 +37,8 @@ spec:
               env:
                 - name: RAY_JOB_STOP_WAIT_TIME_S  # a stopped job's `tfd ray down` takes up to 30 s
                   value: "40"
+                - name: RAY_worker_niceness  # the services at the pod's priority, not +15
+                  value: "0"
               ports:
                 - {name: gcs, containerPort: 6379}
                 - {name: dashboard, containerPort: 8265}
@@ -77,6 +79,9 @@ spec:
             containers:
               - name: ray-worker
                 image: tfdueling-ray
+                env:
+                  - name: RAY_worker_niceness  # the services at the pod's priority, not +15
+                    value: "0"
                 resources:
                   requests: {cpu: "2", memory: 4Gi}
                   limits: {memory: 6Gi}
