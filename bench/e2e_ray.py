@@ -146,7 +146,7 @@ def under_ray(tmp: Path, host: Host, flags: list[str]) -> Iterator[None]:
         yield
     finally:
         node.run(harness.tfd_argv("ray", "down", "--run", RUN, *address), timeout_s=120)
-        node.proc.terminate()
+        node.remove()
 
 
 def measure_engine(

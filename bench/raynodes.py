@@ -23,6 +23,7 @@ import json
 import os
 import re
 import secrets
+import shutil
 import subprocess
 import sys
 import time
@@ -84,6 +85,7 @@ class RayNode:
     proc: subprocess.Popen[bytes]
     log: Path
     env: dict[str, str]
+    temp: Path  # Ray's --temp-dir (its sessions' sockets and logs)
 
     @classmethod
     def start(
@@ -110,7 +112,7 @@ class RayNode:
                 stdout=out, stderr=out, stdin=subprocess.DEVNULL, env=env,
                 start_new_session=True,
             )  # fmt: skip
-        return cls(host, proc, log, env)
+        return cls(host, proc, log, env, temp)
 
     def init_pid(self) -> int:
         """The node's first process (pid 1 inside its PID namespace), as this machine sees it."""
@@ -149,3 +151,8 @@ class RayNode:
 
     def said(self) -> str:
         return self.log.read_text(errors="replace") if self.log.exists() else ""
+
+    def remove(self) -> None:
+        """End every process of the node (its host's namespace) and remove its temp dir."""
+        self.host.kill_all()
+        shutil.rmtree(self.temp, ignore_errors=True)

@@ -120,7 +120,11 @@ def ray_run(network: Network, tmp_path_factory: pytest.TempPathFactory) -> Itera
         *SETTINGS, f"run.name={RUN}", f"network.auth_dir={auth}", "network.timeout_s=3",
         f"network.connect=tls/{head.host.address}:{ROUTER_PORT}",
     ])  # fmt: skip
-    yield RayRun(head, workers, tmp, observer)
+    try:
+        yield RayRun(head, workers, tmp, observer)
+    finally:
+        for node in (head, *workers.values()):
+            node.remove()
 
 
 def listeners(node: RayNode) -> list[tuple[str, int, str]]:
