@@ -14,6 +14,9 @@ supervisord; the owner is only its supervisor.
   service (:mod:`services.ray.launch`), so none outlives its actor.
 - :meth:`ServiceOwner.stop`: SIGTERM, as ``tfd up`` stops a service (actors drain, the learner
   checkpoints, the replay snapshots), SIGKILL after ``timeout_s``.
+- The service stays in its worker's session, as supervisord's programs stay in supervisord's:
+  where Linux groups the scheduling by session (autogroup), a node's services share one share
+  of the CPU, as a ``tfd up`` host's do, rather than one each.
 
 Only paths, the service's arguments and the configuration's TOML reach the owner (Ray keeps
 them in its GCS): credentials stay files on the node, named by ``network.auth_dir``.
@@ -70,8 +73,7 @@ class ServiceOwner:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "services.ray.launch", str(os.getpid()), "--", *command],
                 stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
-                start_new_session=True,
-            )  # fmt: skip
+            )  # fmt: skip  # the raylet's session: one share of the CPU for the node's services
         self.log = folder / "logs" / f"{service}.log"
         threading.Thread(target=self._watch, name="watch", daemon=True).start()
 
