@@ -6,9 +6,10 @@ other: under supervisord (``tfd up``) and as Ray actors (``tfd ray up``, a one-n
 with token auth). Both run in one Linux network namespace (:mod:`bench.netns`; the Ray node has
 its own PID namespace too, :mod:`bench.raynodes`), so both see the same network. Once the run
 trains (the learner updates, the actor holds learned weights), the actor's env steps/s and the
-learner's updates/s are read from ``tfd status`` over ``--window-s`` seconds; just before each
-layout this process times the learner's update on resident tensors, the baseline the learner's
-figure is a fraction of (fed/resident). Reported: each figure under Ray over its figure under
+learner's updates/s are read from ``tfd status`` over ``--window-s`` seconds. Just before each
+layout and just after it, this process times the learner's update on resident tensors: their
+mean is the baseline the learner's figure is a fraction of (fed/resident). Reported: each
+figure under Ray over its figure under
 ``tfd up`` (targets >= 0.95).
 
 Ray gives a service ``OMP_NUM_THREADS`` = the CPUs it asks for (``[ray]``): its ``torch`` then
@@ -152,7 +153,7 @@ def under_ray(tmp: Path, host: Host, flags: list[str]) -> Iterator[None]:
 def measure_engine(
     engine: str, config: Config, flags: list[str], window_s: float, updates: int
 ) -> EngineFigures:
-    resident = resident_rate(config, updates)
+    before = resident_rate(config, updates)
     with tempfile.TemporaryDirectory(prefix="tfd-bench-ray-") as folder, Network() as net:
         tmp = Path(folder)
         host = net.host("a")
@@ -165,6 +166,7 @@ def measure_engine(
         print(f"tfd bench e2e --engine ray: {engine}: starting", file=sys.stderr, flush=True)
         with layout(tmp, host, flags):
             steps, fed = window(observer, window_s)
+    resident = (before + resident_rate(config, updates)) / 2  # around it: the box's drift halved
     return EngineFigures(engine, steps, fed, resident)
 
 
