@@ -1,19 +1,21 @@
 # The two commands a newcomer needs: `make run` and `make test`. Both create the virtual
-# environment on first use. `make test` also installs Debian's chromium when it is missing (the
-# viewer test loads the web viewer in a real headless browser) and Debian's Slurm and munge (the
-# Slurm tests start a private cluster of their own); nothing else outside this folder.
+# environment on first use (with the `ray` extra: the Ray cluster test). `make test` also installs
+# Debian's chromium when it is missing (the viewer test loads the web viewer in a real headless
+# browser), Debian's Slurm and munge (the Slurm tests start a private cluster of their own) and
+# Debian's kubernetes-client (`kubectl kustomize` renders deploy/kubernetes/); nothing else
+# outside this folder.
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run install test lint typecheck pytest browser slurm preview bench clean
+.PHONY: run install test lint typecheck pytest browser slurm kubectl preview bench clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python >= 3.11 is required (set PYTHON=...)")'
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,ray]'
 	@touch $(STAMP)
 
 ## Create the virtual environment and install tfdueling (e.g. on an actor host; no tests run).
@@ -38,7 +40,7 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-pytest: $(STAMP) browser slurm
+pytest: $(STAMP) browser slurm kubectl
 	$(BIN)/pytest
 
 ## A headless browser for the viewer test: Debian's chromium, installed when missing.
@@ -59,6 +61,14 @@ slurm:
 	  $$SUDO apt-get update -qq && \
 	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq \
 	    slurmctld slurmd slurm-client munge >/dev/null; }
+
+## kubectl for the Kubernetes manifests' test: Debian's kubernetes-client, installed when missing.
+kubectl:
+	@command -v kubectl >/dev/null || { \
+	  echo "installing kubernetes-client (apt-get) for the Kubernetes manifests' test"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq kubernetes-client >/dev/null; }
 
 bench: $(STAMP)
 	$(BIN)/tfd bench env

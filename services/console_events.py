@@ -43,6 +43,9 @@ def how_text(how: str) -> str:
     return how.replace("terminated by", "killed by")
 
 
+OURS = "tfd up: "  # the start of a line a tfd process of the stack writes for the console
+
+
 @dataclass
 class Programs:
     """Each program's state as supervisord's log tells it, and what to say of a change.
@@ -62,7 +65,11 @@ class Programs:
     _signalled: dict[str, float] = field(default_factory=dict)  # since when each is stopped
 
     def on_line(self, now: float, line: str) -> list[str]:
-        """The console lines for one line of supervisord's log (none for most)."""
+        """The console lines for one line of supervisord's log (none for most). A line of
+        ours there (the crash-loop watcher's ``tfd up: ...``, written to supervisord's
+        stderr) is said as it is."""
+        if line.startswith(OURS):
+            return [line.rstrip("\n")]
         m = _LINE.match(line.rstrip("\n"))
         handlers = {
             "spawned": self._spawned, "running": self._running, "exited": self._exited,

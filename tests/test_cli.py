@@ -46,8 +46,9 @@ def test_the_walk_reaches_every_command_and_sub_command() -> None:
     assert benches | {"bench learn", "bench docs"} <= names
     assert "auth init" in names
     assert {"slurm script", "slurm submit", "slurm job", "slurm actor"} <= names
-    assert len(names) == 1 + 17 + 2 + 7 + 1 + 4  # tfd, its commands, config's, bench's, auth's,
-    # slurm's
+    assert {"ray up", "ray scale", "ray down"} <= names
+    # tfd, its commands, config's, bench's, auth's, slurm's, ray's
+    assert len(names) == 1 + 18 + 2 + 7 + 1 + 4 + 3
 
 
 @pytest.mark.parametrize("path", list(PARSERS), ids=lambda path: " ".join(path) or "tfd")
