@@ -15,9 +15,13 @@ import json
 import os
 import secrets
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
+
+if TYPE_CHECKING:
+    from cryptography import x509
+    from cryptography.hazmat.primitives.asymmetric import ec
 
 from common.config import ConfigError
 from common.wire import Keys
@@ -257,13 +261,15 @@ def _certificates(
 ) -> dict[str, bytes]:
     """A CA, and the router's key and certificate signed by it for ``hosts`` (subjectAltName),
     ``localhost`` and 127.0.0.1; PEM, the keys unencrypted PKCS#8 (Zenoh reads them so)."""
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives import serialization
     from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
     now = datetime.datetime.now(datetime.UTC)
-    start, end = now - datetime.timedelta(hours=1), now + datetime.timedelta(days=CERT_DAYS)
+    valid = (now - datetime.timedelta(hours=1), now + datetime.timedelta(days=CERT_DAYS))
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca = _ca_certificate(ca_key, valid)
+    router_key = ec.generate_private_key(ec.SECP256R1())
+    router = _router_certificate(router_key, ca_key, ca.subject, hosts, valid)
 
     def key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
         return key.private_bytes(
@@ -272,35 +278,71 @@ def _certificates(
             serialization.NoEncryption(),
         )
 
-    def usage(*allowed: str) -> x509.KeyUsage:
-        flags = ("digital_signature", "content_commitment", "key_encipherment",
-                 "data_encipherment", "key_agreement", "key_cert_sign", "crl_sign",
-                 "encipher_only", "decipher_only")  # fmt: skip
-        return x509.KeyUsage(**{flag: flag in allowed for flag in flags})
+    return {
+        "ca.key": key_pem(ca_key),
+        "ca.crt": ca.public_bytes(serialization.Encoding.PEM),
+        "router.key": key_pem(router_key),
+        "router.crt": router.public_bytes(serialization.Encoding.PEM),
+    }
 
-    def name(common: str) -> x509.Name:
-        return x509.Name(
-            [
-                x509.NameAttribute(NameOID.ORGANIZATION_NAME, "tfdueling"),
-                x509.NameAttribute(NameOID.COMMON_NAME, common),
-            ]
-        )
 
-    ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca_name = name("tfdueling run CA")
-    ca = (
-        x509.CertificateBuilder()
-        .subject_name(ca_name)
-        .issuer_name(ca_name)
-        .public_key(ca_key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(start)
-        .not_valid_after(end)
-        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-        .add_extension(usage("digital_signature", "key_cert_sign", "crl_sign"), critical=True)
-        .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), False)
-        .sign(ca_key, hashes.SHA256())
+def _name(common: str) -> x509.Name:
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    return x509.Name(
+        [
+            x509.NameAttribute(NameOID.ORGANIZATION_NAME, "tfdueling"),
+            x509.NameAttribute(NameOID.COMMON_NAME, common),
+        ]
     )
+
+
+def _usage(*allowed: str) -> x509.KeyUsage:
+    from cryptography import x509
+
+    flags = ("digital_signature", "content_commitment", "key_encipherment",
+             "data_encipherment", "key_agreement", "key_cert_sign", "crl_sign",
+             "encipher_only", "decipher_only")  # fmt: skip
+    return x509.KeyUsage(**{flag: flag in allowed for flag in flags})
+
+
+def _ca_certificate(
+    key: ec.EllipticCurvePrivateKey, valid: tuple[datetime.datetime, datetime.datetime]
+) -> x509.Certificate:
+    """The run's CA, self-signed, for certificates only (path length 0)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+
+    name = _name("tfdueling run CA")
+    return (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(valid[0])
+        .not_valid_after(valid[1])
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(_usage("digital_signature", "key_cert_sign", "crl_sign"), critical=True)
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), False)
+        .sign(key, hashes.SHA256())
+    )
+
+
+def _router_certificate(
+    key: ec.EllipticCurvePrivateKey,
+    ca_key: ec.EllipticCurvePrivateKey,
+    ca_name: x509.Name,
+    hosts: list[str | ipaddress.IPv4Address | ipaddress.IPv6Address],
+    valid: tuple[datetime.datetime, datetime.datetime],
+) -> x509.Certificate:
+    """The router's server certificate, signed by the CA, naming ``hosts``, localhost and
+    127.0.0.1."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
     names: list[x509.GeneralName] = []
     for host in [*hosts, "localhost", ipaddress.ip_address("127.0.0.1")]:
         entry: x509.GeneralName = (
@@ -308,31 +350,24 @@ def _certificates(
         )
         if entry not in names:
             names.append(entry)
-    router_key = ec.generate_private_key(ec.SECP256R1())
-    router = (
+    return (
         x509.CertificateBuilder()
-        .subject_name(name(str(hosts[0])))
+        .subject_name(_name(str(hosts[0])))
         .issuer_name(ca_name)
-        .public_key(router_key.public_key())
+        .public_key(key.public_key())
         .serial_number(x509.random_serial_number())
-        .not_valid_before(start)
-        .not_valid_after(end)
+        .not_valid_before(valid[0])
+        .not_valid_after(valid[1])
         .add_extension(x509.SubjectAlternativeName(names), critical=False)
         .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-        .add_extension(usage("digital_signature"), critical=True)
+        .add_extension(_usage("digital_signature"), critical=True)
         .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), False)
-        .add_extension(x509.SubjectKeyIdentifier.from_public_key(router_key.public_key()), False)
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), False)
         .add_extension(
             x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), False
         )
         .sign(ca_key, hashes.SHA256())
     )
-    return {
-        "ca.key": key_pem(ca_key),
-        "ca.crt": ca.public_bytes(serialization.Encoding.PEM),
-        "router.key": key_pem(router_key),
-        "router.crt": router.public_bytes(serialization.Encoding.PEM),
-    }
 
 
 def init(
@@ -348,7 +383,8 @@ def init(
     the router's Zenoh file (``router.json5``: TLS on ``tls/0.0.0.0:PORT``, the dictionary, the
     :func:`access_control`) and one client file per other role (``<role>.json5``: connect to
     ``tls/<first host>:PORT``, the CA, the role's user and password). Keys and every file with a
-    password are mode 0600, the folder 0700. Returns the files written.
+    password are mode 0600, the folder 0700. ``mounted_at``: where the router reads the folder
+    (a mounted Secret), if not where it is written. Returns the files written.
 
     Raises:
         ValueError: no host, or one that is neither an IP address nor a DNS name.
@@ -363,6 +399,32 @@ def init(
         if host not in parsed:
             parsed.append(host)
     folder = Path(directory).expanduser().resolve()
+    _refuse_overwrite(folder, force)
+    folder.mkdir(mode=DIR_MODE, parents=True, exist_ok=True)
+    folder.chmod(DIR_MODE)
+    passwords = {role: secrets.token_urlsafe(24) for role in ROLES}
+    pems = _certificates(parsed)
+    files: dict[str, tuple[str | bytes, int]] = {
+        name: (pem, SECRET_MODE if name.endswith(".key") else PUBLIC_MODE)
+        for name, pem in pems.items()
+    }
+    files["users.txt"] = ("".join(f"{r}:{passwords[r]}\n" for r in ROLES), SECRET_MODE)
+    read_at = Path(mounted_at) if mounted_at else folder
+    files["router.json5"] = (_router_file(read_at, port, passwords["router"]), SECRET_MODE)
+    connect = endpoint(parsed[0], port)
+    for role in CLIENT_ROLES:
+        files[f"{role}.json5"] = (
+            _client_file(role, connect, passwords[role], pems["ca.crt"]),
+            SECRET_MODE,
+        )
+    written = []
+    for file_name, (data, mode) in files.items():
+        _write(folder / file_name, data, mode)
+        written.append(folder / file_name)
+    return written
+
+
+def _refuse_overwrite(folder: Path, force: bool) -> None:
     names = ["ca.key", "ca.crt", "router.key", "router.crt", "users.txt"]
     names += [f"{role}.json5" for role in ROLES]
     existing = [folder / n for n in names if (folder / n).exists()]
@@ -371,15 +433,11 @@ def init(
             f"{folder} already holds {', '.join(p.name for p in existing)}: not overwritten "
             "(--force replaces every credential; each host then needs the new files)"
         )
-    folder.mkdir(mode=DIR_MODE, parents=True, exist_ok=True)
-    folder.chmod(DIR_MODE)
-    passwords = {role: secrets.token_urlsafe(24) for role in ROLES}
-    read_at = Path(mounted_at) if mounted_at else folder
-    files: dict[str, tuple[str | bytes, int]] = {}
-    pems = _certificates(parsed)
-    for file_name, pem in pems.items():
-        files[file_name] = (pem, SECRET_MODE if file_name.endswith(".key") else PUBLIC_MODE)
-    files["users.txt"] = ("".join(f"{r}:{passwords[r]}\n" for r in ROLES), SECRET_MODE)
+
+
+def _router_file(read_at: Path, port: int, password: str) -> str:
+    """``router.json5``: TLS with the folder's certificate (read at ``read_at``), the password
+    dictionary and the access control."""
     router = {
         "mode": "router",
         "listen": {"endpoints": [endpoint(ipaddress.ip_address(LISTEN_HOST), port)]},
@@ -395,47 +453,36 @@ def init(
             "auth": {
                 "usrpwd": {
                     "user": "router",
-                    "password": passwords["router"],
+                    "password": password,
                     "dictionary_file": str(read_at / "users.txt"),
                 }
             },
         },
         "access_control": access_control(),
     }
-    files["router.json5"] = (
-        _json5(
-            "Written by `tfd auth init`: the Zenoh file of `tfd router` (network.auth_dir).\n"
-            "TLS with this folder's certificate, a password per role (users.txt), and access\n"
-            "control by role, default deny. Regenerate rather than edit.",
-            router,
-        ),
-        SECRET_MODE,
+    return _json5(
+        "Written by `tfd auth init`: the Zenoh file of `tfd router` (network.auth_dir).\n"
+        "TLS with this folder's certificate, a password per role (users.txt), and access\n"
+        "control by role, default deny. Regenerate rather than edit.",
+        router,
     )
-    connect = endpoint(parsed[0], port)
-    # the CA inline: a role file copied anywhere on another host still works on its own
-    tls = {"root_ca_certificate_base64": base64.b64encode(pems["ca.crt"]).decode()}
-    for role in CLIENT_ROLES:
-        client = {
-            "mode": "client",
-            "connect": {"endpoints": [connect]},
-            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-            "transport": {
-                "link": {"tls": tls},
-                "auth": {"usrpwd": {"user": role, "password": passwords[role]}},
-            },
-        }
-        files[f"{role}.json5"] = (
-            _json5(
-                f"Written by `tfd auth init`: the Zenoh file of role {role!r} "
-                "(network.auth_dir).\n"
-                f"It logs in to the router at {connect} over TLS, trusting only this folder's\n"
-                "CA (ca.crt, inline here): the file works alone, wherever it is copied.",
-                client,
-            ),
-            SECRET_MODE,
-        )
-    written = []
-    for file_name, (data, mode) in files.items():
-        _write(folder / file_name, data, mode)
-        written.append(folder / file_name)
-    return written
+
+
+def _client_file(role: str, connect: str, password: str, ca_pem: bytes) -> str:
+    """``<role>.json5``: log in to the router at ``connect``, trusting only the run's CA,
+    inline, so the file copied anywhere on another host still works on its own."""
+    client = {
+        "mode": "client",
+        "connect": {"endpoints": [connect]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "link": {"tls": {"root_ca_certificate_base64": base64.b64encode(ca_pem).decode()}},
+            "auth": {"usrpwd": {"user": role, "password": password}},
+        },
+    }
+    return _json5(
+        f"Written by `tfd auth init`: the Zenoh file of role {role!r} (network.auth_dir).\n"
+        f"It logs in to the router at {connect} over TLS, trusting only this folder's\n"
+        "CA (ca.crt, inline here): the file works alone, wherever it is copied.",
+        client,
+    )
