@@ -264,7 +264,8 @@ class ReplayStatus:
     insert_blocked_s: float  # time inserts waited for the rate limiter, in total
     sample_blocked_s: float
     capacity: int
-    rejections: dict[str, int] = field(default_factory=dict)  # bad messages by reason (REASONS)
+    # bad messages by reason (REASONS); ``rejected`` below counts them by key
+    refused_by_reason: dict[str, int] = field(default_factory=dict)
     # freshness of the experience arriving: the learner's version (from its sample requests)
     # minus the chunk's acting version, and seconds since the replay first saw that version;
     # over the last stats window with inserts (NaN until measured)
@@ -745,7 +746,8 @@ def _replay_status(r: _Reader) -> ReplayStatus:
         frame_bytes=r.integer("frame_bytes"), frames_held=r.integer("frames_held"),
         duplicates=r.integer("duplicates"), insert_blocked_s=r.number("insert_blocked_s"),
         sample_blocked_s=r.number("sample_blocked_s"), capacity=r.integer("capacity"),
-        rejections=r.counts("rejections", REASONS), rejected=r.keyed_counts("rejected"),
+        refused_by_reason=r.counts("refused_by_reason", REASONS),
+        rejected=r.keyed_counts("rejected"),
         host=r.text("host"), address=r.text("address"),
         insert_lag_versions_mean=r.number("insert_lag_versions_mean"),
         insert_lag_versions_p95=r.number("insert_lag_versions_p95"),

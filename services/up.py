@@ -335,7 +335,7 @@ def figures(msg: Status) -> dict[str, Any]:
     """A service's status as ``tfd status`` shows it: whole numbers as integers, an actor's id
     as ``id``; the replay's rejection counts are left out."""
     fields = asdict(msg)
-    fields.pop("rejections", None)
+    fields.pop("refused_by_reason", None)
     named = {"id" if k == "actor" else k: v for k, v in fields.items()}
     return {
         k: int(v) if isinstance(v, int | float) and float(v).is_integer() else v

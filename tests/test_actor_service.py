@@ -390,7 +390,7 @@ def test_an_actor_run_twice_against_one_replay_has_every_chunk_of_both_stored(
             assert run["transitions_sent"] > 40 - 16
             assert (run["duplicates"], run["refused"], run["stale"], run["dropped"]) == (0, 0, 0, 0)
         assert status.inserted == status.size == sum(run["transitions_sent"] for run in runs)
-        assert status.duplicates == 0 and status.rejections == {}
+        assert status.duplicates == 0 and status.refused_by_reason == {}
         assert service.stop() == 0
         seen = snapshot.read(tmp_path / RUN / "replay.snap").store.state().seen
         # both runs counted their seqs from 0 (the same numbers), each under its own incarnation
@@ -478,7 +478,7 @@ def test_an_actor_with_two_simulators_streams_each_robot_of_each_and_the_replay_
             wait_alive(s)
             status = ReplayClient(s, Keys(RUN)).status()
         assert status.inserted == status.size == counters["transitions_sent"] > 0
-        assert status.rejections == {}
+        assert status.refused_by_reason == {}
         logged = [decode(r.payload, Chunk) for r in LogReader(RunPaths(tmp_path / RUN).replay_log)]
         assert {c.robot for c in logged} == {0, 1}  # one stream per simulator
         assert sum(c.steps for c in logged) == status.inserted

@@ -142,7 +142,7 @@ def test_bad_input_is_rejected_and_counted(session: zenoh.Session) -> None:
     assert client.insert(good).stored == 4  # still serving, nothing of the bad ones stored
     status = client.status()
     assert status.size == 4
-    assert status.rejections == {"malformed": 1, "shape": 1, "version": 1}
+    assert status.refused_by_reason == {"malformed": 1, "shape": 1, "version": 1}
     assert status.rejected == {"replay/insert": 3}
 
 
@@ -168,7 +168,7 @@ def test_chunks_outside_what_the_run_allows_are_refused_as_range(
         client.insert(long)
     assert client.insert(good).stored == 4
     status = client.status()
-    assert status.size == 4 and status.rejections == {"range": 6}
+    assert status.size == 4 and status.refused_by_reason == {"range": 6}
 
 
 def test_idle_streams_are_closed_and_their_frames_freed(tmp_path: Path) -> None:
@@ -243,7 +243,7 @@ def test_a_second_process_under_a_live_actor_id_is_refused_and_so_is_a_stale_chu
     assert err.value.reason == "stale"
     status = client.status()
     assert status.size == 16 and status.duplicates == 1
-    assert status.rejections["incarnation"] >= 2 and status.rejections["stale"] == 1
+    assert status.refused_by_reason["incarnation"] >= 2 and status.refused_by_reason["stale"] == 1
     del token
 
 

@@ -124,8 +124,14 @@ def test_status_messages_round_trip_and_every_field_is_checked() -> None:
         decode_status(encode(Ack(1, 2, 3)))
     assert err.value.reason == "kind"
     for data, where in [
-        (tamper(encode(replay), rejections={"timeout": 1}), "replay_status.rejections"),
-        (tamper(encode(replay), rejections={"shape": -1}), "replay_status.rejections"),
+        (
+            tamper(encode(replay), refused_by_reason={"timeout": 1}),
+            "replay_status.refused_by_reason",
+        ),
+        (
+            tamper(encode(replay), refused_by_reason={"shape": -1}),
+            "replay_status.refused_by_reason",
+        ),
         (tamper(encode(replay), size=1.5), "replay_status.size"),
         (tamper(encode(learner), loss="low"), "learner_status.loss"),
         (tamper(encode(learner), lag_s_p95="slow"), "learner_status.lag_s_p95"),

@@ -93,4 +93,4 @@ class ReplayCounters:
     throttled: int = 0  # inserts answered Throttled (not stored; the actor sends them again)
     insert_blocked_s: float = 0.0
     sample_blocked_s: float = 0.0
-    rejections: collections.Counter[str] = field(default_factory=collections.Counter)
+    refused_by_reason: collections.Counter[str] = field(default_factory=collections.Counter)

@@ -12,15 +12,14 @@ holds its actor id (:mod:`services.replay.claims`, fed by a liveliness subscribe
 
 Nothing a peer sends ends the process: every payload is decoded and checked before it reaches the
 store, and a bad one gets an error reply and is counted per key (``rejected``) and by reason
-(``rejections``). A valid chunk outside what the run allows is refused as ``"range"``: more steps
-than ``actor.chunk_steps``, a robot beyond ``world.num_robots``, an actor id above
+(``refused_by_reason``). A valid chunk outside what the run allows is refused as ``"range"``: more
+steps than ``actor.chunk_steps``, a robot beyond ``world.num_robots``, an actor id above
 ``replay.max_actor_id``, steps past ``world.max_steps``, or a frame that does not decode to the
 run's ``image_px`` square (every frame is decompressed once, outside the lock: ``tfd bench replay``
 reports ~6 us a top + first-person pair with zstd on these machines, ~0.2 ms for a chunk of 32
-steps). Streams idle for ``replay.stream_idle_s`` are
-closed and their frames freed. Every queue a peer can fill holds at most ``replay.queue_limit``
-requests: beyond it an insert is answered :class:`Throttled` (sent again), a sample request
-``busy``, a priority update dropped (all counted).
+steps). Streams idle for ``replay.stream_idle_s`` are closed and their frames freed. Every queue a
+peer can fill holds at most ``replay.queue_limit`` requests: beyond it an insert is answered
+:class:`Throttled` (sent again), a sample request ``busy``, a priority update dropped (all counted).
 
 Durability (:mod:`services.replay.durability`): an acknowledgement promises that the chunk is
 kept. Every chunk is appended to the log, as the bytes that arrived, before it is stored, and
@@ -130,7 +129,7 @@ class ReplayNode(ServiceNode):
     # ----------------------------------------------------------------- handlers
     def _reject(self, query: zenoh.Query, exc: WireError) -> None:
         with self.lock:
-            self.counters.rejections[exc.reason] += 1
+            self.counters.refused_by_reason[exc.reason] += 1
         self.rejected.count(str(query.key_expr), exc)
         query.reply_err(encode(ErrorReply(exc.reason, exc.detail)))
 
@@ -239,7 +238,7 @@ class ReplayNode(ServiceNode):
 
     def _refuse(self, query: zenoh.Query, refusal: ErrorReply) -> None:
         """Under the lock: count, log and answer a refused chunk (nothing of it is stored)."""
-        self.counters.rejections[refusal.reason] += 1
+        self.counters.refused_by_reason[refusal.reason] += 1
         log.warning("refused a chunk (%s: %s)", refusal.reason, refusal.message)
         query.reply_err(encode(refusal))
 
@@ -317,7 +316,7 @@ class ReplayNode(ServiceNode):
             msg = decode(payload, Priorities)
         except WireError as exc:
             with self.lock:
-                self.counters.rejections[exc.reason] += 1
+                self.counters.refused_by_reason[exc.reason] += 1
             self.rejected.count(self.keys.priorities, exc)
             return
         with self.lock:
@@ -353,7 +352,7 @@ class ReplayNode(ServiceNode):
                 frame_bytes=int(store.frame_bytes), frames_held=int(store.frames_held),
                 duplicates=c.duplicates, insert_blocked_s=c.insert_blocked_s,
                 sample_blocked_s=c.sample_blocked_s, capacity=int(store.capacity),
-                rejections=dict(c.rejections), rejected=self.rejected.counts(),
+                refused_by_reason=dict(c.refused_by_reason), rejected=self.rejected.counts(),
                 insert_lag_versions_mean=self.freshness.figures.lag_versions_mean,
                 insert_lag_versions_p95=self.freshness.figures.lag_versions_p95,
                 insert_lag_s_mean=self.freshness.figures.lag_s_mean,
