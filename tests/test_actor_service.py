@@ -25,7 +25,7 @@ from common.config import NetworkConfig
 from common.config import load as load_config
 from common.model import build_network, weights_to_bytes
 from common.run_record import RunPaths
-from common.wire import ActorStatus, Chunk, Keys, Weights, decode, encode
+from common.wire import ActorStatus, Chunk, EpisodeEnd, Keys, Weights, decode, encode
 from services.actor.node import ActorNode
 from services.actor.spool import recover
 from services.replay import snapshot
@@ -558,18 +558,19 @@ def test_a_publication_is_applied_while_a_step_is_under_way(tmp_path: Path, prec
     ]  # fmt: skip
     node = ActorNode(load_config(preset="smoke", overrides=overrides), 3)
     inside, release = threading.Event(), threading.Event()
-    step, nice = node._step, {}
+    step, nice = node.rollout.step, {}
 
-    def held_step() -> None:
-        step()
+    def held_step(eps: float) -> list[EpisodeEnd]:
+        ended = step(eps)
         if node.rollout.counters.env_steps >= 5:  # a few steps first, then wait in one
             weights = next(t for t in threading.enumerate() if t.name == "weights").native_id
             for name, tid in (("step", threading.get_native_id()), ("weights", weights)):
                 nice[name] = os.getpriority(os.PRIO_PROCESS, tid or 0)
             inside.set()
             release.wait(30)
+        return ended
 
-    node._step = held_step  # type: ignore[method-assign]
+    node.rollout.step = held_step  # type: ignore[method-assign]
     serving = threading.Thread(target=node.serve, daemon=True)
     serving.start()
     source = build_network("tfdueling")
