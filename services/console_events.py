@@ -120,13 +120,17 @@ class Programs:
     def _stopped(self, now: float, m: re.Match[str]) -> list[str]:
         name, how = m["stopped"], m["stop_how"]
         self.running.discard(name)
+        if name not in self.priority:  # not a service (the crash-loop watcher)
+            return []
         return [f"{name} stopped" + ("" if how == "exit status 0" else f" ({how_text(how)})")]
 
     def _waiting(self, now: float, m: re.Match[str]) -> list[str]:
         """``waiting for learner (at most 60 s more, then killed); then replay, router``, once for
         each programs being stopped: those of the highest priority left (supervisord says
         every 3 s whom it waits for; the console says it when that changes)."""
-        names = [n.strip() for n in m["waiting"].split(",")]
+        names = [n.strip() for n in m["waiting"].split(",") if n.strip() in self.priority]
+        if not names:  # only what is not a service (the crash-loop watcher) is left
+            return []
         top = max(self.priority.get(n, 0) for n in names)
         head = frozenset(n for n in names if self.priority.get(n, 0) == top)
         if head == self._head:

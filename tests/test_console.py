@@ -420,3 +420,16 @@ def test_tfd_status_watch_redraws_and_names_a_service_that_stopped_answering(
     row = next(line for line in said.splitlines() if line.startswith("actor 9: 5 env steps"))
     assert re.search(r"; heard \d+\.\d s ago$", row), row
     assert re.search(r"^actor/9: not answering, last heard \d+\.\d s ago$", said, re.M), said
+
+
+def test_the_crash_loop_watcher_is_not_a_service_and_its_lines_are_said_as_they_are(
+    tmp_path: Path,
+) -> None:
+    p = programs(tmp_path)
+    assert p.on_line(0, f"{T0} INFO waiting for router, crashwatch to die") == [
+        "stopping: waiting for router (at most 60 s more, then killed)"
+    ]
+    assert p.on_line(1, f"{T0} INFO waiting for crashwatch to die") == []
+    assert p.on_line(2, f"{T0} INFO stopped: crashwatch (exit status 0)") == []
+    line = "tfd up: replay is in a crash loop: it exited 3 times in 600 s; last error: boom"
+    assert p.on_line(3, line + "\n") == [line]
