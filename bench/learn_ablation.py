@@ -1,26 +1,31 @@
 """``tfd bench learn --ablation``: what makes the smoke preset learn in fewer environment steps.
 
 Each arm is the configuration (``--preset``/``--config``, then ``--set``) with a few knobs
-changed, trained by the local trainer for the same env-step budget (``--steps``, 10,000 unless
-given) from the same seeds, and tested with the same protocol (``--episodes`` from the fixed
-test start poses) against the uniform-random policy on those same poses. The local trainer and
-the learner service share the loss (:mod:`services.learner.update`) and the samplers
-(:mod:`services.replay.sampler`), so what an arm shows holds for ``tfd up`` too.
+changed, trained by the local trainer for the same env-step budget (``--steps``, 5,000 unless
+given) from the same seeds (``learner.seed`` = ``world.seed`` = 0, 1, ...), and tested with the
+same protocol (``--episodes`` from the fixed test start poses) against the uniform-random policy
+on those same poses. The local trainer and the learner service share the update
+(:mod:`services.learner.update`) and the samplers (:mod:`services.replay.sampler`), so what an
+arm shows holds for ``tfd up`` too.
 
-The arms (:data:`ARMS`), each from :data:`BASE` (the knobs the arms vary, at the paper's
-algorithm and the old smoke values: uniform, n = 1, 0.5 updates per env step, epsilon over
-20,000 steps) plus its own settings: the paper's plain one-step double DQN, and
-{uniform, prioritised} x {n = 1, n = 3}; then additions on top of the n = 3 arms: epsilon
-annealed over 5,000 steps instead of 20,000 (the budget is 10,000 steps), and one update per
-env step instead of 0.5 (twice the updates, so about twice the wall time). Every
-arm runs with seed 0; the baseline and the best arm (most greedy successes; the fewer updates
-breaks a tie) run again with each further seed (``--seeds``).
+The arms (:data:`ARMS`) start from smoke as it was before these additions (:data:`BEFORE`: every
+knob they vary is named, so they hold whatever the preset's defaults become) and add random-shift
+augmentation, a soft target, replay ratios of 2 and 4 updates per env step, shrink-and-perturb
+resets, and the state-based floor (:mod:`bench.learn_state`). The earlier ablation's arms
+(:data:`EARLIER`) run by name (``--arms``).
+
+Seeds (:class:`Seeds`): every arm from ``--seeds-rest`` seeds (default 3), the baseline (the
+first arm) and the best (the highest IQM of greedy successes over those seeds) from ``--seeds``
+(default 5). Per arm it reports the interquartile mean of the greedy successes with its 95 %
+bootstrap interval, and the env steps at which the rolling training successes first reach 20 %
+and 80 % (:mod:`bench.learn_stats`); the replay ratio in updates per env step and per stored
+transition; a Markdown table, one PNG of every arm's IQM curve with its band, and a JSON file of
+everything with its provenance (commit, host, CPU flags, date; :mod:`bench.provenance`), the
+last three in ``--save`` (default ``<run.root_dir>/bench-learn-ablation/``).
 
 Each arm is its own ``tfd bench learn --steps N --json --no-random`` process, ``--jobs`` at a
 time (default: one per two cores, at least one), with ``OMP_NUM_THREADS`` set so that the jobs
 share the cores; its log and run record stay under ``<run.root_dir>/bench-learn-ablation/``.
-The report is a table (one row per arm and seed) and one PNG of every arm's training curve
-(successes in the last 100 training episodes against env steps; ``--out``).
 """
 
 from __future__ import annotations
@@ -38,51 +43,17 @@ from pathlib import Path
 from typing import Any
 
 from bench import harness
-from bench.learn_curves import TrainingCurve, plot_curves
+from bench.learn_arms import ARMS, EARLIER, Arm
+from bench.learn_curves import TrainingCurve, plot_bands
+from bench.learn_stats import iqm, summary
 from bench.learn_target import meets, ratio
+from bench.provenance import provenance
 from common.config import Config
 from common.run_record import RunPaths
 from services.evaluate import EvalResult
 
-DEFAULT_STEPS = 10_000
+DEFAULT_STEPS = 5_000
 FOLDER = "bench-learn-ablation"
-
-
-@dataclass(frozen=True)
-class Arm:
-    name: str
-    what: str
-    sets: tuple[str, ...]
-
-
-# Every arm starts from these (then its own sets): the knobs the arms vary, at the values of the
-# paper's algorithm and of smoke before this ablation, so no arm depends on the preset's choice.
-BASE = (
-    "replay.sampler=uniform", "learner.n_step=1", "learner.updates_per_env_step=0.5",
-    "exploration.epsilon_decay_steps=20000",
-)  # fmt: skip
-PRIO_N3 = ("replay.sampler=prioritized", "learner.n_step=3")
-ARMS = (
-    Arm("uniform-n1", "the paper: uniform replay, one-step returns", ()),
-    Arm("uniform-n3", "uniform replay, 3-step returns", ("learner.n_step=3",)),
-    Arm("prioritized-n1", "prioritised replay, one-step returns", ("replay.sampler=prioritized",)),
-    Arm("prioritized-n3", "prioritised replay, 3-step returns", PRIO_N3),
-    Arm(
-        "prioritized-n3-eps5k",
-        "prioritised, n = 3, epsilon annealed over 5,000 steps",
-        (*PRIO_N3, "exploration.epsilon_decay_steps=5000"),
-    ),
-    Arm(
-        "uniform-n3-eps5k",
-        "uniform, n = 3, epsilon annealed over 5,000 steps",
-        ("learner.n_step=3", "exploration.epsilon_decay_steps=5000"),
-    ),
-    Arm(
-        "uniform-n3-upd1",
-        "uniform, n = 3, one update per env step (twice the updates)",
-        ("learner.n_step=3", "learner.updates_per_env_step=1.0"),
-    ),
-)
 
 
 @dataclass(frozen=True)
@@ -102,11 +73,16 @@ class ArmRun:
     def episodes(self) -> int:
         return int(self.figures["greedy"]["episodes"])
 
-    def as_dict(self, random: EvalResult) -> dict[str, Any]:
+    def as_dict(self, random: EvalResult, robots: int) -> dict[str, Any]:
+        """The figures, with the replay ratio both ways: updates per env step (all robots moving
+        once) and per stored transition (one per robot and env step)."""
         f = self.figures
+        steps = max(int(f["env_steps"]), 1)
         return {
             "arm": self.arm.name, "seed": self.seed, "sets": list(self.arm.sets),
-            "env_steps": f["env_steps"], "updates": f["updates"],
+            "state": self.arm.state, "env_steps": f["env_steps"], "updates": f["updates"],
+            "updates_per_env_step": round(f["updates"] / steps, 4),
+            "updates_per_transition": round(f["updates"] / (steps * robots), 4),
             "train_seconds": f["train_seconds"], "updates_per_s": f["updates_per_s"],
             "greedy": f["greedy"], "ratio": ratio(self.successes, random.successes),
             "meets_target": meets(self.successes, self.episodes, random.successes),
@@ -133,12 +109,13 @@ class Plan:
     def argv(self, arm: Arm, seed: int) -> list[str]:
         sets = [
             f"run.name={arm.name}-s{seed}", f"run.root_dir={self.root}",
-            f"learner.seed={seed}", f"world.seed={seed}", *BASE, *arm.sets,
+            f"learner.seed={seed}", f"world.seed={seed}", *arm.sets,
         ]  # fmt: skip
         cap = ["--seconds", f"{self.seconds:g}"] if self.seconds is not None else []
         return harness.tfd_argv(
             "bench", "learn", "--steps", str(self.steps), *cap, *self.test_flags, "--no-random",
-            "--json", *self.flags, *(arg for s in sets for arg in ("--set", s)),
+            *(["--state"] if arm.state else []), "--json", *self.flags,
+            *(arg for s in sets for arg in ("--set", s)),
         )  # fmt: skip
 
     def run_arm(self, arm: Arm, seed: int, base: Config) -> ArmRun:
@@ -166,96 +143,110 @@ class Plan:
         return done
 
 
+def of_arm(runs: list[ArmRun], arm: Arm) -> list[ArmRun]:
+    return sorted((r for r in runs if r.arm == arm), key=lambda r: r.seed)
+
+
 def best(runs: list[ArmRun]) -> Arm:
-    """The arm with the most greedy successes from seed 0; fewer updates breaks a tie."""
-    first = [r for r in runs if r.seed == 0]
-    return max(first, key=lambda r: (r.successes, -int(r.figures["updates"]))).arm
+    """The pixel arm with the highest IQM of greedy successes over its seeds; fewer updates
+    breaks a tie (the state floor is the anchor, never the winner)."""
+    arms = [a for a in dict.fromkeys(r.arm for r in runs) if not a.state] or [runs[0].arm]
+
+    def key(arm: Arm) -> tuple[float, int]:
+        mine = of_arm(runs, arm)
+        return iqm([r.successes for r in mine]), -sum(int(r.figures["updates"]) for r in mine)
+
+    return max(arms, key=key)
 
 
 @dataclass(frozen=True)
 class Ablation:
     steps: int
+    robots: int
     random: EvalResult
     runs: list[ArmRun]
-    baseline: str  # the first arm run
+    baseline: str  # the first arm
     best: str
     curves_png: str
+    about: dict[str, object]  # provenance: commit, host, CPU flags, date
+
+    def summaries(self) -> dict[str, dict[str, object]]:
+        """Per arm, over its seeds: :func:`bench.learn_stats.summary` and the replay ratio."""
+        out = {}
+        for arm in dict.fromkeys(r.arm for r in self.runs):
+            mine = of_arm(self.runs, arm)
+            figures = summary([r.successes for r in mine], [r.curve for r in mine])
+            ups = [r.as_dict(self.random, self.robots) for r in mine]
+            figures["updates_per_env_step"] = ups[0]["updates_per_env_step"]
+            figures["updates_per_transition"] = ups[0]["updates_per_transition"]
+            out[arm.name] = {"what": arm.what, **figures}
+        return out
 
     def as_dict(self) -> dict[str, Any]:
         return {
-            "steps": self.steps, "random": self.random.as_dict(), "baseline": self.baseline,
-            "best": self.best, "runs": [r.as_dict(self.random) for r in self.runs],
+            "about": self.about, "steps": self.steps, "robots": self.robots,
+            "random": self.random.as_dict(), "baseline": self.baseline, "best": self.best,
+            "arms": self.summaries(),
+            "runs": [r.as_dict(self.random, self.robots) for r in self.runs],
             "curves_png": self.curves_png,
         }  # fmt: skip
 
 
 def pick_arms(names: str | None) -> tuple[Arm, ...]:
-    """The arms named (comma-separated; None: all of :data:`ARMS`), in :data:`ARMS` order.
+    """The arms named (comma-separated, in that order, the first the baseline; None: all of
+    :data:`ARMS`), from :data:`ARMS` and the earlier ablation's :data:`EARLIER`.
 
     Raises:
         ValueError: a name that is not an arm's.
     """
     if names is None:
         return ARMS
-    wanted = {n.strip() for n in names.split(",") if n.strip()}
-    unknown = wanted - {a.name for a in ARMS}
+    known = {a.name: a for a in (*ARMS, *EARLIER)}
+    wanted = list(dict.fromkeys(n.strip() for n in names.split(",") if n.strip()))
+    unknown = [n for n in wanted if n not in known]
     if unknown or not wanted:
-        known = ", ".join(a.name for a in ARMS)
-        raise ValueError(f"--arms: unknown {', '.join(sorted(unknown)) or '(none)'}; arms: {known}")
-    return tuple(a for a in ARMS if a.name in wanted)
+        raise ValueError(
+            f"--arms: unknown {', '.join(unknown) or '(none)'}; arms: {', '.join(known)}"
+        )
+    return tuple(known[n] for n in wanted)
+
+
+@dataclass(frozen=True)
+class Seeds:
+    """Seeds 0 .. ``rest`` - 1 for every arm, 0 .. ``top`` - 1 for the baseline and the best."""
+
+    top: int
+    rest: int
 
 
 def measure(
-    config: Config, plan: Plan, seeds: int, test_random: Callable[[], EvalResult], png: Path,
+    config: Config, plan: Plan, seeds: Seeds, test_random: Callable[[], EvalResult], png: Path,
     arms: tuple[Arm, ...] = ARMS,
 ) -> Ablation:  # fmt: skip
-    """Every arm of ``arms`` from seed 0 and the first arm (the baseline) from seeds 1 ..
-    ``seeds`` - 1, the random policy meanwhile; then the best arm from those seeds too; the
-    curves of seed 0 in ``png``."""
+    """Every arm of ``arms`` from the first ``seeds.rest`` seeds (the baseline from all
+    ``seeds.top`` at once), the random policy meanwhile; then the best arm from the further
+    seeds; the curves, IQM and band per arm, in ``png``."""
     plan.root.mkdir(parents=True, exist_ok=True)
+    first = max(seeds.rest, 1)
     with ThreadPoolExecutor(plan.jobs) as pool:
-        firsts = [pool.submit(plan.run_arm, arm, 0, config) for arm in arms]
+        jobs = [pool.submit(plan.run_arm, arm, s, config) for s in range(first) for arm in arms]
         # the baseline's further seeds need no winner: queued at once, they fill idle jobs
-        baseline = [pool.submit(plan.run_arm, arms[0], s, config) for s in range(1, seeds)]
+        jobs += [pool.submit(plan.run_arm, arms[0], s, config) for s in range(first, seeds.top)]
         say("testing the uniform-random policy")
         random = test_random()
-        runs = [f.result() for f in firsts]
+        runs = [f.result() for f in jobs]
         winner = best(runs)
         more = [] if winner == arms[0] else [
-            pool.submit(plan.run_arm, winner, s, config) for s in range(1, seeds)
+            pool.submit(plan.run_arm, winner, s, config) for s in range(first, seeds.top)
         ]  # fmt: skip
-        runs += [f.result() for f in baseline + more]
-    curves = {f"{r.arm.name} ({r.successes}/{r.episodes})": r.curve for r in runs if r.seed == 0}
-    title = f"{config.run.name}: {plan.steps} env steps per arm, seed 0 (greedy test successes)"
-    plot_curves(curves, png, title)
-    return Ablation(plan.steps, random, runs, arms[0].name, winner.name, str(png))
-
-
-def format_report(result: Ablation) -> str:
-    r = result.random
-    lines = [
-        f"{result.steps} env steps per arm; uniform-random policy: {r.successes} successes in "
-        f"{r.episodes} test episodes",
-        f"{'arm':28} {'seed':>4} {'greedy':>7} {'x random':>8} {'target':>7} {'updates':>8} "
-        f"{'wall s':>7} {'updates/s':>9}",
-    ]
-    for run in result.runs:
-        f = run.figures
-        met = "met" if meets(run.successes, run.episodes, r.successes) else "missed"
-        lines.append(
-            f"{run.arm.name:28} {run.seed:4d} {run.successes:4d}/{run.episodes:<3d}"
-            f"{ratio(run.successes, r.successes):8.2f} {met:>7} {f['updates']:8d} "
-            f"{f['train_seconds']:7.0f} {f['updates_per_s']:9.2f}"
-        )
-    for name in dict.fromkeys((result.baseline, result.best)):
-        got = [x.successes for x in result.runs if x.arm.name == name]
-        lines.append(
-            f"{name}: mean {sum(got) / len(got):.1f} greedy successes over {len(got)} seeds"
-        )
-    lines.append(f"best arm (seed 0): {result.best}")
-    for arm in dict.fromkeys(r.arm for r in result.runs):
-        lines.append(
-            f"  {arm.name}: {arm.what}" + (f" ({', '.join(arm.sets)})" if arm.sets else "")
-        )
-    lines.append(f"training curves: {result.curves_png}")
-    return "\n".join(lines)
+        runs += [f.result() for f in more]
+    title = f"{config.run.name}: {plan.steps} env steps per arm, IQM over seeds, 95 % band"
+    curves = {}
+    for arm in dict.fromkeys(r.arm for r in runs):
+        mine = of_arm(runs, arm)
+        curves[f"{arm.name} ({len(mine)} seeds)"] = [r.curve for r in mine]
+    plot_bands(curves, png, title, plan.steps)
+    return Ablation(
+        plan.steps, config.world.num_robots, random, runs, arms[0].name, winner.name, str(png),
+        provenance(),
+    )  # fmt: skip

@@ -18,16 +18,14 @@ each >= 3x random's and >= 20 %. --no-local skips the local trainer.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import math
-import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench import learn_ablation, learn_services
+from bench import learn_ablation, learn_ablation_cli, learn_services, learn_state
 from bench.learn_curves import TrainingCurve, plot_curves
 from bench.learn_target import MIN_RATE, RANDOM_FACTOR, meets, ratio
 from common import config as cfgmod
@@ -134,6 +132,21 @@ def train_local(config: Config, budget: Budget, protocol: Protocol) -> TrainedRu
     )
 
 
+def train_state(config: Config, budget: Budget, protocol: Protocol) -> TrainedRun:
+    """The state-based floor (:mod:`bench.learn_state`) from scratch for the budget, then
+    tested with the same protocol."""
+    trainer = learn_state.StateTrainer(config)
+    steps, seconds = trainer.run(budget.steps, budget.seconds)
+    say(f"state: {steps} env steps in {seconds:.0f} s; testing")
+    net = trainer.learner.online.eval()
+    greedy = evaluate(
+        None, config.world, config.reward, protocol.episodes, protocol.epsilon,
+        make_policy=lambda env, rng: learn_state.StatePolicy(env, net, rng),
+    )  # fmt: skip
+    curve = TrainingCurve.read(trainer.record.paths.episodes)
+    return TrainedRun(seconds, steps, trainer.learner.updates, greedy, curve)
+
+
 def train_services(flags: list[str], root: Path, budget: Budget, protocol: Protocol) -> TrainedRun:
     """The same experiment through ``tfd up``, then its learner's checkpoint tested."""
     run = learn_services.train(flags, root, budget.steps, budget.seconds)
@@ -159,6 +172,8 @@ def measure(
     runs: dict[str, TrainedRun] = {}
     if "local" in sides:
         runs["local"] = train_local(config, budget, protocol)
+    if "state" in sides:  # the floor, reported in the local trainer's place
+        runs["local"] = train_state(config, budget, protocol)
     if "services" in sides:
         runs["services"] = train_services(flags, Path(config.run.root_dir), budget, protocol)
     random = None
@@ -241,7 +256,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--steps", type=int, metavar="N",
         help=f"env steps of each training run (default {DEFAULT_STEPS} unless --seconds is "
-        "given alone; with --ablation 10000)",
+        f"given alone; with --ablation {learn_ablation.DEFAULT_STEPS})",
     )  # fmt: skip
     parser.add_argument(
         "--seconds", type=float, metavar="S",
@@ -261,24 +276,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "<run.root_dir>/bench-learn/curves.png)",
     )  # fmt: skip
     parser.add_argument(
-        "--ablation", action="store_true",
-        help="train each arm of the ablation (uniform / prioritised replay x n = 1 / 3, and "
-        "additions) for --steps (default 10000) env steps from the same seeds, with the local "
-        "trainer; a table and one PNG of the curves",
+        "--state", action="store_true",
+        help="train the state-based floor instead (the true state into a small MLP, the same "
+        "DQN; local only)",
     )  # fmt: skip
-    parser.add_argument(
-        "--seeds", type=int, default=2, metavar="S",
-        help="with --ablation: seeds of the baseline and the best arm (default 2; the others 1)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--jobs", type=int, metavar="J",
-        help="with --ablation: arms trained at once (default: one per two cores, at least one)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--arms", metavar="A,B",
-        help="with --ablation: only these arms, the first the baseline (default: all; "
-        f"{', '.join(a.name for a in learn_ablation.ARMS)})",
-    )  # fmt: skip
+    learn_ablation_cli.add_arguments(parser)
     parser.add_argument(
         "--no-random", action="store_true", help="do not test the uniform-random policy"
     )
@@ -308,60 +310,33 @@ def budget_of(args: argparse.Namespace) -> Budget:
     return Budget(args.steps, args.seconds)
 
 
-def test_flags(args: argparse.Namespace) -> list[str]:
-    """The test protocol's flags, for the ablation's children."""
-    eps = ["--epsilon", str(args.epsilon)] if args.epsilon is not None else []
-    return ["--episodes", str(args.episodes), *eps]
-
-
 def run(args: argparse.Namespace) -> int:
     if (args.services and budget_of(args).steps is None) or (args.no_local and not args.services):
         print("tfd bench learn: --services needs an env-step budget (not --seconds alone), "
               "--no-local needs --services", file=sys.stderr)  # fmt: skip
         return 2
-    if not args.ablation and (args.arms or args.jobs):
-        print("tfd bench learn: --arms and --jobs go with --ablation", file=sys.stderr)
+    if args.state and (args.services or args.ablation):
+        print("tfd bench learn: --state trains the floor locally: not with --services or "
+              "--ablation (whose arm state-mlp runs it)", file=sys.stderr)  # fmt: skip
         return 2
-    if args.ablation and (args.services or args.no_random or args.seeds < 1):
-        print("tfd bench learn: --ablation trains with the local trainer and tests the random "
-              "policy; it takes neither --services nor --no-random, and --seeds >= 1",
-              file=sys.stderr)  # fmt: skip
+    if (why := learn_ablation_cli.refused(args)) is not None:
+        print(f"tfd bench learn: {why}", file=sys.stderr)
         return 2
     preset = args.preset or (None if args.config else "smoke")
     config = cfgmod.load(preset, args.config, ["run.name=bench-learn", *args.overrides])
     eps = config.exploration.eval_epsilon if args.epsilon is None else args.epsilon
     if args.ablation:
-        return run_ablation(args, config, Protocol(args.episodes, eps))
+        return learn_ablation_cli.run(
+            args, config, Protocol(args.episodes, eps), config_flags(args)
+        )
     sides = (
-        ("services",) if args.no_local else ("local", "services") if args.services else ("local",)
-    )
+        ("services",) if args.no_local else ("local", "services") if args.services
+        else ("state",) if args.state else ("local",)
+    )  # fmt: skip
     png = args.out or (RunPaths.of(config.run).dir / "curves.png" if args.services else None)
     result = measure(
         config, config_flags(args), budget_of(args), Protocol(args.episodes, eps), sides, png,
         test_random=not args.no_random,
     )  # fmt: skip
     print(json.dumps(result.as_dict(), indent=2) if args.json else format_report(result))
-    return 0
-
-
-def run_ablation(args: argparse.Namespace, config: Config, protocol: Protocol) -> int:
-    root = Path(config.run.root_dir) / learn_ablation.FOLDER
-    jobs = args.jobs or max(1, (os.cpu_count() or 1) // 2)
-    plan = learn_ablation.Plan(
-        config_flags(args), args.steps or learn_ablation.DEFAULT_STEPS, args.seconds,
-        test_flags(args), root, jobs,
-    )  # fmt: skip
-    try:
-        arms = learn_ablation.pick_arms(args.arms)
-    except ValueError as exc:
-        print(f"tfd bench learn: {exc}", file=sys.stderr)
-        return 2
-    png = args.out or root / "curves.png"
-    random = functools.partial(protocol.test, None, config)
-    result = learn_ablation.measure(config, plan, args.seeds, random, png, arms)
-    print(
-        json.dumps(result.as_dict(), indent=2)
-        if args.json
-        else learn_ablation.format_report(result)
-    )
     return 0

@@ -328,6 +328,26 @@ class LearnerConfig(Section):
         100, "Consecutive updates with a non-finite loss or gradient (each skipped, weights "
         "unchanged) after which the learner stops, keeping its last good checkpoint.",
     )  # fmt: skip
+    augment: Literal["off", "shift"] = knob(
+        "off", "'shift': random-shift augmentation of the training frames (DrQ): each stream of "
+        "each sampled row is padded by augment_pad_px with its edge pixels and cropped back at "
+        "one random offset, the same for its stacked frames, drawn anew for s and s'; never "
+        "when acting. 'off': the paper's frames.",
+    )  # fmt: skip
+    augment_pad_px: int = knob(
+        4, "Largest shift of augment = 'shift', in pixels each way (4: DrQ's on 84 px frames)."
+    )
+    target_tau: float = knob(
+        0.0, "Soft (Polyak) target: after every update target += tau x (online - target). "
+        "0: the paper's hard copy every target_sync_updates.",
+    )  # fmt: skip
+    reset_every_updates: int = knob(
+        0, "Shrink-and-perturb reset every this many updates: each online weight becomes "
+        "reset_shrink x itself + (1 - reset_shrink) x a fresh initialisation's (0: never).",
+    )  # fmt: skip
+    reset_shrink: float = knob(
+        0.8, "The share of its trained value a weight keeps at a reset (1: no reset at all)."
+    )
 
     def validate(self) -> None:
         self._require(self.batch_size > 0, "batch_size", "> 0")
@@ -343,6 +363,10 @@ class LearnerConfig(Section):
         self._require(self.publish_every_updates >= 1, "publish_every_updates", ">= 1")
         self._require(self.batches_per_request >= 1, "batches_per_request", ">= 1")
         self._require(self.max_bad_updates >= 1, "max_bad_updates", ">= 1")
+        self._require(self.augment_pad_px >= 1, "augment_pad_px", ">= 1")
+        self._require(0.0 <= self.target_tau <= 1.0, "target_tau", "between 0 and 1")
+        self._require(self.reset_every_updates >= 0, "reset_every_updates", ">= 0")
+        self._require(0.0 <= self.reset_shrink <= 1.0, "reset_shrink", "between 0 and 1")
         self._require(self.device.split(":")[0] in ("cpu", "cuda"), "device", "'cpu' or 'cuda[:N]'")
 
 

@@ -18,6 +18,15 @@ ended with a newline before anything is appended, so it stays one unreadable lin
 readers skip, and never swallows the next row.
 
 Readers (``tfd report``) use :class:`RunPaths` and the row field names too.
+
+Every row also goes into a TensorBoard event file in the run's folder
+(:mod:`common.tensorboard`), so ``tensorboard --logdir runs`` overlays runs and seeds: per
+episode, against the run's environment steps, ``train/score``, ``train/successes_last_100``
+(the number of successes, ``docs/paper.md`` §6), ``train/episode_steps`` and, from the local
+trainer, ``train/epsilon``; per learner line, against updates, ``learner/loss``,
+``learner/mean_q``, ``learner/updates_per_s``, ``learner/replay_size`` and the policy lag,
+``learner/lag_versions_p95`` and ``learner/lag_s_p95``. A fresh run removes the old event files
+with the rest of the record.
 """
 
 from __future__ import annotations
@@ -25,12 +34,17 @@ from __future__ import annotations
 import json
 import os
 import secrets
+from collections import deque
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
 from common.config import Config, RunConfig, to_toml
+from common.tensorboard import EventWriter
 from common.wire import EpisodeEnd
+
+SUCCESS_WINDOW = 100  # episodes of the number of successes (docs/paper.md §6)
+TAIL_BYTES = 1 << 16  # of episodes.jsonl read at opening: well over SUCCESS_WINDOW lines
 
 
 class _File:
@@ -63,6 +77,10 @@ class RunPaths:
     replay_damaged = _File("replay-damaged")  # set aside by `tfd replay --start-empty`
     supervisord_conf = _File("supervisord.conf")
     logs = _File("logs")  # one <service>.log per service started by `tfd up`
+
+    def events(self) -> list[Path]:
+        """The TensorBoard event files of the run (:mod:`common.tensorboard`)."""
+        return sorted(self.dir.glob("events.out.tfevents.*"))
 
     def actor_spool(self, actor: int) -> Path:
         """Actor ``actor``'s chunks not yet acknowledged (:mod:`services.actor.spool`)."""
@@ -123,6 +141,7 @@ class LearnerRow:
     lag_s_p95: float | None = None
     skipped_updates: int | None = None
     bad_samples: int | None = None  # the learner service's
+    replay_size: int | None = None  # transitions stored (the learner service: as last published)
 
 
 def new_incarnation() -> int:
@@ -199,20 +218,40 @@ class RunRecord:
         self.incarnation = incarnation
         if fresh:
             p = self.paths
-            for path in (p.episodes, p.learner, p.checkpoint, p.checkpoint_prev):
+            for path in (p.episodes, p.learner, p.checkpoint, p.checkpoint_prev, *p.events()):
                 path.unlink(missing_ok=True)
         write_config(self.paths, config)
         last = last_row(self.paths.episodes, "episode")
         self.last_episode = int(last["episode"]) if last is not None else 0
         self.last_learner = last_row(self.paths.learner, "update")
+        self._recent = deque(recent_successes(self.paths.episodes), maxlen=SUCCESS_WINDOW)
         self._episodes = _append(self.paths.episodes)
         self._learner = _append(self.paths.learner)
+        self._events = EventWriter(self.dir)
 
     def episode(self, row: EpisodeRow) -> None:
         self._write(self._episodes, row)
+        e = row.end
+        self._recent.append(e.success)
+        self._events.scalars(
+            e.global_step,
+            {
+                "train/score": e.score, "train/successes_last_100": sum(self._recent),
+                "train/episode_steps": e.steps, "train/epsilon": row.epsilon,
+            },
+        )  # fmt: skip
 
     def learner(self, row: LearnerRow) -> None:
         self._write(self._learner, row)
+        self._events.scalars(
+            row.update,
+            {
+                "learner/loss": row.loss, "learner/mean_q": row.mean_q,
+                "learner/updates_per_s": row.updates_per_s, "learner/replay_size": row.replay_size,
+                "learner/lag_versions_p95": row.lag_versions_p95,
+                "learner/lag_s_p95": row.lag_s_p95,
+            },
+        )  # fmt: skip
 
     def _write(self, handle: TextIO, row: EpisodeRow | LearnerRow) -> None:
         handle.write(_line(row, self.incarnation))
@@ -221,6 +260,20 @@ class RunRecord:
     def close(self) -> None:
         self._episodes.close()
         self._learner.close()
+        self._events.close()
+
+
+def recent_successes(episodes: Path) -> list[bool]:
+    """The ``success`` of the last :data:`SUCCESS_WINDOW` readable lines of ``episodes``, so a
+    resumed run's ``train/successes_last_100`` goes on from where it was."""
+    try:
+        with open(episodes, "rb") as f:
+            f.seek(max(0, f.seek(0, os.SEEK_END) - TAIL_BYTES))
+            lines = f.read().split(b"\n")
+    except FileNotFoundError:
+        return []
+    rows = (_row(line, "episode") for line in lines)
+    return [bool(r.get("success")) for r in rows if r is not None][-SUCCESS_WINDOW:]
 
 
 def write_config(paths: RunPaths, config: Config) -> Path:

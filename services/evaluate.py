@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import sys
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
@@ -66,11 +67,14 @@ def evaluate(
     seed: int = EVAL_SEED,
     out: TextIO | None = sys.stderr,
     recorder: Recorder | None = None,
+    make_policy: Callable[[MultiRobotEnv, np.random.Generator], Policy] | None = None,
 ) -> EvalResult:
-    """Run ``episodes`` test episodes; ``net=None`` is the uniform-random policy. With a
+    """Run ``episodes`` test episodes; ``net=None`` is the uniform-random policy, unless
+    ``make_policy`` makes the policy for the test's env (the state-based floor's). With a
     ``recorder``, every pose, some frames and each episode's end are drawn (``--record``)."""
     env = MultiRobotEnv(world, reward)
-    policy = Policy(net, np.random.default_rng(seed))
+    rng = np.random.default_rng(seed)
+    policy = make_policy(env, rng) if make_policy is not None else Policy(net, rng)
     rollout = Rollout(env, policy, seed_of=lambda k: seed + k)
     if recorder is not None:
         sink = TelemetrySink(env, 0, recorder, _every_frames)

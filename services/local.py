@@ -7,8 +7,9 @@ store holds ``min_size_transitions``. It is the reference the distributed system
 against, and the debugging mode.
 
 Run record in ``<root_dir>/<run>/``: ``config.toml`` (resolved), ``episodes.jsonl`` (one line per
-finished episode), ``learner.jsonl`` (loss, mean Q, updates/s), ``checkpoint.safetensors`` and
-the one before it. A run that finds a checkpoint in its folder resumes from the newest that
+finished episode), ``learner.jsonl`` (loss, mean Q, updates/s, replay size), the same figures in
+a TensorBoard event file (:mod:`common.run_record`), ``checkpoint.safetensors`` and the one
+before it. A run that finds a checkpoint in its folder resumes from the newest that
 verifies (counters and networks; the store is filled anew); both logs are only appended to, and
 episodes are numbered on from the last line of ``episodes.jsonl``.
 
@@ -213,7 +214,7 @@ class Trainer:
                     loss=float(np.mean(self._losses)), mean_q=float(np.mean(self._mean_qs)),
                     updates_per_s=round(LEARNER_LOG_EVERY / max(now - self._last_log, 1e-9), 3),
                     time=round(self.counters.elapsed_s, 2),
-                    skipped_updates=self.learner.skipped_updates,
+                    skipped_updates=self.learner.skipped_updates, replay_size=self.store.size,
                 )
             )  # fmt: skip
             self._losses.clear()

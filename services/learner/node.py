@@ -9,10 +9,12 @@ while subscribed, :class:`~common.bus.WeightsOut`) and answered in float32 on
 ``target_sync_updates``; a checkpoint is written every ``checkpoint_interval_s`` and on SIGTERM
 and resumed at start (the newest that verifies, else the one before). Versions never go back
 across restarts (:func:`first_version`) and every message carries this process's
-``incarnation``. ``learner.jsonl`` and ``episodes.jsonl`` (from the actors' episode
-telemetry) are written to the run record. The time of every publication is kept, so the policy
-lag of the trained rows (:mod:`common.policy_lag`) is measured in versions and seconds; each
-window's figures go into ``learner.jsonl`` and the latest measured into the status.
+``incarnation``. ``learner.jsonl`` (with the replay's size and env steps from its published
+stats) and ``episodes.jsonl`` (from the actors' episode telemetry) are written to the run
+record, and into its TensorBoard event file (:mod:`common.run_record`). The time of every
+publication is kept, so the policy lag of the trained rows (:mod:`common.policy_lag`) is
+measured in versions and seconds; each window's figures go into ``learner.jsonl`` and the
+latest measured into the status.
 
 Nothing a peer sends ends the learner: an episode message that fails validation is refused
 (:meth:`~common.service.ServiceNode.decode`, ``rejected`` in the status), and one that finds
@@ -47,6 +49,7 @@ from common.wire import (
     LATEST_DTYPE,
     EpisodeEnd,
     LearnerStatus,
+    ReplayStatus,
     RunConfigText,
     Sample,
     Weights,
@@ -95,6 +98,8 @@ class LearnerNode(ServiceNode):
         self.record = RunRecord(config, fresh=False, incarnation=self.incarnation)
         self.episodes = 0
         self.recent = (0.0, 0.0)  # loss and mean Q of the last update, for the viewer
+        # the replay's size and env steps (inserted / robots) as last published; None: not yet
+        self.replay_figures: tuple[int | None, int | None] = (None, None)
         self.lag = PolicyLag()
         self.lag_figures = LagFigures(rows=0, timed=0)  # the latest window that measured any
         self.version = self._resume()
@@ -261,6 +266,7 @@ class LearnerNode(ServiceNode):
                 episodes_sub = session.declare_subscriber(
                     self.keys.telemetry_episodes, self._on_episode
                 )
+                stats_sub = session.declare_subscriber(self.keys.stats, self._on_replay_stats)
                 prefetch = Prefetcher(
                     functools.partial(self._sample, replay),
                     lc.batch_size, lc.gamma, cfg.world.image_px, cfg.replay.codec,
@@ -286,7 +292,7 @@ class LearnerNode(ServiceNode):
                             log.info(
                                 "stopped at update %d; checkpoint written", self.learner.updates
                             )
-                del latest_q, config_q, episodes_sub, weights_pub
+                del latest_q, config_q, episodes_sub, stats_sub, weights_pub
             self.sessions_reopened += reopen
         self.record.close()
         if failed is not None:
@@ -313,6 +319,7 @@ class LearnerNode(ServiceNode):
         prioritized = self.config.replay.sampler == "prioritized"
         last_checkpoint = time.monotonic()
         losses: list[float] = []
+        mean_qs: list[float] = []
         done = 0
         while not self.stop.is_set() and (max_updates is None or done < max_updates):
             if (silent := replay.silent_s()) is not None:
@@ -336,6 +343,7 @@ class LearnerNode(ServiceNode):
             self.recent = (result.loss, result.mean_q)
             done += 1
             losses.append(result.loss)
+            mean_qs.append(result.mean_q)
             if prioritized:
                 replay.update_priorities(batch.ids.numpy(), result.td_error)
             if self.learner.updates % lc.publish_every_updates == 0:
@@ -343,19 +351,29 @@ class LearnerNode(ServiceNode):
                 self.latest, self.latest_bf16 = self._weights(), None
                 self._publish(weights_pub)
             if len(losses) >= LOG_EVERY:
-                self._record_losses(losses)
+                self._record_losses(losses, mean_qs)
                 losses.clear()
+                mean_qs.clear()
         return done, False
 
-    def _record_losses(self, losses: list[float]) -> None:
-        """A line of ``learner.jsonl``: the mean loss and the policy lag of the updates since the
-        last one."""
+    def _on_replay_stats(self, sample: zenoh.Sample) -> None:
+        """The replay's published figures (on Zenoh's thread): its size and env steps for the
+        record; a message that fails validation is refused and counted."""
+        msg = self.decode(str(sample.key_expr), sample.payload.to_bytes(), ReplayStatus)
+        if msg is not None:
+            self.replay_figures = (msg.size, msg.inserted // self.config.world.num_robots)
+
+    def _record_losses(self, losses: list[float], mean_qs: list[float]) -> None:
+        """A line of ``learner.jsonl``: the mean loss and mean Q, the policy lag of the updates
+        since the last one, and the replay's size and env steps as last published."""
         figures = self.lag.window()
         if figures.rows:
             self.lag_figures = figures
         lag = figures.known()
+        size, steps = self.replay_figures
         row = LearnerRow(
             update=self.learner.updates, loss=float(np.mean(losses)),
+            mean_q=float(np.mean(mean_qs)), replay_size=size, global_step=steps,
             updates_per_s=round(self.status().updates_per_s, 3), weights_version=self.version,
             lag_versions_mean=lag.get("lag_versions_mean"),
             lag_versions_p50=lag.get("lag_versions_p50"),

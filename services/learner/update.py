@@ -9,6 +9,12 @@ per update brings the loss, the mean Q, the gradient norm and the TD errors back
 :class:`BadUpdatesError`; the learner service and the local trainer then stop without writing a
 checkpoint, so the last good one stays.
 
+Three knobs of data-efficient value learning, each off by default (the paper's algorithm):
+``learner.augment`` shifts the sampled frames (:mod:`services.learner.augment`; the update
+only, never acting), ``learner.target_tau`` makes the target a Polyak average of the online
+network instead of a copy every ``target_sync_updates``, and ``learner.reset_every_updates``
+shrinks and perturbs the online network towards a fresh initialisation (:func:`shrink_perturb`).
+
 Example::
 
     learner = Learner(config.learner)
@@ -32,6 +38,7 @@ from common.batch import Batch
 from common.config import LearnerConfig
 from common.model import QNetwork, build_network
 from common.precision import Choice, candidates_on, choose, time_calls, torch_device
+from services.learner.augment import random_shift
 from services.learner.losses import double_dqn_target, dqn_target, q_taken, td_loss
 
 
@@ -50,6 +57,23 @@ class BadUpdatesError(RuntimeError):
 def sync_target(online: QNetwork, target: QNetwork) -> None:
     """Copy the online weights into the target network (every ``target_sync_updates``)."""
     target.load_state_dict(online.state_dict())
+
+
+@torch.no_grad()
+def soft_update(online: QNetwork, target: QNetwork, tau: float) -> None:
+    """Polyak averaging, ``target <- target + tau * (online - target)`` for every parameter
+    (``learner.target_tau``): the target trails the online network smoothly instead of jumping
+    every ``target_sync_updates``."""
+    torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
+
+
+@torch.no_grad()
+def shrink_perturb(net: QNetwork, fresh: QNetwork, shrink: float) -> None:
+    """``net <- shrink * net + (1 - shrink) * fresh`` for every parameter (Ash & Adams 2020;
+    BBF's resets): the weights move part of the way back to a new initialisation, which keeps
+    what they learned in a scaled-down form and restores the plasticity that many updates on
+    few data take away."""
+    torch._foreach_lerp_(list(net.parameters()), list(fresh.parameters()), 1.0 - shrink)
 
 
 def stop_message(exc: BadUpdatesError, checkpoint: object, exists: bool) -> str:
@@ -123,13 +147,12 @@ class Learner:
         else:
             self.precision = Choice(cfg.precision)
         self.cfg = cfg
+        self.seed = seed
         torch.manual_seed(seed)
-        self.online = build_network(
-            cfg.variant, self.device, cfg.channels_last and self.device.type == "cpu"
-        )
-        self.target = build_network(
-            cfg.variant, self.device, cfg.channels_last and self.device.type == "cpu"
-        )
+        self._channels_last = cfg.channels_last and self.device.type == "cpu"
+        self.online = build_network(cfg.variant, self.device, self._channels_last)
+        self.target = build_network(cfg.variant, self.device, self._channels_last)
+        self._augment_rng = torch.Generator().manual_seed(seed)  # the shifts' draws
         sync_target(self.online, self.target)
         self.target.requires_grad_(False)
         self.optimizer = make_optimizer(self.online, cfg.learning_rate)
@@ -138,7 +161,7 @@ class Learner:
         self.bad_streak = 0  # skipped updates since the last applied one
 
     def update(self, batch: Batch) -> UpdateResult:
-        """One gradient step; syncs the target network every ``target_sync_updates``. A
+        """One gradient step, then the target's update and any reset (:meth:`_after_step`). A
         non-finite loss or gradient norm skips the step (``applied`` False, nothing changed
         but :attr:`skipped_updates` and :attr:`bad_streak`).
 
@@ -147,8 +170,10 @@ class Learner:
         """
         dev = self.device
         net = self.online
-        top, fpv = net.prepare(batch.top), net.prepare(batch.fpv)
-        next_top, next_fpv = net.prepare(batch.next_top), net.prepare(batch.next_fpv)
+        top, fpv, next_top, next_fpv = (
+            net.prepare(self._augment(x))
+            for x in (batch.top, batch.fpv, batch.next_top, batch.next_fpv)
+        )
         rewards, discounts = batch.rewards.to(dev), batch.discounts.to(dev)
         with self._autocast():
             q = self.online(top, fpv).float()  # [B, 3]
@@ -179,9 +204,29 @@ class Learner:
         self.optimizer.step()
         self.bad_streak = 0
         self.updates += 1
-        if self.updates % self.cfg.target_sync_updates == 0:
-            sync_target(self.online, self.target)
+        self._after_step()
         return UpdateResult(loss_v, mean_q, td)
+
+    def _augment(self, frames: torch.Tensor) -> torch.Tensor:
+        """A stack of the batch as the update sees it: randomly shifted with ``augment =
+        "shift"`` (each call draws its own offsets), else as sampled."""
+        if self.cfg.augment == "off":
+            return frames
+        return random_shift(frames, self.cfg.augment_pad_px, self._augment_rng)
+
+    def _after_step(self) -> None:
+        """The target's update (soft every step with ``target_tau`` > 0, else a copy every
+        ``target_sync_updates``) and, every ``reset_every_updates``, a shrink-and-perturb."""
+        cfg = self.cfg
+        if cfg.target_tau > 0:
+            soft_update(self.online, self.target, cfg.target_tau)
+        elif self.updates % cfg.target_sync_updates == 0:
+            sync_target(self.online, self.target)
+        if cfg.reset_every_updates and self.updates % cfg.reset_every_updates == 0:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(self.seed + self.updates)  # a reset's draw: seed and update
+                fresh = build_network(cfg.variant, self.device, self._channels_last)
+            shrink_perturb(self.online, fresh, cfg.reset_shrink)
 
     def _skip(self, loss: float, mean_q: float, td: npt.NDArray[np.float32]) -> UpdateResult:
         """Drop the gradients of a non-finite update; raise after too many in a row."""
