@@ -155,5 +155,5 @@ def test_shrink_and_perturb_mixes_in_a_fresh_initialisation() -> None:
              "learner.augment=crop", "learner.reset_every_updates=-1"],
 )  # fmt: skip
 def test_bad_knob_values_name_the_key(item: str) -> None:
-    with pytest.raises(ConfigError, match=item.split("=")[0].replace(".", r"\.")):
+    with pytest.raises(ConfigError, match=item.split("=", maxsplit=1)[0].replace(".", r"\.")):
         cfgmod.load("smoke", overrides=[item])

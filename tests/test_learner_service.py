@@ -20,6 +20,7 @@ from common.config import NetworkConfig
 from common.run_record import RunPaths
 from common.wire import ActorStatus, Keys, LearnerStatus, M, decode
 from services.learner import checkpoint
+from tests.conftest import tensorboard_scalars
 from tests.test_actor_service import actor_args
 from tests.test_replay_service import RUN, Service, wait_alive
 
@@ -134,6 +135,10 @@ def test_training_flows_and_a_restarted_learner_resumes(tmp_path: Path) -> None:
     for row in timed:
         assert all(0 <= row[f"lag_s_{stat}"] < 600 for stat in STATS), row
     assert lagged.updates >= measured[0]["update"]  # the status shows a window of the file
+    curves = tensorboard_scalars(tmp_path / RUN)  # both learners' lines, in TensorBoard too
+    assert [s for s, _ in curves["learner/loss"]] == [r["update"] for r in rows if "loss" in r]
+    assert "learner/mean_q" in curves and "learner/lag_versions_p95" in curves
+    assert len(curves["train/score"]) == len(episodes)
 
 
 STATS = ("mean", "p50", "p95")

@@ -11,7 +11,7 @@ import numpy as np
 from common.run_record import RunPaths
 from services.learner import checkpoint
 from services.replay.sampler import PrioritizedSampler
-from tests.conftest import tfd
+from tests.conftest import tensorboard_scalars, tfd
 
 TINY = [
     "--preset", "smoke",
@@ -32,6 +32,9 @@ def test_train_writes_the_run_record_and_resumes(tmp_path: Path) -> None:
     keys = {"episode", "robots", "score", "success", "collisions", "steps", "global_step", "time"}
     assert keys <= set(episodes[0]) and isinstance(episodes[0]["success"], bool)
     assert [e["episode"] for e in episodes] == list(range(1, len(episodes) + 1))
+    curves = tensorboard_scalars(run)  # the same episodes in TensorBoard, against env steps
+    assert [s for s, _ in curves["train/score"]] == [e["global_step"] for e in episodes]
+    assert curves["train/successes_last_100"][-1][1] == sum(e["success"] for e in episodes)
     info = checkpoint.read_info(RunPaths(run).checkpoint)
     assert info.variant == "tfdueling" and info.counters["global_step"] == 100
     first_updates = info.counters["updates"]
