@@ -168,24 +168,33 @@ def test_fresh_experience_phase_reports_every_service() -> None:
     assert set(run.actors["0"]) == set(e2e_lag.ACTOR_FIELDS)
 
 
-def test_ablation_arms_are_picked_by_name_and_the_best_wins_on_successes() -> None:
+def test_ablation_arms_are_picked_by_name_and_the_best_wins_on_iqm() -> None:
     from bench import learn_ablation as ab
+    from bench.learn_arms import ARMS, EARLIER, Arm
 
-    assert ab.pick_arms(None) == ab.ARMS
-    picked = ab.pick_arms("prioritized-n3, uniform-n1")
-    assert [a.name for a in picked] == ["uniform-n1", "prioritized-n3"]  # ARMS order
+    assert ab.pick_arms(None) == ARMS
+    picked = ab.pick_arms("shift, smoke-n3,uniform-n1")
+    assert [a.name for a in picked] == ["shift", "smoke-n3", "uniform-n1"]  # as given
+    assert picked[2] in EARLIER
     with pytest.raises(ValueError, match="unknown nope"):
-        ab.pick_arms("uniform-n1,nope")
+        ab.pick_arms("smoke-n3,nope")
     curve = TrainingCurve([], [], [])
 
-    def ran(arm: ab.Arm, seed: int, successes: int, updates: int) -> ab.ArmRun:
+    def ran(arm: Arm, seed: int, successes: int, updates: int) -> ab.ArmRun:
         return ab.ArmRun(arm, seed, {"greedy": {"successes": successes, "episodes": 100},
                                      "updates": updates}, curve)  # fmt: skip
 
-    a, b, c = ab.ARMS[:3]
-    runs = [ran(a, 0, 10, 50), ran(b, 0, 30, 90), ran(c, 0, 30, 60), ran(a, 1, 99, 1)]
-    assert ab.best(runs) == c  # the most successes from seed 0; fewer updates breaks the tie
+    a, b, c = ARMS[:3]
+    state = next(x for x in ARMS if x.state)
+    runs = [ran(a, 0, 10, 50), ran(a, 1, 9, 50), ran(a, 2, 12, 50), ran(b, 0, 30, 90),
+            ran(b, 1, 31, 90), ran(c, 0, 31, 60), ran(c, 1, 30, 60),
+            ran(state, 0, 99, 5)]  # fmt: skip
+    assert ab.best(runs) == c  # IQM 30.5 for b and c: fewer updates wins; the floor never does
+    more = [ran(a, k, 60, 50) for k in (3, 4, 5)]
+    assert ab.best([*runs, *more]) == a  # 9 10 12 60 60 60: IQM 35.5 > 30.5
     assert meets(30, 100, 10) and not meets(29, 100, 10) and not meets(19, 100, 1)
+    every = {a.name for a in (*ARMS, *EARLIER)}
+    assert len(every) == len(ARMS) + len(EARLIER)  # names are unique
 
 
 def test_ablation_runs_each_arm_for_the_same_steps_and_reruns_the_baseline_and_the_best(
@@ -194,26 +203,37 @@ def test_ablation_runs_each_arm_for_the_same_steps_and_reruns_the_baseline_and_t
     tiny = ["replay.min_size_transitions=50", "learner.batch_size=4", "world.max_steps=20",
             f"run.root_dir={tmp_path}"]  # fmt: skip
     out = tfd(
-        "bench", "learn", "--ablation", "--arms", "uniform-n1,prioritized-n3", "--steps", "60",
-        "--episodes", "1", "--seeds", "2", "--jobs", "2", "--json",
+        "bench", "learn", "--ablation", "--arms", "smoke-n3,shift-tau,state-mlp", "--steps",
+        "60", "--episodes", "1", "--seeds", "2", "--seeds-rest", "1", "--jobs", "2", "--json",
+        "--save", str(tmp_path / "saved"),
         *(flag for item in tiny for flag in ("--set", item)), timeout=400,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
     runs = data["runs"]
-    assert [(r["arm"], r["seed"]) for r in runs[:2]] == [("uniform-n1", 0), ("prioritized-n3", 0)]
-    assert data["baseline"] == "uniform-n1" and data["best"] in ("uniform-n1", "prioritized-n3")
-    again = {r["arm"] for r in runs[2:]}
-    assert {r["seed"] for r in runs[2:]} == {1} and again == {"uniform-n1", data["best"]}
-    assert all(r["env_steps"] == 60 and r["updates"] == 5 for r in runs)  # BASE: 0.5 per step
-    assert runs[1]["sets"] == ["replay.sampler=prioritized", "learner.n_step=3"]
-    assert data["random"]["episodes"] == 1 and all(r["greedy"]["episodes"] == 1 for r in runs)
+    first = [(r["arm"], r["seed"]) for r in runs[:3]]
+    assert first == [("smoke-n3", 0), ("shift-tau", 0), ("state-mlp", 0)]
+    assert data["baseline"] == "smoke-n3" and data["best"] in ("smoke-n3", "shift-tau")
+    again = {r["arm"] for r in runs[3:]}
+    assert {r["seed"] for r in runs[3:]} == {1} and again == {"smoke-n3", data["best"]}
+    pixel = [r for r in runs if not r["state"]]
+    assert all(r["env_steps"] == 60 and r["updates"] == 11 for r in pixel)  # 1 per step from 50
+    assert all(r["updates_per_transition"] == r["updates_per_env_step"] for r in runs)  # 1 robot
+    assert "learner.target_tau=0.005" in runs[1]["sets"]
+    arms = data["arms"]
+    assert arms["smoke-n3"]["seeds"] == 2 and arms["state-mlp"]["seeds"] == 1
+    assert set(arms["smoke-n3"]) >= {"greedy_iqm", "greedy_ci95", "steps_to_20", "steps_to_80_iqm"}
+    about = data["about"]
+    assert len(about["commit"]) == 40 and about["host"] and about["date"] and about["cpu_flags"]
     root = tmp_path / "bench-learn-ablation"
-    config = (root / "prioritized-n3-s0" / "config.toml").read_text()  # the child's own record
-    assert 'sampler = "prioritized"' in config and "n_step = 3" in config
-    base = (root / "uniform-n1-s0" / "config.toml").read_text()  # BASE, whatever smoke says
-    assert 'sampler = "uniform"' in base and "n_step = 1" in base
-    assert "updates_per_env_step = 0.5" in base
-    assert (root / "uniform-n1-s1.log").exists() and cv2.imread(data["curves_png"]) is not None
+    config = (root / "shift-tau-s0" / "config.toml").read_text()  # the child's own record
+    assert 'augment = "shift"' in config and "target_tau = 0.005" in config
+    assert (root / "state-mlp-s0" / "episodes.jsonl").read_text()  # the floor's record
+    saved = tmp_path / "saved"
+    assert json.loads((saved / "ablation.json").read_text())["best"] == data["best"]
+    assert (saved / "table.md").read_text().startswith("| arm |")
+    assert cv2.imread(str(saved / "curves.png")) is not None
     bad = tfd("bench", "learn", "--ablation", "--arms", "nope", timeout=60)
     assert bad.returncode == 2 and "unknown nope" in bad.stderr
+    bad = tfd("bench", "learn", "--ablation", "--seeds", "2", "--seeds-rest", "3", timeout=60)
+    assert bad.returncode == 2 and "--seeds-rest must be between 1 and --seeds" in bad.stderr

@@ -61,7 +61,18 @@ def test_every_experiment_of_the_paper_has_a_preset() -> None:
     experiments = {f"paper-{n}-{variant}" for n, variant in EXPERIMENTS}
     paper = {name for name in cfgmod.preset_names() if name.startswith("paper-")}
     future = {f"paper-{n}-tfdueling-per" for n in (2, 3, 4)}  # the paper's future work (§7)
-    assert paper == experiments | future | {"paper-2", "paper-3", "paper-4"}
+    fast = {f"paper-{n}-tfdueling-fast" for n in (2, 3, 4)}  # smoke's winning additions
+    assert paper == experiments | future | fast | {"paper-2", "paper-3", "paper-4"}
+
+
+@pytest.mark.parametrize("robots", [2, 3, 4])
+def test_fast_presets_add_only_the_data_efficient_knobs(robots: int) -> None:
+    name = f"paper-{robots}-tfdueling-fast"
+    c = cfgmod.load(preset=name)
+    base = cfgmod.load(preset=f"paper-{robots}-tfdueling")
+    learner = dataclasses.replace(base.learner, n_step=3, augment="shift", augment_pad_px=2)
+    run = dataclasses.replace(base.run, name=name)
+    assert c == dataclasses.replace(base, run=run, learner=learner)
 
 
 @pytest.mark.parametrize("robots", [2, 3, 4])
