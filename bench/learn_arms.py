@@ -63,6 +63,10 @@ EARLIER = (
     Arm("prioritized-n1", "prioritised replay, one-step returns",
         (*OLD, "replay.sampler=prioritized")),
     Arm("prioritized-n3", "prioritised replay, 3-step returns", PRIO_N3),
+    Arm("prioritized-n3-eps5k", "prioritised, n = 3, epsilon annealed over 5,000 steps",
+        (*PRIO_N3, "exploration.epsilon_decay_steps=5000")),
+    Arm("uniform-n3-eps5k", "uniform, n = 3, epsilon annealed over 5,000 steps",
+        (*OLD, "learner.n_step=3", "exploration.epsilon_decay_steps=5000")),
     Arm("uniform-n3-upd1", "uniform, n = 3, one update per env step",
         (*OLD, "learner.n_step=3", "learner.updates_per_env_step=1.0")),
 )  # fmt: skip

@@ -13,6 +13,10 @@ are reported side by side: test successes, updates and wall time, the training c
 one PNG (--out), the learner's policy lag and the delivery figures of the actor and the replay.
 Target: the services' greedy successes within 1.5x of the local trainer's (ratio >= 1 / 1.5),
 each >= 3x random's and >= 20 %. --no-local skips the local trainer.
+
+With --state the state-based floor (:mod:`bench.learn_state`) trains instead of the pixel agent,
+with the same budget and test, and is reported in the local trainer's place. --ablation runs
+the arms of :mod:`bench.learn_ablation` (its flags and report: :mod:`bench.learn_ablation_cli`).
 """
 
 from __future__ import annotations
