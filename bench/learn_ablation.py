@@ -105,6 +105,7 @@ class Plan:
     test_flags: list[str]  # --episodes, --epsilon
     root: Path
     jobs: int
+    reuse: bool = False  # take an arm's figures kept by an earlier run of the same command
 
     def argv(self, arm: Arm, seed: int) -> list[str]:
         sets = [
@@ -119,19 +120,20 @@ class Plan:
         )  # fmt: skip
 
     def run_arm(self, arm: Arm, seed: int, base: Config) -> ArmRun:
-        """Train and test ``arm`` from ``seed`` in a child process; its stderr in a log."""
+        """Train and test ``arm`` from ``seed`` in a child process (its stderr in a log), and
+        keep its figures with the command that made them in ``<arm>-s<seed>.json``; with
+        :attr:`reuse`, figures kept there by the very same command are taken instead."""
         log = self.root / f"{arm.name}-s{seed}.log"
-        env = {**os.environ, "OMP_NUM_THREADS": str(max(1, (os.cpu_count() or 1) // self.jobs))}
-        say(f"{arm.name}, seed {seed}: started (log {log})")
+        kept = self.root / f"{arm.name}-s{seed}.json"
+        argv = self.argv(arm, seed)
         start = time.monotonic()
-        with open(log, "wb") as err:
-            out = subprocess.run(
-                self.argv(arm, seed), stdout=subprocess.PIPE, stderr=err, env=env, check=False
-            )
-        if out.returncode != 0:
-            why = f"exit {out.returncode}"
-            raise RuntimeError(f"arm {arm.name}, seed {seed} failed ({why}): see {log}")
-        figures = json.loads(out.stdout)["runs"]["local"]
+        old = json.loads(kept.read_text()) if self.reuse and kept.exists() else {}
+        if old.get("argv") == argv[1:]:  # the interpreter's path may differ
+            say(f"{arm.name}, seed {seed}: the figures of {kept}")
+            figures = old["figures"]
+        else:
+            figures = self._train(arm, seed, argv, log)
+            kept.write_text(json.dumps({"argv": argv[1:], "figures": figures}) + "\n")
         run = dataclasses.replace(base.run, name=f"{arm.name}-s{seed}", root_dir=str(self.root))
         curve = TrainingCurve.read(RunPaths.of(run).episodes)
         done = ArmRun(arm, seed, figures, curve)
@@ -141,6 +143,17 @@ class Plan:
             f"({time.monotonic() - start:.0f} s)"
         )
         return done
+
+    def _train(self, arm: Arm, seed: int, argv: list[str], log: Path) -> dict[str, Any]:
+        env = {**os.environ, "OMP_NUM_THREADS": str(max(1, (os.cpu_count() or 1) // self.jobs))}
+        say(f"{arm.name}, seed {seed}: started (log {log})")
+        with open(log, "wb") as err:
+            out = subprocess.run(argv, stdout=subprocess.PIPE, stderr=err, env=env, check=False)
+        if out.returncode != 0:
+            why = f"exit {out.returncode}"
+            raise RuntimeError(f"arm {arm.name}, seed {seed} failed ({why}): see {log}")
+        figures: dict[str, Any] = json.loads(out.stdout)["runs"]["local"]
+        return figures
 
 
 def of_arm(runs: list[ArmRun], arm: Arm) -> list[ArmRun]:

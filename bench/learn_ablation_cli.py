@@ -5,6 +5,7 @@ their checks, the report as text and as a Markdown table, and the files it keeps
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import os
@@ -16,6 +17,7 @@ from bench.learn_ablation import DEFAULT_STEPS, FOLDER, Ablation, Plan, Seeds, m
 from bench.learn_arms import ARMS, BEFORE, EARLIER
 from bench.learn_target import meets, ratio
 from common.config import Config
+from services.evaluate import EvalResult
 
 if TYPE_CHECKING:  # learn_bench imports this module
     from bench.learn_bench import Protocol
@@ -102,6 +104,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"{', '.join(a.name for a in EARLIER)})",
     )  # fmt: skip
     parser.add_argument(
+        "--reuse", action="store_true",
+        help="with --ablation: take each arm and seed's figures kept by an earlier run of the "
+        "same command (an interrupted ablation goes on where it stopped)",
+    )  # fmt: skip
+    parser.add_argument(
         "--save", type=Path, metavar="DIR",
         help="with --ablation: where ablation.json, table.md and curves.png go (default "
         f"<run.root_dir>/{FOLDER}/)",
@@ -110,8 +117,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def refused(args: argparse.Namespace) -> str | None:
     """Why the flags do not go together, or None."""
-    if not args.ablation and (args.arms or args.jobs or args.save):
-        return "--arms, --jobs and --save go with --ablation"
+    if not args.ablation and (args.arms or args.jobs or args.save or args.reuse):
+        return "--arms, --jobs, --reuse and --save go with --ablation"
     if args.ablation and (args.services or args.no_random):
         return "--ablation trains with the local trainer and tests the random policy: it takes "
         "neither --services nor --no-random"
@@ -126,19 +133,36 @@ def test_flags(args: argparse.Namespace) -> list[str]:
     return ["--episodes", str(args.episodes), *eps]
 
 
+def kept_random(
+    path: Path, flags: list[str], plan: Plan, protocol: Protocol, config: Config
+) -> EvalResult:
+    """The uniform-random policy tested, kept in ``path`` with the flags it was tested under;
+    with ``plan.reuse`` a result kept under the same flags is taken instead."""
+    key = [*flags, *plan.test_flags]
+    old = json.loads(path.read_text()) if plan.reuse and path.exists() else {}
+    if old.get("flags") == key:
+        return EvalResult(**old["result"])
+    result = protocol.test(None, config)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"flags": key, "result": dataclasses.asdict(result)}) + "\n")
+    return result
+
+
 def run(args: argparse.Namespace, config: Config, protocol: Protocol, flags: list[str]) -> int:
     """``tfd bench learn --ablation``: measure, print the report (or the JSON), keep the JSON,
     the table and the curves in ``--save``."""
     root = Path(config.run.root_dir) / FOLDER
     jobs = args.jobs or max(1, (os.cpu_count() or 1) // 2)
-    plan = Plan(flags, args.steps or DEFAULT_STEPS, args.seconds, test_flags(args), root, jobs)
+    plan = Plan(
+        flags, args.steps or DEFAULT_STEPS, args.seconds, test_flags(args), root, jobs, args.reuse
+    )
     try:
         arms = pick_arms(args.arms)
     except ValueError as exc:
         print(f"tfd bench learn: {exc}", file=sys.stderr)
         return 2
     save = args.save or root
-    random = functools.partial(protocol.test, None, config)
+    random = functools.partial(kept_random, root / "random.json", flags, plan, protocol, config)
     seeds = Seeds(args.seeds, args.seeds_rest)
     result = measure(config, plan, seeds, random, save / "curves.png", arms)
     data = result.as_dict()

@@ -202,12 +202,12 @@ def test_ablation_runs_each_arm_for_the_same_steps_and_reruns_the_baseline_and_t
 ) -> None:
     tiny = ["replay.min_size_transitions=50", "learner.batch_size=4", "world.max_steps=20",
             f"run.root_dir={tmp_path}"]  # fmt: skip
-    out = tfd(
+    command = [
         "bench", "learn", "--ablation", "--arms", "smoke-n3,shift-tau,state-mlp", "--steps",
         "60", "--episodes", "1", "--seeds", "2", "--seeds-rest", "1", "--jobs", "2", "--json",
-        "--save", str(tmp_path / "saved"),
-        *(flag for item in tiny for flag in ("--set", item)), timeout=400,
-    )  # fmt: skip
+        "--save", str(tmp_path / "saved"), *(flag for item in tiny for flag in ("--set", item)),
+    ]  # fmt: skip
+    out = tfd(*command, timeout=400)
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
     runs = data["runs"]
@@ -233,6 +233,9 @@ def test_ablation_runs_each_arm_for_the_same_steps_and_reruns_the_baseline_and_t
     assert json.loads((saved / "ablation.json").read_text())["best"] == data["best"]
     assert (saved / "table.md").read_text().startswith("| arm |")
     assert cv2.imread(str(saved / "curves.png")) is not None
+    again = tfd(*command, "--reuse", timeout=120)  # every figure kept: nothing trains again
+    assert again.returncode == 0 and "started" not in again.stderr, again.stderr
+    assert json.loads(again.stdout)["runs"] == runs
     bad = tfd("bench", "learn", "--ablation", "--arms", "nope", timeout=60)
     assert bad.returncode == 2 and "unknown nope" in bad.stderr
     bad = tfd("bench", "learn", "--ablation", "--seeds", "2", "--seeds-rest", "3", timeout=60)
