@@ -233,9 +233,9 @@ def test_ablation_runs_each_arm_for_the_same_steps_and_reruns_the_baseline_and_t
     assert json.loads((saved / "ablation.json").read_text())["best"] == data["best"]
     assert (saved / "table.md").read_text().startswith("| arm |")
     assert cv2.imread(str(saved / "curves.png")) is not None
-    again = tfd(*command, "--reuse", timeout=120)  # every figure kept: nothing trains again
-    assert again.returncode == 0 and "started" not in again.stderr, again.stderr
-    assert json.loads(again.stdout)["runs"] == runs
+    kept = tfd(*command, "--reuse", timeout=120)  # every figure kept: nothing trains again
+    assert kept.returncode == 0 and "started" not in kept.stderr, kept.stderr
+    assert json.loads(kept.stdout)["runs"] == runs
     bad = tfd("bench", "learn", "--ablation", "--arms", "nope", timeout=60)
     assert bad.returncode == 2 and "unknown nope" in bad.stderr
     bad = tfd("bench", "learn", "--ablation", "--seeds", "2", "--seeds-rest", "3", timeout=60)
