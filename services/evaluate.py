@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import sys
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
@@ -68,13 +69,19 @@ def evaluate(
     seed: int = EVAL_SEED,
     out: TextIO | None = sys.stderr,
     recorder: TelemetryReceiver | None = None,
+    make_policy: Callable[[MultiRobotEnv, np.random.Generator], Policy] | None = None,
 ) -> EvalResult:
-    """Run ``episodes`` test episodes; ``net=None`` is the uniform-random policy. With a
+    """Run ``episodes`` test episodes; ``net=None`` is the uniform-random policy, unless
+    ``make_policy`` makes the policy for the test's env (the state-based floor's). With a
     ``recorder``, every pose, some frames and each episode's end are drawn (``--record``)."""
     env = MultiRobotEnv(world, reward)
     rng = np.random.default_rng(seed)
-    robots = {world.num_robots}
-    policy = Policy(None, rng) if net is None else assemble_policy(net, rng, robots).policy
+    if make_policy is not None:  # another kind of agent (the state-based floor)
+        policy = make_policy(env, rng)
+    elif net is None:
+        policy = Policy(None, rng)
+    else:
+        policy = assemble_policy(net, rng, {world.num_robots}).policy
     rollout = Rollout(env, policy, seed_of=lambda k: episode_seed(seed, k))
     if recorder is not None:
         sink = TelemetrySink(env, 0, recorder, _every_frames)

@@ -3,18 +3,18 @@
 Batches come from the replay through a :class:`~common.bus.Prefetcher` (queries in flight,
 decompression on its threads); each update's TD errors go back as priorities when the replay is
 prioritised; weights are published every ``publish_every_updates`` (safetensors bytes with a
-version; float32 on ``weights``, bfloat16 on ``weights/bf16`` for actors acting in bf16, each
-while subscribed, :class:`~common.bus.WeightsOut`) and answered in float32 on
-``weights/latest`` for late joiners; the target syncs every
-``target_sync_updates``; a checkpoint is written every ``checkpoint_interval_s`` and on SIGTERM
-and resumed at start (the newest that verifies, else the one before). Versions never go back
-across restarts (:func:`first_version`) and every message carries this process's
-``incarnation``; a version is made durable (:mod:`services.learner.versions`) before it is
-published, so a restart starts above every version ever published. ``learner.jsonl`` and
-``episodes.jsonl`` (from the actors' episode telemetry) are written to the run record. The time
-of every publication is kept, so the policy lag of the trained rows (:mod:`common.policy_lag`)
-is measured in versions and seconds; each window's figures go into ``learner.jsonl`` and the
-latest measured into the status.
+version; float32 on ``weights``, bfloat16 on ``weights/bf16`` for actors acting in bf16, each while
+subscribed, :class:`~common.bus.WeightsOut`) and answered in float32 on ``weights/latest`` for late
+joiners; the target syncs every ``target_sync_updates``; a checkpoint is written every
+``checkpoint_interval_s`` and on SIGTERM and resumed at start (the newest that verifies, else the
+one before). Versions never go back across restarts (:func:`first_version`) and every message
+carries this process's ``incarnation``; a version is made durable (:mod:`services.learner.versions`)
+before it is published, so a restart starts above every version ever published. ``learner.jsonl``
+(with the replay's size and env steps from its published stats) and ``episodes.jsonl`` (from the
+actors' episode telemetry) are written to the run record, and into its TensorBoard event file
+(:mod:`common.run_record`). The time of every publication is kept, so the policy lag of the trained
+rows (:mod:`common.policy_lag`) is measured in versions and seconds; each window's figures go into
+``learner.jsonl`` and the latest measured into the status.
 
 Nothing a peer sends ends the learner: an episode message that fails validation is refused
 (:meth:`~common.service.ServiceNode.decode`, ``rejected`` in the status), and one that finds
@@ -62,6 +62,7 @@ from common.wire import (
     LATEST_DTYPE,
     EpisodeEnd,
     LearnerStatus,
+    ReplayStatus,
     RunConfigText,
     Sample,
     Weights,
@@ -112,6 +113,8 @@ class LearnerNode(ServiceNode):
         self.record = RunRecord(config, fresh=False, incarnation=self.incarnation)
         self.episodes = 0
         self.recent = (0.0, 0.0)  # loss and mean Q of the last update, for the viewer
+        # the replay's size and env steps (inserted / robots) as last published; None: not yet
+        self.replay_figures: tuple[int | None, int | None] = (None, None)
         self.lag = PolicyLag()
         self.lag_figures = LagFigures(rows=0, timed=0)  # the latest window that measured any
         self.disk = DiskState()
@@ -129,6 +132,7 @@ class LearnerNode(ServiceNode):
         self._started = time.monotonic()
         self._start_updates = self.learner.updates
         self._losses: list[float] = []  # since the last learner.jsonl row, across reopens
+        self._mean_qs: list[float] = []
         self._disk_retried = -math.inf
 
     def _resume(self) -> int:
@@ -358,6 +362,7 @@ class LearnerNode(ServiceNode):
             session.declare_queryable(self.keys.weights_latest, self.on_latest),
             session.declare_queryable(self.keys.config, self.on_config),
             session.declare_subscriber(self.keys.telemetry_episodes, self.on_episode),
+            session.declare_subscriber(self.keys.stats, self._on_replay_stats),
         ]
 
     def serve_session(self, session: zenoh.Session, first: bool) -> Outcome:
@@ -413,7 +418,7 @@ class LearnerNode(ServiceNode):
         lc = self.config.learner
         prioritized = self.config.replay.sampler == "prioritized"
         last_checkpoint = time.monotonic()
-        losses = self._losses
+        losses, mean_qs = self._losses, self._mean_qs
         done = 0
         while not self.stop.is_set() and (max_updates is None or done < max_updates):
             if (silent := replay.silent_s()) is not None:
@@ -438,6 +443,7 @@ class LearnerNode(ServiceNode):
             self.recent = (result.loss, result.mean_q)
             done += 1
             losses.append(result.loss)
+            mean_qs.append(result.mean_q)
             if prioritized:
                 replay.update_priorities(batch.ids.numpy(), result.td_error)
             if self.learner.updates % lc.publish_every_updates == 0 and self.reserve(
@@ -447,19 +453,29 @@ class LearnerNode(ServiceNode):
                 self.latest, self.latest_bf16 = self._weights(), None
                 self._publish(weights_pub)
             if len(losses) >= LOG_EVERY:
-                self._record_losses(losses)
+                self._record_losses(losses, mean_qs)
                 losses.clear()
+                mean_qs.clear()
         return done, False
 
-    def _record_losses(self, losses: list[float]) -> None:
-        """A line of ``learner.jsonl``: the mean loss and the policy lag of the updates since the
-        last one."""
+    def _on_replay_stats(self, sample: zenoh.Sample) -> None:
+        """The replay's published figures (on Zenoh's thread): its size and env steps for the
+        record; a message that fails validation is refused and counted."""
+        msg = self.decode(str(sample.key_expr), sample.payload.to_bytes(), ReplayStatus)
+        if msg is not None:
+            self.replay_figures = (msg.size, msg.inserted // self.config.world.num_robots)
+
+    def _record_losses(self, losses: list[float], mean_qs: list[float]) -> None:
+        """A line of ``learner.jsonl``: the mean loss and mean Q, the policy lag of the updates
+        since the last one, and the replay's size and env steps as last published."""
         figures = self.lag.window()
         if figures.rows:
             self.lag_figures = figures
         lag = figures.known()
+        size, steps = self.replay_figures
         row = LearnerRow(
             update=self.learner.updates, loss=float(np.mean(losses)),
+            mean_q=float(np.mean(mean_qs)), replay_size=size, global_step=steps,
             updates_per_s=round(self.status().updates_per_s, 3), weights_version=self.version,
             lag_versions_mean=lag.get("lag_versions_mean"),
             lag_versions_p50=lag.get("lag_versions_p50"),
