@@ -44,8 +44,8 @@ from typing import Any
 
 from bench import harness
 from bench.learn_arms import ARMS, EARLIER, Arm
-from bench.learn_curves import TrainingCurve, plot_bands
-from bench.learn_stats import iqm, summary
+from bench.learn_curves import TrainingCurve
+from bench.learn_stats import iqm, plot_bands, summary
 from bench.learn_target import meets, ratio
 from common.config import Config
 from common.run_record import RunPaths

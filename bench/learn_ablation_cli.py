@@ -11,16 +11,12 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from bench.learn_ablation import DEFAULT_STEPS, FOLDER, Ablation, Plan, Seeds, measure, pick_arms
 from bench.learn_arms import ARMS, BEFORE, EARLIER
-from bench.learn_target import meets, ratio
+from bench.learn_target import TestProtocol, meets, ratio
 from common.config import Config
 from services.evaluate import EvalResult
-
-if TYPE_CHECKING:  # learn_bench imports this module
-    from bench.learn_bench import Protocol
 
 
 def _ci(pair: object, digits: int = 0) -> str:
@@ -134,7 +130,7 @@ def test_flags(args: argparse.Namespace) -> list[str]:
 
 
 def kept_random(
-    path: Path, flags: list[str], plan: Plan, protocol: Protocol, config: Config
+    path: Path, flags: list[str], plan: Plan, protocol: TestProtocol, config: Config
 ) -> EvalResult:
     """The uniform-random policy tested, kept in ``path`` with the flags it was tested under;
     with ``plan.reuse`` a result kept under the same flags is taken instead."""
@@ -148,7 +144,7 @@ def kept_random(
     return result
 
 
-def run(args: argparse.Namespace, config: Config, protocol: Protocol, flags: list[str]) -> int:
+def run(args: argparse.Namespace, config: Config, protocol: TestProtocol, flags: list[str]) -> int:
     """``tfd bench learn --ablation``: measure, print the report (or the JSON), keep the JSON,
     the table and the curves in ``--save``."""
     root = Path(config.run.root_dir) / FOLDER

@@ -30,11 +30,10 @@ from typing import Any
 
 from bench import harness, learn_ablation, learn_ablation_cli, learn_services, learn_state
 from bench.learn_curves import TrainingCurve, plot_curves
-from bench.learn_target import MIN_RATE, RANDOM_FACTOR, meets, ratio
+from bench.learn_target import MIN_RATE, RANDOM_FACTOR, TestProtocol, meets, ratio
 from common import config as cfgmod
 from common.cliargs import add_config_args
 from common.config import Config
-from common.model import QNetwork
 from common.run_record import RunPaths
 from services.evaluate import EvalResult, evaluate, load_policy
 from services.local import Trainer
@@ -110,20 +109,7 @@ class Budget:
     seconds: float | None
 
 
-@dataclass(frozen=True)
-class Protocol:
-    """The test: ``episodes`` episodes from the fixed start poses at ``epsilon``."""
-
-    episodes: int
-    epsilon: float
-
-    def test(self, net: QNetwork | None, config: Config) -> EvalResult:
-        """``net=None``: the uniform-random policy (epsilon 1)."""
-        eps = self.epsilon if net is not None else 1.0
-        return evaluate(net, config.world, config.reward, self.episodes, eps)
-
-
-def train_local(config: Config, budget: Budget, protocol: Protocol) -> TrainedRun:
+def train_local(config: Config, budget: Budget, protocol: TestProtocol) -> TrainedRun:
     """The local trainer from scratch for the budget, then its online network tested."""
     trainer = Trainer(config, fresh=True)
     counters = trainer.run(max_env_steps=budget.steps, max_seconds=budget.seconds)
@@ -135,7 +121,7 @@ def train_local(config: Config, budget: Budget, protocol: Protocol) -> TrainedRu
     )
 
 
-def train_state(config: Config, budget: Budget, protocol: Protocol) -> TrainedRun:
+def train_state(config: Config, budget: Budget, protocol: TestProtocol) -> TrainedRun:
     """The state-based floor (:mod:`bench.learn_state`) from scratch for the budget, then
     tested with the same protocol."""
     trainer = learn_state.StateTrainer(config)
@@ -150,7 +136,9 @@ def train_state(config: Config, budget: Budget, protocol: Protocol) -> TrainedRu
     return TrainedRun(seconds, steps, trainer.learner.updates, greedy, curve)
 
 
-def train_services(flags: list[str], root: Path, budget: Budget, protocol: Protocol) -> TrainedRun:
+def train_services(
+    flags: list[str], root: Path, budget: Budget, protocol: TestProtocol
+) -> TrainedRun:
     """The same experiment through ``tfd up``, then its learner's checkpoint tested."""
     run = learn_services.train(flags, root, budget.steps, budget.seconds)
     say(f"services: {run.env_steps} env steps in {run.train_seconds:.0f} s; testing")
@@ -164,7 +152,7 @@ def measure(
     config: Config,
     flags: list[str],
     budget: Budget,
-    protocol: Protocol,
+    protocol: TestProtocol,
     sides: tuple[str, ...] = ("local",),
     png: Path | None = None,
     test_random: bool = True,
@@ -330,7 +318,7 @@ def run(args: argparse.Namespace) -> int:
     eps = config.exploration.eval_epsilon if args.epsilon is None else args.epsilon
     if args.ablation:
         return learn_ablation_cli.run(
-            args, config, Protocol(args.episodes, eps), config_flags(args)
+            args, config, TestProtocol(args.episodes, eps), config_flags(args)
         )
     sides = (
         ("services",) if args.no_local else ("local", "services") if args.services
@@ -338,7 +326,7 @@ def run(args: argparse.Namespace) -> int:
     )  # fmt: skip
     png = args.out or (RunPaths.of(config.run).dir / "curves.png" if args.services else None)
     result = measure(
-        config, config_flags(args), budget_of(args), Protocol(args.episodes, eps), sides, png,
+        config, config_flags(args), budget_of(args), TestProtocol(args.episodes, eps), sides, png,
         test_random=not args.no_random,
     )  # fmt: skip
     if args.json:

@@ -8,11 +8,9 @@ its seeds' IQM curve in a band (the ablation's)."""
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
@@ -72,33 +70,6 @@ def plot_curves(curves: dict[str, TrainingCurve], path: Path, title: str) -> Pat
     ax.set_ylabel(f"successes in the last {SUCCESS_WINDOW} training episodes")
     ax.set_title(title)
     ax.legend(loc="upper left")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    return path
-
-
-def plot_bands(
-    curves: Mapping[str, Sequence[TrainingCurve]], path: Path, title: str, steps: int
-) -> Path:
-    """One PNG: per label, the IQM over its seeds' curves and the 95 % bootstrap band
-    (:func:`bench.learn_stats.band`), on a grid of env steps up to ``steps``."""
-    from bench.learn_stats import band  # learn_stats reads TrainingCurve from here
-
-    fig = Figure(figsize=(9, 5), layout="constrained")
-    FigureCanvasAgg(fig)
-    ax = fig.subplots()
-    grid = np.linspace(0, steps, 101)
-    for (label, runs), colour in zip(curves.items(), COLOURS * len(curves), strict=False):
-        mid, low, high = band(runs, grid)
-        ax.fill_between(grid, low, high, color=colour, alpha=0.15, linewidth=0)
-        ax.plot(grid, mid, color=colour, linewidth=1.4, label=label)
-    for level in (20, 80):
-        ax.axhline(level, color="#999999", linewidth=0.6, linestyle=":")
-    ax.set_ylim(0, SUCCESS_WINDOW * 1.05)
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel(f"successes in the last {SUCCESS_WINDOW} training episodes")
-    ax.set_title(title)
-    ax.legend(loc="upper left", fontsize=8)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
     return path

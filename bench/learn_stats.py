@@ -21,12 +21,16 @@ are compared, and banded, point by point.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-from bench.learn_curves import TrainingCurve
+from bench.learn_curves import COLOURS, TrainingCurve
+from services.report.stats import SUCCESS_WINDOW
 
 RESAMPLES = 2000
 LEVELS = (20, 80)  # rolling training successes of the targets, of the last 100 episodes
@@ -101,3 +105,28 @@ def summary(successes: Sequence[int], curves: Sequence[TrainingCurve]) -> dict[s
 def _finite(x: float) -> float | None:
     """JSON has no infinity: None means never reached."""
     return None if math.isinf(x) else x
+
+
+def plot_bands(
+    curves: Mapping[str, Sequence[TrainingCurve]], path: Path, title: str, steps: int
+) -> Path:
+    """One PNG: per label, the IQM over its seeds' curves and the 95 % bootstrap band
+    (:func:`band`), on a grid of env steps up to ``steps``."""
+    fig = Figure(figsize=(9, 5), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    grid = np.linspace(0, steps, 101)
+    for (label, runs), colour in zip(curves.items(), COLOURS * len(curves), strict=False):
+        mid, low, high = band(runs, grid)
+        ax.fill_between(grid, low, high, color=colour, alpha=0.15, linewidth=0)
+        ax.plot(grid, mid, color=colour, linewidth=1.4, label=label)
+    for level in (20, 80):
+        ax.axhline(level, color="#999999", linewidth=0.6, linestyle=":")
+    ax.set_ylim(0, SUCCESS_WINDOW * 1.05)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(f"successes in the last {SUCCESS_WINDOW} training episodes")
+    ax.set_title(title)
+    ax.legend(loc="upper left", fontsize=8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    return path
