@@ -160,13 +160,14 @@ def of_arm(runs: list[ArmRun], arm: Arm) -> list[ArmRun]:
     return sorted((r for r in runs if r.arm == arm), key=lambda r: r.seed)
 
 
-def best(runs: list[ArmRun]) -> Arm:
-    """The pixel arm with the highest IQM of greedy successes over its seeds; fewer updates
-    breaks a tie (the state floor is the anchor, never the winner)."""
+def best(runs: list[ArmRun], seeds: int | None = None) -> Arm:
+    """The pixel arm with the highest IQM of greedy successes over seeds 0 .. ``seeds`` - 1
+    (None: all it has), the seeds every arm ran, so the baseline's extra seeds do not weigh;
+    fewer updates breaks a tie (the state floor is the anchor, never the winner)."""
     arms = [a for a in dict.fromkeys(r.arm for r in runs) if not a.state] or [runs[0].arm]
 
     def key(arm: Arm) -> tuple[float, int]:
-        mine = of_arm(runs, arm)
+        mine = [r for r in of_arm(runs, arm) if seeds is None or r.seed < seeds]
         return iqm([r.successes for r in mine]), -sum(int(r.figures["updates"]) for r in mine)
 
     return max(arms, key=key)
@@ -240,6 +241,7 @@ def measure(
     ``seeds.top`` at once), the random policy meanwhile; then the best arm from the further
     seeds; the curves, IQM and band per arm, in ``png``."""
     plan.root.mkdir(parents=True, exist_ok=True)
+    about = provenance()  # of the code that runs: read before it can change
     first = max(seeds.rest, 1)
     with ThreadPoolExecutor(plan.jobs) as pool:
         jobs = [pool.submit(plan.run_arm, arm, s, config) for s in range(first) for arm in arms]
@@ -248,7 +250,7 @@ def measure(
         say("testing the uniform-random policy")
         random = test_random()
         runs = [f.result() for f in jobs]
-        winner = best(runs)
+        winner = best(runs, first)
         more = [] if winner == arms[0] else [
             pool.submit(plan.run_arm, winner, s, config) for s in range(first, seeds.top)
         ]  # fmt: skip
@@ -261,5 +263,5 @@ def measure(
     plot_bands(curves, png, title, plan.steps)
     return Ablation(
         plan.steps, config.world.num_robots, random, runs, arms[0].name, winner.name, str(png),
-        provenance(),
+        about,
     )  # fmt: skip

@@ -192,6 +192,7 @@ def test_ablation_arms_are_picked_by_name_and_the_best_wins_on_iqm() -> None:
     assert ab.best(runs) == c  # IQM 30.5 for b and c: fewer updates wins; the floor never does
     more = [ran(a, k, 60, 50) for k in (3, 4, 5)]
     assert ab.best([*runs, *more]) == a  # 9 10 12 60 60 60: IQM 35.5 > 30.5
+    assert ab.best([*runs, *more], seeds=2) == c  # on the seeds all ran, the extra ones aside
     assert meets(30, 100, 10) and not meets(29, 100, 10) and not meets(19, 100, 1)
     every = {a.name for a in (*ARMS, *EARLIER)}
     assert len(every) == len(ARMS) + len(EARLIER)  # names are unique
