@@ -1,8 +1,9 @@
 """The training curves of ``tfd bench learn``: the number of successes (successes among the last
 100 training episodes, ``docs/paper.md`` §6) at the end of each episode, against the run's global
-environment steps (each row's ``global_step``), read from a run's ``episodes.jsonl``; and one PNG
+environment steps (each row's ``global_step``), read from a run's ``episodes.jsonl``; one PNG
 that overlays the curves of several runs (matplotlib, Agg canvas, no pyplot), so runs trained
-for the same number of environment steps compare point by point."""
+for the same number of environment steps compare point by point; and one of several arms, each
+its seeds' IQM curve in a band (the ablation's)."""
 
 from __future__ import annotations
 
