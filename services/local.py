@@ -21,6 +21,7 @@ stop the run with :class:`~services.learner.update.BadUpdatesError` and no new c
 
 from __future__ import annotations
 
+import functools
 import signal
 import sys
 import time
@@ -42,12 +43,18 @@ from services.actor.policy import assemble_policy
 from services.actor.rollout import Rollout, Start, Step
 from services.learner import checkpoint
 from services.learner.checkpoint import CheckpointError
-from services.learner.update import BadUpdatesError, Learner, stop_message
+from services.learner.update import (
+    LOG_EVERY,
+    BadUpdatesError,
+    Learner,
+    LossWindow,
+    stop_message,
+    train_step,
+)
 from services.replay.sampler import Sampler, draw, make_sampler
 from services.replay.storage import FrameStore
 
 PROGRESS_EVERY_S = 10.0
-LEARNER_LOG_EVERY = 100  # updates
 
 
 class StoreSink:
@@ -102,8 +109,7 @@ class Trainer:
         self.recent = deque[bool](maxlen=100)
         self._stop = False
         self._progress_updates = self.learner.updates
-        self._losses: list[float] = []
-        self._mean_qs: list[float] = []
+        self.window = LossWindow()  # the loss and mean Q since the last learner.jsonl row
         self._last_log = time.monotonic()
 
     def _resume(self) -> TrainingCounters:
@@ -203,26 +209,21 @@ class Trainer:
             self.store, self.sampler, self.rng, lc.batch_size, lc.n_step, lc.gamma
         )
         batch = to_batch(sample, cfg.learner.gamma, cfg.world.image_px, cfg.replay.codec)
-        result = self.learner.update(batch)
-        if not result.applied:  # non-finite: its TD errors must not become priorities
+        set_priorities = functools.partial(self.sampler.update, positions)
+        if train_step(self.learner, batch, self.window, set_priorities) is None:
             return
-        self.sampler.update(positions, result.td_error)
-        self._losses.append(result.loss)
-        self._mean_qs.append(result.mean_q)
-        if len(self._losses) >= LEARNER_LOG_EVERY:
+        if self.window.due:
             now = time.monotonic()
-            updates = self.learner.updates
+            loss, mean_q = self.window.take()
             self.record.learner(
                 LearnerRow(
-                    update=updates, global_step=self.counters.global_step,
-                    loss=float(np.mean(self._losses)), mean_q=float(np.mean(self._mean_qs)),
-                    updates_per_s=round(LEARNER_LOG_EVERY / max(now - self._last_log, 1e-9), 3),
+                    update=self.learner.updates, global_step=self.counters.global_step,
+                    loss=loss, mean_q=mean_q,
+                    updates_per_s=round(LOG_EVERY / max(now - self._last_log, 1e-9), 3),
                     time=round(self.counters.elapsed_s, 2),
                     skipped_updates=self.learner.skipped_updates, replay_size=self.store.size,
                 )
             )  # fmt: skip
-            self._losses.clear()
-            self._mean_qs.clear()
             self._last_log = now
 
     def _end_episode(self, episode: EpisodeEnd, eps: float) -> None:

@@ -40,7 +40,6 @@ import queue
 import threading
 import time
 
-import numpy as np
 import torch
 import zenoh
 
@@ -70,11 +69,17 @@ from common.wire import (
 )
 from services.learner import checkpoint
 from services.learner.checkpoint import CheckpointError
-from services.learner.update import BadUpdatesError, Learner, stop_message
+from services.learner.update import (
+    LOG_EVERY,
+    BadUpdatesError,
+    Learner,
+    LossWindow,
+    stop_message,
+    train_step,
+)
 from services.learner.versions import CeilingError, VersionCeiling, read_ceiling, write_ceiling
 
 log = logging.getLogger("tfd.learner")
-LOG_EVERY = 100
 EPISODE_QUEUE = 10_000  # episode messages waiting to be written; more are dropped (counted)
 DISK_RETRY_S = 1.0  # a full disk: how often the held-back writes are tried again
 MAX_SHOWN = 40  # characters of a refused weights/latest parameter that its count shows
@@ -131,8 +136,7 @@ class LearnerNode(ServiceNode):
         self._bad_samples = Rejections(log, self.keys.prefix)  # skipped sample replies, by key
         self._started = time.monotonic()
         self._start_updates = self.learner.updates
-        self._losses: list[float] = []  # since the last learner.jsonl row, across reopens
-        self._mean_qs: list[float] = []
+        self.window = LossWindow()  # since the last learner.jsonl row, across reopens
         self._disk_retried = -math.inf
 
     def _resume(self) -> int:
@@ -418,7 +422,6 @@ class LearnerNode(ServiceNode):
         lc = self.config.learner
         prioritized = self.config.replay.sampler == "prioritized"
         last_checkpoint = time.monotonic()
-        losses, mean_qs = self._losses, self._mean_qs
         done = 0
         while not self.stop.is_set() and (max_updates is None or done < max_updates):
             if (silent := replay.silent_s()) is not None:
@@ -436,26 +439,24 @@ class LearnerNode(ServiceNode):
                 batch = prefetch.next(timeout_s=0.5)
             except queue.Empty:
                 continue
-            result = self.learner.update(batch)
-            if not result.applied:  # weights unchanged: no priorities, no publication
+            set_priorities = (
+                functools.partial(replay.update_priorities, batch.ids.numpy())
+                if prioritized else None
+            )  # fmt: skip
+            result = train_step(self.learner, batch, self.window, set_priorities)
+            if result is None:  # weights unchanged: no priorities, no publication
                 continue
             self.lag.observe(batch.versions, self.version, time.monotonic())
             self.recent = (result.loss, result.mean_q)
             done += 1
-            losses.append(result.loss)
-            mean_qs.append(result.mean_q)
-            if prioritized:
-                replay.update_priorities(batch.ids.numpy(), result.td_error)
             if self.learner.updates % lc.publish_every_updates == 0 and self.reserve(
                 self.version + 1
             ):
                 self.version += 1
                 self.latest, self.latest_bf16 = self._weights(), None
                 self._publish(weights_pub)
-            if len(losses) >= LOG_EVERY:
-                self._record_losses(losses, mean_qs)
-                losses.clear()
-                mean_qs.clear()
+            if self.window.due:
+                self._record_losses()
         return done, False
 
     def _on_replay_stats(self, sample: zenoh.Sample) -> None:
@@ -465,7 +466,7 @@ class LearnerNode(ServiceNode):
         if msg is not None:
             self.replay_figures = (msg.size, msg.inserted // self.config.world.num_robots)
 
-    def _record_losses(self, losses: list[float], mean_qs: list[float]) -> None:
+    def _record_losses(self) -> None:
         """A line of ``learner.jsonl``: the mean loss and mean Q, the policy lag of the updates
         since the last one, and the replay's size and env steps as last published."""
         figures = self.lag.window()
@@ -473,9 +474,10 @@ class LearnerNode(ServiceNode):
             self.lag_figures = figures
         lag = figures.known()
         size, steps = self.replay_figures
+        loss, mean_q = self.window.take()
         row = LearnerRow(
-            update=self.learner.updates, loss=float(np.mean(losses)),
-            mean_q=float(np.mean(mean_qs)), replay_size=size, global_step=steps,
+            update=self.learner.updates, loss=loss, mean_q=mean_q, replay_size=size,
+            global_step=steps,
             updates_per_s=round(self.status().updates_per_s, 3), weights_version=self.version,
             lag_versions_mean=lag.get("lag_versions_mean"),
             lag_versions_p50=lag.get("lag_versions_p50"),

@@ -28,7 +28,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -48,6 +49,60 @@ class UpdateResult:
     mean_q: float
     td_error: npt.NDArray[np.float32]  # [B], for priority updates
     applied: bool = True  # False: a non-finite loss or gradient, the step was not taken
+
+
+LOG_EVERY = (
+    100  # applied updates per learner.jsonl row, in the learner service and the local trainer
+)
+
+
+@dataclass
+class LossWindow:
+    """The loss and mean Q of the applied updates since the last ``learner.jsonl`` row."""
+
+    every: int = LOG_EVERY
+    losses: list[float] = field(default_factory=list)
+    mean_qs: list[float] = field(default_factory=list)
+
+    def add(self, result: UpdateResult) -> None:
+        self.losses.append(result.loss)
+        self.mean_qs.append(result.mean_q)
+
+    @property
+    def due(self) -> bool:
+        """Whether a row is due: ``every`` updates since the last."""
+        return len(self.losses) >= self.every
+
+    def take(self) -> tuple[float, float]:
+        """The window's mean loss and mean Q; the window starts anew."""
+        means = float(np.mean(self.losses)), float(np.mean(self.mean_qs))
+        self.losses.clear()
+        self.mean_qs.clear()
+        return means
+
+
+def train_step(
+    learner: Learner,
+    batch: Batch,
+    window: LossWindow,
+    set_priorities: Callable[[npt.NDArray[np.float32]], None] | None = None,
+) -> UpdateResult | None:
+    """One update of the training loop, the same for the learner service and the local trainer:
+    the gradient step, then for an applied one its TD errors as the sampled rows' new priorities
+    (``set_priorities``, where the replay is prioritised) and its loss and mean Q into
+    ``window``. None for a skipped update (a non-finite loss or gradient: its TD errors must not
+    become priorities).
+
+    Raises:
+        BadUpdatesError: ``learner.max_bad_updates`` updates in a row were skipped.
+    """
+    result = learner.update(batch)
+    if not result.applied:
+        return None
+    if set_priorities is not None:
+        set_priorities(result.td_error)
+    window.add(result)
+    return result
 
 
 class BadUpdatesError(RuntimeError):
