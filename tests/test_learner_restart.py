@@ -73,7 +73,11 @@ def test_a_killed_learner_resumes_above_its_versions_and_keeps_every_episode(
             seen, first = time.monotonic(), learner_status(s)
             assert first is not None and first.updates >= saved["updates"]
             assert ceiling is not None and ceiling >= max(held, logged["weights_version"])
-            assert first.weights_version == ceiling + 1 > saved["weights_version"]
+            # its first version, as its start row says (its status may be a publication on)
+            rows = [json.loads(line) for line in paths.learner.read_text().splitlines()]
+            start = next(r for r in rows if r["incarnation"] != logged["incarnation"])
+            assert start["weights_version"] == ceiling + 1 > saved["weights_version"]
+            assert first.weights_version >= start["weights_version"]
             while actor_version(s) < first.weights_version and time.monotonic() - seen < 10:
                 time.sleep(0.05)
             applied_s = time.monotonic() - seen
