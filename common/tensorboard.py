@@ -9,10 +9,10 @@ length-delimited fields), so a run's record needs no package beyond the standard
 TensorBoard (a dev dependency, ``tests/test_tensorboard.py`` reads the files back with its
 own reader) is only needed to look at them, ``tensorboard --logdir runs``.
 
-Files are named ``events.out.tfevents.<unix time>.<host>.<pid>.<n>``, TensorBoard's pattern, one
-per writer; a resumed run adds a file beside the old ones and TensorBoard reads them together.
-Every record is flushed as it is written, so a live run's curves follow in TensorBoard.
-"""
+Files are named ``events.out.tfevents.<unix time>.<host>.<pid>.<n>`` (``n`` zero-padded, so that
+names sort in the order they were made), TensorBoard's pattern, one per writer; a resumed run adds a
+file beside the old ones and TensorBoard reads them together. Every record is flushed as it is
+written, so a live run's curves follow in TensorBoard."""
 
 from __future__ import annotations
 
@@ -120,7 +120,7 @@ class EventWriter:
     def __init__(self, folder: Path) -> None:
         now = time.time()
         host, pid = socket.gethostname(), os.getpid()
-        self.path = folder / f"events.out.tfevents.{int(now)}.{host}.{pid}.{next(_counter)}"
+        self.path = folder / f"events.out.tfevents.{int(now)}.{host}.{pid}.{next(_counter):06d}"
         self.dropped = 0
         self._file: BinaryIO | None = None
         try:

@@ -69,3 +69,14 @@ def test_the_run_record_writes_episodes_and_learner_rows(tmp_path: Path) -> None
     assert len(RunPaths(tmp_path / "r").events()) == 1
     assert not tensorboard_scalars(tmp_path / "r")
     assert (tmp_path / "r" / "learner.jsonl").read_text() == ""
+
+
+def test_the_files_of_one_process_sort_in_the_order_they_were_made(tmp_path: Path) -> None:
+    """TensorBoard reads a folder's event files in name order: a resumed run's must come after
+    the old ones, however many writers the process made before (past 9, past 99)."""
+    made = []
+    for _ in range(120):
+        writer = EventWriter(tmp_path)
+        made.append(writer.path.name)
+        writer.close()
+    assert sorted(made) == made
