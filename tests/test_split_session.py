@@ -42,7 +42,7 @@ def test_a_link_back_with_the_replays_token_is_whole() -> None:
     watch.transport_opened(T0)
     watch.replay_token(T0 + 0.1)
     found = watch.check(T0 + SPLIT_S, None)
-    assert [f.reopen for f in found] == [False] and "came back whole" in found[0].message
+    assert [f.reopen for f in found] == [False] and "session whole" in found[0].message
     assert watch.check(T0 + 2 * SPLIT_S, None) == []
 
 

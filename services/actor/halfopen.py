@@ -77,14 +77,12 @@ class HalfOpenDetector:
         if self._replay_seen_at >= back:
             self._reconnected_at = None
             gap = self._replay_seen_at - back
-            return [Finding(False, f"this session's link came back whole: the replay's token "
-                                   f"{gap:.2f} s after it")]  # fmt: skip
+            return [Finding(False, f"session whole: the replay's token {gap:.2f} s after the link")]
         if now - back < self.split_s:
             return []
         self._reconnected_at = None
-        return [Finding(True, f"this session's link came back {now - back:.0f} s ago without "
-                              "the replay's liveliness token: the router took it into a stale "
-                              "transport; reopening it")]  # fmt: skip
+        return [Finding(True, f"session half open: no replay token {now - back:.0f} s after the "
+                              "link came back; reopening it")]  # fmt: skip
 
     def _check_outage(self, now: float, outage: tuple[float, float] | None) -> list[Finding]:
         if outage is None or outage == self._outage_checked:
@@ -97,6 +95,5 @@ class HalfOpenDetector:
         if now - ended < self.split_s:
             return []
         self._outage_checked = outage
-        return [Finding(True, f"{ended - silent_from:.0f} s without the replay ended but its "
-                              "liveliness token has not come back: this session's link came "
-                              "back into a stale transport; reopening it")]  # fmt: skip
+        return [Finding(True, f"session half open: no replay token after an outage of "
+                              f"{ended - silent_from:.0f} s; reopening it")]  # fmt: skip
