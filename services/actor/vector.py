@@ -81,12 +81,6 @@ class Rollouts:
         return self.rollouts[0]
 
     @property
-    def batches(self) -> set[int]:
-        """The batch sizes of the policy's forwards: one per group with overlap, else one."""
-        groups = [g for g in self.groups if g] if self.overlap else [self.rollouts]
-        return {sum(len(r.agents) for r in g) for g in groups}
-
-    @property
     def counters(self) -> RolloutCounters:
         """The K rollouts' counters summed; ``policy_s`` is that of the shared forward."""
         total = RolloutCounters(policy_s=self.policy_s)
@@ -157,8 +151,9 @@ class Rollouts:
 
 
 def forward_batches(envs: int, robots: int, overlap: bool) -> set[int]:
-    """:attr:`Rollouts.batches` of ``envs`` simulators of ``robots`` robots each, known before
-    they are built (the policy's forward is compiled for them first)."""
+    """The batch sizes of the policy's forwards over ``envs`` simulators of ``robots`` robots
+    each: one per half (:attr:`Rollouts.groups`) with overlap, else one; known before the
+    rollouts are built, so the forward is compiled for them first."""
     if not overlap or envs < 2:
         return {envs * robots}
     half = (envs + 1) // 2
