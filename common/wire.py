@@ -351,6 +351,7 @@ class ActorStatus:
     weights_arrived_at: float = math.nan
     disk_full: str = ""  # what it cannot write for want of space, comma-separated (diskspace)
     free_bytes: int = -1  # free on the run folder's disk at the last such failure; -1 unknown
+    incarnation: int = 0  # this process's (its chunks carry it): a restarted actor has a new one
 
 
 @dataclass(frozen=True)

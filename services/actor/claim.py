@@ -23,6 +23,10 @@ from common.wire import Keys
 log = logging.getLogger("tfd.actor")
 POLL_S = 0.1
 ID_CHECK_S = 1.0  # how long a starting actor looks for its id's token once connected
+# the longest one look for tokens waits on the router's answer: a look ends at the router's last
+# reply, at once on a healthy link; a loaded router may take seconds, and a look cut short misses
+# tokens (an id seen free that is not)
+LOOK_S = 10.0
 CLAIM_SETTLE_S = 0.5  # a claimer waits this long for rival claims of the same id
 
 
@@ -46,7 +50,7 @@ def wins(nonce: int, rivals: list[int]) -> bool:
 def _ids(session: zenoh.Session, key: str) -> list[tuple[int, str]]:
     """The (id, rest) of the liveliness tokens matching ``key`` (``<kind>/actor/<id>/...``)."""
     out = []
-    for reply in session.liveliness().get(key, timeout=ID_CHECK_S):
+    for reply in session.liveliness().get(key, timeout=LOOK_S):
         if reply.ok is not None:
             parts = str(reply.ok.key_expr).split("/")
             if len(parts) > 4 and parts[4].isdigit():
@@ -97,7 +101,7 @@ def check_id_free(session: zenoh.Session, keys: Keys, ident: int, timeout_s: flo
         return
     deadline = time.monotonic() + ID_CHECK_S
     while time.monotonic() < deadline:
-        if any(r.ok is not None for r in session.liveliness().get(key, timeout=ID_CHECK_S)):
+        if any(r.ok is not None for r in session.liveliness().get(key, timeout=LOOK_S)):
             raise ActorIdTakenError(
                 f"actor id {ident} is already alive in run {keys.run!r} "
                 f"(another process holds {key}): give this actor another --id"

@@ -278,6 +278,7 @@ class ActorNode(ServiceNode):
             free_bytes=free_bytes(RunPaths.of(self.config.run).dir),
             last_delivered_s=(self.outbox.clock() if self.outbox is not None else math.nan)
             - o.last_ack_at,
+            incarnation=self.incarnation,
         )  # fmt: skip
 
     def serve(self, max_env_steps: int | None = None) -> Served:

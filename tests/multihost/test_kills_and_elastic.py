@@ -13,7 +13,6 @@ the replay's snapshot is held against what the actors said they delivered.
 
 from __future__ import annotations
 
-import math
 import os
 import re
 import signal
@@ -164,7 +163,7 @@ def test_each_service_killed_in_turn_is_restarted_and_nothing_acknowledged_is_lo
         highest = learner(start)["weights_version"]
 
         # ---- an actor (B's actor-0)
-        victim = next(p for p in stack.b_join.actors() if p.program == "actor-0")
+        victim = [p for p in stack.b_join.actors() if p.program == "actor-0"][-1]  # running
         before = complete(cluster, ids)
         acked = actors_by_id(before)[victim.actor]["chunks_sent"]
         old, killed_at = sigkill(stack.b_join, "actor-0")
@@ -176,14 +175,13 @@ def test_each_service_killed_in_turn_is_restarted_and_nothing_acknowledged_is_lo
 
         def successor() -> ActorProcess | None:
             runs = [p for p in stack.b_join.actors() if p.program == "actor-0"]
-            return runs[-1] if len(runs) > 1 else None
+            return runs[-1] if runs[-1].incarnation != victim.incarnation else None
 
         new = wait_for(successor, lambda p: p is not None, BACK_S, "no new actor-0 stepped")
         assert new is not None
         wait_for(
             cluster.status,
-            lambda s: actors_by_id(s).get(new.actor, {}).get("env_steps", math.inf)
-            < actors_by_id(before)[victim.actor]["env_steps"]
+            lambda s: actors_by_id(s).get(new.actor, {}).get("incarnation") == new.incarnation
             and actors_by_id(s)[new.actor]["chunks_sent"] > 0,
             BACK_S, "the restarted actor did not deliver",
         )  # fmt: skip
