@@ -177,7 +177,8 @@ def test_bad_messages_are_counted_per_key_and_the_viewer_keeps_drawing(
     tmp_path: Path, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from common.wire import decode_status, encode
-    from services.viewer.node import Inbox, ViewerNode
+    from services.viewer.inbox import Inbox
+    from services.viewer.node import ViewerNode
 
     config = cfgmod.load("smoke", None, ["world.num_robots=2", "run.name=bad"])
     node = ViewerNode(config, save=tmp_path / "bad.rrd", serve=False)

@@ -14,24 +14,20 @@ listen on every interface); the node logs into it as a gRPC client. The child st
 node, dies with it (``PR_SET_DEATHSIG``, same process group), and if it exits on its own the
 node stops with exit code 1, for its supervisor to restart it. ``--save FILE.rrd`` also records
 everything to a file; ``--no-serve`` starts no child.
+
+The node's parts: :mod:`services.viewer.inbox` (the bounded queues between the callbacks and the
+loop), :mod:`services.viewer.recorder` (the drawing) and :mod:`services.viewer.server` (the Rerun
+CLI child).
 """
 
 from __future__ import annotations
 
-import collections
-import ctypes
 import functools
-import importlib.util
 import logging
-import os
-import signal
-import socket
-import subprocess
 import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +35,7 @@ import rerun as rr
 import zenoh
 
 from common.bus import ask_status
-from common.config import Config, ViewerConfig
+from common.config import Config
 from common.service import Outcome, Served, ServiceNode
 from common.wire import (
     STATUS_TYPES,
@@ -52,15 +48,13 @@ from common.wire import (
     WireError,
     decode_status,
 )
+from services.viewer.inbox import Inbox
 from services.viewer.recorder import RefusedError, RerunDrawer
+from services.viewer.server import RerunServer
 
 log = logging.getLogger("tfd.viewer")
 DRAIN_S = 5.0  # on stop, how long the queued messages are still drawn
 LOGGED_FAILURES = 5  # draw failures logged with their traceback; then one in a thousand
-SERVER_START_S = 30.0  # how long the Rerun server may take to listen on both ports
-SERVER_STOP_S = 5.0  # after SIGTERM, before SIGKILL
-GROUP_STOP_S = 1.0  # a server exit this close to our own stop is that stop (a group signal)
-PR_SET_DEATHSIG = 1  # prctl(2): the signal a child gets when its parent dies
 # what each kind of inbox message decodes as (None: any service's status)
 EXPECTED: dict[str, type[Poses | Frames | EpisodeEnd | ReplayStatus] | None] = {
     "poses": Poses,
@@ -69,182 +63,6 @@ EXPECTED: dict[str, type[Poses | Frames | EpisodeEnd | ReplayStatus] | None] = {
     "stats": ReplayStatus,  # the replay's stats, published
     "status": None,  # a status reply, from any service
 }
-
-
-def port_in_use(host: str, port: int, key: str) -> str | None:
-    """Why ``viewer.<key>`` cannot be listened on, or None when it is free."""
-    with socket.socket() as probe:
-        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            probe.bind((host, port))
-        except OSError as exc:
-            return (
-                f"cannot listen on {host}:{port} (viewer.{key}): {exc.strerror}; is another "
-                f"viewer running? choose another with --set viewer.{key}=PORT"
-            )
-    return None
-
-
-def connect_host(host: str) -> str:
-    """The address this machine reaches a server bound to ``host`` at (a wildcard: loopback)."""
-    return {"": "127.0.0.1", "0.0.0.0": "127.0.0.1", "::": "::1"}.get(host, host)
-
-
-def rerun_cli() -> str:
-    """The Rerun CLI binary of the ``rerun-sdk`` wheel (``RERUN_CLI_PATH`` overrides it, as for
-    the wheel's ``rerun`` script). Run directly, not through that script: the script is a Python
-    process that runs the binary as its own child and passes no SIGTERM on to it."""
-    override = os.environ.get("RERUN_CLI_PATH")
-    if override:
-        return override
-    spec = importlib.util.find_spec("rerun_cli")
-    if spec is None or spec.origin is None:
-        return "rerun"  # not installed with the SDK: from PATH, if anywhere
-    return str(Path(spec.origin).with_name("rerun"))
-
-
-def _die_with_parent() -> Callable[[], None] | None:
-    """A ``preexec_fn`` that has the child sent SIGTERM when this process dies (Linux
-    ``PR_SET_DEATHSIG``), also by SIGKILL or a crash; ``None`` elsewhere. Strictly the signal
-    comes when the forking thread ends: :meth:`ViewerNode.serve` runs on the main thread."""
-    if not sys.platform.startswith("linux"):
-        return None
-    prctl = ctypes.CDLL(None, use_errno=True).prctl  # looked up before the fork, not in the child
-    parent, sigterm = os.getpid(), int(signal.SIGTERM)
-
-    def arm() -> None:  # in the child, between fork and exec
-        prctl(PR_SET_DEATHSIG, sigterm)
-        if os.getppid() != parent:  # the parent died before the line above
-            os._exit(1)
-
-    return arm
-
-
-def _exit_code(code: int) -> str:
-    if code >= 0:
-        return f"exited with code {code}"
-    try:
-        return f"was killed by {signal.Signals(-code).name}"
-    except ValueError:
-        return f"was killed by signal {-code}"
-
-
-class RerunServer:
-    """The Rerun CLI as a child process: the web viewer page on ``viewer.web_port`` and the data
-    (Rerun gRPC, which the page reads and this node logs to) on ``viewer.grpc_port``, both bound
-    to ``viewer.host`` alone, keeping at most ``viewer.memory_limit`` of data. The child stays
-    in this process's group (supervisord stops and kills the viewer as a group) and is sent
-    SIGTERM if this process dies."""
-
-    def __init__(self, vc: ViewerConfig) -> None:
-        self.vc = vc
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    def argv(self) -> list[str]:
-        vc = self.vc
-        argv = [
-            rerun_cli(), "--serve-web", "--bind", vc.host, "--web-viewer-port", str(vc.web_port),
-            "--port", str(vc.grpc_port), "--server-memory-limit", vc.memory_limit,
-        ]  # fmt: skip
-        if vc.host not in ("127.0.0.1", "localhost", "::1"):
-            # Rerun lets only pages from localhost read the data: allow the page it serves too
-            argv += ["--cors-allow-origin", f"http://{vc.host}:{vc.web_port}"]
-        return argv
-
-    @property
-    def url(self) -> str:
-        """Where this node logs to."""
-        host = connect_host(self.vc.host)
-        return f"rerun+http://{f'[{host}]' if ':' in host else host}:{self.vc.grpc_port}/proxy"
-
-    def start(self, stop: threading.Event) -> str | None:
-        """Start the child and wait until it listens on both ports (or ``stop``); why it could
-        not, or None."""
-        argv = self.argv()
-        try:
-            # the preexec_fn is safe with threads: between fork and exec it calls prctl(2),
-            # looked up before the fork, and getppid(2); it takes no lock
-            arm = _die_with_parent()
-            self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, preexec_fn=arm)  # noqa: PLW1509
-        except OSError as exc:
-            return f"cannot start the Rerun server {argv[0]}: {exc.strerror}"
-        host, deadline = connect_host(self.vc.host), time.monotonic() + SERVER_START_S
-        waiting = [self.vc.grpc_port, self.vc.web_port]
-        while waiting and not stop.is_set():
-            if (code := self.proc.poll()) is not None:
-                return f"the Rerun server {_exit_code(code)} before it listened"
-            if time.monotonic() > deadline:
-                return f"the Rerun server did not listen on {host}:{waiting[0]} in time"
-            try:
-                socket.create_connection((host, waiting[0]), timeout=1.0).close()
-                waiting.pop(0)
-            except OSError:
-                stop.wait(0.05)
-        return None
-
-    def exited(self) -> int | None:
-        """The child's exit code once it has exited, else None."""
-        return None if self.proc is None else self.proc.poll()
-
-    def stop(self) -> None:
-        """SIGTERM, then SIGKILL after :data:`SERVER_STOP_S`."""
-        if self.proc is None or self.proc.poll() is not None:
-            return
-        self.proc.terminate()
-        try:
-            self.proc.wait(timeout=SERVER_STOP_S)
-        except subprocess.TimeoutExpired:
-            log.warning("the Rerun server did not stop in %g s: killed", SERVER_STOP_S)
-            self.proc.kill()
-            self.proc.wait()
-
-
-class Inbox:
-    """What the Zenoh callbacks hand to the drawing loop, never blocking them.
-
-    Three bounded queues, taken in order: episode ends and stats first (few, and the plots need
-    every one), then frames, then poses. Beyond a bound (messages per queue, and
-    :attr:`MAX_BYTES` of payloads in all) new messages are dropped and counted: under overload
-    the view loses poses and images, not episode results. Items are ``(kind, payload, key)``.
-    """
-
-    FRAMES_MAX = 64  # frames are the big messages (a few tens of KB each)
-    MAX_BYTES = 256 * 1024 * 1024  # above MAX_MESSAGE_BYTES: any message fits an empty inbox
-
-    def __init__(self, poses_max: int, max_bytes: int = MAX_BYTES) -> None:
-        self.limits = {"events": 100 * poses_max, "frames": self.FRAMES_MAX, "poses": poses_max}
-        self.queues: dict[str, collections.deque[tuple[str, bytes, str]]] = {
-            name: collections.deque() for name in self.limits
-        }
-        self.cond = threading.Condition()
-        self.max_bytes, self.bytes = max_bytes, 0
-        self.dropped = 0
-
-    def put(self, kind: str, payload: bytes, key: str = "") -> None:
-        lane = "poses" if kind == "poses" else "frames" if kind == "frames" else "events"
-        with self.cond:
-            queue = self.queues[lane]
-            if len(queue) >= self.limits[lane] or self.bytes + len(payload) > self.max_bytes:
-                self.dropped += 1
-                return
-            queue.append((kind, payload, key))
-            self.bytes += len(payload)
-            self.cond.notify()
-
-    def get(self, timeout_s: float) -> tuple[str, bytes, str] | None:
-        with self.cond:
-            if not any(self.queues.values()):
-                self.cond.wait(timeout_s)
-            for lane in self.queues.values():
-                if lane:
-                    item = lane.popleft()
-                    self.bytes -= len(item[1])
-                    return item
-        return None
-
-    def __len__(self) -> int:
-        with self.cond:
-            return sum(len(q) for q in self.queues.values())
 
 
 class ViewerNode(ServiceNode):
@@ -303,12 +121,10 @@ class ViewerNode(ServiceNode):
 
     def _watch(self, server: RerunServer) -> None:
         """If the Rerun server exits on its own, say so and stop the node (:attr:`failure`)."""
-        while (code := server.exited()) is None:
-            if self.stop.wait(0.5):
-                return
-        if self.stop.wait(GROUP_STOP_S):  # Ctrl-C and supervisord signal the whole group
+        why = server.watch(self.stop)
+        if why is None:
             return
-        self.failure = f"the Rerun server (web viewer and data port) {_exit_code(code)}"
+        self.failure = why
         log.error("%s: stopping the viewer (exit code 1)", self.failure)
         self.stop.set()
 
@@ -332,14 +148,7 @@ class ViewerNode(ServiceNode):
             if msg is None:
                 return
         try:
-            if isinstance(msg, Poses):
-                self.recorder.on_poses(msg)
-            elif isinstance(msg, Frames):
-                self.recorder.on_frames(msg)
-            elif isinstance(msg, EpisodeEnd):
-                self.recorder.on_episode(msg)
-            else:
-                self.recorder.on_status(msg)
+            self.recorder.draw(msg)
         except RefusedError as exc:
             self.rejected.count(key, exc)
             return
@@ -361,15 +170,13 @@ class ViewerNode(ServiceNode):
         """Draw until SIGTERM, Ctrl-C, ``max_seconds`` or the Rerun server's exit; then flush
         the recording and stop the server. Status 0, 1 if the server exited on its own, 2 if
         its ports are taken."""
-        vc = self.config.viewer
         if self.serve_web:
-            busy = port_in_use(vc.host, vc.grpc_port, "grpc_port") or port_in_use(
-                vc.host, vc.web_port, "web_port"
-            )
+            server = RerunServer(self.config.viewer)
+            busy = server.busy()
             if busy:
                 print(f"tfd viewer: {busy}", file=sys.stderr, flush=True)
                 return Served(2)
-            self.server = RerunServer(vc)
+            self.server = server
         try:
             return self._serve(max_seconds)
         finally:  # the server goes with the node, however it ends

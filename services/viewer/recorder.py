@@ -172,6 +172,17 @@ class RerunDrawer:
         self.rec.disconnect()
 
     # ----------------------------------------------------------------- telemetry
+    def draw(self, msg: Poses | Frames | EpisodeEnd | Status) -> None:
+        """Draw any telemetry message or status reply, by its type."""
+        if isinstance(msg, Poses):
+            self.on_poses(msg)
+        elif isinstance(msg, Frames):
+            self.on_frames(msg)
+        elif isinstance(msg, EpisodeEnd):
+            self.on_episode(msg)
+        else:
+            self.on_status(msg)
+
     def on_poses(self, msg: Poses) -> None:
         track = self._track(msg.actor, msg.sim)
         base = f"world/{arena_name(msg.actor, msg.sim)}"
