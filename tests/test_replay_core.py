@@ -1,4 +1,4 @@
-"""Replay internals without sockets: chunks and duplicates, samplers, snapshots."""
+"""Replay internals without sockets: chunks and duplicates, samplers, snapshots, idle streams."""
 
 from __future__ import annotations
 
@@ -23,6 +23,7 @@ from services.replay.sampler import (
 )
 from services.replay.snapshot import SnapshotError
 from services.replay.storage import RING_ARRAYS, FrameStore
+from services.replay.streams import CHECK_S, IdleStreams
 
 
 def blob(i: int) -> bytes:
@@ -361,3 +362,24 @@ def test_snapshot_extra_names_cannot_shadow_the_samplers(tmp_path: Path) -> None
     with pytest.raises(ValueError, match="sampler's names"):
         snapshot.write(tmp_path / "s.snap", FrameStore(4), extra={"tree": np.zeros(2)})
     assert not (tmp_path / "s.snap").exists()
+
+
+def test_idle_streams_are_those_without_a_chunk_for_idle_s_looked_at_once_per_check() -> None:
+    streams = IdleStreams(idle_s=10.0, open_keys=["restored"], now=0.0)
+    streams.seen("a", now=5.0)
+    assert streams.due(now=5.0)
+    assert streams.idle(now=5.0) == []
+    assert not streams.due(now=5.0 + CHECK_S / 2)  # looked at 5.0: not again before CHECK_S
+    assert streams.due(now=10.5)
+    assert streams.idle(now=10.5) == ["restored"]  # open at the start, idle since then
+    streams.seen("a", now=12.0)  # a chunk keeps a stream open
+    assert streams.idle(now=21.0) == []
+    assert streams.idle(now=22.5) == ["a"]
+    assert streams.idle(now=40.0) == []  # closed streams are forgotten
+
+
+def test_idle_streams_look_at_least_twice_per_idle_s() -> None:
+    streams = IdleStreams(idle_s=0.5, open_keys=[], now=0.0)
+    assert streams.due(now=0.0)
+    assert not streams.due(now=0.2)
+    assert streams.due(now=0.25)  # min(CHECK_S, idle_s / 2)

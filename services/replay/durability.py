@@ -6,10 +6,11 @@
   duplicate filter (part of the store's state) and FIFO eviction come out as they were. A torn
   last record is dropped (it was never acknowledged). Segments the snapshot holds, left by a
   compaction cut short, are deleted, and the log goes on in a new segment after every other.
-- **Inserts**: the node calls :meth:`append` with a chunk's wire bytes under its lock, before
-  storing the chunk, and :meth:`commit` before acknowledging it (an fsync with
-  ``replay.fsync = "always"``; the node calls :meth:`sync_if_due` for ``"interval"``).
-- **Snapshots**: :meth:`freeze`, under the node's lock, moves the log on to a new segment and
+- **Inserts**: the insert path (:mod:`services.replay.inserts`) calls :meth:`append` with a
+  chunk's wire bytes under the replay's lock, before storing the chunk, and :meth:`commit`
+  before acknowledging it (an fsync with ``replay.fsync = "always"``; the snapshotter,
+  :mod:`services.replay.snapshotter`, calls :meth:`sync_if_due` for ``"interval"``).
+- **Snapshots**: :meth:`freeze`, under the replay's lock, moves the log on to a new segment and
   copies the state (the index arrays; shallow lists of the immutable blobs); :meth:`write`,
   outside the lock, writes the file (fsync, rename, folder fsync) and then deletes the segments
   it holds.
@@ -74,7 +75,7 @@ class Restored:
 
 @dataclass(frozen=True)
 class Frozen:
-    """A snapshot's content, copied under the node's lock, written outside it."""
+    """A snapshot's content, copied under the replay's lock, written outside it."""
 
     state: StoreState
     sampler: SamplerState
@@ -198,7 +199,7 @@ class Durability:
 
     # ----------------------------------------------------------------- inserts
     def append(self, payload: bytes) -> None:
-        """Log a chunk's wire bytes (under the node's lock, before the chunk is stored).
+        """Log a chunk's wire bytes (under the replay's lock, before the chunk is stored).
 
         Raises:
             OSError: the log cannot take it; nothing of it is left in the log.
@@ -240,7 +241,7 @@ class Durability:
         sampled: int,
         into: dict[str, npt.NDArray[Any]] | None = None,
     ) -> Frozen:
-        """Under the node's lock: start a new log segment and copy what the snapshot keeps
+        """Under the replay's lock: start a new log segment and copy what the snapshot keeps
         (into ``store.state_buffers()``, made before the lock was taken, when given).
 
         Raises:

@@ -2,7 +2,7 @@
 
 An acknowledgement is a promise that the chunk is kept, so the replay appends the chunk's wire
 bytes here before it acknowledges them, and a start replays the segments written after the
-newest snapshot through the same insert path (:mod:`services.replay.node`).
+newest snapshot through the same insert path (:func:`~services.replay.durability.store_chunk`).
 
 Files: ``<folder>/<number:016d>.seg``, numbered up from 0 in the order they are written. A
 segment is a 16-byte header (``MAGIC``, then its number as 8 bytes little-endian) followed by
