@@ -43,6 +43,7 @@ from services.actor.policy import assemble_policy
 from services.actor.rollout import Rollout, Start, Step
 from services.learner import checkpoint
 from services.learner.checkpoint import CheckpointError
+from services.learner.start import resume_run
 from services.learner.update import (
     LOG_EVERY,
     BadUpdatesError,
@@ -114,19 +115,14 @@ class Trainer:
 
     def _resume(self) -> TrainingCounters:
         """Counters (and networks) from the newest checkpoint that verifies; episodes numbered
-        on from the record."""
-        paths = self.record.paths
-        resumed = checkpoint.resume([paths.checkpoint, paths.checkpoint_prev], self.learner)
-        if resumed is None:
-            return TrainingCounters(episodes=self.record.last_episode)
-        saved = resumed.counters
-        for reason in resumed.skipped:
-            print(f"checkpoint not used: {reason}", file=self.out)
-        print(f"resumed {resumed.path} at update {self.learner.updates}", file=self.out)
+        on from the record (:func:`~services.learner.start.resume_run`)."""
+        start = resume_run(self.learner, self.record, lambda line: print(line, file=self.out))
+        if start.path is None:
+            return TrainingCounters(episodes=start.episodes)
+        saved = start.counters
+        print(f"resumed {start.path} at update {self.learner.updates}", file=self.out)
         return TrainingCounters(
-            int(saved.get("global_step", 0)),
-            max(int(saved.get("episodes", 0)), self.record.last_episode),
-            float(saved.get("elapsed_s", 0.0)),
+            int(saved.get("global_step", 0)), start.episodes, float(saved.get("elapsed_s", 0.0))
         )
 
     def _request_stop(self, signum: int, frame: FrameType | None) -> None:

@@ -32,14 +32,16 @@ def test_the_learner_answers_bf16_to_who_asks_for_it_and_refuses_other_dtypes(
     key = node.keys.weights_latest
     queryable = lone.declare_queryable(key, node.on_latest)
     assert _ask(lone, key) == [], "a version not yet durable is not answered"
-    assert node.reserve(node.version)  # as its first publication does
-    assert _ask(lone, key) == [node.latest]
-    assert _ask(lone, f"{key}?{LATEST_DTYPE}=bf16") == [node.latest], "none made yet: float32"
-    bf16 = node.make_bf16()  # as the training loop's publication makes it
+    assert node.weights.reserve(node.weights.version)  # as its first publication does
+    assert _ask(lone, key) == [node.weights.latest]
+    assert _ask(lone, f"{key}?{LATEST_DTYPE}=bf16") == [node.weights.latest], (
+        "none made yet: float32"
+    )
+    bf16 = node.weights.make_bf16()  # as the training loop's publication makes it
     assert _ask(lone, f"{key}?{LATEST_DTYPE}=bf16") == [bf16]
-    assert _ask(lone, f"{key}?{LATEST_DTYPE}=float32") == [node.latest]
-    assert len(bf16) < 0.6 * len(node.latest)
-    assert decode(bf16, Weights).version == decode(node.latest, Weights).version
+    assert _ask(lone, f"{key}?{LATEST_DTYPE}=float32") == [node.weights.latest]
+    assert len(bf16) < 0.6 * len(node.weights.latest)
+    assert decode(bf16, Weights).version == decode(node.weights.latest, Weights).version
     assert _ask(lone, f"{key}?{LATEST_DTYPE}=fp8") == [], "refused, unanswered"
     assert sum(node.rejected.counts().values()) == 1, node.rejected.counts()
     del queryable
@@ -56,12 +58,12 @@ def test_a_bf16_actor_asks_for_bf16_and_takes_them(tmp_path: Path, lone: zenoh.S
             learner.on_latest(query)
 
         queryable = lone.declare_queryable(learner.keys.weights_latest, on_latest)
-        assert learner.reserve(learner.version)  # as its first publication does
-        learner.make_bf16()
+        assert learner.weights.reserve(learner.weights.version)  # as its first publication does
+        learner.weights.make_bf16()
         replies = list(actor.weights.ask(lone))
         assert asked == ["bf16"]
         assert len(replies) == 1 and actor.weights.take_reply(replies[0])
-        assert actor.counters.weights_version == learner.version
+        assert actor.counters.weights_version == learner.weights.version
         assert not actor.rejected.counts(), "bf16 weights taken by a bf16 policy"
         del queryable
     finally:

@@ -20,8 +20,8 @@ from common.wire import Weights, decode, encode
 from services.actor.camera import Image
 from services.actor.env import MultiRobotEnv
 from services.actor.node import ActorNode
-from services.learner.node import first_version
 from services.learner.update import LOG_EVERY
+from services.learner.versions import first_version
 
 
 def test_a_new_run_starts_at_version_0_and_a_resumed_one_above_the_record() -> None:

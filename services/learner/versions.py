@@ -9,7 +9,7 @@ ended, never publishes a number that already named other weights. No lost ``lear
 row can change that: the ceiling does not depend on the record.
 
 A run started before the ceiling existed has no file: its first learner falls back to the
-estimate from the checkpoint and the record (:func:`services.learner.node.first_version`).
+estimate from the checkpoint and the record (:func:`first_version`).
 
 Example::
 
@@ -22,8 +22,11 @@ Example::
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
+
+from services.learner.update import LOG_EVERY
 
 CEILING_BLOCK = 16  # versions one durable write covers
 
@@ -62,6 +65,29 @@ class VersionCeiling:
     def written(self, ceiling: int) -> None:
         """The caller wrote ``ceiling`` durably."""
         self.ceiling = ceiling
+
+
+def first_version(saved: int | None, logged: int | None, publish_every_updates: int) -> int:
+    """The weights version a learner starts at: 0 in a new run; after a restart, one above
+    every version the learners before it can have published, so versions never go back and
+    the actors take the new weights at once.
+
+    ``saved`` is the checkpoint's version, ``logged`` that of the last line of
+    ``learner.jsonl``. A learner writes a line as it starts and one every ``LOG_EVERY``
+    updates, and publishes once every ``publish_every_updates``, so past its last line it can
+    have published at most ``ceil(LOG_EVERY / publish_every_updates)`` more versions before it
+    was killed: the start is ``max(saved, logged)`` plus that plus one. Lines are flushed at
+    once and the checkpoint is fsynced, so a SIGKILL loses neither; the checkpoint alone would
+    not do, being up to ``checkpoint_interval_s`` old. Asking the live actors which version
+    they hold would miss the actors that have gone, whose rows are still in the replay and
+    measured for the policy lag; the record covers them too. Should the lines be lost as well
+    (a power cut), the actors still take a lower version, since it comes from a learner
+    incarnation they have never seen (:class:`~common.wire.Weights`).
+    """
+    known = [v for v in (saved, logged) if v is not None]
+    if not known:
+        return 0
+    return max(known) + math.ceil(LOG_EVERY / publish_every_updates) + 1
 
 
 def read_ceiling(path: Path) -> int | None:
