@@ -27,7 +27,7 @@ from common.codec import CodecError, compress
 from common.config import ConfigError, LearnerConfig, NetworkConfig
 from common.run_record import RunPaths
 from common.wire import EpisodeEnd, Keys, LearnerStatus, Sample, Weights, decode, encode
-from services.learner import checkpoint, recorder
+from services.learner import checkpoint, keeper
 from services.learner import node as learner_node
 from services.learner.checkpoint import CheckpointError
 from services.learner.update import BadUpdatesError, Learner
@@ -225,7 +225,7 @@ def test_the_learner_service_skips_bad_data_and_stops_after_too_many_bad_updates
     tmp_path: Path, peer: tuple[zenoh.Session, int], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     s, port = peer
-    monkeypatch.setattr(recorder, "EPISODE_QUEUE", 4)
+    monkeypatch.setattr(keeper, "EPISODE_QUEUE", 4)
     config = cfgmod.load(
         preset="smoke",
         overrides=[

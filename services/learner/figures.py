@@ -12,7 +12,7 @@ Example::
     figures = Figures(learner.updates)
     figures.trained(result, batch.versions, version)   # after each applied update
     if figures.window.due:
-        recorder.learner_row(figures.row(learner, version, bad_samples))
+        keeper.learner_row(figures.row(learner, version, bad_samples))
 """
 
 from __future__ import annotations

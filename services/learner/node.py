@@ -17,14 +17,14 @@ carries this process's ``incarnation``; a version is made durable
 version ever published. ``learner.jsonl`` (with the replay's size and env steps from its
 published stats) and ``episodes.jsonl`` (from the actors' episode telemetry) are written to the
 run record, and into its TensorBoard event file (:mod:`common.run_record`,
-:mod:`services.learner.recorder`). The time of every publication is kept, so the policy lag of
+:mod:`services.learner.keeper`). The time of every publication is kept, so the policy lag of
 the trained rows (:mod:`common.policy_lag`) is measured in versions and seconds; each window's
 figures go into ``learner.jsonl`` and the latest measured into the status
 (:mod:`services.learner.figures`).
 
 Nothing a peer sends ends the learner: an episode message that fails validation is refused
 (:meth:`~common.service.ServiceNode.decode`, ``rejected`` in the status), and one that finds
-the bounded episode queue (:data:`~services.learner.recorder.EPISODE_QUEUE`) full is dropped and
+the bounded episode queue (:data:`~services.learner.keeper.EPISODE_QUEUE`) full is dropped and
 counted there too; a sample reply that fails to decode or holds a frame that does not decompress
 is skipped (``bad_samples``); an update with a non-finite loss or gradient is skipped
 (``skipped_updates``, neither published nor checkpointed) and ``learner.max_bad_updates`` of them
@@ -55,8 +55,8 @@ from common.run_record import LearnerRow, new_incarnation
 from common.service import Outcome, Served, ServiceNode, SoleServiceError, refuse_second
 from common.wire import LATEST_DTYPE, EpisodeEnd, LearnerStatus, ReplayStatus, RunConfigText, encode
 from services.learner.figures import Figures
+from services.learner.keeper import RecordKeeper
 from services.learner.publications import Publications
-from services.learner.recorder import Recorder
 from services.learner.sampling import Sampling
 from services.learner.start import first_weights_version, resume_run
 from services.learner.update import BadUpdatesError, Learner, stop_message, train_step
@@ -67,16 +67,16 @@ MAX_SHOWN = 40  # characters of a refused weights/latest parameter that its coun
 
 class LearnerNode(ServiceNode):
     """One learner: its :class:`~services.learner.update.Learner`, the run folder's writes
-    (:attr:`recorder`), its weights versions (:attr:`weights`), its figures and its samples."""
+    (:attr:`keeper`), its weights versions (:attr:`weights`), its figures and its samples."""
 
     def __init__(self, config: Config, stop: threading.Event | None = None) -> None:
         super().__init__(config, "learner", stop=stop)
         self.learner = Learner(config.learner, seed=config.learner.seed)
         self.incarnation = new_incarnation()
-        self.recorder = Recorder(config, self.incarnation)
-        record, every = self.recorder.record, config.learner.publish_every_updates
+        self.keeper = RecordKeeper(config, self.incarnation)
+        record, every = self.keeper.record, config.learner.publish_every_updates
         start = resume_run(self.learner, record, lambda line: log.warning("%s", line))
-        self.recorder.episodes = start.episodes
+        self.keeper.episodes = start.episodes
         ceiling, version = first_weights_version(self.learner, record, start, every)
         source = f"resumed {start.path}" if start.path is not None else "no checkpoint to resume"
         log.info(
@@ -86,7 +86,7 @@ class LearnerNode(ServiceNode):
         self.figures = Figures(self.learner.updates)
         self.weights = Publications(
             self.learner, self.incarnation, version, ceiling, record.paths,
-            self.recorder.disk, self.figures.lag,
+            self.keeper.disk, self.figures.lag,
         )  # fmt: skip
         self.sampling = Sampling(log, self.keys)
         self._max_updates: int | None = None  # serve()'s
@@ -97,13 +97,13 @@ class LearnerNode(ServiceNode):
 
     def save(self) -> bool:
         """Write a checkpoint; False (logged) when none was written
-        (:meth:`~services.learner.recorder.Recorder.save`)."""
-        return self.recorder.save(self.learner, self.config, self.weights.version)
+        (:meth:`~services.learner.keeper.RecordKeeper.save`)."""
+        return self.keeper.save(self.learner, self.config, self.weights.version)
 
     def status(self) -> LearnerStatus:
-        disk = self.recorder.disk
+        disk = self.keeper.disk
         return self.figures.status(
-            self.learner, self.weights.version, self.recorder.episodes,
+            self.learner, self.weights.version, self.keeper.episodes,
             self.sampling.bad_samples, self.rejected.counts(), self.sessions_reopened,
             (disk.state.full, free_bytes(disk.folder)),
         )  # fmt: skip
@@ -132,7 +132,7 @@ class LearnerNode(ServiceNode):
         training loop to write; refused when invalid or when the queue is full."""
         key = str(sample.key_expr)
         ep = self.decode(key, sample.payload.to_bytes(), EpisodeEnd)
-        if ep is not None and not self.recorder.queue_episode(ep):
+        if ep is not None and not self.keeper.queue_episode(ep):
             self.rejected.count(key, "episode queue full")
 
     def on_replay_stats(self, sample: zenoh.Sample) -> None:
@@ -157,7 +157,7 @@ class LearnerNode(ServiceNode):
         # so that the next learner numbers above it even if this one dies before its first
         # window (services.learner.versions.first_version)
         start = LearnerRow(self.learner.updates, weights_version=self.weights.version)
-        self.recorder.learner_row(start)
+        self.keeper.learner_row(start)
         return self.run()
 
     def declare(self, session: zenoh.Session, first: bool) -> list[object]:
@@ -199,7 +199,7 @@ class LearnerNode(ServiceNode):
         return Outcome.REOPEN if reopen else Outcome.DONE
 
     def drain(self, session: zenoh.Session) -> Outcome:
-        self.recorder.drain_episodes(self.figures.started)
+        self.keeper.drain_episodes(self.figures.started)
         if self._failed is None and self.save():
             log.info("stopped at update %d; checkpoint written", self.learner.updates)
         return Outcome.DONE
@@ -208,9 +208,9 @@ class LearnerNode(ServiceNode):
         self._weights_pub, self._session_parts = None, None
 
     def stopped(self) -> Served:
-        self.recorder.record.close()
+        self.keeper.record.close()
         if self._failed is not None:
-            path = self.recorder.record.paths.checkpoint
+            path = self.keeper.record.paths.checkpoint
             raise BadUpdatesError(stop_message(self._failed, path, path.exists())) from self._failed
         return Served(0, {"updates": self._done})
 
@@ -237,8 +237,8 @@ class LearnerNode(ServiceNode):
                     silent,
                 )
                 return done, True
-            self.recorder.drain_episodes(figures.started)
-            self.recorder.retry(lambda: self.weights.reserve(self.weights.version + 1))
+            self.keeper.drain_episodes(figures.started)
+            self.keeper.retry(lambda: self.weights.reserve(self.weights.version + 1))
             if time.monotonic() - last_checkpoint >= lc.checkpoint_interval_s:
                 self.save()
                 last_checkpoint = time.monotonic()
@@ -259,7 +259,7 @@ class LearnerNode(ServiceNode):
                 self.weights.advance(weights_pub)
             if figures.window.due:
                 row = figures.row(self.learner, self.weights.version, self.sampling.bad_samples)
-                self.recorder.learner_row(row)
+                self.keeper.learner_row(row)
         return done, False
 
 

@@ -32,7 +32,7 @@ from common.model import weights_to_bytes
 from common.policy_lag import PolicyLag
 from common.run_record import RunPaths
 from common.wire import Weights, encode
-from services.learner.recorder import DiskReport
+from services.learner.keeper import DiskReport
 from services.learner.update import Learner
 from services.learner.versions import VersionCeiling, write_ceiling
 

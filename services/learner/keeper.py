@@ -7,14 +7,14 @@ that finds it full is refused by the caller) until the training loop writes them
 thread waits on a file. A write that a full disk refuses (:mod:`common.diskspace`) is named in
 the status (``disk_full``) and the log, and training goes on: a checkpoint is tried again at
 its interval, held-back record rows and the weights ceiling at most once a
-:data:`DISK_RETRY_S` (:meth:`Recorder.retry`), so the status clears once space is back.
+:data:`DISK_RETRY_S` (:meth:`RecordKeeper.retry`), so the status clears once space is back.
 
 Example::
 
-    recorder = Recorder(config, incarnation)
-    recorder.queue_episode(episode)          # a Zenoh thread; False: the queue is full
-    recorder.drain_episodes(started)         # the training loop
-    recorder.save(learner, config, version)  # False: not written (logged)
+    keeper = RecordKeeper(config, incarnation)
+    keeper.queue_episode(episode)          # a Zenoh thread; False: the queue is full
+    keeper.drain_episodes(started)         # the training loop
+    keeper.save(learner, config, version)  # False: not written (logged)
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ class DiskReport:
         self.state.say_written(log, time.monotonic(), what)
 
 
-class Recorder:
+class RecordKeeper:
     """The learner's run record, its episode queue and its checkpoints."""
 
     def __init__(self, config: Config, incarnation: int) -> None:
