@@ -809,6 +809,7 @@ def _actor_status(r: _Reader) -> ActorStatus:
         weights_applied_at=r.number("weights_applied_at"),
         sessions_reopened=r.integer("sessions_reopened"),
         weights_arrived_at=r.number("weights_arrived_at"), **_disk(r),
+        incarnation=r.integer("incarnation"),
     )  # fmt: skip
 
 

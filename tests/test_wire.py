@@ -111,7 +111,7 @@ def test_status_messages_round_trip_and_every_field_is_checked() -> None:
     actor = replace(
         actor_status(3, 100, 2, -1, 50.0), precision="fp32 (as configured)",
         weights_applied_at=1_797_000_000.25, sessions_reopened=1,
-        weights_arrived_at=1_797_000_000.125,
+        weights_arrived_at=1_797_000_000.125, incarnation=0x1234_5678_9ABC_DEF0,
     )  # fmt: skip
     viewer = ViewerStatus(drawn=10, dropped=1, rejected={"telemetry/poses": 2})
     for msg in (replay, learner, actor, viewer):
@@ -140,6 +140,7 @@ def test_status_messages_round_trip_and_every_field_is_checked() -> None:
         (tamper(encode(actor), weights_applied_at="now"), "actor_status.weights_applied_at"),
         (tamper(encode(actor), sessions_reopened=-1), "actor_status.sessions_reopened"),
         (tamper(encode(actor), weights_arrived_at="soon"), "actor_status.weights_arrived_at"),
+        (tamper(encode(actor), incarnation=-1), "actor_status.incarnation"),
         (tamper(encode(learner), sessions_reopened=1.5), "learner_status.sessions_reopened"),
         (tamper(encode(viewer), drawn=None), "viewer_status: missing field 'drawn'"),
     ]:
