@@ -21,12 +21,13 @@ import zenoh
 from bench import harness
 from bench.harness import free_port, query_status
 from common.bus import ReplayClient, WeightsOut, session_config
-from common.config import NetworkConfig
+from common.config import ExplorationConfig, NetworkConfig
 from common.config import load as load_config
 from common.model import build_network, weights_to_bytes
 from common.run_record import RunPaths
 from common.wire import ActorStatus, Chunk, EpisodeEnd, Keys, Weights, decode, encode
 from services.actor.node import ActorNode
+from services.actor.run_steps import RunSteps
 from services.actor.spool import recover
 from services.replay import snapshot
 from services.replay.log import LogReader
@@ -38,6 +39,17 @@ HOLDING = (
     "--set", "replay.samples_per_insert=8", "--set", "replay.rate_error_buffer=2000",
     "--set", "replay.capacity_transitions=5000",
 )  # fmt: skip
+
+
+def test_the_global_step_adds_the_actors_own_steps_to_the_replays_last_count() -> None:
+    """2 robots: 2,000 transitions at the replay are 1,000 env steps; this actor's 10 steps
+    since then are added; epsilon (linear, 1.0 -> 0.0 over 2,000 steps) follows."""
+    exploration = ExplorationConfig(epsilon_start=1.0, epsilon_end=0.0, epsilon_decay_steps=2000)
+    steps = RunSteps(exploration, robots=2, actor=0, actors=4)
+    assert steps.global_step(env_steps=50) == 50  # no stats yet: its own steps alone
+    steps.on_replay_inserted(2000, env_steps=300)
+    assert steps.global_step(env_steps=310) == 1010
+    assert steps.epsilon(env_steps=300) == pytest.approx(0.5)
 
 
 def actor_args(port: int, root: Path, steps: int, *extra: str) -> list[str]:
