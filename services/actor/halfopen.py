@@ -5,7 +5,7 @@ the router took the reconnect into its stale transport, which sends no declarati
 (eclipse-zenoh/zenoh#2806), or the old TCP connection lived through the cut and resumes at its
 next retransmission. Inserts may go through while the learner's token, its publications and
 queries to this actor stay away. A new session mends it at once, so the actor reopens one
-(services/actor/node.py) when :meth:`HalfOpenDetector.check` says so.
+when :meth:`HalfOpenDetector.check` says so (:mod:`services.actor.session_watch`).
 
 Two signs, each waited on for ``split_s`` (a link that comes back whole brings the replay's
 liveliness token within a fraction of a second):
