@@ -96,4 +96,4 @@ def join(
         file=sys.stderr,
         flush=True,
     )
-    return up.up(config, "actors", actors, 0, local.network.connect, auto_ids=True, quiet=quiet)
+    return up.up(config, up.Host("actors", actors, 0, local.network.connect, auto_ids=True), quiet)

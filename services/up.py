@@ -109,35 +109,43 @@ class Service:
     priority: int
 
 
-def services(
-    role: str,
-    actors: int,
-    first_actor: int,
-    router: str,
-    viewer: bool = True,
-    auto_ids: bool = False,
-    start_empty: bool = False,
-) -> list[Service]:
-    """What runs on this host: everything (``all``, with the viewer if asked) or only actors;
-    ``start_empty``: the replay sets damaged files aside (``tfd replay --start-empty``)."""
+@dataclass(frozen=True)
+class Host:
+    """What ``tfd up`` or ``tfd join`` runs on this host: ``role`` ``all`` (the router, the
+    replay, the learner, the viewer if asked, and ``actors`` actors) or ``actors`` (only they);
+    the actors' ids count from ``first_actor``, or with ``auto_ids`` (``tfd join``) each claims a
+    free one; ``router``: the router's endpoint (empty: network.connect); ``start_empty``: the
+    replay sets damaged files aside (``tfd replay --start-empty``)."""
+
+    role: str
+    actors: int
+    first_actor: int
+    router: str
+    auto_ids: bool = False
+    start_empty: bool = False
+
+
+def services(host: Host, viewer: bool = True) -> list[Service]:
+    """What runs on this host: everything (``all``, with the viewer if asked) or only actors."""
     # empty (--role actors without --connect): network.connect, else the auth file's endpoint
+    router = host.router
     connect = ["--set", f"network.connect={local_endpoint(router)}"] if router else []
     out: list[Service] = []
-    if role == "all":
+    if host.role == "all":
         listen = ["--set", f"network.listen={router}"] if router else []
         out.append(Service("router", ["router", *listen], 10))
-        empty = ["--start-empty"] if start_empty else []
+        empty = ["--start-empty"] if host.start_empty else []
         out.append(Service("replay", ["replay", *connect, *empty], 20))
         out.append(Service("learner", ["learner", *connect], 30))
         if viewer:
             out.append(Service("viewer", ["viewer", *connect], 50))
-    for k in range(actors):
-        if auto_ids:  # tfd join: each claims a free id, the one of its slot when it can
+    for k in range(host.actors):
+        if host.auto_ids:  # tfd join: each claims a free id, the one of its slot when it can
             out.append(
                 Service(f"actor-{k}", ["actor", "--id", "auto", "--slot", str(k), *connect], 40)
             )
             continue
-        ident = first_actor + k
+        ident = host.first_actor + k
         out.append(Service(f"actor-{ident}", ["actor", "--id", str(ident), *connect], 40))
     return out
 
@@ -150,15 +158,7 @@ def local_endpoint(endpoint: str) -> str:
     return f"{proto}/127.0.0.1:{port}" if host in WILDCARDS else endpoint
 
 
-def write_supervisor_config(
-    config: Config,
-    role: str,
-    actors: int,
-    first_actor: int,
-    router: str,
-    auto_ids: bool = False,
-    start_empty: bool = False,
-) -> Path:
+def write_supervisor_config(config: Config, host: Host) -> Path:
     """Write ``config.toml`` and ``supervisord.conf`` into the run folder; returns the latter."""
     paths = RunPaths(RunPaths.of(config.run).dir.resolve())
     paths.logs.mkdir(parents=True, exist_ok=True)
@@ -166,8 +166,7 @@ def write_supervisor_config(
     parts = [HEADER.format(dir=paths.dir)]
     watcher = [sys.executable, "-m", "services.crashwatch", str(paths.dir)]
     parts.append(WATCHER.format(command=shlex.join(watcher), events=EVENTS))
-    viewer = config.viewer.enabled
-    listed = services(role, actors, first_actor, router, viewer, auto_ids, start_empty)
+    listed = services(host, config.viewer.enabled)
     actor_names = [svc.name for svc in listed if svc.args[0] == "actor"]
     if actor_names:
         parts.append(ACTORS_GROUP.format(programs=",".join(actor_names)))
@@ -186,16 +185,7 @@ def write_supervisor_config(
     return paths.supervisord_conf
 
 
-def up(
-    config: Config,
-    role: str,
-    actors: int,
-    first_actor: int,
-    router: str,
-    auto_ids: bool = False,
-    quiet: bool = False,
-    start_empty: bool = False,
-) -> int:
+def up(config: Config, host: Host, quiet: bool = False) -> int:
     """Run supervisord with the run's services in the foreground, the console around it
     (:mod:`services.foreground`), until Ctrl-C or SIGTERM; returns its exit status, or 1 (said
     on stderr, nothing written) when the run's services are up already or the router's port
@@ -207,26 +197,27 @@ def up(
     """
     from services import foreground
 
-    if role == "all":
+    router = host.router
+    if host.role == "all":
         session_config(dataclasses.replace(config.network, listen=router), "router")
     endpoint = router or ROUTER_ENDPOINT
     try:
-        upguard.check_start(config, role, endpoint, local_endpoint(endpoint))
+        upguard.check_start(config, host.role, endpoint, local_endpoint(endpoint))
     except upguard.StartRefusedError as exc:
         print(f"tfd: {exc}", file=sys.stderr, flush=True)
         return 1
     if (warning := upguard.free_space_warning(config)) is not None:
         print(f"tfd up: warning: {warning}", file=sys.stderr, flush=True)
-    path = write_supervisor_config(config, role, actors, first_actor, router, auto_ids, start_empty)
-    programs = services(role, actors, first_actor, router, config.viewer.enabled, auto_ids)
+    path = write_supervisor_config(config, host)
+    programs = services(host, config.viewer.enabled)
     paths = RunPaths(path.parent)
-    who, n = "tfd join" if auto_ids else "tfd up", len(programs)
+    who, n = "tfd join" if host.auto_ids else "tfd up", len(programs)
     header = [
         f"{who}: {n} service{'s' * (n != 1)} of run {config.run.name!r} "
         f"({', '.join(p.name for p in programs)}); logs in {paths.logs} (`tfd logs`); "
         f"Ctrl-C stops {'them all' if n != 1 else 'it'}"
     ]
-    if role == "all" and config.viewer.enabled:
+    if host.role == "all" and config.viewer.enabled:
         header.append(f"{who}: live view at {config.viewer.url}")
     network = config.network
     if router:
@@ -234,24 +225,22 @@ def up(
     console = foreground.Console(
         paths, network, config.run.name, {p.name: p.priority for p in programs},
         STOP_WAIT_S, config.run.progress_s, read_status, quiet,
-        own_actors(paths, role, actors, first_actor, auto_ids), header,
+        own_actors(paths, host), header,
     )  # fmt: skip
     return foreground.run(console, path)
 
 
-def own_actors(
-    paths: RunPaths, role: str, actors: int, first_actor: int, auto_ids: bool
-) -> Callable[[], set[int] | None]:
+def own_actors(paths: RunPaths, host: Host) -> Callable[[], set[int] | None]:
     """The ids of this host's actors, as the console asks for them: every actor of the run
     (``None``) with ``--role all``; else the fixed ids, or those the actors claimed (each
     writes its slot's ``actor-slot-K.id``)."""
-    if role == "all":
+    if host.role == "all":
         return lambda: None
-    if not auto_ids:
-        return lambda: set(range(first_actor, first_actor + actors))
+    if not host.auto_ids:
+        return lambda: set(range(host.first_actor, host.first_actor + host.actors))
 
     def claimed() -> set[int]:
-        files = (paths.dir / f"actor-slot-{k}.id" for k in range(actors))
+        files = (paths.dir / f"actor-slot-{k}.id" for k in range(host.actors))
         return {int(t) for f in files if f.is_file() and (t := f.read_text().strip()).isdigit()}
 
     return claimed
@@ -346,7 +335,7 @@ def figures(msg: Status) -> dict[str, Any]:
 def hosts(s: dict[str, Any]) -> dict[str, list[str]]:
     """``host (address)``: the services that answered from it."""
     out: dict[str, list[str]] = {}
-    named: list[tuple[str, Any]] = [(n, s[n]) for n in ("replay", "learner", "viewer") if n in s]
+    named: list[tuple[str, Any]] = [(n, s[n]) for n in SINGLES if n in s]
     named += [(f"actor/{a['id']}", a) for a in s["actors"]]
     for name, figs in named:
         where = f"{figs.get('host') or '?'} ({figs.get('address') or '?'})"
@@ -362,6 +351,45 @@ def heard_texts(s: dict[str, Any]) -> dict[str, str]:
     return {name: f"heard {ago:.1f} s ago" for name, ago in s.get("heard_s", {}).items()}
 
 
+def replay_row(r: dict[str, Any]) -> str:
+    return (
+        f"replay: size {r['size']}, inserted {r['inserted']}, sampled {r['sampled']}; "
+        f"arriving experience {lag_text(r, 'insert_lag_versions_p95', 'insert_lag_s_p95')}"
+    )
+
+
+def learner_row(ln: dict[str, Any]) -> str:
+    return (
+        f"learner: updates {ln['updates']}, weights v{ln['weights_version']}, {policy_lag(ln)}"
+        f"{reopened(ln)}"
+    )
+
+
+def viewer_row(v: dict[str, Any]) -> str:
+    return f"viewer: {v['drawn']} messages drawn, {v['dropped']} dropped"
+
+
+def actor_row(a: dict[str, Any]) -> str:
+    return (
+        f"actor {a['id']}: {a['env_steps']} env steps ({a['steps_per_s']:.1f}/s), "
+        f"{a['episodes']} episodes, weights v{a['weights_version']}; sender {a['state']}, "
+        f"{a['buffered']} buffered, last delivered {delivered(a)}, "
+        f"waited {a['throttled_s']:.0f} s on the limiter and "
+        f"{a['outage_s']:.0f} s on outages, {a['dropped']} dropped; replay answered "
+        f"{a['duplicates']} duplicates, refused {a['refused']} and {a['stale']} stale"
+        f"{reopened(a)}"
+    )
+
+
+# the services a run has one of (``replay/0``), in the order ``tfd status`` shows them
+SINGLE_ROWS: tuple[tuple[str, Callable[[dict[str, Any]], str]], ...] = (
+    ("replay", replay_row),
+    ("learner", learner_row),
+    ("viewer", viewer_row),
+)
+SINGLES = tuple(name for name, _ in SINGLE_ROWS)
+
+
 def format_status(s: dict[str, Any]) -> str:
     heard = heard_texts(s)
     lines = [f"run {s['run']}: alive {', '.join(s['alive']) or 'nobody'}"]
@@ -370,24 +398,12 @@ def format_status(s: dict[str, Any]) -> str:
     def row(name: str, text: str) -> None:
         lines.append(f"{text}; {heard[name]}" if name in heard else text)
 
-    if "replay" in s:
-        r = s["replay"]
-        row("replay/0",
-            f"replay: size {r['size']}, inserted {r['inserted']}, sampled {r['sampled']}; "
-            f"arriving experience {lag_text(r, 'insert_lag_versions_p95', 'insert_lag_s_p95')}",
-        )  # fmt: skip
-    if "learner" in s:
-        ln = s["learner"]
-        row("learner/0",
-            f"learner: updates {ln['updates']}, weights v{ln['weights_version']}, {policy_lag(ln)}"
-            f"{reopened(ln)}",
-        )  # fmt: skip
-    if "viewer" in s:
-        v = s["viewer"]
-        row("viewer/0", f"viewer: {v['drawn']} messages drawn, {v['dropped']} dropped")
+    for service, text_of in SINGLE_ROWS:
+        if service in s:
+            row(f"{service}/0", text_of(s[service]))
     refusals = [
         f"{name} {sum(s[name]['rejected'].values())}"
-        for name in ("replay", "learner", "viewer")
+        for name in SINGLES
         if s.get(name, {}).get("rejected")
     ] + [f"actor {a['id']} {sum(a['rejected'].values())}" for a in s["actors"] if a["rejected"]]
     if refusals:
@@ -395,18 +411,10 @@ def format_status(s: dict[str, Any]) -> str:
             f"refused peer messages (tfd status --json for the keys): {', '.join(refusals)}"
         )
     for a in s["actors"]:
-        row(f"actor/{a['id']}",
-            f"actor {a['id']}: {a['env_steps']} env steps ({a['steps_per_s']:.1f}/s), "
-            f"{a['episodes']} episodes, weights v{a['weights_version']}; sender {a['state']}, "
-            f"{a['buffered']} buffered, last delivered {delivered(a)}, "
-            f"waited {a['throttled_s']:.0f} s on the limiter and "
-            f"{a['outage_s']:.0f} s on outages, {a['dropped']} dropped; replay answered "
-            f"{a['duplicates']} duplicates, refused {a['refused']} and {a['stale']} stale"
-            f"{reopened(a)}",
-        )  # fmt: skip
+        row(f"actor/{a['id']}", actor_row(a))
     lines += disk_lines(s)
     lines += [f"host {where}: {', '.join(names)}" for where, names in hosts(s).items()]
-    shown = {"replay/0", "learner/0", "viewer/0", *(f"actor/{a['id']}" for a in s["actors"])}
+    shown = {*(f"{name}/0" for name in SINGLES), *(f"actor/{a['id']}" for a in s["actors"])}
     lines += [f"{name}: {text}" for name, text in heard.items() if name not in shown]
     if s.get("silent"):
         lines.append(f"alive but sent no status in time: {', '.join(s['silent'])}")

@@ -51,7 +51,6 @@ def run(args: argparse.Namespace) -> int:
         # the Ape-X ladder's rungs: this host's actors, unless told (actors that join others)
         extra = [*extra, f"actor.actors={max(args.first_actor + args.actors, 1)}"]
     config = resolve(args, *extra)
-    return up.up(
-        config, args.role, args.actors, args.first_actor, args.connect or config.network.connect,
-        quiet=args.quiet, start_empty=args.start_empty,
-    )  # fmt: skip
+    router = args.connect or config.network.connect
+    host = up.Host(args.role, args.actors, args.first_actor, router, start_empty=args.start_empty)
+    return up.up(config, host, quiet=args.quiet)
