@@ -537,10 +537,7 @@ def run(args: argparse.Namespace) -> int:
         config, config_flags(args), args.steps, args.updates, args.lag_seconds, envs,
         args.weights_trials,
     )  # fmt: skip
-    if args.json:
-        harness.print_json(result.as_dict(), args)
-    else:
-        print(format_report(result))
+    harness.print_result(result, args, format_report)
     return 0
 
 
@@ -564,8 +561,5 @@ def run_hosts(args: argparse.Namespace) -> int:
         config, config_flags(args), args.hosts, args.actors_per_host,
         args.steps, args.updates, args.weights_trials, split,
     )  # fmt: skip
-    if args.json:
-        harness.print_json(result.as_dict(), args)
-    else:
-        print(e2e_hosts.format_report(result))
+    harness.print_result(result, args, e2e_hosts.format_report)
     return 0

@@ -24,9 +24,9 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -45,6 +45,15 @@ REPO = Path(__file__).resolve().parents[1]
 FLAG_PREFIXES = ("avx512", "amx")
 
 
+class BenchResult(Protocol):
+    """What a bench measures: its figures as one JSON-ready dict."""
+
+    def as_dict(self) -> dict[str, Any]: ...
+
+
+R = TypeVar("R", bound=BenchResult)
+
+
 def add_json_args(parser: argparse.ArgumentParser) -> None:
     """``--json`` and ``--note``, the same for every bench."""
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -58,6 +67,14 @@ def add_json_args(parser: argparse.ArgumentParser) -> None:
 def print_json(result: dict[str, Any], args: argparse.Namespace) -> None:
     """``result`` as one JSON object, led by this run's :func:`run_meta`."""
     print(json.dumps({"meta": run_meta(args.note), **result}, indent=2))
+
+
+def print_result(result: R, args: argparse.Namespace, format_report: Callable[[R], str]) -> None:
+    """A bench's result: with ``--json`` its ``as_dict()`` (:func:`print_json`), else its report."""
+    if args.json:
+        print_json(result.as_dict(), args)
+    else:
+        print(format_report(result))
 
 
 def run_meta(note: str = "") -> dict[str, Any]:

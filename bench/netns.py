@@ -91,7 +91,7 @@ def uts_available() -> bool:
     return out.returncode == 0
 
 
-def _alive(pid: int) -> bool:
+def alive(pid: int) -> bool:
     """Whether process ``pid`` runs (a zombie, killed but not yet reaped, does not)."""
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
@@ -129,14 +129,14 @@ def sweep_leftovers() -> list[str]:
     for line in listed:
         name = line.split(" ", 1)[0]
         match = NS_PATTERN.match(name)
-        if match and not _alive(int(match.group(1))):
+        if match and not alive(int(match.group(1))):
             kill_namespace(name)
             ip("netns", "del", name, check=False)
             removed.append(name)
     for line in ip("-o", "link", "show", check=False).stdout.splitlines():
         name = line.split(":")[1].strip().split("@", 1)[0] if ":" in line else ""
         match = LINK_PATTERN.match(name)
-        if match and not _alive(int(match.group(1))):
+        if match and not alive(int(match.group(1))):
             ip("link", "del", name, check=False)
             removed.append(name)
     return removed

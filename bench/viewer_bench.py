@@ -258,8 +258,5 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     result = measure(resolve(args), args.actors, args.rate, args.seconds)
-    if args.json:
-        harness.print_json(result.as_dict(), args)
-    else:
-        print(format_report(result))
+    harness.print_result(result, args, format_report)
     return 0

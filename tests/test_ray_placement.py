@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from bench.netns import alive
 from common import config as cfgmod
 from common.config import ConfigError
 from services.cli import build_parser
@@ -125,11 +126,11 @@ def test_a_launched_service_dies_with_the_process_that_started_it(tmp_path: Path
             assert time.monotonic() < deadline and parent.poll() is None, "no child started"
             time.sleep(0.05)
         child = int(pid_file.read_text())
-        assert _alive(child)
+        assert alive(child)
         os.kill(parent.pid, signal.SIGKILL)
         parent.wait(timeout=30)
         deadline = time.monotonic() + 30
-        while _alive(child):
+        while alive(child):
             assert time.monotonic() < deadline, "the child outlived its parent"
             time.sleep(0.05)
     finally:
@@ -143,11 +144,3 @@ def test_the_launcher_refuses_a_parent_already_gone() -> None:
         capture_output=True, text=True, timeout=60, check=False,
     )  # fmt: skip
     assert done.returncode == 1 and done.stdout == ""
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return False
-    return state != "Z"
