@@ -31,8 +31,8 @@ from typing import Any
 from bench import harness, learn_ablation, learn_ablation_cli, learn_services, learn_state
 from bench.learn_curves import TrainingCurve, plot_curves
 from bench.learn_target import MIN_RATE, RANDOM_FACTOR, TestProtocol, meets, ratio
+from common import cliargs
 from common import config as cfgmod
-from common.cliargs import add_config_args
 from common.config import Config
 from common.run_record import RunPaths
 from services.evaluate import EvalResult, evaluate, load_policy
@@ -275,23 +275,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-random", action="store_true", help="do not test the uniform-random policy"
     )
-    parser.add_argument("--episodes", type=int, default=100, help="test episodes (default 100)")
-    parser.add_argument(
-        "--epsilon", type=float,
-        help="exploration of the test episodes (default: the config's exploration.eval_epsilon)",
-    )  # fmt: skip
+    cliargs.add_test_protocol_args(parser)
     harness.add_json_args(parser)
-    add_config_args(parser)
+    cliargs.add_config_args(parser)
 
 
 def config_flags(args: argparse.Namespace) -> list[str]:
-    """The configuration flags for the services: the same as the local trainer's."""
-    flags = ["--preset", args.preset] if args.preset else []
-    flags += ["--config", str(args.config)] if args.config else []
-    flags = flags or ["--preset", "smoke"]
-    for item in args.overrides:
-        flags += ["--set", item]
-    return flags
+    """The configuration flags for the services: the same as the local trainer's (``smoke``
+    unless --preset or --config names another)."""
+    smoke = [] if args.preset or args.config else ["--preset", "smoke"]
+    return [*smoke, *cliargs.config_flags(args)]
 
 
 def budget_of(args: argparse.Namespace) -> Budget:
@@ -315,7 +308,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     preset = args.preset or (None if args.config else "smoke")
     config = cfgmod.load(preset, args.config, ["run.name=bench-learn", *args.overrides])
-    eps = config.exploration.eval_epsilon if args.epsilon is None else args.epsilon
+    eps = cliargs.eval_epsilon(args, config)
     if args.ablation:
         return learn_ablation_cli.run(
             args, config, TestProtocol(args.episodes, eps), config_flags(args)
@@ -329,8 +322,5 @@ def run(args: argparse.Namespace) -> int:
         config, config_flags(args), budget_of(args), TestProtocol(args.episodes, eps), sides, png,
         test_random=not args.no_random,
     )  # fmt: skip
-    if args.json:
-        harness.print_json(result.as_dict(), args)
-    else:
-        print(format_report(result))
+    harness.print_result(result, args, format_report)
     return 0

@@ -101,6 +101,22 @@ def run_override(args: argparse.Namespace) -> list[str]:
     return [f"run.name={args.run}"] if args.run else []
 
 
+def add_test_protocol_args(parser: argparse.ArgumentParser) -> None:
+    """``--episodes`` and ``--epsilon`` of the paper's test protocol (``tfd eval``, ``tfd bench
+    learn``); :func:`eval_epsilon` reads the second."""
+    parser.add_argument("--episodes", type=int, default=100, help="test episodes (default 100)")
+    parser.add_argument(
+        "--epsilon", type=float,
+        help="exploration of the test episodes (default: the config's exploration.eval_epsilon)",
+    )  # fmt: skip
+
+
+def eval_epsilon(args: argparse.Namespace, config: Config) -> float:
+    """The test episodes' epsilon: ``--epsilon``, else the config's
+    ``exploration.eval_epsilon``."""
+    return config.exploration.eval_epsilon if args.epsilon is None else float(args.epsilon)
+
+
 def log_to_stderr() -> None:
     """A service's log lines, on stderr (its stdout stays for results); SIGUSR1 writes every
     thread's stack there too (``kill -USR1 PID``: where a service that stopped answering hangs)."""

@@ -12,7 +12,13 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from common.cliargs import add_config_args, config_given, resolve
+from common.cliargs import (
+    add_config_args,
+    add_test_protocol_args,
+    config_given,
+    eval_epsilon,
+    resolve,
+)
 from common.config import WorldConfig
 from services.evaluate import EVAL_SEED, EvalResult, evaluate, load_policy
 from services.learner.checkpoint import CheckpointError
@@ -25,12 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--checkpoint", type=Path, required=True, metavar="PATH", help="a checkpoint"
     )
-    parser.add_argument("--episodes", type=int, default=100, help="test episodes (default 100)")
-    parser.add_argument(
-        "--epsilon",
-        type=float,
-        help="exploration of the test episodes (default: the config's exploration.eval_epsilon)",
-    )
+    add_test_protocol_args(parser)
     parser.add_argument(
         "--seed",
         type=int,
@@ -58,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"tfd eval: {exc}", file=sys.stderr)
         return 2
     config = resolve(args) if config_given(args) else saved
-    eps = config.exploration.eval_epsilon if args.epsilon is None else args.epsilon
+    eps = eval_epsilon(args, config)
     recorder = _recorder(args, config.world)
     try:
         result = evaluate(
