@@ -50,13 +50,16 @@ class Result:
 
 def bench_of(command: str) -> str:
     """The bench a ``tfd bench ...`` command line ran: its name, ``e2e-hosts`` for ``e2e
-    --hosts`` and ``learn-ablation`` for ``learn --ablation`` (their figures differ)."""
+    --hosts``, ``e2e-engine`` for ``e2e --engine ray`` and ``learn-ablation`` for ``learn
+    --ablation`` (their figures differ)."""
     words = shlex.split(command)
     if words[:2] != ["tfd", "bench"] or len(words) < 3:
         raise ValueError(f"not a `tfd bench` command line: {command!r}")
     name = words[2]
     if name == "e2e" and any(w == "--hosts" or w.startswith("--hosts=") for w in words):
         return "e2e-hosts"
+    if name == "e2e" and any(w == "--engine" or w.startswith("--engine=") for w in words):
+        return "e2e-engine"
     if name == "learn" and "--ablation" in words:
         return "learn-ablation"
     return name

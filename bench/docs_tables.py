@@ -104,6 +104,27 @@ def e2e(d: Mapping[str, Any]) -> list[tuple[str, str]]:
     return cells
 
 
+def e2e_engine(d: Mapping[str, Any]) -> list[tuple[str, str]]:
+    rounds, q = d["rounds"], d["ratios"]
+    up = [r["tfd_up"] for r in rounds]
+    ray = [r["ray"] for r in rounds]
+
+    def mean(rows: list[Mapping[str, Any]], key: str) -> float:
+        return statistics.fmean(float(r[key]) for r in rows)
+
+    fed = [(r["learner_fed_updates_per_s"], r["learner_resident_updates_per_s"]) for r in up]
+    fed_ray = [(r["learner_fed_updates_per_s"], r["learner_resident_updates_per_s"]) for r in ray]
+    return [
+        ("rounds x window s", f"{len(rounds)} x {_f(d.get('window_s'), 0)}"),
+        ("actor env steps/s: Ray vs tfd up (ratio)", _of(
+            mean(ray, "actor_steps_per_s"), mean(up, "actor_steps_per_s"),
+            q["actor_steps_per_s"])),
+        ("learner fed / resident: Ray vs tfd up (ratio)", _of(
+            statistics.fmean(f / r for f, r in fed_ray), statistics.fmean(f / r for f, r in fed),
+            q["learner_fed_ratio"], 3)),
+    ]  # fmt: skip
+
+
 def viewer(d: Mapping[str, Any]) -> list[tuple[str, str]]:
     return [
         ("actors x steps/s", f"{d['actors']} x {_f(d['steps_per_s_each'], 0)}"),
@@ -140,6 +161,10 @@ TABLES: dict[str, Table] = {
                  "each actor's env steps/s over the bare simulator's, the learner fed by a "
                  "real replay over resident tensors, a weights publication until every actor "
                  "applied it.", e2e),
+    "e2e-engine": Table("The whole run (router, replay, learner, one actor) as Ray actors on a "
+                        "one-node Ray cluster against the same run under `tfd up`, in turn, "
+                        "each round: one actor's env steps/s and the learner's fed / resident "
+                        "updates/s ratio (targets ≥ 0.95).", e2e_engine),
     "viewer": Table("The live view under a flood of telemetry: an actor's publish cost with "
                     "the viewer against without, and the viewer's memory.", viewer),
     "learn": Table("The smoke preset trained for an env-step budget, then tested against the "

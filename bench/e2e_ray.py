@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import sys
 import tempfile
@@ -181,6 +180,7 @@ def run(args: argparse.Namespace, config: Config, flags: list[str]) -> int:
         under = measure_engine("ray", config, flags, args.window_s, args.updates)
         rounds.append((base, under))
     result = {
+        "window_s": args.window_s,
         "rounds": [{"tfd_up": asdict(b), "ray": asdict(r)} for b, r in rounds],
         "ratios": {
             "actor_steps_per_s": sum(r.actor_steps_per_s for _, r in rounds)
@@ -189,7 +189,10 @@ def run(args: argparse.Namespace, config: Config, flags: list[str]) -> int:
             / sum(b.learner_ratio for b, _ in rounds),
         },
     }
-    print(json.dumps(result, indent=2) if args.json else format_report(result))
+    if args.json:
+        harness.print_json(result, args)
+    else:
+        print(format_report(result))
     return 0
 
 

@@ -97,3 +97,28 @@ def test_a_bench_run_is_kept_and_cited_with_its_command_and_machine(tmp_path: Pa
     page.write_text(text.replace(kept.stem, "edited by hand", 1))
     stale = tfd(*check)
     assert stale.returncode == 1 and str(page) in stale.stderr
+
+
+def test_a_ray_engine_run_has_its_own_table_of_ratios(tmp_path: Path) -> None:
+    def layout(engine: str, steps: float, fed: float, resident: float) -> dict[str, object]:
+        return {
+            "engine": engine, "actor_steps_per_s": steps,
+            "learner_fed_updates_per_s": fed, "learner_resident_updates_per_s": resident,
+        }  # fmt: skip
+
+    rounds = [
+        {"tfd_up": layout("tfd up", 20.0, 30.0, 40.0), "ray": layout("ray", 19.0, 27.0, 40.0)},
+        {"tfd_up": layout("tfd up", 22.0, 32.0, 40.0), "ray": layout("ray", 21.0, 31.0, 40.0)},
+    ]
+    meta = {**harness.run_meta(), "command": "tfd bench e2e --engine ray --rounds 2 --json"}
+    ratios = {"actor_steps_per_s": 40 / 42, "learner_fed_ratio": (27 + 31) / (30 + 32)}
+    run = tmp_path / "run.json"
+    run.write_text(json.dumps({"meta": meta, "window_s": 60, "rounds": rounds, "ratios": ratios}))
+    kept = docs.add(run, tmp_path / "results")
+    assert kept.name.startswith("e2e-engine-")
+    page = docs.render(docs.read_results(tmp_path / "results"), tmp_path)
+    assert "## `tfd bench e2e --engine`" in page
+    row = next(line for line in page.splitlines() if line.startswith(f"| [{kept.stem}]"))
+    assert "| 2 x 60 |" in row
+    assert "20.0 vs 21.0 (0.952)" in row  # Ray's mean vs tfd up's, and the kept ratio
+    assert "0.725 vs 0.775 (0.935)" in row
