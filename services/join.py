@@ -96,4 +96,5 @@ def join(
         file=sys.stderr,
         flush=True,
     )
-    return up.up(config, up.Host("actors", actors, 0, local.network.connect, auto_ids=True), quiet)
+    here = up.HostServices("actors", actors, 0, local.network.connect, auto_ids=True)
+    return up.up(config, here, quiet)

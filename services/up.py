@@ -110,7 +110,7 @@ class Service:
 
 
 @dataclass(frozen=True)
-class Host:
+class HostServices:
     """What ``tfd up`` or ``tfd join`` runs on this host: ``role`` ``all`` (the router, the
     replay, the learner, the viewer if asked, and ``actors`` actors) or ``actors`` (only they);
     the actors' ids count from ``first_actor``, or with ``auto_ids`` (``tfd join``) each claims a
@@ -125,7 +125,7 @@ class Host:
     start_empty: bool = False
 
 
-def services(host: Host, viewer: bool = True) -> list[Service]:
+def services(host: HostServices, viewer: bool = True) -> list[Service]:
     """What runs on this host: everything (``all``, with the viewer if asked) or only actors."""
     # empty (--role actors without --connect): network.connect, else the auth file's endpoint
     router = host.router
@@ -158,7 +158,7 @@ def local_endpoint(endpoint: str) -> str:
     return f"{proto}/127.0.0.1:{port}" if host in WILDCARDS else endpoint
 
 
-def write_supervisor_config(config: Config, host: Host) -> Path:
+def write_supervisor_config(config: Config, host: HostServices) -> Path:
     """Write ``config.toml`` and ``supervisord.conf`` into the run folder; returns the latter."""
     paths = RunPaths(RunPaths.of(config.run).dir.resolve())
     paths.logs.mkdir(parents=True, exist_ok=True)
@@ -185,7 +185,7 @@ def write_supervisor_config(config: Config, host: Host) -> Path:
     return paths.supervisord_conf
 
 
-def up(config: Config, host: Host, quiet: bool = False) -> int:
+def up(config: Config, host: HostServices, quiet: bool = False) -> int:
     """Run supervisord with the run's services in the foreground, the console around it
     (:mod:`services.foreground`), until Ctrl-C or SIGTERM; returns its exit status, or 1 (said
     on stderr, nothing written) when the run's services are up already or the router's port
@@ -230,7 +230,7 @@ def up(config: Config, host: Host, quiet: bool = False) -> int:
     return foreground.run(console, path)
 
 
-def own_actors(paths: RunPaths, host: Host) -> Callable[[], set[int] | None]:
+def own_actors(paths: RunPaths, host: HostServices) -> Callable[[], set[int] | None]:
     """The ids of this host's actors, as the console asks for them: every actor of the run
     (``None``) with ``--role all``; else the fixed ids, or those the actors claimed (each
     writes its slot's ``actor-slot-K.id``)."""

@@ -52,5 +52,7 @@ def run(args: argparse.Namespace) -> int:
         extra = [*extra, f"actor.actors={max(args.first_actor + args.actors, 1)}"]
     config = resolve(args, *extra)
     router = args.connect or config.network.connect
-    host = up.Host(args.role, args.actors, args.first_actor, router, start_empty=args.start_empty)
-    return up.up(config, host, quiet=args.quiet)
+    here = up.HostServices(
+        args.role, args.actors, args.first_actor, router, start_empty=args.start_empty
+    )
+    return up.up(config, here, quiet=args.quiet)
