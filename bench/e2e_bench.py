@@ -482,8 +482,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--engine", choices=["ray"],
         help="instead: the whole run (one actor) as Ray actors (tfd ray up, a one-node Ray "
-        "cluster) against the same run under tfd up, one after the other (needs root and the "
-        "ray extra; the smoke preset unless a configuration is given)",
+        "cluster) against the same run under tfd up, one after the other, which goes first "
+        "alternating by round (needs root and the ray extra; the smoke preset unless a "
+        "configuration is given)",
     )  # fmt: skip
     parser.add_argument(
         "--window-s", type=float, default=30.0, metavar="S",
@@ -491,7 +492,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument(
         "--rounds", type=int, default=1, metavar="N",
-        help="with --engine: rounds of tfd up then Ray (default 1)",
+        help="with --engine: rounds of both layouts, tfd up first in odd rounds and Ray in "
+        "even ones (default 1; an even number cancels what the order does)",
     )  # fmt: skip
     harness.add_json_args(parser)
     add_config_args(parser)

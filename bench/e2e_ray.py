@@ -3,7 +3,9 @@
 Each round starts the same run (router, replay, learner, one actor; TLS and passwords on, the
 rate limiter off so neither side waits for the other) twice on this machine, one after the
 other: under supervisord (``tfd up``) and as Ray actors (``tfd ray up``, a one-node Ray cluster
-with token auth). Both run in one Linux network namespace (:mod:`bench.netns`; the Ray node has
+with token auth), ``tfd up`` first in odd rounds and Ray first in even ones, so whatever the
+order does (a warmer page cache, a box that drifts) lands on both alike over an even number of
+rounds. Both run in one Linux network namespace (:mod:`bench.netns`; the Ray node has
 its own PID namespace too, :mod:`bench.raynodes`), so both see the same network. Once the run
 trains (the learner updates, the actor holds learned weights), the actor's env steps/s and the
 learner's updates/s are read from ``tfd status`` over ``--window-s`` seconds. Just before each
@@ -175,10 +177,11 @@ def run(args: argparse.Namespace, config: Config, flags: list[str]) -> int:
         print(f"tfd bench e2e --engine ray: {why}", file=sys.stderr)
         return 2
     rounds: list[tuple[EngineFigures, EngineFigures]] = []
-    for _ in range(args.rounds):
-        base = measure_engine("tfd up", config, flags, args.window_s, args.updates)
-        under = measure_engine("ray", config, flags, args.window_s, args.updates)
-        rounds.append((base, under))
+    for k in range(args.rounds):
+        first, second = ("tfd up", "ray") if k % 2 == 0 else ("ray", "tfd up")
+        figures = {e: measure_engine(e, config, flags, args.window_s, args.updates)
+                   for e in (first, second)}  # fmt: skip
+        rounds.append((figures["tfd up"], figures["ray"]))
     result = {
         "window_s": args.window_s,
         "rounds": [{"tfd_up": asdict(b), "ray": asdict(r)} for b, r in rounds],
