@@ -101,8 +101,8 @@ class ActorNode(ServiceNode):
             replay.interrupt()
 
     def _on_transport(self, event: zenoh.TransportEvent) -> None:
-        """A transport of this session opened (Zenoh's thread): after the session's first, a
-        reconnect, which :attr:`half_open` watches for the tokens it should bring."""
+        """A transport of this session opens (Zenoh's thread): every one but the session's first
+        is a reconnect, and :attr:`half_open` waits for the tokens a reconnect brings."""
         if event.kind == zenoh.SampleKind.PUT:
             self.half_open.transport_opened(time.monotonic())
 
@@ -195,7 +195,7 @@ class ActorNode(ServiceNode):
         held: list[object] = [
             liveliness.declare_token(claim),  # seen by --id auto
             session.declare_subscriber(weights.key, weights.inbox.put),
-            # history: a token this session finds at its start counts as one that appeared
+            # history=True: tokens that exist when the subscriber is declared are delivered too
             liveliness.declare_subscriber(
                 self.keys.alive("learner", "*"), weights.on_learner_token, history=True
             ),

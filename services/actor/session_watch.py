@@ -4,8 +4,8 @@ router) mends one the router no longer routes through.
 
 Two findings reopen it, each logged:
 
-- chunks wait and the replay has not answered through this session for three
-  ``network.timeout_s`` (:meth:`~common.bus.ReplayClient.silent_s`) while the actor kept asking;
+- chunks are waiting to be sent and no reply of the replay's has come through this session for
+  three ``network.timeout_s`` (:meth:`~common.bus.ReplayClient.silent_s`);
 - the session is half there (:class:`~services.actor.halfopen.HalfOpenDetector`), which is also
   told here when the replay's token appears and when a transport opens.
 """
