@@ -224,8 +224,7 @@ class LearnerNode(ServiceNode):
         """The training loop of :meth:`serve`; returns the updates applied, and whether the
         session is to be reopened: the replay has not answered through it (not even to say it
         holds samples back) for three ``network.timeout_s`` (:meth:`ReplayClient.silent_s`),
-        which a session the router no longer routes to looks like (see
-        :meth:`services.actor.node.ActorNode.serve`)."""
+        which a session the router no longer routes to looks like."""
         lc, figures = self.config.learner, self.figures
         prioritized = self.config.replay.sampler == "prioritized"
         last_checkpoint = time.monotonic()
