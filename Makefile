@@ -9,10 +9,15 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run install test lint typecheck pytest browser slurm kubectl preview bench clean
+.PHONY: run install test lint typecheck pytest browser slurm kubectl netns preview bench clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python >= 3.11 is required (set PYTHON=...)")'
+	@$(PYTHON) -c 'import ensurepip' 2>/dev/null || { \
+	  echo "installing python3-venv (apt-get): $(PYTHON) -m venv needs it"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq python3-venv >/dev/null; }
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev,ray]'
@@ -40,7 +45,7 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-pytest: $(STAMP) browser slurm kubectl
+pytest: $(STAMP) browser slurm kubectl netns
 	$(BIN)/pytest
 
 ## A headless browser for the viewer test: Debian's chromium, installed when missing.
@@ -61,6 +66,14 @@ slurm:
 	  $$SUDO apt-get update -qq && \
 	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq \
 	    slurmctld slurmd slurm-client munge >/dev/null; }
+
+## `ip` for the multi-host tests' network namespaces: Debian's iproute2, installed when missing.
+netns:
+	@command -v ip >/dev/null || { \
+	  echo "installing iproute2 (apt-get) for the multi-host tests' network namespaces"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq iproute2 >/dev/null; }
 
 ## kubectl for the Kubernetes manifests' test: Debian's kubernetes-client, installed when missing.
 kubectl:
