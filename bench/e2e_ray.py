@@ -15,9 +15,10 @@ figure under Ray over its figure under
 ``tfd up`` (targets >= 0.95).
 
 Ray gives a service ``OMP_NUM_THREADS`` = the CPUs it asks for (``[ray]``): its ``torch`` then
-uses that many threads. The bench asks for this machine's CPUs for the learner and for the
-actor, as ``tfd up`` leaves each all of them, so both layouts run the same threads. Needs root
-(namespaces) and the ``ray`` extra.
+uses that many threads. The bench asks for this machine's CPUs for the learner, the actor and
+the replay, as ``tfd up`` leaves each all of them, so both layouts run the same threads (with
+the replay on one thread, its samples reach the learner later). Needs root (namespaces) and the
+``ray`` extra.
 """
 
 from __future__ import annotations
@@ -136,10 +137,10 @@ def under_ray(tmp: Path, host: Host, flags: list[str]) -> Iterator[None]:
     from bench.raynodes import RayNode
 
     cpus = os.cpu_count() or 2
-    node = RayNode.start(host, tmp, None, 2 * cpus + 1)  # the learner's, the actor's, the replay's
+    node = RayNode.start(host, tmp, None, 3 * cpus)  # the learner's, the actor's, the replay's
     address = ["--address", f"{host.address}:6379", "--node-ip-address", host.address]
     try:
-        ray = [f"ray.{k}_cpus={v}" for k, v in (("learner", cpus), ("actor", cpus), ("replay", 1))]
+        ray = [f"ray.{k}_cpus={cpus}" for k in ("learner", "actor", "replay")]
         up = node.run(harness.tfd_argv("ray", "up", "--actors", "1", *address,
                                        *run_flags(tmp, host, flags),
                                        *(a for s in ray for a in ("--set", s))))  # fmt: skip

@@ -5,7 +5,8 @@ namespace of its own (``unshare --pid --fork --mount-proc``): ``ray stop`` finds
 processes by name in ``/proc``, so only there does ``ray stop --force`` run on one node (it
 would end every Ray process of the machine otherwise), and the node's processes all die with
 it. Each node has its own ``--temp-dir``, token auth on (``RAY_AUTH_MODE=token``, the token in
-a 0600 file), its CPUs and object store set, the dashboard off and every port Ray listens on
+a 0600 file), its CPUs and object store set, the dashboard and the log monitor off (as
+docs/clusters.md starts nodes) and every port Ray listens on
 fixed (:data:`PORTS`), so a test can hold what listens against that list.
 
 Example::
@@ -51,7 +52,8 @@ def node_flags(address: str, cpus: int, temp_dir: Path) -> list[str]:
     return [
         f"--node-ip-address={address}", f"--num-cpus={cpus}", "--num-gpus=0",
         f"--object-store-memory={OBJECT_STORE_BYTES}", f"--temp-dir={temp_dir}",
-        "--disable-usage-stats", "--node-manager-port=6380", "--object-manager-port=6381",
+        "--disable-usage-stats", "--include-log-monitor=false", "--node-manager-port=6380",
+        "--object-manager-port=6381",
         "--dashboard-agent-listen-port=6382", "--dashboard-agent-grpc-port=6383",
         "--runtime-env-agent-port=6384", "--metrics-export-port=6385",
         f"--min-worker-port={WORKER_PORTS.start}", f"--max-worker-port={WORKER_PORTS.stop - 1}",

@@ -21,6 +21,7 @@ spec:
         num-gpus: "1"
         resources: '"{\"tfd_run_folder\": 1}"'
         dashboard-host: "0.0.0.0"  # the Jobs API KubeRay submits through (token auth on)
+        include-log-monitor: "false"  # services log to the run folder (docs/clusters.md)
       template:
         metadata:
           labels:  # by hand: kustomize does not label a custom resource's pod templates
@@ -70,6 +71,7 @@ spec:
         maxReplicas: 8
         rayStartParams:
           num-cpus: "2"
+          include-log-monitor: "false"
         template:
           spec:
             securityContext:
