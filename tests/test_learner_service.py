@@ -166,8 +166,9 @@ def test_a_learner_the_replay_never_answers_reopens_its_session_then_trains(
     tmp_path: Path,
 ) -> None:
     """No replay behind the router: sample requests go unanswered, and after 3 x
-    network.timeout_s the learner reopens its session (logged); once a replay and an actor come,
-    it trains through the new one."""
+    network.timeout_s the learner reopens its session (logged), again and again, and still
+    writes its checkpoint every learner.checkpoint_interval_s (longer than a session lasts);
+    once a replay and an actor come, it trains through the new one."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     router = subprocess.Popen(
@@ -179,11 +180,18 @@ def test_a_learner_the_replay_never_answers_reopens_its_session_then_trains(
     procs: list[subprocess.Popen[bytes]] = []
     try:
         with open(logs, "ab") as log:
-            args = [*learner_args(port, tmp_path), "--set", "network.timeout_s=1"]
+            args = [*learner_args(port, tmp_path), "--set", "network.timeout_s=1",
+                    "--set", "learner.checkpoint_interval_s=5"]  # fmt: skip
             procs.append(subprocess.Popen(args, stdout=log, stderr=log))
         wait_for(
             lambda: "through this session: reopening it" in logs.read_text(), 120,
             "the learner never reopened its session",
+        )  # fmt: skip
+        checkpoint_file = RunPaths(tmp_path / RUN).checkpoint
+        wait_for(checkpoint_file.exists, 60, "no checkpoint while the sessions kept reopening")
+        wait_for(
+            lambda: logs.read_text().count("through this session: reopening it") >= 2, 60,
+            "the learner reopened its session only once",
         )  # fmt: skip
         replay.start(
             *FAST[2:4], *FAST[6:], "--set", "network.mode=client", "--set",

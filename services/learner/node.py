@@ -94,6 +94,9 @@ class LearnerNode(ServiceNode):
         self._failed: BadUpdatesError | None = None
         self._weights_pub: WeightsOut | None = None  # of the session open now
         self._session_parts: tuple[ReplayClient, Prefetcher] | None = None
+        # the last checkpoint's time: the node's, so that sessions reopened more often than
+        # checkpoint_interval_s (a flaky link) still checkpoint on time
+        self._checkpointed_at = time.monotonic()
 
     def save(self) -> bool:
         """Write a checkpoint; False (logged) when none was written
@@ -227,7 +230,6 @@ class LearnerNode(ServiceNode):
         which a session the router no longer routes to looks like."""
         lc, figures = self.config.learner, self.figures
         prioritized = self.config.replay.sampler == "prioritized"
-        last_checkpoint = time.monotonic()
         done = 0
         while not self.stop.is_set() and (max_updates is None or done < max_updates):
             if (silent := replay.silent_s()) is not None:
@@ -238,9 +240,9 @@ class LearnerNode(ServiceNode):
                 return done, True
             self.keeper.drain_episodes(figures.started)
             self.keeper.retry(lambda: self.weights.reserve(self.weights.version + 1))
-            if time.monotonic() - last_checkpoint >= lc.checkpoint_interval_s:
+            if time.monotonic() - self._checkpointed_at >= lc.checkpoint_interval_s:
                 self.save()
-                last_checkpoint = time.monotonic()
+                self._checkpointed_at = time.monotonic()
             try:
                 batch = prefetch.next(timeout_s=0.5)
             except queue.Empty:
