@@ -55,8 +55,8 @@ def wait_for(check: Callable[[], bool], timeout: float, what: str) -> None:
 
 
 def stop_all(procs: list[subprocess.Popen[bytes]], replay: Service, *logs: Path) -> None:
-    """SIGTERM every process still running (killed if it does not stop), then the replay; the
-    logs are printed (pytest shows them when the test fails)."""
+    """SIGTERM every process still running (killed if it does not stop), then the replay if
+    it was started; the logs are printed (pytest shows them when the test fails)."""
     for p in procs:
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
@@ -65,9 +65,11 @@ def stop_all(procs: list[subprocess.Popen[bytes]], replay: Service, *logs: Path)
             p.wait(timeout=60)
         except subprocess.TimeoutExpired:
             p.kill()
-    replay.stop()
+    if replay.proc is not None:
+        replay.stop()
     for path in (*logs, replay.log):
-        print(path.read_text(errors="replace"))
+        if path.exists():
+            print(path.read_text(errors="replace"))
 
 
 def test_training_flows_and_a_restarted_learner_resumes(tmp_path: Path) -> None:
