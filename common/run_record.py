@@ -135,7 +135,7 @@ class LearnerRow:
 
     update: int
     loss: float | None = None  # None only in the learner service's starting line
-    updates_per_s: float | None = None
+    updates_per_s: float | None = None  # over the updates since the line before
     mean_q: float | None = None
     global_step: int | None = None  # the local trainer's env steps
     weights_version: int | None = None  # the learner service's

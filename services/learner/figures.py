@@ -1,8 +1,9 @@
 """What the learner service measures of its training, for its status and ``learner.jsonl``.
 
-The loss and mean Q of the latest update (the viewer shows them), the update rate since this
-process started, the replay's size and env steps as it last published them, and the policy lag
-of the trained rows (:mod:`common.policy_lag`), in versions and seconds: each
+The loss and mean Q of the latest update (the viewer shows them), the update rate (the status's
+since this process started, each ``learner.jsonl`` row's since the row before, as the local
+trainer's rows have it), the replay's size and env steps as it last published them, and the
+policy lag of the trained rows (:mod:`common.policy_lag`), in versions and seconds: each
 :data:`~services.learner.update.LOG_EVERY` applied updates a row of ``learner.jsonl`` holds the
 window's mean loss and mean Q (:class:`~services.learner.update.LossWindow`) and its lag, and the
 status the lag of the latest window that measured any.
@@ -18,6 +19,7 @@ Example::
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -26,6 +28,20 @@ from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import LearnerRow
 from common.wire import LearnerStatus
 from services.learner.update import Learner, LossWindow, UpdateResult
+
+
+@dataclass
+class WindowRate:
+    """Updates/s between successive readings: each :meth:`read` gives the rate since the one
+    before (the first: since ``at``)."""
+
+    at: float  # time.monotonic() of the last reading
+    updates: int  # the update count at it
+
+    def read(self, updates: int, now: float) -> float:
+        rate = (updates - self.updates) / max(now - self.at, 1e-9)
+        self.at, self.updates = now, updates
+        return rate
 
 
 class Figures:
@@ -40,6 +56,7 @@ class Figures:
         self.lag = PolicyLag()
         self.lag_figures = LagFigures(rows=0, timed=0)  # the latest window that measured any
         self.window = LossWindow()  # since the last learner.jsonl row, across reopens
+        self.row_rate = WindowRate(self.started, updates)  # likewise
 
     def updates_per_s(self, updates: int) -> float:
         elapsed = max(time.monotonic() - self.started, 1e-9)
@@ -62,7 +79,8 @@ class Figures:
         return LearnerRow(
             update=learner.updates, loss=loss, mean_q=mean_q, replay_size=size,
             global_step=steps,
-            updates_per_s=round(self.updates_per_s(learner.updates), 3), weights_version=version,
+            updates_per_s=round(self.row_rate.read(learner.updates, time.monotonic()), 3),
+            weights_version=version,
             lag_versions_mean=lag.get("lag_versions_mean"),
             lag_versions_p50=lag.get("lag_versions_p50"),
             lag_versions_p95=lag.get("lag_versions_p95"), lag_s_mean=lag.get("lag_s_mean"),
