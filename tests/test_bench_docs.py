@@ -122,3 +122,18 @@ def test_a_ray_engine_run_has_its_own_table_of_ratios(tmp_path: Path) -> None:
     assert "| 2 x 60 |" in row
     assert "20.0 vs 21.0 (0.952)" in row  # Ray's mean vs tfd up's, and the kept ratio
     assert "0.725 vs 0.775 (0.935)" in row
+
+
+def test_every_kept_run_the_docs_show_is_in_the_repo_and_makes_its_table(tmp_path: Path) -> None:
+    """A run of docs/runs/ that docs/reproducing.md shows is kept whole: ``tfd report`` on it
+    makes the very table1.md kept beside it, and the figure the page links is there."""
+    page = (docs.PAGE.parent / "reproducing.md").read_text()
+    shown = sorted(set(re.findall(r"docs/runs/([\w.-]+)", page)))
+    assert shown, "docs/reproducing.md shows no kept run"
+    for run in shown:
+        folder = docs.PAGE.parent / "runs" / run
+        out = tfd("report", str(folder), "--out", str(tmp_path / run))
+        assert out.returncode == 0, out.stderr
+        made = (tmp_path / run / "table1.md").read_text()
+        assert made == (folder / "report" / "table1.md").read_text(), f"{run}: run tfd report"
+        assert (folder / "report" / f"fig6-{run}.png").exists()
