@@ -82,7 +82,7 @@ def test_an_actor_buffers_while_the_replay_is_down_reopens_its_session_then_deli
     reader = threading.Thread(target=lambda: lines.extend(iter(stderr.readline, b"")))
     reader.start()
     deadline = time.monotonic() + 120  # the actor steps (and buffers) with no replay to talk to
-    for awaited in (b"replay not answering", b"through this session: reopening it"):
+    for awaited in (b"replay not answering", b"through the open Zenoh session: reopening it"):
         while not any(awaited in line for line in lines):
             assert time.monotonic() < deadline and actor.poll() is None, b"".join(lines).decode()
             time.sleep(0.2)

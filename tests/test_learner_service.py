@@ -186,13 +186,13 @@ def test_a_learner_the_replay_never_answers_reopens_its_session_then_trains(
                     "--set", "learner.checkpoint_interval_s=5"]  # fmt: skip
             procs.append(subprocess.Popen(args, stdout=log, stderr=log))
         wait_for(
-            lambda: "through this session: reopening it" in logs.read_text(), 120,
+            lambda: "through the open Zenoh session: reopening it" in logs.read_text(), 120,
             "the learner never reopened its session",
         )  # fmt: skip
         checkpoint_file = RunPaths(tmp_path / RUN).checkpoint
         wait_for(checkpoint_file.exists, 60, "no checkpoint while the sessions kept reopening")
         wait_for(
-            lambda: logs.read_text().count("through this session: reopening it") >= 2, 60,
+            lambda: logs.read_text().count("through the open Zenoh session: reopening it") >= 2, 60,
             "the learner reopened its session only once",
         )  # fmt: skip
         replay.start(

@@ -101,8 +101,9 @@ class ActorNode(ServiceNode):
             replay.interrupt()
 
     def _on_transport(self, event: zenoh.TransportEvent) -> None:
-        """A transport of this session opens (Zenoh's thread): every one but the session's first
-        is a reconnect, and :attr:`half_open` waits for the tokens a reconnect brings."""
+        """A transport of the actor's Zenoh session opens (Zenoh's thread): every one but the
+        session's first is a reconnect, and :attr:`half_open` waits for the tokens a reconnect
+        brings."""
         if event.kind == zenoh.SampleKind.PUT:
             self.half_open.transport_opened(time.monotonic())
 

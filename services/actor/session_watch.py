@@ -4,8 +4,8 @@ router) mends one the router no longer routes through.
 
 Two findings reopen it, each logged:
 
-- chunks are waiting to be sent and no reply of the replay's has come through this session for
-  three ``network.timeout_s`` (:meth:`~common.bus.ReplayClient.silent_s`);
+- chunks are waiting to be sent and no reply of the replay's has come through the open Zenoh
+  session for three ``network.timeout_s`` (:meth:`~common.bus.ReplayClient.silent_s`);
 - the session is half there (:class:`~services.actor.halfopen.HalfOpenDetector`), which is also
   told here when the replay's token appears and when a transport opens.
 """
@@ -37,7 +37,7 @@ class SessionWatch:
         if silent is None:
             return False
         log.warning(
-            "no answer from the replay for %.0f s through this session: reopening it "
+            "no answer from the replay for %.0f s through the open Zenoh session: reopening it "
             "(%d chunks buffered)", silent, len(outbox),
         )  # fmt: skip
         return True

@@ -167,9 +167,9 @@ class WeightsIn:
         return msg is not None
 
     def on_learner_token(self, sample: zenoh.Sample) -> None:
-        """A learner's liveliness token appeared (Zenoh's thread): this session reaches a
-        learner again, after a partition healed (a client drops every token it saw when its
-        link goes, and is told them again once it is back) or a learner's restart."""
+        """A learner's liveliness token appeared (Zenoh's thread): the actor's Zenoh session
+        reaches a learner again, after a partition healed (a client drops every token it saw
+        when its link goes, and is told them again once it is back) or a learner's restart."""
         if sample.kind == zenoh.SampleKind.PUT:
             self.catchup.learner_token(time.monotonic())
             self._learner_back.set()

@@ -234,9 +234,9 @@ class LearnerNode(ServiceNode):
         while not self.stop.is_set() and (max_updates is None or done < max_updates):
             if (silent := replay.silent_s()) is not None:
                 log.warning(
-                    "no answer from the replay for %.0f s through this session: reopening it",
-                    silent,
-                )
+                    "no answer from the replay for %.0f s through the open Zenoh session: "
+                    "reopening it", silent,
+                )  # fmt: skip
                 return done, True
             self.keeper.drain_episodes(figures.started)
             self.keeper.retry(lambda: self.weights.reserve(self.weights.version + 1))
