@@ -45,10 +45,10 @@ from services.learner import checkpoint
 from services.learner.checkpoint import CheckpointError
 from services.learner.start import resume_run
 from services.learner.update import (
-    LOG_EVERY,
     BadUpdatesError,
     Learner,
     LossWindow,
+    WindowRate,
     stop_message,
     train_step,
 )
@@ -111,7 +111,7 @@ class Trainer:
         self._stop = False
         self._progress_updates = self.learner.updates
         self.window = LossWindow()  # the loss and mean Q since the last learner.jsonl row
-        self._last_log = time.monotonic()
+        self.row_rate = WindowRate(time.monotonic(), self.learner.updates)  # likewise
 
     def _resume(self) -> TrainingCounters:
         """Counters (and networks) from the newest checkpoint that verifies; episodes numbered
@@ -209,18 +209,17 @@ class Trainer:
         if train_step(self.learner, batch, self.window, set_priorities) is None:
             return
         if self.window.due:
-            now = time.monotonic()
             loss, mean_q = self.window.take()
+            rate = self.row_rate.read(self.learner.updates, time.monotonic())
             self.record.learner(
                 LearnerRow(
                     update=self.learner.updates, global_step=self.counters.global_step,
                     loss=loss, mean_q=mean_q,
-                    updates_per_s=round(LOG_EVERY / max(now - self._last_log, 1e-9), 3),
+                    updates_per_s=round(rate, 3),
                     time=round(self.counters.elapsed_s, 2),
                     skipped_updates=self.learner.skipped_updates, replay_size=self.store.size,
                 )
             )  # fmt: skip
-            self._last_log = now
 
     def _end_episode(self, episode: EpisodeEnd, eps: float) -> None:
         c = self.counters

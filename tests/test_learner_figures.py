@@ -1,10 +1,10 @@
-"""The learner service's figures: the update rate of its ``learner.jsonl`` rows."""
+"""The update rate of both trainers' ``learner.jsonl`` rows."""
 
 from __future__ import annotations
 
 import pytest
 
-from services.learner.figures import WindowRate
+from services.learner.update import WindowRate
 
 
 def test_each_row_rate_is_over_the_updates_since_the_row_before() -> None:

@@ -19,7 +19,6 @@ Example::
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -27,21 +26,7 @@ import numpy.typing as npt
 from common.policy_lag import LagFigures, PolicyLag
 from common.run_record import LearnerRow
 from common.wire import LearnerStatus
-from services.learner.update import Learner, LossWindow, UpdateResult
-
-
-@dataclass
-class WindowRate:
-    """Updates/s between successive readings: each :meth:`read` gives the rate since the one
-    before (the first: since ``at``)."""
-
-    at: float  # time.monotonic() of the last reading
-    updates: int  # the update count at it
-
-    def read(self, updates: int, now: float) -> float:
-        rate = (updates - self.updates) / max(now - self.at, 1e-9)
-        self.at, self.updates = now, updates
-        return rate
+from services.learner.update import Learner, LossWindow, UpdateResult, WindowRate
 
 
 class Figures:

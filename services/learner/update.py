@@ -81,6 +81,20 @@ class LossWindow:
         return means
 
 
+@dataclass
+class WindowRate:
+    """Updates/s between successive readings: each :meth:`read` gives the rate since the one
+    before (the first: since ``at``); both trainers' ``learner.jsonl`` rows carry it."""
+
+    at: float  # time.monotonic() of the last reading
+    updates: int  # the update count at it
+
+    def read(self, updates: int, now: float) -> float:
+        rate = (updates - self.updates) / max(now - self.at, 1e-9)
+        self.at, self.updates = now, updates
+        return rate
+
+
 def train_step(
     learner: Learner,
     batch: Batch,
