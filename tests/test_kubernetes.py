@@ -9,6 +9,7 @@ docs/operations.md says, naming the router Service's DNS name). Then:
   strict here the same way), its pod templates against Kubernetes' PodTemplateSpec;
 - every container command (and the RayJob's entrypoint) parses as a ``tfd`` command of this
   version, and its configuration resolves (the ConfigMap's file, its ``--set`` flags);
+- every ``rayStartParams`` entry of the RayJob parses as an option of this Ray's ``ray start``;
 - every service reaches the router at the router Service's DNS name, and the router's
   certificate (in its Secret) names it;
 - every Secret, ConfigMap and claim a pod names is rendered, and every Service selects a pod;
@@ -215,3 +216,24 @@ def test_the_plain_manifests_place_each_service(rendered: dict[str, list[Doc]]) 
         for c in template["spec"]["containers"]:
             ports = [p["containerPort"] for p in c.get("ports", [])]
             assert ports == ([7447] if where == "tfd-router" else []), (where, ports)
+
+
+def test_every_ray_start_parameter_is_an_option_of_this_ray(
+    rendered: dict[str, list[Doc]],
+) -> None:
+    """KubeRay turns each ``rayStartParams`` entry into ``--key=value`` on ``ray start``: each
+    parses as an option of the pinned Ray's ``ray start``, and a misspelt one would not."""
+    click = pytest.importorskip("click")
+    scripts = pytest.importorskip("ray.scripts.scripts")
+    cluster = by_kind(rendered["rayjob"], "RayJob")["tfd-run"]["spec"]["rayClusterSpec"]
+    groups = [("head", cluster["headGroupSpec"])]
+    groups += [(g["groupName"], g) for g in cluster["workerGroupSpecs"]]
+    for where, group in groups:
+        argv = [f"--{k}={v}" for k, v in group["rayStartParams"].items()]
+        assert argv, where
+        try:
+            scripts.start.make_context("ray start", argv)
+        except click.UsageError as exc:
+            raise AssertionError(f"RayJob {where}: ray start {shlex.join(argv)}: {exc}") from exc
+    with pytest.raises(click.UsageError):
+        scripts.start.make_context("ray start", ["--include-log-monitr=false"])

@@ -138,6 +138,26 @@ def test_a_launched_service_dies_with_the_process_that_started_it(tmp_path: Path
         parent.wait(timeout=30)
 
 
+def test_a_launched_service_starts_with_no_signal_blocked(tmp_path: Path) -> None:
+    """A Ray worker's main thread blocks SIGINT; what the launcher execs does not inherit it."""
+    worker = tmp_path / "worker.py"
+    worker.write_text(
+        "import os, signal, subprocess, sys\n"
+        "signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGINT, signal.SIGUSR1])\n"
+        "show = [sys.executable, '-c', 'print(open(\"/proc/self/status\").read())']\n"
+        "launch = [sys.executable, '-m', 'services.ray.launch', str(os.getpid()), '--']\n"
+        "for argv in (show, launch + show):\n"
+        "    out = subprocess.run(argv, capture_output=True, text=True).stdout\n"
+        "    print(out.split('SigBlk:')[1].split()[0])\n"
+    )
+    done = subprocess.run(
+        [sys.executable, str(worker)], capture_output=True, text=True, timeout=60, check=True
+    )
+    plain, launched = (int(mask, 16) for mask in done.stdout.split())
+    assert plain == (1 << (signal.SIGINT - 1)) | (1 << (signal.SIGUSR1 - 1))  # inherited
+    assert launched == 0
+
+
 def test_the_launcher_refuses_a_parent_already_gone() -> None:
     done = subprocess.run(
         [sys.executable, "-m", "services.ray.launch", "1", "--", sys.executable, "-c", "print(1)"],

@@ -6,6 +6,10 @@ The kernel sends the process SIGKILL when the thread that started it ends
 worker's children when the worker exits, but not when it is killed (``ray stop --force``, a
 lost node, the memory monitor): without this a service would outlive its Ray actor, and a
 restarted one would run beside it.
+
+The service starts with no signal blocked: a process inherits the blocked signals of the thread
+that forked it, and a Ray worker's main thread blocks SIGINT, which a service would otherwise
+keep blocked for its whole life (``kill -INT`` or a terminal's Ctrl-C would not reach it).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ def main(argv: list[str]) -> int:
         return 1
     if os.getppid() != int(argv[0]):  # the worker died before the signal was armed
         return 1
+    signal.pthread_sigmask(signal.SIG_SETMASK, [])  # exec keeps the mask, and tfd up's is empty
     os.execv(argv[2], argv[2:])
     return 0  # not reached
 
