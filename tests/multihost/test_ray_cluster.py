@@ -214,8 +214,11 @@ def scale_to_three(run: RayRun, first: dict[str, Any]) -> dict[str, Any]:
 
 
 def learner_killed(run: RayRun) -> dict[str, Any]:
-    """The learner's process SIGKILLed: its Ray actor dies with it, Ray starts both again."""
+    """The learner's process SIGKILLed: its Ray actor dies with it, Ray starts both again.
+    Before that: it blocks no signal (its Ray worker's main thread blocks SIGINT)."""
     pid = _pid_of(run, "learner")
+    status = Path(f"/proc/{pid}/status").read_text()
+    assert int(status.split("SigBlk:")[1].split()[0], 16) == 0, status
     os.kill(pid, signal.SIGKILL)
     log = run.run_dir / "logs" / "learner.log"
     wait_for(log.read_text, lambda t: "learner starting again" in t, STEP_S,
